@@ -43,6 +43,8 @@ if [ ! -x "$venv/bin/python" ]; then
   "$python" -m venv "$venv"
 fi
 mkdir -p "$stamps"
+# colcon must not take the venv's share/*/package.xml for workspace packages.
+touch "$venv/COLCON_IGNORE"
 req_hash=$(hash_of "$root/requirements.lock")
 if [ "$(cat "$stamps/requirements" 2>/dev/null)" != "$req_hash" ]; then
   say "installing pinned packages (about a minute on a fresh machine)"

@@ -1,7 +1,5 @@
 """ament_python package damage_inspection: the node suite and its ROS-free library."""
 
-from glob import glob
-
 from setuptools import find_packages, setup
 
 package_name = "damage_inspection"

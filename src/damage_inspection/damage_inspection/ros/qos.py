@@ -1,0 +1,60 @@
+"""QoS of every topic of the suite, stated in one place (DESIGN.md section 2)."""
+
+from __future__ import annotations
+
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+)
+
+#: /aacmm/scan_lines: reliable, and KEEP_ALL so the writer's history never overwrites a line
+#: that was not yet acknowledged (KEEP_LAST lost 60 % of lines in the measurements of the notes).
+SCAN_LINES = QoSProfile(
+    history=HistoryPolicy.KEEP_ALL,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
+#: /aacmm/scan_status: reliable, transient local, so a late cleaner still learns a scan started.
+SCAN_STATUS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+
+#: Internal whole-scan stage topics: reliable, keep the last 4 (a scan is one message a stage).
+STAGE = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=4,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
+#: /inspection/damage_report: reliable, transient local, depth 10: a CAM planner that joins late
+#: still gets the last reports.
+DAMAGE_REPORT = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+
+#: /inspection/damage_markers: reliable, transient local (RViz/Foxglove joining late see them).
+DAMAGE_MARKERS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+
+TOPIC_SCAN_LINES = "/aacmm/scan_lines"
+TOPIC_SCAN_STATUS = "/aacmm/scan_status"
+TOPIC_CLEANED = "/inspection/cleaned_cloud"
+TOPIC_PART = "/inspection/part"
+TOPIC_SLICES = "/inspection/slices"
+TOPIC_LABELS = "/inspection/slice_labels"
+TOPIC_DAMAGE_REPORT = "/inspection/damage_report"
+TOPIC_DAMAGE_MARKERS = "/inspection/damage_markers"
