@@ -1,0 +1,167 @@
+"""scan_replayer: plays a rosbag2 MCAP scan onto the live topics, as ``ros2 bag play`` does.
+
+Every recorded topic is republished at the recorded timing scaled by ``rate`` (0: as fast as
+the subscribers take them; the line topic is reliable KEEP_ALL, so nothing is overwritten). A bag
+without ScanStatus markers (a converted point file, a bare scanner recording) gets them
+synthesised: STARTED before its first line and COMPLETED, with the counts sent, after its last.
+A bag that ends early (truncated) ends its scan with ABORTED, so later stages mark the report
+incomplete instead of pretending.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from rclpy.node import Node
+from rclpy.qos import QoSProfile
+
+from damage_inspection.bagio import BagError, read_bag
+from damage_inspection.messages import header
+from damage_inspection.ros.node_main import run_node
+from damage_inspection.ros.params import declare
+from damage_inspection.ros.qos import (
+    DAMAGE_REPORT,
+    SCAN_LINES,
+    SCAN_STATUS,
+    TOPIC_SCAN_LINES,
+    TOPIC_SCAN_STATUS,
+)
+
+_QOS_BY_TOPIC: dict[str, QoSProfile] = {
+    TOPIC_SCAN_LINES: SCAN_LINES,
+    TOPIC_SCAN_STATUS: SCAN_STATUS,
+    "/ground_truth/damage_report": DAMAGE_REPORT,
+}
+
+
+class ScanReplayer(Node):
+    """Replays one bag (optionally looping) from a background thread."""
+
+    def __init__(self) -> None:
+        super().__init__("scan_replayer")
+        self.bag_path = declare(self, "bag_path", "", "rosbag2 MCAP file or bag folder to play; "
+                                "empty: idle until set at start-up")
+        self.rate = declare(self, "rate", 1.0, "playback speed: 1 = recorded timing, "
+                            "0 = as fast as subscribers take the lines", 0.0, 1000.0)
+        self.loop = declare(self, "loop", False, "replay the bag again when it ends")
+        self.wait_for_subscribers = declare(
+            self, "wait_for_subscribers", 1, "start once /aacmm/scan_lines has this many "
+            "subscribers (0: start at once)", 0, 64)
+        self.wait_timeout_s = declare(self, "wait_timeout_s", 30.0, "start anyway after this "
+                                      "long waiting for subscribers, s", 0.0, 3600.0)
+        self.start_delay_s = declare(self, "start_delay_s", 0.5, "pause after subscribers are "
+                                     "matched, before the first message, s", 0.0, 60.0)
+        self.scan_id = declare(self, "scan_id", "", "scan id of synthesised markers "
+                               "(default: the bag's file name)")
+        self.frame_id = declare(self, "frame_id", "aacmm_base", "frame of synthesised markers")
+        self._publishers: dict[str, Any] = {}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        if self.bag_path:
+            self._thread = threading.Thread(target=self._run, name="replay", daemon=True)
+            self._thread.start()
+        else:
+            self.get_logger().warning("no bag_path given: nothing to replay")
+
+    def destroy_node(self) -> None:
+        """Stop the replay thread before the node goes."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        super().destroy_node()
+
+    # -- replay ---------------------------------------------------------------------------
+    def _publisher(self, topic: str, msg_type: type) -> Any:
+        if topic not in self._publishers:
+            qos = _QOS_BY_TOPIC.get(topic, QoSProfile(depth=100))
+            self._publishers[topic] = self.create_publisher(msg_type, topic, qos)
+        return self._publishers[topic]
+
+    def _wait_for_subscribers(self) -> None:
+        from sensor_msgs.msg import PointCloud2
+
+        lines = self._publisher(TOPIC_SCAN_LINES, PointCloud2)
+        if self.wait_for_subscribers > 0:
+            deadline = time.monotonic() + self.wait_timeout_s
+            while (lines.get_subscription_count() < self.wait_for_subscribers
+                   and time.monotonic() < deadline and not self._stop.is_set()):
+                time.sleep(0.05)
+            if lines.get_subscription_count() < self.wait_for_subscribers:
+                self.get_logger().warning(
+                    f"starting with {lines.get_subscription_count()} of "
+                    f"{self.wait_for_subscribers} subscribers after {self.wait_timeout_s:g} s")
+        self._stop.wait(self.start_delay_s)
+
+    def _run(self) -> None:
+        try:
+            self._wait_for_subscribers()
+            iteration = 0
+            while not self._stop.is_set():
+                self._play_once(iteration)
+                iteration += 1
+                if not self.loop:
+                    break
+            self.get_logger().info("replay finished")
+        except BagError as exc:
+            self.get_logger().error(f"cannot replay: {exc}")
+
+    def _status(self, scan_id: str, state: int, lines: int, points: int) -> None:
+        from damage_inspection_msgs.msg import ScanStatus
+
+        msg = ScanStatus(header=header(self.frame_id, time.time_ns()), scan_id=scan_id,
+                         state=state, lines_sent=lines, points_sent=points)
+        self._publisher(TOPIC_SCAN_STATUS, ScanStatus).publish(msg)
+
+    def _play_once(self, iteration: int) -> None:
+        from damage_inspection_msgs.msg import ScanStatus
+
+        reader = read_bag(self.bag_path, strict=False)
+        scan_id = self.scan_id or Path(self.bag_path).name.removesuffix(".mcap")
+        if self.loop:
+            scan_id = f"{scan_id}-{iteration}"
+        recorded_markers = False
+        synth_open = False
+        lines = points = 0
+        first_log: int | None = None
+        wall_start = time.monotonic()
+        for topic, msg, log_ns in reader:
+            if self._stop.is_set():
+                return
+            if self.rate > 0:
+                first_log = log_ns if first_log is None else first_log
+                due = wall_start + (log_ns - first_log) * 1e-9 / self.rate
+                delay = due - time.monotonic()
+                if delay > 0:
+                    self._stop.wait(delay)
+            if topic == TOPIC_SCAN_STATUS:
+                recorded_markers = True
+                if self.loop:
+                    msg.scan_id = f"{msg.scan_id}-{iteration}"
+                scan_id = msg.scan_id
+            elif topic == TOPIC_SCAN_LINES:
+                if not recorded_markers and not synth_open:
+                    self._status(scan_id, ScanStatus.STARTED, 0, 0)
+                    synth_open = True
+                lines += 1
+                points += int(msg.width) * int(msg.height)
+            self._publisher(topic, type(msg)).publish(msg)
+        if reader.truncated or reader.error:
+            self.get_logger().error(f"bag damaged: {reader.error}; ending the scan as ABORTED")
+            self._status(scan_id, ScanStatus.ABORTED, lines, points)
+        elif synth_open:
+            self._status(scan_id, ScanStatus.COMPLETED, lines, points)
+        self.get_logger().info(
+            f"replayed {reader.messages_read} messages ({lines} lines, {points} points) "
+            f"from {self.bag_path}" + (" with synthesised markers" if synth_open else ""))
+
+
+def main(args: list[str] | None = None) -> None:
+    """Console entry point ``scan_replayer``."""
+    run_node(ScanReplayer, args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,214 @@
+"""Assembling a scan from its line stream, with an account of every line (ROS-free).
+
+A scan is the stream of laser lines between STARTED and COMPLETED markers with the same
+``scan_id``; COMPLETED carries how many lines and points the scanner sent. The assembler cleans
+each line as it arrives (:func:`cleaning.clean_line`), keeps the survivors, and at the end says
+exactly what was received, what was malformed, what the per-line cleaning dropped and what never
+arrived, so that a report on an incomplete scan can say so instead of pretending.
+
+The cleaner node and the offline ``detect`` on a bag both use this class, so the counting rules
+live in one place.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from damage_inspection.cleaning import LineCleanStats, clean_line
+
+
+@dataclass
+class AssembledScan:
+    """One scan's surviving points and its line accounting.
+
+    Attributes
+    ----------
+    scan_id : str
+    points : (N, 3) float32, metres, measurement frame
+    lines_expected, points_expected : int or None
+        From COMPLETED/ABORTED; None when no end marker arrived.
+    lines_received, points_received : int
+        Every line message that arrived (malformed ones included) and the points they held.
+    malformed_lines : int
+        Lines that could not be read (their points are not in ``points``).
+    line_stats : LineCleanStats
+        What the per-line cleaning dropped (non-finite, spikes, fragments).
+    complete : bool
+        True when an end marker said COMPLETED and every line it announced arrived readable.
+    warnings : list of str
+    """
+
+    scan_id: str
+    points: np.ndarray
+    lines_expected: int | None
+    points_expected: int | None
+    lines_received: int
+    points_received: int
+    malformed_lines: int
+    line_stats: LineCleanStats
+    complete: bool
+    warnings: list[str] = field(default_factory=list)
+
+    def removed_counts(self) -> dict[str, int]:
+        """Points lost before whole-scan cleaning, by reason."""
+        counts = {f"line_{k}": v for k, v in self.line_stats.as_counts().items()}
+        counts["malformed_line_points"] = self.points_received - self.line_stats.input_count
+        return counts
+
+
+class ScanAssembler:
+    """Collects the lines of one scan at a time.
+
+    Parameters
+    ----------
+    clean_lines : bool
+        Run :func:`cleaning.clean_line` on each line (False keeps lines as they are, apart
+        from non-finite points, which are always dropped and counted).
+    line_options : dict, optional
+        Keyword arguments for :func:`cleaning.clean_line`.
+    """
+
+    def __init__(self, clean_lines: bool = True, line_options: dict | None = None) -> None:
+        self.clean_lines = clean_lines
+        self.line_options = dict(line_options or {})
+        self.scan_id: str | None = None
+        self._reset()
+
+    def _reset(self) -> None:
+        self._chunks: list[np.ndarray] = []
+        self._stats = LineCleanStats()
+        self._lines = 0
+        self._points = 0
+        self._malformed = 0
+        self._malformed_reasons: Counter[str] = Counter()
+        self._warnings: list[str] = []
+        self._expected: tuple[int, int] | None = None
+        self._ended_state: str | None = None
+        self._implicit = False
+
+    # -- stream events --------------------------------------------------------------------
+    @property
+    def active(self) -> bool:
+        """A scan has started (explicitly or by a first line) and is not yet finished."""
+        return self.scan_id is not None
+
+    @property
+    def lines_received(self) -> int:
+        """Line messages received so far in the current scan."""
+        return self._lines
+
+    @property
+    def ended(self) -> bool:
+        """An end marker (COMPLETED or ABORTED) arrived for the current scan."""
+        return self._ended_state is not None
+
+    def start(self, scan_id: str) -> AssembledScan | None:
+        """A STARTED marker. Returns the previous scan, cut short, if one was still open."""
+        previous = None
+        if self.active and (self._lines or self.ended):
+            previous = self.finish(f"scan {scan_id!r} started before this one ended")
+        self.scan_id = scan_id
+        self._reset()
+        return previous
+
+    def add_line(self, points: np.ndarray, declared_points: int | None = None) -> LineCleanStats:
+        """One readable line: (N, 3) metres, in line order."""
+        if not self.active:
+            self.scan_id = "unnamed-scan"
+            self._implicit = True
+            self._warnings.append("lines arrived before a STARTED marker")
+        self._lines += 1
+        n = int(points.shape[0])
+        self._points += int(declared_points if declared_points is not None else n)
+        if self.clean_lines:
+            kept, stats = clean_line(points, **self.line_options)
+        else:
+            finite = np.isfinite(points).all(axis=1)
+            kept = points[finite]
+            stats = LineCleanStats(input_count=n, non_finite=int(n - kept.shape[0]),
+                                   kept=int(kept.shape[0]))
+        self._stats = self._stats + stats
+        if kept.shape[0]:
+            self._chunks.append(np.asarray(kept, dtype=np.float32))
+        return stats
+
+    def add_malformed(self, reason: str, declared_points: int = 0) -> None:
+        """A line message that could not be read; counted, its points lost."""
+        if not self.active:
+            self.scan_id = "unnamed-scan"
+            self._implicit = True
+            self._warnings.append("lines arrived before a STARTED marker")
+        self._lines += 1
+        self._points += int(max(declared_points, 0))
+        self._malformed += 1
+        self._malformed_reasons[reason] += 1
+
+    def end(self, scan_id: str, state: str, lines_sent: int, points_sent: int) -> bool:
+        """A COMPLETED or ABORTED marker; True when every announced line is in."""
+        if not self.active:
+            self.scan_id = scan_id
+            self._reset()
+        elif scan_id != self.scan_id:
+            if self._implicit:
+                self.scan_id = scan_id
+            else:
+                self._warnings.append(
+                    f"end marker for {scan_id!r} closed scan {self.scan_id!r}")
+        self._expected = (int(lines_sent), int(points_sent))
+        self._ended_state = state
+        return self.all_lines_in()
+
+    def all_lines_in(self) -> bool:
+        """Whether the lines announced by the end marker have all arrived."""
+        return self._expected is not None and self._lines >= self._expected[0]
+
+    # -- result ---------------------------------------------------------------------------
+    def finish(self, why_now: str | None = None) -> AssembledScan:
+        """Close the current scan and return it with its account; resets the assembler."""
+        scan_id = self.scan_id or "unnamed-scan"
+        warnings = list(self._warnings)
+        expected_lines = self._expected[0] if self._expected else None
+        expected_points = self._expected[1] if self._expected else None
+        complete = self._ended_state == "COMPLETED"
+        if self._ended_state is None:
+            warnings.append(
+                f"no end marker: scan closed after {self._lines} lines"
+                + (f" ({why_now})" if why_now else ""))
+        elif self._ended_state != "COMPLETED":
+            warnings.append(f"scan {self._ended_state.lower()} by its source after "
+                            f"{expected_lines} lines")
+        if expected_lines is not None and self._lines != expected_lines:
+            lost = expected_lines - self._lines
+            if lost > 0:
+                warnings.append(
+                    f"lost {lost} of {expected_lines} lines "
+                    f"({100.0 * lost / max(expected_lines, 1):.2f} %) and "
+                    f"{max(expected_points - self._points, 0)} of {expected_points} points")
+            else:
+                warnings.append(f"received {-lost} more lines than the {expected_lines} "
+                                "announced")
+            complete = False
+        if self._malformed:
+            reasons = ", ".join(f"{n} {r}" for r, n in self._malformed_reasons.most_common())
+            warnings.append(f"{self._malformed} malformed line messages skipped ({reasons})")
+            complete = False
+        points = (np.concatenate(self._chunks) if self._chunks
+                  else np.empty((0, 3), dtype=np.float32))
+        scan = AssembledScan(
+            scan_id=scan_id,
+            points=points,
+            lines_expected=expected_lines,
+            points_expected=expected_points,
+            lines_received=self._lines,
+            points_received=self._points,
+            malformed_lines=self._malformed,
+            line_stats=self._stats,
+            complete=complete,
+            warnings=warnings,
+        )
+        self.scan_id = None
+        self._reset()
+        return scan
