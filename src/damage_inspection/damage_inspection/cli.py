@@ -12,6 +12,8 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from damage_inspection.cli_scan import add_convert, add_simulate
+
 #: Exceptions that mean "bad input", answered with one line and exit status 2.
 InputErrors: tuple[type[BaseException], ...] = (ValueError, FileNotFoundError, IsADirectoryError)
 
@@ -59,10 +61,77 @@ def _add_publish_report(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=run)
 
 
+def _add_run(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="the main job: the node suite on a bag, report printed")
+    p.add_argument("bag", nargs="?", type=Path, default=None,
+                   help="rosbag2 MCAP scan (default: the bundled bags/validation_part.mcap)")
+    p.add_argument("--rate", type=float, default=1.0,
+                   help="replay speed: 1 = recorded timing, 0 = as fast as the nodes take it")
+    p.add_argument("--out", type=Path, default=Path("out"), help="folder for report and picture")
+    p.add_argument("--timeout", type=float, default=180.0, help="give up after S seconds")
+    p.add_argument("--detector", choices=("auto", "lstm", "threshold"), default=None)
+    p.add_argument("--quiet", action="store_true", help="do not forward the nodes' logs")
+
+    def run(args: argparse.Namespace) -> int:
+        from damage_inspection.ros.run_suite import run_command
+
+        if args.rate < 0:
+            raise ValueError(f"--rate must be >= 0, got {args.rate}")
+        return run_command(args)
+
+    p.set_defaults(handler=run)
+
+
+def _add_detect(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("detect", help="the whole pipeline in one process on a bag or point file")
+    p.add_argument("input", type=Path, help=".mcap bag or .xyz .txt .csv .asc .pcd .ply file")
+    p.add_argument("--report", type=Path, required=True, help="REPORT.json to write")
+    p.add_argument("--plot", type=Path, default=None, help="deviation-map picture (.png)")
+    p.add_argument("--units", choices=("mm", "m", "um", "in"), default="mm",
+                   help="unit of a point file (bags are metres)")
+    p.add_argument("--slice-pitch-mm", type=float, default=0.05, help="slice thickness, mm")
+    p.add_argument("--angle-bins", type=int, default=0, help="samples per slice (0: auto)")
+    p.add_argument("--detector", choices=("auto", "lstm", "threshold"), default="auto")
+    p.add_argument("--model", default=None, help="LSTM weights (default: the shipped model)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the sample-consensus stages")
+
+    def run(args: argparse.Namespace) -> int:
+        from damage_inspection.detect_file import detect_command
+
+        if not args.input.exists():
+            raise FileNotFoundError(f"{args.input}: no such file")
+        return detect_command(args)
+
+    p.set_defaults(handler=run)
+
+
+def _add_launch(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("launch", help="start the six nodes (rclpy-only launcher) until Ctrl-C")
+    p.add_argument("--nodes", type=Path, default=None, help="node table (YAML)")
+    p.add_argument("--params", type=Path, default=None, help="ROS 2 parameter file (YAML)")
+
+    def run(args: argparse.Namespace) -> int:
+        from damage_inspection.launcher import main as launch_main
+
+        argv = []
+        if args.nodes:
+            argv += ["--nodes", str(args.nodes)]
+        if args.params:
+            argv += ["--params", str(args.params)]
+        return launch_main(argv)
+
+    p.set_defaults(handler=run)
+
+
 #: Subcommand registrars; each adds its parser and sets ``handler``.
 REGISTRARS: list[Callable[[argparse._SubParsersAction], None]] = [
+    _add_run,
+    _add_detect,
+    _add_launch,
     _add_topics,
     _add_publish_report,
+    add_simulate,
+    add_convert,
 ]
 
 

@@ -224,3 +224,37 @@ def as_plain(obj: Any) -> Any:
     if isinstance(obj, np.generic):
         return obj.item()
     return obj
+
+
+def format_report(report: DamageReportData, truth: DamageReportData | None = None) -> str:
+    """A human-readable table of a report's ranges (mm, degrees), with the truth if given."""
+    part = report.part
+    lines = [
+        f"scan {report.scan_id!r}  source {report.source or '-'}  detector "
+        f"{report.detector or '-'}  complete {report.complete}",
+        f"part: {part.shape or 'none'}  R {part.radius * _MM:.4f} mm  length "
+        f"{part.length * _MM:.3f} mm  rms {part.rms_residual * 1e6:.1f} um  form error "
+        f"{part.form_error * 1e6:.1f} um  points {part.inlier_count}/{part.point_count}",
+        f"slices: {report.slice_count} x {report.slice_pitch * _MM:.3f} mm",
+    ]
+    header = (f"{'':6}{'id':>3} {'kind':<5} {'z_start':>8} {'z_end':>8} {'ang_start':>9} "
+              f"{'ang_end':>8} {'max_depth':>9} {'mean_dep':>8} {'area':>8} {'volume':>9} "
+              f"{'conf':>5}")
+    units = (f"{'':6}{'':>3} {'':<5} {'mm':>8} {'mm':>8} {'deg':>9} {'deg':>8} {'mm':>9} "
+             f"{'mm':>8} {'mm2':>8} {'mm3':>9} {'':>5}")
+
+    def row(tag: str, r: DamageRange) -> str:
+        return (f"{tag:<6}{r.id:>3} {KIND_NAMES.get(r.kind, str(r.kind)):<5} "
+                f"{r.z_start * _MM:>8.3f} {r.z_end * _MM:>8.3f} "
+                f"{math.degrees(r.angle_start):>9.2f} {math.degrees(r.angle_end):>8.2f} "
+                f"{r.max_depth * _MM:>9.4f} {r.mean_depth * _MM:>8.4f} "
+                f"{r.area * _MM**2:>8.3f} {r.volume * _MM**3:>9.4f} {r.confidence:>5.2f}")
+
+    lines += [header, units]
+    lines += [row("found", r) for r in report.ranges] or ["      (no damage found)"]
+    if truth is not None:
+        lines += [row("truth", r) for r in truth.ranges] or ["truth (no damage)"]
+    lines += [f"warning: {w}" for w in report.warnings]
+    if report.timing_s:
+        lines.append("timing: " + "  ".join(f"{k} {v:.3f} s" for k, v in report.timing_s.items()))
+    return "\n".join(lines)

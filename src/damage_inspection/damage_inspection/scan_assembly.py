@@ -165,6 +165,11 @@ class ScanAssembler:
         """Whether the lines announced by the end marker have all arrived."""
         return self._expected is not None and self._lines >= self._expected[0]
 
+    def discard(self) -> None:
+        """Forget the current scan without a result (history replayed to a late node)."""
+        self.scan_id = None
+        self._reset()
+
     # -- result ---------------------------------------------------------------------------
     def finish(self, why_now: str | None = None) -> AssembledScan:
         """Close the current scan and return it with its account; resets the assembler."""

@@ -45,3 +45,53 @@ def declare(
                 FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)
             ]
     return node.declare_parameter(name, default, descriptor).value
+
+
+def declare_clean_params(node: Node) -> Any:
+    """Declare the whole-scan cleaning parameters; returns a ``CleanParams``."""
+    from damage_inspection.cleaning import CleanParams
+
+    d = CleanParams()
+    decimate = declare(node, "decimate_voxel", 0.0, "voxel size of the optional decimation that "
+                       "keeps the surface, m (0: off)", 0.0, 0.01)
+    return CleanParams(
+        find_table=declare(node, "find_table", d.find_table, "find the table plane the part "
+                           "stands on and clip it"),
+        table_threshold=declare(node, "table_threshold", d.table_threshold, "RANSAC inlier "
+                                "distance of the table plane, m", 1e-6, 0.01),
+        table_band=declare(node, "table_band", d.table_band, "least half-width of the band "
+                           "removed about the table, m", 1e-6, 0.01),
+        outliers=declare(node, "remove_outliers", d.outliers, "remove sparse and disconnected "
+                         "points (thesis 3.3.3)"),
+        duplicates=declare(node, "remove_duplicates", d.duplicates, "merge duplicated and "
+                           "overlaid points of overlapping passes (thesis 7.2)"),
+        duplicate_tolerance=declare(node, "duplicate_tolerance", d.duplicate_tolerance,
+                                    "points closer than this are one, m", 1e-9, 1e-4),
+        decimate_voxel=decimate if decimate > 0 else None,
+    )
+
+
+def declare_detect_params(node: Node, clean: bool = False) -> Any:
+    """Declare the pipeline parameters a stage node uses; returns a ``DetectParams``."""
+    from damage_inspection.pipeline import DetectParams
+
+    d = DetectParams()
+    params = DetectParams(
+        clean=declare_clean_params(node) if clean else d.clean,
+        slice_pitch=declare(node, "slice_pitch", d.slice_pitch, "slice thickness along the "
+                            "axis, m (thesis 6.2.6: 0.05 mm)", 1e-6, 1e-2),
+        angle_bins=declare(node, "angle_bins", d.angle_bins, "samples around a slice; 0 picks "
+                           "them from the arc length (at least 360)", 0, 100_000),
+        detector=declare(node, "detector", d.detector, "slice classifier: auto (LSTM if a "
+                         "model loads), lstm, or threshold (classical tolerance map)"),
+        model_path=declare(node, "model_path", d.model_path, "LSTM weights file; empty: the "
+                           "model shipped in the package"),
+        probability_threshold=declare(node, "probability_threshold", d.probability_threshold,
+                                      "a slice is damaged at this probability or more",
+                                      0.01, 0.99),
+        k_sigma=declare(node, "k_sigma", d.k_sigma, "threshold detector tolerance, in units "
+                        "of the map noise", 0.5, 50.0),
+        seed=declare(node, "seed", d.seed, "seed of the sample-consensus stages", 0, 2**31 - 1),
+    )
+    params.validate()
+    return params

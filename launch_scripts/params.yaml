@@ -1,0 +1,50 @@
+# Parameters of the six nodes (ROS 2 parameter file). SI units: metres, seconds, radians.
+# Each is declared by its node with a description and a range: a value out of range stops the
+# node at start-up with a message naming it. `damage-inspect run` overrides bag_path and rate.
+scan_replayer:
+  ros__parameters:
+    bag_path: ""
+    rate: 1.0                  # 1: recorded timing; 0: as fast as subscribers take the lines
+    loop: false
+    wait_for_subscribers: 1    # start once the cleaner is listening
+    wait_timeout_s: 30.0
+    start_delay_s: 0.5
+    scan_id: ""                # for synthesised markers; default: the bag's name
+    frame_id: aacmm_base
+
+cleaner:
+  ros__parameters:
+    clean_lines: true          # spikes and fragments along each laser line
+    completion_grace_s: 2.0    # wait after COMPLETED for lines still in flight
+    quiet_timeout_s: 10.0      # close an open scan when the stream goes quiet
+    history_window_s: 1.0
+    find_table: true           # find and clip the table plane (never given by hand)
+    table_threshold: 0.0002
+    table_band: 0.0003
+    remove_outliers: true
+    remove_duplicates: true
+    duplicate_tolerance: 0.000002
+    decimate_voxel: 0.0        # 0: keep every point
+    seed: 0
+
+feature_fitter:
+  ros__parameters:
+    seed: 0
+
+slicer_cwt:
+  ros__parameters:
+    slice_pitch: 0.00005       # 0.05 mm (thesis 6.2.6)
+    angle_bins: 0              # 0: from the arc length, at least 360
+
+lstm_classifier:
+  ros__parameters:
+    detector: auto             # auto | lstm | threshold
+    model_path: ""             # empty: the model shipped in the package
+    probability_threshold: 0.5
+    k_sigma: 4.0
+
+damage_publisher:
+  ros__parameters:
+    slice_pitch: 0.00005
+    probability_threshold: 0.5
+    pending_scans: 4

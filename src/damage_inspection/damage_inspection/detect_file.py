@@ -1,0 +1,76 @@
+"""``damage-inspect detect INPUT --report REPORT.json``: the whole pipeline in one process.
+
+INPUT is a rosbag2 MCAP (its ``/aacmm/scan_lines``, assembled and counted exactly as the
+cleaner node does) or a point file (``.xyz .txt .csv .asc .pcd .ply``; ``--units`` gives its
+unit). Same library code as the nodes: ``scan_assembly`` then ``pipeline.detect_points``.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+from damage_inspection.pipeline import DetectParams, DetectResult, detect_points
+from damage_inspection.pointfiles import read_point_file
+from damage_inspection.report import format_report, read_report_json, write_report_json
+from damage_inspection.scan_assembly import ScanAssembler
+
+POINT_FILE_SUFFIXES = {".xyz", ".txt", ".csv", ".asc", ".pcd", ".ply"}
+
+
+def detect_input(
+    path: str | Path, params: DetectParams | None = None, units: str = "mm"
+) -> DetectResult:
+    """Read a bag or a point file and run the pipeline on it."""
+    path = Path(path)
+    params = params or DetectParams()
+    t0 = time.perf_counter()
+    if path.suffix.lower() in POINT_FILE_SUFFIXES:
+        data = read_point_file(path, units=units)
+        warnings = list(data.warnings)
+        if data.skipped_lines:
+            warnings.append(f"{data.skipped_lines} lines of {path.name} were not points and "
+                            "were skipped")
+        timing = {"read": time.perf_counter() - t0}
+        return detect_points(data.points, params, scan_id=path.stem, source=str(path),
+                             warnings=warnings, timing_s=timing)
+    if path.is_dir() or path.suffix.lower() == ".mcap":
+        from damage_inspection.scan_bags import feed_bag_to_assembler
+
+        scan, _info = feed_bag_to_assembler(path, ScanAssembler(clean_lines=params.clean_lines))
+        timing = {"read": time.perf_counter() - t0}
+        return detect_points(scan.points, params, scan_id=scan.scan_id, source=str(path),
+                             complete=scan.complete, warnings=scan.warnings, timing_s=timing)
+    raise ValueError(f"{path}: unknown input type {path.suffix!r} (a .mcap bag or one of "
+                     f"{', '.join(sorted(POINT_FILE_SUFFIXES))})")
+
+
+def detect_command(args: Any) -> int:
+    """Entry of the CLI's ``detect`` subcommand."""
+    params = DetectParams(
+        slice_pitch=args.slice_pitch_mm * 1e-3,
+        angle_bins=args.angle_bins,
+        detector=args.detector,
+        model_path=args.model or "",
+        seed=args.seed,
+    )
+    params.validate()
+    result = detect_input(args.input, params, units=args.units)
+    report = result.report
+    write_report_json(report, args.report)
+    truth = None
+    truth_file = Path(args.input).with_name(Path(args.input).name.removesuffix(".mcap")
+                                            + ".truth.json")
+    if truth_file.is_file():
+        truth = read_report_json(truth_file)
+    print(format_report(report, truth))
+    print(f"report: {args.report}")
+    if args.plot:
+        if result.slices is not None:
+            from damage_inspection.plotting import plot_report
+
+            print(f"picture: {plot_report(result.slices.dmap, report, args.plot)}")
+        else:
+            print("picture: none (no deviation map: see the warnings)")
+    return 0

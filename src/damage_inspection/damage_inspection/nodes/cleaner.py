@@ -1,0 +1,161 @@
+"""cleaner: assembles each scan from its laser lines, cleans it, hands it on whole.
+
+Per line as it arrives (points along a laser line are ordered, so spikes and fragments are found
+in one pass): malformed messages counted and skipped, non-finite points, spikes, fragments. At
+COMPLETED (or ABORTED, or when the stream goes quiet): the whole-scan cleaning (table plane
+found and clipped, outliers, duplicates from overlapping passes, optional decimation), then one
+``CleanedScan`` with the account of every line.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from typing import Any
+
+from rclpy.node import Node
+
+from damage_inspection.messages import header
+from damage_inspection.pipeline import clean_stage
+from damage_inspection.pointcloud import MalformedCloudError, cloud_to_xyz, xyz_to_cloud
+from damage_inspection.ros.node_main import run_node
+from damage_inspection.ros.params import declare, declare_detect_params
+from damage_inspection.ros.qos import (
+    SCAN_LINES,
+    SCAN_STATUS,
+    STAGE,
+    TOPIC_CLEANED,
+    TOPIC_SCAN_LINES,
+    TOPIC_SCAN_STATUS,
+)
+from damage_inspection.ros.stage_msgs import timing_fields
+from damage_inspection.scan_assembly import AssembledScan, ScanAssembler
+
+_STATE_NAMES = {0: "STARTED", 1: "COMPLETED", 2: "ABORTED"}
+
+
+class Cleaner(Node):
+    """Line-stream cleaner and scan assembler."""
+
+    def __init__(self) -> None:
+        super().__init__("cleaner")
+        from damage_inspection_msgs.msg import CleanedScan, ScanStatus
+        from sensor_msgs.msg import PointCloud2
+
+        self.params = declare_detect_params(self, clean=True)
+        self.clean_lines = declare(self, "clean_lines", True, "clean each line as it arrives "
+                                   "(spikes, fragments along the line)")
+        self.completion_grace_s = declare(
+            self, "completion_grace_s", 2.0, "after COMPLETED, how long to wait for lines "
+            "still in flight before closing the scan as incomplete, s", 0.0, 60.0)
+        self.quiet_timeout_s = declare(
+            self, "quiet_timeout_s", 10.0, "close an open scan as incomplete when no line or "
+            "marker arrived for this long, s (0: never)", 0.0, 3600.0)
+        self.history_window_s = declare(
+            self, "history_window_s", 1.0, "end markers of scans with no lines that arrive "
+            "this soon after start-up are history from before this node, and ignored, s",
+            0.0, 60.0)
+        self.assembler = ScanAssembler(clean_lines=self.clean_lines)
+        self._started_at = time.monotonic()
+        self._last_event = time.monotonic()
+        self._close_deadline: float | None = None
+        self._malformed_logged: Counter[str] = Counter()
+        self._frame_id = "aacmm_base"
+        self._publisher = self.create_publisher(CleanedScan, TOPIC_CLEANED, STAGE)
+        self.create_subscription(PointCloud2, TOPIC_SCAN_LINES, self._on_line, SCAN_LINES)
+        self.create_subscription(ScanStatus, TOPIC_SCAN_STATUS, self._on_status, SCAN_STATUS)
+        self.create_timer(0.1, self._on_timer)
+
+    # -- events ---------------------------------------------------------------------------
+    def _on_line(self, msg: Any) -> None:
+        self._last_event = time.monotonic()
+        declared = int(msg.width) * int(msg.height)
+        try:
+            points, info = cloud_to_xyz(msg)
+        except MalformedCloudError as exc:
+            reason = str(exc).split(":")[0][:80]
+            self.assembler.add_malformed(reason, declared)
+            if not self._malformed_logged[reason]:
+                self.get_logger().warning(f"malformed PointCloud2 skipped (logged once per "
+                                          f"kind, all counted): {exc}")
+            self._malformed_logged[reason] += 1
+            return
+        self._frame_id = msg.header.frame_id or self._frame_id
+        self.assembler.add_line(points, declared)
+        if self._close_deadline is not None and self.assembler.all_lines_in():
+            self._close()
+
+    def _on_status(self, msg: Any) -> None:
+        self._last_event = time.monotonic()
+        state = _STATE_NAMES.get(int(msg.state), f"state {msg.state}")
+        if state == "STARTED":
+            previous = self.assembler.start(msg.scan_id)
+            self._close_deadline = None
+            if previous is not None:
+                self._publish(previous)
+            self.get_logger().info(f"scan {msg.scan_id!r} started")
+            return
+        fresh = time.monotonic() - self._started_at < self.history_window_s
+        if fresh and self.assembler.lines_received == 0:
+            # Transient-local history: this scan ended before the node (re)started.
+            self.assembler.discard()
+            self.get_logger().info(f"ignoring {state} of scan {msg.scan_id!r}: it ended "
+                                   "before this node started")
+            return
+        if self.assembler.end(msg.scan_id, state, int(msg.lines_sent), int(msg.points_sent)):
+            self._close()
+        else:
+            self._close_deadline = time.monotonic() + self.completion_grace_s
+
+    def _on_timer(self) -> None:
+        now = time.monotonic()
+        if self._close_deadline is not None and now >= self._close_deadline:
+            self._close()
+        elif (self.assembler.active and self.quiet_timeout_s > 0
+              and self.assembler.lines_received
+              and now - self._last_event > self.quiet_timeout_s):
+            self._publish(self.assembler.finish(
+                f"no line or marker for {self.quiet_timeout_s:g} s"))
+
+    def _close(self) -> None:
+        self._close_deadline = None
+        self._publish(self.assembler.finish())
+
+    # -- output ---------------------------------------------------------------------------
+    def _publish(self, scan: AssembledScan) -> None:
+        from damage_inspection_msgs.msg import CleanedScan
+
+        t0 = time.perf_counter()
+        cleaned = clean_stage(scan.points, self.params)
+        removed = scan.removed_counts() | {k: v for k, v in cleaned.counts.items()}
+        warnings = scan.warnings + cleaned.warnings
+        stamp_ns = time.time_ns()
+        msg = CleanedScan(
+            header=header(self._frame_id, stamp_ns),
+            scan_id=scan.scan_id,
+            cloud=xyz_to_cloud(cleaned.points, self._frame_id, stamp_ns),
+            complete=scan.complete,
+            lines_expected=scan.lines_expected if scan.lines_expected is not None else 0,
+            lines_received=scan.lines_received,
+            points_expected=scan.points_expected if scan.points_expected is not None else 0,
+            points_received=scan.points_received,
+            removed_reasons=list(removed),
+            removed_counts=[int(v) for v in removed.values()],
+            warnings=warnings,
+            source="",
+            **timing_fields({"clean": time.perf_counter() - t0}),
+        )
+        self._publisher.publish(msg)
+        self.get_logger().info(
+            f"scan {scan.scan_id!r}: {scan.lines_received} lines, {scan.points_received} "
+            f"points in, {cleaned.kept_count} kept, complete={scan.complete}"
+            + (f"; {'; '.join(warnings)}" if warnings else ""))
+
+
+def main(args: list[str] | None = None) -> None:
+    """Console entry point ``cleaner``."""
+    run_node(Cleaner, args)
+
+
+if __name__ == "__main__":
+    main()

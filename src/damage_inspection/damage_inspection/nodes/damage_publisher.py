@@ -1,0 +1,170 @@
+"""damage_publisher: turns damaged slices into ranges and publishes the DamageReport.
+
+Joins each scan's SliceProfiles (the deviation map) with its SliceLabels (per-slice damage
+probability) by ``scan_id``; consecutive damaged slices give the z interval, the map inside
+them the angular interval, kind, depths, area and volume (``ranges.extract_ranges``). Publishes
+the report (reliable, transient local, depth 10), RViz/Foxglove markers, and one log line per
+range.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import OrderedDict
+from typing import Any
+
+import numpy as np
+from rclpy.node import Node
+
+from damage_inspection.marker_geometry import range_label_point, range_outline
+from damage_inspection.messages import header, part_from_msg, report_to_msg
+from damage_inspection.pipeline import Classification, SliceStage, build_report, ranges_stage
+from damage_inspection.report import BUMP, KIND_NAMES, DamageReportData
+from damage_inspection.ros.node_main import run_node
+from damage_inspection.ros.params import declare, declare_detect_params
+from damage_inspection.ros.qos import (
+    DAMAGE_MARKERS,
+    DAMAGE_REPORT,
+    STAGE,
+    TOPIC_DAMAGE_MARKERS,
+    TOPIC_DAMAGE_REPORT,
+    TOPIC_LABELS,
+    TOPIC_SLICES,
+)
+from damage_inspection.ros.stage_msgs import dmap_from_msg, timing_from
+
+
+class DamagePublisher(Node):
+    """SliceProfiles + SliceLabels -> DamageReport + MarkerArray."""
+
+    def __init__(self) -> None:
+        super().__init__("damage_publisher")
+        from damage_inspection_msgs.msg import DamageReport, SliceLabels, SliceProfiles
+        from visualization_msgs.msg import MarkerArray
+
+        self.params = declare_detect_params(self)
+        self.pending_limit = declare(self, "pending_scans", 4, "scans kept while waiting for "
+                                     "their other half (slices or labels)", 1, 64)
+        self._slices: OrderedDict[str, Any] = OrderedDict()
+        self._labels: OrderedDict[str, Any] = OrderedDict()
+        self._report_pub = self.create_publisher(DamageReport, TOPIC_DAMAGE_REPORT,
+                                                 DAMAGE_REPORT)
+        self._marker_pub = self.create_publisher(MarkerArray, TOPIC_DAMAGE_MARKERS,
+                                                 DAMAGE_MARKERS)
+        self.create_subscription(SliceProfiles, TOPIC_SLICES, self._on_slices, STAGE)
+        self.create_subscription(SliceLabels, TOPIC_LABELS, self._on_labels, STAGE)
+
+    def _remember(self, store: OrderedDict[str, Any], msg: Any) -> None:
+        store[msg.scan_id] = msg
+        store.move_to_end(msg.scan_id)
+        while len(store) > self.pending_limit:
+            dropped, _ = store.popitem(last=False)
+            self.get_logger().warning(f"scan {dropped!r}: gave up waiting for its other half")
+
+    def _on_slices(self, msg: Any) -> None:
+        self._remember(self._slices, msg)
+        self._try_join(msg.scan_id)
+
+    def _on_labels(self, msg: Any) -> None:
+        self._remember(self._labels, msg)
+        self._try_join(msg.scan_id)
+
+    def _try_join(self, scan_id: str) -> None:
+        if scan_id in self._slices and scan_id in self._labels:
+            self._publish(self._slices.pop(scan_id), self._labels.pop(scan_id))
+
+    def _publish(self, slices: Any, labels: Any) -> None:
+        t0 = time.perf_counter()
+        part = part_from_msg(slices.part)
+        warnings = list(slices.warnings) + list(labels.warnings)
+        timing = timing_from(labels)
+        stage = classification = None
+        ranges = []
+        if slices.part_found and slices.slice_count:
+            dmap, features = dmap_from_msg(slices, part.radius)
+            stage = SliceStage(dmap, features)
+            classification = Classification(
+                np.asarray(labels.damage_probability, np.float32), labels.detector)
+            ranges = ranges_stage(stage, classification, self.params)
+        timing["ranges"] = time.perf_counter() - t0
+        report = build_report(
+            slices.scan_id, part, self.params, stage, classification, ranges,
+            complete=slices.complete, warnings=warnings, source=slices.source,
+            timing_s=timing)
+        frame_id = slices.header.frame_id or "aacmm_base"
+        stamp_ns = time.time_ns()
+        self._report_pub.publish(report_to_msg(report, frame_id, stamp_ns))
+        self._marker_pub.publish(self._markers(report, frame_id, stamp_ns))
+        self._log(report)
+
+    def _log(self, report: DamageReportData) -> None:
+        log = self.get_logger()
+        log.info(f"scan {report.scan_id!r}: {len(report.ranges)} damage ranges, "
+                 f"complete={report.complete}, detector={report.detector or '-'}")
+        for rng in report.ranges:
+            log.info(
+                f"  #{rng.id} {KIND_NAMES.get(rng.kind, rng.kind)}: z {rng.z_start * 1e3:.2f}"
+                f"-{rng.z_end * 1e3:.2f} mm, angle {math.degrees(rng.angle_start):.1f}-"
+                f"{math.degrees(rng.angle_end):.1f} deg, max depth "
+                f"{rng.max_depth * 1e3:.3f} mm, volume {rng.volume * 1e9:.3f} mm3")
+        for warning in report.warnings:
+            log.warning(f"  {warning}")
+
+    @staticmethod
+    def _markers(report: DamageReportData, frame_id: str, stamp_ns: int) -> Any:
+        from geometry_msgs.msg import Point
+        from visualization_msgs.msg import Marker, MarkerArray
+
+        hdr = header(frame_id, stamp_ns)
+        markers = [Marker(header=hdr, ns="damage", id=0, action=Marker.DELETEALL)]
+        part = report.part
+        if part.radius > 0:
+            axis = np.asarray(part.axis_direction, float)
+            centre = np.asarray(part.axis_origin, float) + 0.5 * part.length * axis
+            nominal = Marker(header=hdr, ns="nominal", id=0, type=Marker.CYLINDER,
+                             action=Marker.ADD)
+            nominal.pose.position.x, nominal.pose.position.y, nominal.pose.position.z = (
+                float(v) for v in centre)
+            # Rotate the marker's +z onto the axis (shortest-arc quaternion).
+            w = 1.0 + float(axis[2])
+            q = np.array([-axis[1], axis[0], 0.0, w]) if w > 1e-9 else np.array([1.0, 0, 0, 0])
+            q /= np.linalg.norm(q)
+            o = nominal.pose.orientation
+            o.x, o.y, o.z, o.w = (float(v) for v in q)
+            nominal.scale.x = nominal.scale.y = 2.0 * part.radius
+            nominal.scale.z = max(part.length, 1e-6)
+            nominal.color.r = nominal.color.g = nominal.color.b = 0.7
+            nominal.color.a = 0.25
+            markers.append(nominal)
+        for rng in report.ranges:
+            bump = rng.kind == BUMP
+            outline = Marker(header=hdr, ns="damage", id=2 * rng.id + 1, type=Marker.LINE_STRIP,
+                             action=Marker.ADD)
+            outline.pose.orientation.w = 1.0
+            outline.scale.x = 2e-4
+            outline.color.r, outline.color.g, outline.color.b = (
+                (0.85, 0.1, 0.1) if bump else (0.1, 0.3, 0.9))
+            outline.color.a = 1.0
+            outline.points = [Point(x=float(p[0]), y=float(p[1]), z=float(p[2]))
+                              for p in range_outline(part, rng)]
+            label = Marker(header=hdr, ns="damage", id=2 * rng.id + 2,
+                           type=Marker.TEXT_VIEW_FACING, action=Marker.ADD)
+            px, py, pz = (float(v) for v in range_label_point(part, rng))
+            label.pose.position.x, label.pose.position.y, label.pose.position.z = px, py, pz
+            label.pose.orientation.w = 1.0
+            label.scale.z = 1.5e-3
+            label.color.r = label.color.g = label.color.b = label.color.a = 1.0
+            label.text = (f"#{rng.id} {KIND_NAMES.get(rng.kind, rng.kind)} "
+                          f"{rng.max_depth * 1e3:.2f} mm")
+            markers += [outline, label]
+        return MarkerArray(markers=markers)
+
+
+def main(args: list[str] | None = None) -> None:
+    """Console entry point ``damage_publisher``."""
+    run_node(DamagePublisher, args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,66 @@
+"""lstm_classifier: the damage probability of every slice.
+
+Runs the slice-sequence LSTM shipped in the package over the slices' features (or, with
+``detector: threshold``, or while no model is shipped, the classical deviation-threshold
+detector, named as such in the labels and the report).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+from rclpy.node import Node
+
+from damage_inspection.messages import header
+from damage_inspection.pipeline import SliceStage, classify_stage
+from damage_inspection.ros.node_main import run_node
+from damage_inspection.ros.params import declare_detect_params
+from damage_inspection.ros.qos import STAGE, TOPIC_LABELS, TOPIC_SLICES
+from damage_inspection.ros.stage_msgs import dmap_from_msg, timing_fields, timing_from
+
+
+class LstmClassifier(Node):
+    """SliceProfiles -> SliceLabels."""
+
+    def __init__(self) -> None:
+        super().__init__("lstm_classifier")
+        from damage_inspection_msgs.msg import SliceLabels, SliceProfiles
+
+        self.params = declare_detect_params(self)
+        self._publisher = self.create_publisher(SliceLabels, TOPIC_LABELS, STAGE)
+        self.create_subscription(SliceProfiles, TOPIC_SLICES, self._on_slices, STAGE)
+
+    def _on_slices(self, msg: Any) -> None:
+        from damage_inspection_msgs.msg import SliceLabels
+
+        t0 = time.perf_counter()
+        warnings: list[str] = []
+        detector = ""
+        probability = np.zeros(0, np.float32)
+        if msg.part_found and msg.slice_count:
+            dmap, features = dmap_from_msg(msg, msg.part.radius)
+            labels = classify_stage(SliceStage(dmap, features), self.params)
+            probability, detector, warnings = labels.probability, labels.detector, labels.warnings
+        out = SliceLabels(
+            header=header(msg.header.frame_id, time.time_ns()),
+            scan_id=msg.scan_id,
+            detector=detector,
+            damage_probability=np.asarray(probability, np.float32),
+            warnings=warnings,
+            **timing_fields(timing_from(msg) | {"classify": time.perf_counter() - t0}),
+        )
+        self._publisher.publish(out)
+        damaged = int(np.count_nonzero(probability >= self.params.probability_threshold))
+        self.get_logger().info(f"scan {msg.scan_id!r}: {damaged} of {probability.size} slices "
+                               f"damaged ({detector or 'no slices'})")
+
+
+def main(args: list[str] | None = None) -> None:
+    """Console entry point ``lstm_classifier``."""
+    run_node(LstmClassifier, args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,69 @@
+"""slicer_cwt: cuts each part into slices and unwraps them into the deviation map.
+
+Transforms into the part frame, slices along z at ``slice_pitch``, unwraps each slice at
+``angle_bins`` samples (chosen from the arc length when 0), regularises it, subtracts the
+nominal radius, and computes the wavelet-energy features of every slice (``slicing`` and
+``wavelets``), all as array operations over the whole scan.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from rclpy.node import Node
+
+from damage_inspection.messages import header, part_from_msg
+from damage_inspection.pipeline import slice_stage
+from damage_inspection.pointcloud import cloud_to_xyz
+from damage_inspection.ros.node_main import run_node
+from damage_inspection.ros.params import declare_detect_params
+from damage_inspection.ros.qos import STAGE, TOPIC_PART, TOPIC_SLICES
+from damage_inspection.ros.stage_msgs import dmap_to_fields, timing_fields, timing_from
+
+
+class SlicerCwt(Node):
+    """InspectedPart -> SliceProfiles."""
+
+    def __init__(self) -> None:
+        super().__init__("slicer_cwt")
+        from damage_inspection_msgs.msg import InspectedPart, SliceProfiles
+
+        self.params = declare_detect_params(self)
+        self._publisher = self.create_publisher(SliceProfiles, TOPIC_SLICES, STAGE)
+        self.create_subscription(InspectedPart, TOPIC_PART, self._on_part, STAGE)
+
+    def _on_part(self, msg: Any) -> None:
+        from damage_inspection_msgs.msg import SliceProfiles
+
+        t0 = time.perf_counter()
+        warnings = list(msg.warnings)
+        fields: dict[str, Any] = {"slice_pitch": self.params.slice_pitch}
+        if msg.part_found:
+            points, _ = cloud_to_xyz(msg.cloud)
+            stage = slice_stage(points, part_from_msg(msg.part), self.params)
+            warnings += stage.warnings
+            fields = dmap_to_fields(stage.dmap, stage.features)
+        out = SliceProfiles(
+            header=header(msg.header.frame_id, time.time_ns()),
+            scan_id=msg.scan_id,
+            part=msg.part,
+            part_found=msg.part_found,
+            complete=msg.complete,
+            warnings=warnings,
+            source=msg.source,
+            **fields,
+            **timing_fields(timing_from(msg) | {"slice": time.perf_counter() - t0}),
+        )
+        self._publisher.publish(out)
+        self.get_logger().info(f"scan {msg.scan_id!r}: {out.slice_count} slices x "
+                               f"{out.angle_bins} angles")
+
+
+def main(args: list[str] | None = None) -> None:
+    """Console entry point ``slicer_cwt``."""
+    run_node(SlicerCwt, args)
+
+
+if __name__ == "__main__":
+    main()

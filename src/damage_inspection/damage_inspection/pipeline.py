@@ -1,0 +1,302 @@
+"""The one place the stages are chained (ROS-free).
+
+Each stage is a function the matching node calls on its own message, and :func:`detect_points`
+chains them in one process for ``damage-inspect detect``, the tests and the benchmarks, so the
+nodes and the offline path cannot drift apart.
+
+    clean_stage -> fit_stage -> slice_stage -> classify_stage -> ranges_stage -> build_report
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from damage_inspection.cleaning import CleanParams, CleanResult, PlaneFit, clean_scan
+from damage_inspection.end_faces import drop_end_faces, seated_fit
+from damage_inspection.fitting import CylinderFit, FailedFit, fit_cylinder
+from damage_inspection.frames import PartFrame
+from damage_inspection.ranges import extract_ranges
+from damage_inspection.report import DamageRange, DamageReportData, PartEstimate
+from damage_inspection.slicing import DeviationMap, build_deviation_map
+from damage_inspection.threshold_detector import threshold_detect
+from damage_inspection.wavelets import slice_features
+
+DETECTORS = ("auto", "lstm", "threshold")
+
+
+@dataclass(frozen=True)
+class DetectParams:
+    """Parameters of the whole pipeline (SI units). Nodes expose them as ROS parameters.
+
+    Attributes
+    ----------
+    clean : CleanParams
+        Whole-scan cleaning.
+    clean_lines : bool
+        Per-line cleaning (spikes, fragments) as lines arrive.
+    slice_pitch : float > 0
+        Slice thickness along the axis, metres (thesis 6.2.6: 0.05 mm).
+    angle_bins : int
+        Samples around a slice; 0 chooses them from the arc length (never fewer than 360).
+    detector : {"auto", "lstm", "threshold"}
+        "auto" uses the shipped LSTM when one loads, else the threshold detector.
+    model_path : str
+        LSTM weights; empty means the model shipped in the package.
+    probability_threshold : float in (0, 1)
+        A slice is damaged when its probability is at least this.
+    k_sigma : float > 0
+        Threshold detector tolerance in units of the map's noise.
+    seed : int
+        Seed of the sample-consensus stages, for reproducible reports.
+    """
+
+    clean: CleanParams = field(default_factory=CleanParams)
+    clean_lines: bool = True
+    slice_pitch: float = 5e-5
+    angle_bins: int = 0
+    detector: str = "auto"
+    model_path: str = ""
+    probability_threshold: float = 0.5
+    k_sigma: float = 4.0
+    seed: int = 0
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first parameter out of its range."""
+        self.clean.validate()
+        if not (math.isfinite(self.slice_pitch) and 1e-6 <= self.slice_pitch <= 1e-2):
+            raise ValueError(f"slice_pitch must be in [1e-6, 1e-2] m, got {self.slice_pitch}")
+        if self.angle_bins != 0 and not 360 <= self.angle_bins <= 100_000:
+            raise ValueError(f"angle_bins must be 0 (auto) or in [360, 100000], "
+                             f"got {self.angle_bins}")
+        if self.detector not in DETECTORS:
+            raise ValueError(f"detector must be one of {DETECTORS}, got {self.detector!r}")
+        if not 0.0 < self.probability_threshold < 1.0:
+            raise ValueError(f"probability_threshold must be in (0, 1), "
+                             f"got {self.probability_threshold}")
+        if not (math.isfinite(self.k_sigma) and self.k_sigma > 0):
+            raise ValueError(f"k_sigma must be > 0, got {self.k_sigma}")
+
+    def with_(self, **changes: Any) -> DetectParams:
+        """A copy with some fields changed."""
+        return replace(self, **changes)
+
+
+@dataclass
+class SliceStage:
+    """What the slicer hands on: the deviation map and the per-slice features."""
+
+    dmap: DeviationMap
+    features: np.ndarray
+    warnings: list[str] = field(default_factory=list)
+    end_face_points: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass
+class Classification:
+    """Per-slice damage probability and which detector gave it."""
+
+    probability: np.ndarray
+    detector: str
+    damage_mask: np.ndarray | None = None
+    warnings: list[str] = field(default_factory=list)
+
+
+@dataclass
+class DetectResult:
+    """Everything :func:`detect_points` made, for the CLI, the plots and the evaluation."""
+
+    report: DamageReportData
+    clean: CleanResult | None = None
+    fit: CylinderFit | FailedFit | None = None
+    slices: SliceStage | None = None
+    classification: Classification | None = None
+
+
+# -- the stages ---------------------------------------------------------------------------
+
+
+def clean_stage(points: np.ndarray, params: DetectParams) -> CleanResult:
+    """Whole-scan cleaning: non-finite, table, outliers, duplicates, optional decimation."""
+    return clean_scan(points, params.clean, rng=params.seed)
+
+
+def fit_stage(
+    points: np.ndarray, params: DetectParams, table: PlaneFit | None = None
+) -> CylinderFit | FailedFit:
+    """The nominal cylinder, found without a region of interest (falsy when there is none).
+
+    With the table plane the cleaner found, the part-frame origin is seated on it (the band
+    the cleaner clipped about the table also took the part's lowest fraction of a millimetre).
+    """
+    fit = fit_cylinder(points, rng=params.seed + 1, return_mask=False)
+    if fit and table is not None:
+        fit = seated_fit(fit, table, max(params.clean.table_band, 6.0 * table.rms))
+    return fit
+
+
+def part_estimate(fit: CylinderFit | FailedFit | None) -> PartEstimate:
+    """The report's PartGeometry from a fit (an empty one when the fit failed)."""
+    if not fit:
+        return PartEstimate(shape="", radius=0.0, length=0.0)
+    return fit.to_part_estimate()
+
+
+def slice_stage(points: np.ndarray, part: PartEstimate, params: DetectParams) -> SliceStage:
+    """Deviation map at ``slice_pitch`` and the classifier features of every slice."""
+    frame = PartFrame(np.asarray(part.axis_origin), np.asarray(part.axis_direction))
+    points, faces, (z_lo, z_hi) = drop_end_faces(points, frame, part.radius,
+                                                  part.rms_residual)
+    # Slices start at the part-frame origin; an end face's slab is left out at either end.
+    z_lo = max(0.0, z_lo)
+    z_hi = min(part.length, z_hi) if z_hi > z_lo else part.length
+    dmap = build_deviation_map(
+        points, frame, part.radius, slice_pitch=params.slice_pitch,
+        angle_bins=params.angle_bins or None, z_range=(0.0, z_hi),
+    )
+    features = slice_features(dmap) if dmap else np.zeros((dmap.n_slices, 0), np.float32)
+    return SliceStage(dmap=dmap, features=features, warnings=list(dmap.warnings),
+                      end_face_points=faces)
+
+
+def classify_stage(stage: SliceStage, params: DetectParams) -> Classification:
+    """Per-slice damage probability: the LSTM when available and asked for, else threshold."""
+    warnings: list[str] = []
+    if params.detector in ("auto", "lstm"):
+        try:
+            from damage_inspection.classifier import classify_slices
+        except ImportError:
+            classify_slices = None
+        if classify_slices is not None:
+            probability = classify_slices(stage.dmap, stage.features, params.model_path)
+            return Classification(np.asarray(probability, np.float32), "lstm")
+        if params.detector == "lstm":
+            raise ValueError("detector 'lstm' asked for, but no LSTM model is available")
+        warnings.append("no LSTM model shipped yet: slices labelled by the classical "
+                        "deviation-threshold detector")
+    result = threshold_detect(stage.dmap, k_sigma=params.k_sigma)
+    return Classification(
+        np.asarray(result.slice_probability, np.float32), "threshold",
+        damage_mask=result.mask, warnings=warnings,
+    )
+
+
+def ranges_stage(
+    stage: SliceStage, labels: Classification, params: DetectParams
+) -> list[DamageRange]:
+    """Damaged slices and the deviation map inside them -> damage ranges."""
+    return extract_ranges(
+        stage.dmap, labels.probability, damage_mask=labels.damage_mask,
+        threshold=params.probability_threshold,
+    )
+
+
+def build_report(
+    scan_id: str,
+    part: PartEstimate,
+    params: DetectParams,
+    stage: SliceStage | None = None,
+    labels: Classification | None = None,
+    ranges: list[DamageRange] | None = None,
+    complete: bool = True,
+    warnings: list[str] | None = None,
+    source: str = "",
+    timing_s: dict[str, float] | None = None,
+) -> DamageReportData:
+    """The DamageReport record; a report without slices says why in its warnings."""
+    return DamageReportData(
+        scan_id=scan_id,
+        part=part,
+        slice_pitch=params.slice_pitch,
+        slice_count=stage.dmap.n_slices if stage is not None else 0,
+        ranges=list(ranges or []),
+        complete=complete,
+        warnings=_unique(warnings or []),
+        source=source,
+        detector=labels.detector if labels is not None else "",
+        slice_damage_probability=(
+            [float(p) for p in labels.probability] if labels is not None else []),
+        timing_s=dict(timing_s or {}),
+    )
+
+
+def _unique(items: list[str]) -> list[str]:
+    return list(dict.fromkeys(items))
+
+
+# -- the whole pipeline in one process ------------------------------------------------------
+
+
+def detect_points(
+    points: np.ndarray,
+    params: DetectParams | None = None,
+    scan_id: str = "scan",
+    source: str = "",
+    complete: bool = True,
+    warnings: list[str] | None = None,
+    timing_s: dict[str, float] | None = None,
+) -> DetectResult:
+    """Run clean -> fit -> slice -> classify -> ranges on one scan's points.
+
+    Parameters
+    ----------
+    points : (N, 3) array, metres, measurement frame
+    params : DetectParams, optional
+    scan_id, source : str
+        Copied into the report.
+    complete : bool
+        False when the scan is known to be incomplete (the report says so).
+    warnings : list of str
+        Warnings from earlier steps (reading, line accounting) to carry into the report.
+    timing_s : dict
+        Earlier steps' timings (e.g. ``read``) to carry into the report.
+
+    Returns
+    -------
+    DetectResult
+        Never raises for a scan that merely holds no cylinder: the report then has no slices
+        and says why.
+    """
+    params = params or DetectParams()
+    params.validate()
+    notes = list(warnings or [])
+    timing = dict(timing_s or {})
+    clock = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        timing[name] = now - clock
+        clock = now
+
+    cleaned = clean_stage(np.asarray(points), params)
+    notes += cleaned.warnings
+    lap("clean")
+    fit = fit_stage(cleaned.points, params, cleaned.table) if cleaned.points.shape[0] else None
+    lap("fit")
+    part = part_estimate(fit)
+    if not fit:
+        reason = getattr(fit, "reason", "no points left after cleaning")
+        notes.append(f"no cylinder found: {reason}")
+        timing["total"] = sum(timing.values())
+        report = build_report(scan_id, part, params, complete=complete, warnings=notes,
+                              source=source, timing_s=timing)
+        return DetectResult(report=report, clean=cleaned, fit=fit)
+    notes += fit.warnings
+    stage = slice_stage(cleaned.points, part, params)
+    notes += stage.warnings
+    lap("slice")
+    labels = classify_stage(stage, params)
+    notes += labels.warnings
+    lap("classify")
+    ranges = ranges_stage(stage, labels, params)
+    lap("ranges")
+    timing["total"] = sum(timing.values())
+    report = build_report(scan_id, part, params, stage, labels, ranges, complete, notes,
+                          source, timing)
+    return DetectResult(report=report, clean=cleaned, fit=fit, slices=stage,
+                        classification=labels)

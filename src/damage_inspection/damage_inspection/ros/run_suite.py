@@ -1,0 +1,137 @@
+"""``damage-inspect run [BAG]``: the main job.
+
+Starts the six nodes through the launcher on a ROS domain of its own (localhost discovery),
+replays BAG, waits for the DamageReport of that scan on ``/inspection/damage_report``, prints
+its ranges (mm, degrees), writes ``DIR/NAME.report.json`` and the deviation-map picture
+``DIR/NAME.deviation_map.png``, and stops the nodes. Any subscriber on the same domain sees the
+same report while it runs (the domain is printed).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from damage_inspection.launcher import (
+    Launcher,
+    default_node_table,
+    default_params_file,
+    load_node_table,
+)
+from damage_inspection.report import format_report, read_report_json, write_report_json
+from damage_inspection.ros_env import ensure_ament_prefix, isolated_environment
+
+REPO = Path(__file__).resolve().parents[4]
+DEFAULT_BAG = REPO / "bags" / "validation_part.mcap"
+
+
+def truth_path(bag: Path) -> Path:
+    """``SCAN.truth.json`` beside a bag."""
+    return bag.with_name(bag.name.removesuffix(".mcap") + ".truth.json")
+
+
+def run_suite(
+    bag: Path,
+    rate: float,
+    out_dir: Path,
+    timeout_s: float = 120.0,
+    detector: str | None = None,
+    quiet: bool = False,
+) -> int:
+    """Run the suite on one bag; returns the exit status (0: report received)."""
+    bag = Path(bag)
+    if not bag.exists():
+        raise FileNotFoundError(f"{bag}: no such bag")
+    from damage_inspection.bagio import bag_summary
+
+    summary = bag_summary(bag)  # a bag that is not MCAP fails here, with one line
+    name = bag.name.removesuffix(".mcap")
+    env = isolated_environment()
+    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+    ensure_ament_prefix()
+    env["AMENT_PREFIX_PATH"] = os.environ.get("AMENT_PREFIX_PATH", "")
+    print(f"damage-inspect run: {bag} ({summary.message_count} messages, "
+          f"{summary.duration_s:.2f} s recorded) at rate {rate:g} on ROS_DOMAIN_ID="
+          f"{env['ROS_DOMAIN_ID']}", flush=True)
+    overrides: dict[str, dict[str, Any]] = {
+        "scan_replayer": {"bag_path": str(bag.resolve()), "rate": float(rate)},
+    }
+    if detector:
+        overrides["lstm_classifier"] = {"detector": detector}
+    sink = open(os.devnull, "w") if quiet else sys.stdout  # noqa: SIM115
+    launcher = Launcher(load_node_table(default_node_table()), default_params_file(),
+                        overrides=overrides, env=env, out=sink)
+    import rclpy
+    from rclpy.node import Node
+
+    rclpy.init()
+    node = Node("damage_inspect_run")
+    reports: list[Any] = []
+    slices: dict[str, Any] = {}
+    try:
+        from damage_inspection_msgs.msg import DamageReport, SliceProfiles
+
+        from damage_inspection.ros.qos import (
+            DAMAGE_REPORT,
+            STAGE,
+            TOPIC_DAMAGE_REPORT,
+            TOPIC_SLICES,
+        )
+
+        node.create_subscription(DamageReport, TOPIC_DAMAGE_REPORT, reports.append,
+                                 DAMAGE_REPORT)
+        node.create_subscription(SliceProfiles, TOPIC_SLICES,
+                                 lambda m: slices.__setitem__(m.scan_id, m), STAGE)
+        launcher.start()
+        deadline = time.monotonic() + timeout_s
+        while not reports and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.1)
+        if not reports:
+            print(f"damage-inspect run: error: no DamageReport within {timeout_s:g} s "
+                  f"(restarts: {launcher.restarts()})", file=sys.stderr)
+            return 1
+        # The slices message of the same scan travels alongside; give it a moment.
+        msg = reports[0]
+        settle = time.monotonic() + 2.0
+        while msg.scan_id not in slices and time.monotonic() < settle:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        return _write_outputs(msg, slices.get(msg.scan_id), bag, name, out_dir)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        launcher.stop()
+        if sink is not sys.stdout:
+            sink.close()
+
+
+def _write_outputs(msg: Any, slices: Any, bag: Path, name: str, out_dir: Path) -> int:
+    from damage_inspection.messages import report_from_msg
+
+    report = report_from_msg(msg)
+    report.source = report.source or str(bag)
+    truth_file = truth_path(bag)
+    truth = read_report_json(truth_file) if truth_file.is_file() else None
+    out_dir.mkdir(parents=True, exist_ok=True)
+    report_file = write_report_json(report, out_dir / f"{name}.report.json")
+    print()
+    print(format_report(report, truth))
+    print(f"report: {report_file}")
+    if slices is not None and slices.slice_count:
+        from damage_inspection.plotting import plot_report
+        from damage_inspection.ros.stage_msgs import dmap_from_msg
+
+        dmap, _ = dmap_from_msg(slices, report.part.radius)
+        picture = plot_report(dmap, report, out_dir / f"{name}.deviation_map.png")
+        print(f"picture: {picture}")
+    else:
+        print("picture: none (no deviation map for this scan)")
+    return 0
+
+
+def run_command(args: Any) -> int:
+    """Entry of the CLI's ``run`` subcommand."""
+    return run_suite(args.bag or DEFAULT_BAG, args.rate, args.out, args.timeout,
+                     args.detector, args.quiet)
