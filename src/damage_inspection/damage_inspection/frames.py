@@ -108,12 +108,17 @@ class PartFrame:
         angle : (N,) float64, radians in [0, 2*pi)
         rho : (N,) float64, metres from the axis
         """
-        local = (np.asarray(points, dtype=np.float64) - self.origin) @ self.rotation().T
-        angle = np.mod(np.arctan2(local[:, 1], local[:, 0]), 2.0 * np.pi)
+        pts = np.asarray(points)
+        rot = self.rotation()
+        # Column by column instead of ``(p - o) @ R.T``: a multi-threaded BLAS call on an
+        # (N, 3) product is 3-6x slower than this on a loaded 2-core machine.
+        d = [pts[:, k].astype(np.float64) - self.origin[k] for k in range(3)]
+        x, y, z = (rot[i, 0] * d[0] + rot[i, 1] * d[1] + rot[i, 2] * d[2] for i in range(3))
+        angle = np.mod(np.arctan2(y, x), 2.0 * np.pi)
         # arctan2 can return exactly 2*pi after the mod for tiny negative inputs.
         angle[angle >= 2.0 * np.pi] = 0.0
-        rho = np.hypot(local[:, 0], local[:, 1])
-        return local[:, 2], angle, rho
+        rho = np.hypot(x, y)
+        return z, angle, rho
 
     def from_cylindrical(
         self, z: np.ndarray, angle: np.ndarray, rho: np.ndarray

@@ -1,0 +1,662 @@
+"""The deviation map ``D[slice, angle]``: a scan unwrapped onto its nominal cylinder.
+
+The cleaned points go into the part frame (:meth:`frames.PartFrame.to_cylindrical`), are cut into
+slices along ``z`` at ``slice_pitch`` (0.05 mm, thesis 6.2.6) and into ``angle_bins`` sectors
+around the axis. Each (slice, sector) bin gets a robust statistic of its points' radii (the median
+by default), bins without points are interpolated from their neighbours around the slice
+(wrapping through angle 0) and along ``z`` when observed data lies on both sides within
+``max_gap``, and the nominal radius is subtracted: positive deviation = material in excess.
+Bins that cannot be interpolated (the part was not seen there) stay NaN and are reported.
+
+A low-order robust background (radius offset, axis tilt and offset, ovality, taper: what a fit
+of the nominal can leave behind) is estimated as well; :attr:`DeviationMap.residual` is the
+deviation minus it and is what the detectors threshold.
+
+Everything is whole-scan array work: one ``np.sort`` of packed (bin, value) keys gives every
+bin's median, ``np.bincount`` gives counts and variances, running maxima give the gap filling.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .frames import PartFrame
+
+#: The least number of angular bins (1 degree per bin, thesis 6.2.5).
+MIN_ANGLE_BINS = 360
+#: Largest map the slicer builds (cells); beyond this slice_pitch / angle_bins are unreasonable.
+MAX_CELLS = 60_000_000
+#: MAD to standard deviation for a normal distribution.
+_MAD_TO_SIGMA = 1.4826
+#: Bins whose within-bin variance exceeds this multiple of the median bin variance are left out
+#: of the noise estimate (damage walls, outliers); at 20x a chi-square(1) tail loses 0.3 %.
+_VAR_TRIM = 20.0
+#: Bins used for the background fit (a strided subsample; the fit has 15 parameters).
+_BACKGROUND_SAMPLES = 25_000
+#: "No neighbour" sentinel for the running-index gap search.
+_BIG = 1 << 40
+
+
+@dataclass
+class DeviationMap:
+    """Radial deviation of a scan from its nominal cylinder, per (slice, angle) bin.
+
+    Attributes
+    ----------
+    deviation : (n_slices, n_angles) float32, metres
+        Robust statistic of the radii in each bin minus ``radius`` (positive = material in
+        excess); interpolated where a bin had no points but neighbours on both sides did; NaN
+        where the part was not seen.
+    counts : (n_slices, n_angles) int32
+        Points in each bin.
+    observed : (n_slices, n_angles) bool
+        ``counts > 0``: the bin's value is measured, not interpolated.
+    z_edges : (n_slices + 1,) float64, metres
+        Slice boundaries in the part frame; slice ``i`` is ``[z_edges[i], z_edges[i+1])``.
+    angle_bins : int
+        Number of angular bins; bin ``j`` covers ``[j, j+1) * 2*pi / angle_bins`` radians.
+    slice_pitch : float
+        Slice thickness, metres.
+    radius : float
+        Nominal radius, metres.
+    noise_sigma : float
+        Robust per-point scatter about the local surface (pooled within-bin standard
+        deviation, trimmed), metres; NaN when no bin had two points.
+    coverage : float
+        Fraction of bins with a finite deviation (measured or interpolated), in [0, 1].
+    warnings : list of str
+        What the data could not support (sparse slices, coarse line spacing, unseen sectors).
+    background : (n_slices, n_angles) float32, metres
+        Robust low-order fit of the deviation (see :func:`robust_background`); zeros when
+        detrending was off or impossible.
+    map_sigma : float
+        Robust noise of the bin values themselves (from differences of neighbouring measured
+        bins), metres; what thresholds on the map compare against. NaN when unknown.
+    observed_fraction : float
+        Fraction of the finite bins that were measured (not interpolated).
+    effective_pitch : float
+        Median axial distance between measured bins in a column, metres (the axial resolution
+        the data supports; equals ``slice_pitch`` on dense data).
+    effective_angle_step : float
+        Median angular distance between measured bins in a slice, radians.
+    unseen_sectors : list of (float, float)
+        Angular intervals ``[start, end)`` (radians, ``end < start`` wraps through 0) with no
+        finite bin in any slice.
+    n_points : int
+        Points that went into the map.
+    """
+
+    deviation: np.ndarray
+    counts: np.ndarray
+    observed: np.ndarray
+    z_edges: np.ndarray
+    angle_bins: int
+    slice_pitch: float
+    radius: float
+    noise_sigma: float
+    coverage: float
+    warnings: list[str] = field(default_factory=list)
+    background: np.ndarray | None = None
+    map_sigma: float = math.nan
+    observed_fraction: float = 0.0
+    effective_pitch: float = math.nan
+    effective_angle_step: float = math.nan
+    unseen_sectors: list[tuple[float, float]] = field(default_factory=list)
+    n_points: int = 0
+
+    def __post_init__(self) -> None:
+        if self.background is None:
+            self.background = np.zeros_like(self.deviation)
+
+    def __bool__(self) -> bool:
+        return self.n_slices > 0 and self.coverage > 0.0
+
+    @property
+    def n_slices(self) -> int:
+        """Number of slices."""
+        return int(self.deviation.shape[0])
+
+    @property
+    def angle_step(self) -> float:
+        """Angular bin width, radians."""
+        return 2.0 * math.pi / self.angle_bins
+
+    @property
+    def angle_centers(self) -> np.ndarray:
+        """(n_angles,) float64 bin-centre angles, radians."""
+        return (np.arange(self.angle_bins) + 0.5) * self.angle_step
+
+    @property
+    def z_centers(self) -> np.ndarray:
+        """(n_slices,) float64 slice-centre z, metres."""
+        return 0.5 * (self.z_edges[:-1] + self.z_edges[1:])
+
+    @property
+    def bin_area(self) -> float:
+        """Area of one bin on the nominal surface, ``R * dtheta * dz``, m^2."""
+        return self.radius * self.angle_step * self.slice_pitch
+
+    @property
+    def residual(self) -> np.ndarray:
+        """(n_slices, n_angles) float32 deviation minus background, metres (NaN unseen)."""
+        return self.deviation - self.background
+
+    @property
+    def filled(self) -> np.ndarray:
+        """(n_slices, n_angles) bool: finite but interpolated (no points in the bin)."""
+        return np.isfinite(self.deviation) & ~self.observed
+
+
+# --------------------------------------------------------------------------------------------
+# helpers
+
+
+def _positive(name: str, value: float, unit: str = "m") -> float:
+    value = float(value)
+    if not math.isfinite(value) or value <= 0.0:
+        raise ValueError(f"{name} must be a finite number > 0 {unit}, got {value}")
+    return value
+
+
+def auto_angle_bins(radius: float, slice_pitch: float) -> int:
+    """Angular bins whose arc is nearest the slice pitch: ``360 * 2**k``, at least 360.
+
+    Powers of two times 360 keep whole bins per degree and let coarser levels be formed by
+    merging neighbour pairs (how the density limit in :func:`build_deviation_map` is applied).
+    """
+    target = 2.0 * math.pi * radius / slice_pitch
+    k = max(0, round(math.log2(max(target, 1.0) / MIN_ANGLE_BINS)))
+    return MIN_ANGLE_BINS * 2 ** min(k, 8)
+
+
+def _density_limited_bins(counts_fine: np.ndarray, n_fine: int, min_fill: float
+                          ) -> tuple[int, float]:
+    """Finest ``360 * 2**j <= n_fine`` at which ``min_fill`` of the bins have points.
+
+    The fill fraction is counted only inside 1-degree sectors of a slice that had any point, so
+    occlusion and empty slices (coarse line spacing, handled along z) do not count against it.
+    Returns the chosen bin count and its fill fraction.
+    """
+    n_slices = counts_fine.shape[0]
+    per_degree = n_fine // MIN_ANGLE_BINS
+    c = counts_fine.reshape(n_slices, MIN_ANGLE_BINS, per_degree)
+    parents = int(np.count_nonzero(c.sum(axis=2)))
+    if parents == 0:
+        return MIN_ANGLE_BINS, 0.0
+    n = n_fine
+    fill = 0.0
+    while True:
+        fill = np.count_nonzero(c) / (parents * c.shape[2])
+        if fill >= min_fill or c.shape[2] == 1:
+            return n, float(fill)
+        c = c.reshape(n_slices, MIN_ANGLE_BINS, -1, 2).sum(axis=3)
+        n //= 2
+
+
+def _binned_median(bins: np.ndarray, values: np.ndarray, n_cells: int, counts: np.ndarray
+                   ) -> np.ndarray:
+    """Median of ``values`` per bin, fully vectorised (one sort of packed int64 keys).
+
+    Each value is quantised to 32 bits over its range (steps of ``range / 4e9``: sub-nanometre
+    for any sane deviation range) and packed below the bin index, so a single ``np.sort`` orders
+    by (bin, value); the middle element(s) of every bin are then picked by index.
+    Empty bins are NaN.
+    """
+    lo = float(values.min())
+    span = float(values.max()) - lo
+    step = span / (2.0**32 - 1.0) if span > 0 else 1.0
+    q = np.rint((values - lo) / step).astype(np.int64)
+    keys = (bins.astype(np.int64) << 32) | q
+    keys.sort()
+    vals = (keys & 0xFFFFFFFF).astype(np.float64) * step + lo
+    starts = np.cumsum(counts, dtype=np.int64) - counts
+    occupied = counts > 0
+    n = counts[occupied].astype(np.int64)
+    s = starts[occupied]
+    out = np.full(n_cells, np.nan)
+    out[occupied] = 0.5 * (vals[s + (n - 1) // 2] + vals[s + n // 2])
+    return out
+
+
+def _pooled_sigma(bins: np.ndarray, values: np.ndarray, n_cells: int, counts: np.ndarray
+                  ) -> float:
+    """Trimmed pooled within-bin standard deviation (unbiased for any bin occupancy)."""
+    multi = counts >= 2
+    if not np.any(multi):
+        return math.nan
+    s1 = np.bincount(bins, weights=values, minlength=n_cells)[multi]
+    s2 = np.bincount(bins, weights=values * values, minlength=n_cells)[multi]
+    n = counts[multi].astype(np.float64)
+    var = np.maximum(s2 - s1 * s1 / n, 0.0) / (n - 1.0)
+    med = float(np.median(var))
+    if med <= 0.0:
+        return 0.0
+    keep = var <= _VAR_TRIM * med
+    return float(math.sqrt(np.sum(var[keep] * (n[keep] - 1.0)) / np.sum(n[keep] - 1.0)))
+
+
+def _neighbours(observed: np.ndarray, axis: int, periodic: bool
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Index of the previous and next observed bin along ``axis`` for every bin.
+
+    Running maxima/minima of index arrays, no loop. With ``periodic`` the indices are unrolled
+    (may be < 0 or >= n: the neighbour lies through the seam); a missing neighbour is
+    ``-_BIG`` / ``+_BIG``.
+    """
+    obs = np.moveaxis(observed, axis, -1)
+    n = obs.shape[-1]
+    if periodic:
+        # Two periods side by side: looking back from the second (or ahead from the first)
+        # reaches a whole period, so neighbours through angle 0 are found.
+        obs2 = np.concatenate([obs, obs], axis=-1)
+        idx = np.arange(-n, n, dtype=np.int64)
+        prev = np.maximum.accumulate(np.where(obs2, idx, -_BIG), axis=-1)[..., n:]
+        idx = np.arange(0, 2 * n, dtype=np.int64)
+        rev = np.where(obs2, idx, _BIG)[..., ::-1]
+        nxt = np.minimum.accumulate(rev, axis=-1)[..., ::-1][..., :n]
+    else:
+        idx = np.arange(n, dtype=np.int64)
+        prev = np.maximum.accumulate(np.where(obs, idx, -_BIG), axis=-1)
+        rev = np.where(obs, idx, _BIG)[..., ::-1]
+        nxt = np.minimum.accumulate(rev, axis=-1)[..., ::-1]
+    return np.moveaxis(prev, -1, axis), np.moveaxis(nxt, -1, axis)
+
+
+def _interpolate_axis(values: np.ndarray, observed: np.ndarray, holes: np.ndarray, axis: int,
+                      periodic: bool, max_gap_bins: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Linear interpolation of the ``holes`` between observed bins along one axis.
+
+    Parameters
+    ----------
+    values : (n_slices, n_angles) float64
+    observed : (n_slices, n_angles) bool
+    holes : (H,) int64, flat indices of the unobserved bins
+
+    Returns
+    -------
+    value : (H,) float64, NaN where not possible
+    gap : (H,) float64, bins between the two observed neighbours (inf where not possible)
+    spacing : float, median distance in bins from a measured bin to the next measured one
+        (the effective sampling along this axis)
+
+    Only holes with data on both sides within ``max_gap_bins`` are interpolated: never
+    extrapolated.
+    """
+    prev, nxt = _neighbours(observed, axis, periodic)
+    n = values.shape[axis]
+    pos = np.arange(n).reshape([-1 if i == axis else 1 for i in range(values.ndim)])
+    # Next measured bin strictly after each measured bin.
+    after = np.roll(nxt, -1, axis=axis)
+    last = [slice(None)] * values.ndim
+    last[axis] = slice(n - 1, n)
+    after[tuple(last)] += n if periodic else _BIG
+    step = (after - pos)[observed]
+    step = step[step < n][:: max(1, step.size // 100_000)]
+    spacing = float(np.median(step)) if step.size else math.nan
+    p = prev.ravel()[holes]
+    q = nxt.ravel()[holes]
+    gap = q - p
+    ok = (p > -_BIG) & (q < _BIG) & (gap <= max_gap_bins)
+    out = np.full(holes.size, np.nan)
+    gap_out = np.full(holes.size, np.inf)
+    if ok.any():
+        h = holes[ok]
+        p, q, g = p[ok], q[ok], gap[ok]
+        # Flat index of a neighbour = hole index moved along ``axis`` by (neighbour - pos).
+        stride = values.strides[axis] // values.itemsize
+        here = (h // stride) % n
+        flat = values.ravel()
+        vp = flat[h + (np.mod(p, n) - here) * stride]
+        vq = flat[h + (np.mod(q, n) - here) * stride]
+        out[ok] = vp + (here - p) / g * (vq - vp)
+        gap_out[ok] = g
+    return out, gap_out, spacing
+
+
+def fill_gaps(values: np.ndarray, observed: np.ndarray, slice_pitch: float, arc_step: float,
+              max_gap: float) -> tuple[np.ndarray, float, float]:
+    """Fill unobserved bins by linear interpolation along z or around the slice.
+
+    Parameters
+    ----------
+    values : (n_slices, n_angles) float64, NaN where not observed
+    observed : (n_slices, n_angles) bool
+    slice_pitch, arc_step : float
+        Bin size along z and around the slice (arc length on the nominal), metres.
+    max_gap : float
+        Largest distance between the two measured neighbours across a hole, metres. A hole is
+        filled along whichever axis (z, or angle with wrap-around) gives the shorter span;
+        holes with no measured bins on both sides within ``max_gap`` stay NaN.
+
+    Returns
+    -------
+    filled : (n_slices, n_angles) float64, NaN where not fillable
+    z_spacing, angle_spacing : float
+        Median distance in bins between consecutive measured bins along z and around a slice
+        (NaN when undefined): the resolution the data supports.
+    """
+    out = np.ascontiguousarray(np.where(observed, values, np.nan))
+    if values.size == 0 or not observed.any():
+        return out, math.nan, math.nan
+    holes = np.flatnonzero(~observed)
+    vz, gz, sz = _interpolate_axis(out, observed, holes, 0, False,
+                                   max_gap / slice_pitch + 1.0)
+    va, ga, sa = _interpolate_axis(out, observed, holes, 1, True, max_gap / arc_step + 1.0)
+    gz *= slice_pitch
+    ga *= arc_step
+    flat = out.ravel()
+    flat[holes] = np.where(gz <= ga, vz, va)
+    return out, sz, sa
+
+
+def robust_background(deviation: np.ndarray, z_centers: np.ndarray, n_angles: int,
+                      scale_hint: float = math.nan) -> tuple[np.ndarray, bool]:
+    """Robust low-order fit of a deviation map: what the nominal fit may have left behind.
+
+    Model: ``{1, zeta, zeta^2} x {1, cos a, sin a, cos 2a, sin 2a}`` (``zeta`` = z scaled to
+    [-1, 1]): radius offset and taper, axis offset and tilt (first harmonic, linear in z),
+    ovality. Fitted by iteratively reweighted least squares with Tukey's biweight (c = 4.685
+    robust sigma) on a strided subsample of the finite bins, so damage (far above the noise)
+    carries no weight. A full-circumference groove or a damage shorter than the part is not
+    representable by this basis and stays in the residual.
+
+    Returns
+    -------
+    background : (n_slices, n_angles) float32, metres (zeros if the fit was not possible)
+    ok : bool
+    """
+    n_slices = deviation.shape[0]
+    bg = np.zeros(deviation.shape, dtype=np.float32)
+    finite = np.flatnonzero(np.isfinite(deviation).ravel())
+    if finite.size < 100:
+        return bg, False
+    stride = max(1, finite.size // _BACKGROUND_SAMPLES)
+    sel = finite[::stride]
+    rows, cols = np.divmod(sel, n_angles)
+    z = z_centers
+    zspan = float(z[-1] - z[0]) if n_slices > 1 else 1.0
+    zeta_all = (2.0 * (z - z[0]) / zspan - 1.0) if n_slices > 1 else np.zeros(1)
+    ang = (np.arange(n_angles) + 0.5) * (2.0 * math.pi / n_angles)
+    zb = np.stack([np.ones_like(zeta_all), zeta_all, zeta_all**2], axis=1)
+    ab = np.stack([np.ones_like(ang), np.cos(ang), np.sin(ang), np.cos(2 * ang),
+                   np.sin(2 * ang)], axis=1)
+    if n_slices < 3:
+        zb = zb[:, :n_slices]
+    design = (zb[rows][:, :, None] * ab[cols][:, None, :]).reshape(sel.size, -1)
+    y = deviation.ravel()[sel].astype(np.float64)
+    coef = np.zeros(design.shape[1])
+    coef[0] = float(np.median(y))
+    fit = np.full(y.shape, coef[0])
+    ridge = 1e-9 * sel.size
+    for _ in range(10):
+        r = y - fit
+        scale = _MAD_TO_SIGMA * float(np.median(np.abs(r - np.median(r))))
+        if math.isfinite(scale_hint):
+            scale = max(scale, 0.25 * scale_hint)
+        if scale <= 0.0:
+            break
+        u = r / (4.685 * scale)
+        w = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+        # einsum, not BLAS: threaded BLAS on small products stalls on a busy 2-core host.
+        dw = design * w[:, None]
+        a = np.einsum("ni,nj->ij", dw, design) + ridge * np.eye(design.shape[1])
+        b = np.einsum("ni,n->i", dw, y)
+        try:
+            new = np.linalg.solve(a, b)
+        except np.linalg.LinAlgError:
+            break
+        fit = np.einsum("ni,i->n", design, new)
+        converged = np.max(np.abs(new - coef)) < 1e-3 * scale
+        coef = new
+        if converged:
+            break
+    c = coef.reshape(zb.shape[1], ab.shape[1])
+    bg[:] = np.einsum("sk,ka->sa", np.einsum("sj,jk->sk", zb, c), ab.T)
+    return bg, True
+
+
+def _unseen_sectors(finite: np.ndarray, angle_step: float) -> list[tuple[float, float]]:
+    """Angular intervals of columns with no finite bin (wrap-around merged)."""
+    seen = finite.any(axis=0) if finite.shape[0] else np.zeros(finite.shape[1], bool)
+    if seen.all():
+        return []
+    if not seen.any():
+        return [(0.0, 2.0 * math.pi)]
+    # Rotate so that index 0 is seen: then no unseen run crosses the seam.
+    n = seen.size
+    shift = int(np.argmax(seen))
+    unseen = ~np.roll(seen, -shift)
+    edges = np.diff(np.concatenate([[0], unseen.astype(np.int8), [0]]))
+    starts = np.flatnonzero(edges == 1)
+    stops = np.flatnonzero(edges == -1)  # one past the last unseen column
+    return [(float(((a + shift) % n) * angle_step), float(((b + shift) % n) * angle_step))
+            for a, b in zip(starts, stops, strict=True)]
+
+
+def _empty_map(angle_bins: int, slice_pitch: float, radius: float, z0: float,
+               warnings: list[str], n_points: int = 0) -> DeviationMap:
+    shape = (0, angle_bins)
+    return DeviationMap(
+        deviation=np.zeros(shape, np.float32), counts=np.zeros(shape, np.int32),
+        observed=np.zeros(shape, bool), z_edges=np.array([z0], dtype=np.float64),
+        angle_bins=angle_bins, slice_pitch=slice_pitch, radius=radius,
+        noise_sigma=math.nan, coverage=0.0, warnings=warnings, n_points=n_points)
+
+
+# --------------------------------------------------------------------------------------------
+# the map
+
+
+def build_deviation_map(
+    points: np.ndarray,
+    frame: PartFrame,
+    radius: float,
+    slice_pitch: float = 5e-5,
+    angle_bins: int | None = None,
+    z_range: tuple[float, float] | None = None,
+    *,
+    statistic: str = "median",
+    min_fill: float = 0.7,
+    max_gap: float = 5e-4,
+    max_deviation: float | None = None,
+    detrend: bool = True,
+) -> DeviationMap:
+    """Unwrap a scan of a cylinder into the deviation map ``D[slice, angle]``.
+
+    Parameters
+    ----------
+    points : (N, 3) array_like, metres, measurement frame
+        Cleaned surface points; non-finite rows are dropped (and counted in the warnings).
+    frame : PartFrame
+        The part frame (origin at the lowest axial coordinate, canonical axis).
+    radius : float
+        Nominal radius, metres, > 0.
+    slice_pitch : float
+        Slice thickness along the axis, metres, > 0 (default 0.05 mm, thesis 6.2.6).
+    angle_bins : int or None
+        Angular bins per slice (>= 16). ``None``: the arc of a bin is chosen near the slice pitch
+        (``360 * 2**k``, see :func:`auto_angle_bins`), then halved until at least ``min_fill`` of
+        the bins in the seen sectors of non-empty slices have points; never fewer than 360.
+    z_range : (float, float) or None
+        ``(z_min, z_max)`` metres covered by the slices; points outside are ignored. ``None``:
+        from the lowest point (rounded down to a whole pitch) to the highest.
+    statistic : {"median", "mean"}
+        Per-bin statistic of the radii; the median shrugs off outliers and damage edges.
+    min_fill : float
+        Fraction in (0, 1] of bins that must hold points for an automatic ``angle_bins``.
+    max_gap : float
+        Holes whose measured neighbours (along z or around the slice) are at most this far
+        apart are interpolated, metres, >= 0 (default 0.5 mm). Larger holes stay NaN.
+    max_deviation : float or None
+        Points farther than this from the nominal radius are not part of the lateral surface
+        (end faces, fixtures, stray returns) and are ignored, metres, > 0. Default 0.2 * radius.
+    detrend : bool
+        Estimate the robust low-order background (:func:`robust_background`).
+
+    Returns
+    -------
+    DeviationMap
+        Falsy (no slices or nothing seen) when no point falls on the surface; the reason is in
+        its ``warnings``.
+    """
+    radius = _positive("radius", radius)
+    slice_pitch = _positive("slice_pitch", slice_pitch)
+    if angle_bins is not None and (int(angle_bins) != angle_bins or not 16 <= angle_bins):
+        raise ValueError(f"angle_bins must be an integer >= 16 or None, got {angle_bins}")
+    if statistic not in ("median", "mean"):
+        raise ValueError(f"statistic must be 'median' or 'mean', got {statistic!r}")
+    if not 0.0 < float(min_fill) <= 1.0:
+        raise ValueError(f"min_fill must be in (0, 1], got {min_fill}")
+    if not math.isfinite(float(max_gap)) or max_gap < 0.0:
+        raise ValueError(f"max_gap must be a finite number >= 0 m, got {max_gap}")
+    max_dev = 0.2 * radius if max_deviation is None else _positive("max_deviation",
+                                                                   max_deviation)
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {pts.shape}")
+    warnings: list[str] = []
+    auto_bins = angle_bins is None
+    n_ang = int(angle_bins) if angle_bins is not None else auto_angle_bins(radius, slice_pitch)
+    if pts.shape[0] == 0:
+        warnings.append("no points: no deviation map")
+        return _empty_map(MIN_ANGLE_BINS if auto_bins else n_ang, slice_pitch, radius, 0.0,
+                          warnings)
+
+    with np.errstate(invalid="ignore", over="ignore"):  # non-finite rows, dropped below
+        z, ang, rho = frame.to_cylindrical(pts)
+        dev = rho - radius
+    # Non-finite input rows come out as NaN z or rho; the comparisons below drop them.
+    on_surface = np.abs(dev) <= max_dev
+    finite = np.isfinite(z)
+    keep = on_surface & finite
+    n_bad = int(z.size - np.count_nonzero(finite & np.isfinite(dev)))
+    if n_bad:
+        warnings.append(f"{n_bad} non-finite points ignored")
+    if z_range is not None:
+        z_lo, z_hi = float(z_range[0]), float(z_range[1])
+        if not (math.isfinite(z_lo) and math.isfinite(z_hi) and z_hi > z_lo):
+            raise ValueError(f"z_range must be finite with z_max > z_min, got {z_range}")
+        keep = keep & (z >= z_lo) & (z <= z_hi)
+    n_off = int(dev.size - np.count_nonzero(on_surface)) - n_bad
+    if n_off:
+        warnings.append(f"{n_off} points farther than {max_dev * 1e3:.3g} mm from the nominal "
+                        "radius ignored (not lateral surface)")
+    if not keep.all():
+        z, ang, dev = z[keep], ang[keep], dev[keep]
+    if z.size == 0:
+        warnings.append("no points on the lateral surface in the z range: no deviation map")
+        return _empty_map(MIN_ANGLE_BINS if auto_bins else n_ang, slice_pitch, radius,
+                          0.0 if z_range is None else float(z_range[0]), warnings)
+    if z_range is None:
+        # Tolerance of 1/1000 pitch: float32 input near 0.2 m is only good to ~1e-8 m, and the
+        # origin is the lowest point, which must not open an extra slice below it.
+        z_lo = slice_pitch * math.floor(float(z.min()) / slice_pitch + 1e-3)
+        z_hi = float(z.max())
+    n_slices = max(1, math.ceil((z_hi - z_lo) / slice_pitch - 1e-3))
+    if n_slices * n_ang > MAX_CELLS:
+        raise ValueError(
+            f"slice_pitch {slice_pitch} m over {z_hi - z_lo:.4g} m with {n_ang} angle_bins "
+            f"needs {n_slices * n_ang} cells (> {MAX_CELLS}); increase slice_pitch or set "
+            "angle_bins")
+    si = np.minimum(((z - z_lo) * (1.0 / slice_pitch)).astype(np.int64), n_slices - 1)
+    ai = np.minimum((ang * (n_ang / (2.0 * math.pi))).astype(np.int64), n_ang - 1)
+    del z, ang
+
+    if auto_bins:
+        fine_counts = np.bincount(si * n_ang + ai, minlength=n_slices * n_ang)
+        chosen, fill = _density_limited_bins(fine_counts.reshape(n_slices, n_ang), n_ang,
+                                             min_fill)
+        if chosen < n_ang:
+            warnings.append(
+                f"point density limits the angular sampling to {chosen} bins "
+                f"({2e3 * math.pi * radius / chosen:.3g} mm of arc) instead of {n_ang}")
+            ai //= n_ang // chosen
+            n_ang = chosen
+        if fill < min_fill:
+            warnings.append(f"sparse scan: only {100 * fill:.0f} % of the {n_ang} angular bins "
+                            "of a seen slice hold points; the rest are interpolated")
+    bins = si * n_ang + ai
+    del si, ai
+    n_cells = n_slices * n_ang
+    counts = np.bincount(bins, minlength=n_cells)
+    if statistic == "median":
+        stat = _binned_median(bins, dev, n_cells, counts)
+    else:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            stat = np.bincount(bins, weights=dev, minlength=n_cells) / counts
+    noise_sigma = _pooled_sigma(bins, dev, n_cells, counts)
+
+    shape = (n_slices, n_ang)
+    counts = counts.reshape(shape)
+    observed = counts > 0
+    arc = 2.0 * math.pi * radius / n_ang
+    values, z_spacing, a_spacing = fill_gaps(stat.reshape(shape), observed, slice_pitch, arc,
+                                             max_gap)
+    deviation = values.astype(np.float32)
+    finite_map = np.isfinite(deviation)
+    coverage = float(finite_map.mean())
+    n_finite = int(finite_map.sum())
+    observed_fraction = float(observed.sum() / n_finite) if n_finite else 0.0
+
+    z_edges = z_lo + slice_pitch * np.arange(n_slices + 1, dtype=np.float64)
+    z_centers = 0.5 * (z_edges[:-1] + z_edges[1:])
+    eff_pitch = z_spacing * slice_pitch
+    eff_angle = a_spacing * (2.0 * math.pi / n_ang)
+    if math.isfinite(eff_pitch) and eff_pitch > 1.5 * slice_pitch:
+        warnings.append(
+            f"measured slices are {eff_pitch * 1e3:.3g} mm apart (coarser than the "
+            f"{slice_pitch * 1e3:.3g} mm slice pitch): slices between were interpolated along z; "
+            f"effective axial resolution {eff_pitch * 1e3:.3g} mm")
+    if math.isfinite(eff_angle) and eff_angle * radius > 1.5 * arc:
+        warnings.append(
+            f"measured bins are {eff_angle * radius * 1e3:.3g} mm of arc apart around a slice "
+            f"(bins are {arc * 1e3:.3g} mm): effective angular resolution "
+            f"{math.degrees(eff_angle):.3g} deg")
+
+    if detrend:
+        background, ok = robust_background(deviation, z_centers, n_ang, noise_sigma)
+        if not ok:
+            warnings.append("too few bins for the background fit: residual = deviation")
+    else:
+        background = np.zeros(shape, np.float32)
+    map_sigma = _map_sigma(deviation - background, observed)
+    if not math.isfinite(noise_sigma):
+        noise_sigma = map_sigma
+        warnings.append("no bin holds two points: noise estimated from neighbouring bins")
+
+    unseen = _unseen_sectors(finite_map, 2.0 * math.pi / n_ang)
+    if coverage < 1.0:
+        msg = f"{100 * (1 - coverage):.1f} % of the surface unseen (NaN in the map)"
+        if unseen:
+            msg += "; unseen sectors (deg): " + ", ".join(
+                f"{math.degrees(a):.1f}-{math.degrees(b):.1f}" for a, b in unseen[:8])
+        warnings.append(msg)
+    return DeviationMap(
+        deviation=deviation, counts=counts.astype(np.int32), observed=observed,
+        z_edges=z_edges, angle_bins=n_ang, slice_pitch=slice_pitch, radius=radius,
+        noise_sigma=float(noise_sigma), coverage=coverage, warnings=warnings,
+        background=background, map_sigma=map_sigma, observed_fraction=observed_fraction,
+        effective_pitch=eff_pitch, effective_angle_step=eff_angle, unseen_sectors=unseen,
+        n_points=int(dev.size))
+
+
+def _map_sigma(residual: np.ndarray, observed: np.ndarray) -> float:
+    """Robust noise of measured bin values from differences of neighbouring measured bins."""
+    if residual.size == 0:
+        return math.nan
+    for axis in (1, 0):
+        a = np.moveaxis(residual, axis, 0)
+        o = np.moveaxis(observed, axis, 0)
+        if axis == 1:
+            d = a - np.roll(a, 1, axis=0)
+            both = o & np.roll(o, 1, axis=0)
+        else:
+            d = a[1:] - a[:-1]
+            both = o[1:] & o[:-1]
+        d = d[both]
+        if d.size >= 10:
+            return float(_MAD_TO_SIGMA * np.median(np.abs(d)) / math.sqrt(2.0))
+    return math.nan

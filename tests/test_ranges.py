@@ -1,0 +1,206 @@
+"""Tests for ranges.extract_ranges against synthetic damages with known exact support."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from damage_inspection import report
+from damage_inspection.frames import PartFrame
+from damage_inspection.ranges import extract_ranges
+from damage_inspection.slicing import build_deviation_map
+from damage_inspection.threshold_detector import threshold_detect
+
+R = 0.0125
+L = 0.02
+TWO_PI = 2 * math.pi
+
+
+def _wrap(x):
+    return np.mod(x + math.pi, TWO_PI) - math.pi
+
+
+class Dent:
+    """Elliptic dent (power 0.5: steep rim) or bump (power 1: paraboloid, sloped rim)."""
+
+    def __init__(self, z0, a0, depth, half_z, half_s, sign=-1, power=0.5):
+        self.z0, self.a0, self.depth, self.hz, self.hs = z0, a0, depth, half_z, half_s
+        self.sign, self.power = sign, power
+
+    def __call__(self, z, a):
+        u = 1 - ((z - self.z0) / self.hz) ** 2 - (R * _wrap(a - self.a0) / self.hs) ** 2
+        return self.sign * self.depth * np.clip(u, 0, None) ** self.power
+
+    def truth(self):
+        w = self.hs / R
+        return (self.z0 - self.hz, self.z0 + self.hz, (self.a0 - w) % TWO_PI,
+                (self.a0 + w) % TWO_PI, self.depth, report.DENT if self.sign < 0 else report.BUMP)
+
+
+class Flat:
+    """Chord cut (the thesis's flat) between z1 and z2, half angle ``half``."""
+
+    def __init__(self, z1, z2, a0, half):
+        self.z1, self.z2, self.a0, self.half = z1, z2, a0, half
+
+    def __call__(self, z, a):
+        t = _wrap(a - self.a0)
+        inside = (np.abs(t) < self.half) & (z >= self.z1) & (z <= self.z2)
+        return np.where(inside, R * math.cos(self.half) / np.cos(np.where(inside, t, 0)) - R, 0)
+
+    def truth(self):
+        return (self.z1, self.z2, (self.a0 - self.half) % TWO_PI, (self.a0 + self.half) % TWO_PI,
+                R * (1 - math.cos(self.half)), report.DENT)
+
+
+class Scratch:
+    """Axial V-groove of given width and depth."""
+
+    def __init__(self, z1, z2, a0, width, depth):
+        self.z1, self.z2, self.a0, self.width, self.depth = z1, z2, a0, width, depth
+
+    def __call__(self, z, a):
+        s = np.abs(R * _wrap(a - self.a0))
+        inside = (s < self.width / 2) & (z >= self.z1) & (z <= self.z2)
+        return np.where(inside, -self.depth * (1 - s / (self.width / 2)), 0.0)
+
+    def truth(self):
+        w = self.width / 2 / R
+        return (self.z1, self.z2, (self.a0 - w) % TWO_PI, (self.a0 + w) % TWO_PI, self.depth,
+                report.DENT)
+
+
+def scan(damages, n=500_000, sigma=1.4e-5, seed=0):
+    rng = np.random.default_rng(seed)
+    axis = rng.normal(size=3)
+    frame = PartFrame(rng.uniform(-0.2, 0.2, 3), axis / np.linalg.norm(axis))
+    z = rng.uniform(0, L, n)
+    z[0] = 0.0
+    a = rng.uniform(0, TWO_PI, n)
+    d = np.zeros(n)
+    for dmg in damages:
+        dd = dmg(z, a)
+        d = np.where(np.abs(dd) > np.abs(d), dd, d)
+    pts = frame.from_cylindrical(z, a, R + d + rng.normal(0, sigma, n))
+    return build_deviation_map(pts, frame, R)
+
+
+def _angle_err(a, b):
+    return abs(math.degrees(_wrap(a - b)))
+
+
+SHAPES = [
+    Dent(0.010, 1.0, 3e-4, 1.5e-3, 2e-3),
+    Dent(0.008, 2.5, 2e-4, 2e-3, 1.2e-3, sign=1, power=1.0),
+    Dent(0.012, 4.0, 6e-4, 1e-3, 2.5e-3, power=1.0),
+    Flat(0.006, 0.011, 5.0, 0.3),
+    Scratch(0.004, 0.016, 3.3, 3e-4, 2e-4),
+]
+
+
+@pytest.mark.parametrize("index", range(len(SHAPES)))
+def test_range_boundaries_depth_and_kind_against_exact_support(index):
+    dmg = SHAPES[index]
+    m = scan([dmg], seed=index)
+    th = threshold_detect(m)
+    (rng,) = extract_ranges(m, th.slice_probability)
+    z1, z2, a1, a2, depth, kind = dmg.truth()
+    assert rng.kind == kind
+    assert abs(rng.z_start - z1) <= 2e-4 and abs(rng.z_end - z2) <= 2e-4
+    assert _angle_err(rng.angle_start, a1) <= 3.0 and _angle_err(rng.angle_end, a2) <= 3.0
+    assert abs(rng.max_depth - depth) <= 15e-6 + 0.1 * depth
+    assert 0 < rng.mean_depth < rng.max_depth
+    assert rng.slice_start <= rng.slice_end
+    assert rng.z_start == pytest.approx(m.z_edges[rng.slice_start])
+    assert rng.z_end == pytest.approx(m.z_edges[rng.slice_end + 1])
+    assert rng.confidence == pytest.approx(1.0)
+
+
+def test_boundary_error_statistics_over_a_suite():
+    errors = []
+    for seed, dmg in enumerate(SHAPES):
+        m = scan([dmg], seed=10 + seed, n=400_000)
+        (rng,) = extract_ranges(m, threshold_detect(m).slice_probability)
+        z1, z2, *_ = dmg.truth()
+        errors += [abs(rng.z_start - z1), abs(rng.z_end - z2)]
+    errors = np.array(errors) * 1e3
+    assert np.median(errors) <= 0.1
+    assert np.percentile(errors, 95) <= 0.25
+
+
+def test_area_and_volume_of_a_box_damage():
+    class Box:
+        def __call__(self, z, a):
+            return np.where((z > 0.005) & (z < 0.009) & (a > 1.0) & (a < 1.4), -2e-4, 0.0)
+
+    m = scan([Box()], sigma=5e-6, seed=20)
+    (rng,) = extract_ranges(m, threshold_detect(m).slice_probability)
+    area = 0.004 * 0.4 * R
+    assert rng.area == pytest.approx(area, rel=0.05)
+    assert rng.volume == pytest.approx(area * 2e-4, rel=0.06)
+    assert rng.mean_depth == pytest.approx(2e-4, rel=0.05)
+    assert rng.max_depth == pytest.approx(2e-4, abs=1.5e-5)
+
+
+def test_range_through_angle_zero_wraps():
+    dmg = Dent(0.01, 0.02, 3e-4, 1.5e-3, 2e-3)
+    m = scan([dmg], seed=21)
+    (rng,) = extract_ranges(m, threshold_detect(m).slice_probability)
+    _, _, a1, a2, _, _ = dmg.truth()
+    assert rng.angle_end < rng.angle_start
+    assert _angle_err(rng.angle_start, a1) <= 3.0 and _angle_err(rng.angle_end, a2) <= 3.0
+
+
+def test_two_damages_at_the_same_z_are_two_ranges():
+    d1, d2 = Dent(0.01, 1.0, 3e-4, 1.5e-3, 2e-3), Dent(0.01, 3.5, 2e-4, 1e-3, 1e-3, sign=1)
+    m = scan([d1, d2], seed=22)
+    ranges = extract_ranges(m, threshold_detect(m).slice_probability)
+    assert len(ranges) == 2
+    assert [r.id for r in ranges] == [0, 1]
+    by_angle = sorted(ranges, key=lambda r: r.angle_start)
+    assert by_angle[0].kind == report.DENT and by_angle[1].kind == report.BUMP
+    for r, d in zip(by_angle, (d1, d2), strict=True):
+        assert _angle_err(r.angle_start, d.truth()[2]) <= 3.0
+
+
+def test_classifier_probabilities_select_regions():
+    d1, d2 = Dent(0.005, 1.0, 3e-4, 1e-3, 2e-3), Dent(0.015, 4.0, 3e-4, 1e-3, 2e-3)
+    m = scan([d1, d2], seed=23)
+    prob = np.zeros(m.n_slices)
+    prob[(m.z_centers > 0.0045) & (m.z_centers < 0.0055)] = 0.9  # only the first, partly
+    (rng,) = extract_ranges(m, prob)
+    # The map gives the whole extent of the region the classifier pointed at.
+    assert abs(rng.z_start - 0.004) <= 2e-4 and abs(rng.z_end - 0.006) <= 2e-4
+    assert rng.confidence < 0.9
+    assert extract_ranges(m, np.zeros(m.n_slices)) == []
+    # A given mask (e.g. from the threshold detector) is used as is.
+    th = threshold_detect(m)
+    assert len(extract_ranges(m, th.slice_probability, damage_mask=th.mask)) == 2
+
+
+def test_damaged_slices_without_a_region_still_give_a_range():
+    m = scan([], seed=24, n=300_000)
+    prob = np.zeros(m.n_slices)
+    prob[100:120] = 1.0
+    warnings: list[str] = []
+    (rng,) = extract_ranges(m, prob, warnings=warnings)
+    assert (rng.slice_start, rng.slice_end) == (100, 119)
+    assert rng.z_start == pytest.approx(m.z_edges[100]) and rng.max_depth < 6e-5
+    assert warnings and "no out-of-tolerance region" in warnings[0]
+
+
+def test_degenerate_and_invalid_inputs():
+    empty = build_deviation_map(np.zeros((0, 3)), PartFrame(np.zeros(3), np.array([0, 0, 1.0])),
+                                R)
+    assert extract_ranges(empty, np.zeros(0)) == []
+    m = scan([], seed=25, n=50_000)
+    with pytest.raises(ValueError, match="slice_probability"):
+        extract_ranges(m, np.zeros(m.n_slices + 1))
+    with pytest.raises(ValueError, match="threshold"):
+        extract_ranges(m, np.zeros(m.n_slices), threshold=1.5)
+    with pytest.raises(ValueError, match="damage_mask"):
+        extract_ranges(m, np.zeros(m.n_slices), damage_mask=np.zeros((2, 2), bool))
+    with pytest.raises(ValueError, match="tolerance"):
+        extract_ranges(m, np.zeros(m.n_slices), tolerance=-1.0)
