@@ -1,0 +1,124 @@
+"""Every line of a scan is accounted for: received, malformed, cleaned away or lost."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from damage_inspection.scan_assembly import ScanAssembler
+
+
+def line(n: int = 200, seed: int = 0) -> np.ndarray:
+    """A straight laser line across a surface, 0.1 mm spacing, 5 um noise."""
+    rng = np.random.default_rng(seed)
+    x = np.arange(n) * 1e-4
+    return np.stack([x, np.zeros(n), 0.165 + rng.normal(0, 5e-6, n)], axis=1).astype(np.float32)
+
+
+def test_complete_scan_keeps_every_point_and_says_complete() -> None:
+    asm = ScanAssembler()
+    asm.start("s1")
+    for i in range(10):
+        asm.add_line(line(seed=i))
+    assert asm.end("s1", "COMPLETED", 10, 2000)
+    scan = asm.finish()
+    assert scan.complete and scan.warnings == []
+    assert (scan.lines_received, scan.points_received) == (10, 2000)
+    assert scan.points.shape == (2000, 3) and scan.points.dtype == np.float32
+    assert not asm.active
+
+
+def test_lost_lines_are_counted_and_make_the_scan_incomplete() -> None:
+    asm = ScanAssembler()
+    asm.start("s2")
+    for i in range(7):
+        asm.add_line(line(seed=i))
+    assert not asm.end("s2", "COMPLETED", 10, 2000)
+    scan = asm.finish()
+    assert not scan.complete
+    assert scan.lines_expected == 10 and scan.lines_received == 7
+    assert any("lost 3 of 10 lines (30.00 %) and 600 of 2000 points" in w for w in scan.warnings)
+
+
+def test_malformed_lines_are_counted_with_their_reason_and_points() -> None:
+    asm = ScanAssembler()
+    asm.start("s3")
+    asm.add_line(line())
+    asm.add_malformed("no x/y/z fields", declared_points=200)
+    asm.add_malformed("no x/y/z fields", declared_points=200)
+    asm.add_malformed("data length mismatch", declared_points=50)
+    asm.end("s3", "COMPLETED", 4, 650)
+    scan = asm.finish()
+    assert not scan.complete
+    assert scan.malformed_lines == 3
+    assert scan.removed_counts()["malformed_line_points"] == 450
+    assert any("3 malformed line messages skipped (2 no x/y/z fields, 1 data length mismatch)"
+               in w for w in scan.warnings)
+
+
+def test_non_finite_points_and_spikes_are_dropped_and_counted() -> None:
+    pts = line(300)
+    pts[10] = np.nan
+    pts[150, 2] += 5e-3  # a 5 mm spike off the line
+    asm = ScanAssembler()
+    asm.start("s4")
+    asm.add_line(pts)
+    asm.end("s4", "COMPLETED", 1, 300)
+    scan = asm.finish()
+    counts = scan.removed_counts()
+    assert counts["line_non_finite"] == 1
+    assert counts["line_spike"] >= 1
+    assert scan.points.shape[0] == 300 - counts["line_non_finite"] - counts["line_spike"] \
+        - counts["line_fragment"]
+    assert np.isfinite(scan.points).all()
+    assert scan.complete  # cleaning is not loss: every line arrived
+
+
+def test_aborted_scan_and_missing_end_marker_are_incomplete() -> None:
+    asm = ScanAssembler()
+    asm.start("s5")
+    asm.add_line(line())
+    asm.end("s5", "ABORTED", 1, 200)
+    aborted = asm.finish()
+    assert not aborted.complete and any("aborted" in w for w in aborted.warnings)
+    asm.start("s6")
+    asm.add_line(line())
+    quiet = asm.finish("no line for 10 s")
+    assert not quiet.complete
+    assert any("no end marker" in w and "no line for 10 s" in w for w in quiet.warnings)
+
+
+def test_lines_before_started_are_kept_and_flagged() -> None:
+    asm = ScanAssembler()
+    asm.add_line(line())
+    asm.end("late", "COMPLETED", 1, 200)
+    scan = asm.finish()
+    assert scan.scan_id == "late"
+    assert scan.points.shape[0] == 200
+    assert any("before a STARTED marker" in w for w in scan.warnings)
+
+
+def test_a_new_start_closes_the_open_scan_as_cut_short() -> None:
+    asm = ScanAssembler()
+    asm.start("a")
+    asm.add_line(line())
+    previous = asm.start("b")
+    assert previous is not None and previous.scan_id == "a" and not previous.complete
+    assert asm.scan_id == "b" and asm.lines_received == 0
+
+
+@pytest.mark.parametrize("clean_lines", [True, False])
+def test_empty_lines_count_as_lines(clean_lines: bool) -> None:
+    asm = ScanAssembler(clean_lines=clean_lines)
+    asm.start("e")
+    asm.add_line(np.empty((0, 3), np.float32))
+    asm.end("e", "COMPLETED", 1, 0)
+    scan = asm.finish()
+    assert scan.complete and scan.lines_received == 1 and scan.points.shape == (0, 3)
+
+
+def test_discard_forgets_history_without_a_result() -> None:
+    asm = ScanAssembler()
+    asm.start("old")
+    asm.discard()
+    assert not asm.active and asm.lines_received == 0
