@@ -12,6 +12,7 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from damage_inspection.cli_model import add_evaluate, add_train
 from damage_inspection.cli_scan import add_convert, add_simulate
 
 #: Exceptions that mean "bad input", answered with one line and exit status 2.
@@ -132,6 +133,8 @@ REGISTRARS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_publish_report,
     add_simulate,
     add_convert,
+    add_train,
+    add_evaluate,
 ]
 
 

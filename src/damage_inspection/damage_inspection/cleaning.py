@@ -1,0 +1,1015 @@
+"""Point-cloud cleaning: per laser line as it arrives, and over the whole scan at the end.
+
+Per line (:func:`clean_line`): the points of one laser line are ordered along the line, so
+non-finite points, isolated spikes and tiny fragments left between dropouts are found in one
+vectorised pass along the line.
+
+Whole scan (:func:`clean_scan` chains these, each point dropped is counted once, by the first
+reason that drops it):
+
+1. non-finite points;
+2. the clipping plane (:func:`find_table_plane`, :func:`table_mask`): the table the part stands
+   on is found, not asked for; points in a band about it and everything on its far side go;
+3. outliers and disconnected points, thesis 3.3.3 (:func:`remove_outliers`): a voxel-occupancy
+   grid, not a k-d tree over every point;
+4. duplicated and overlaid points from overlapping passes, thesis 7.2
+   (:func:`remove_duplicates`): a fine voxel hash keeps one point per cell;
+5. optional decimation that keeps the surface, thesis 3.3.1.1 (:func:`decimate`).
+
+All coordinates are metres. Every function is numpy in, numpy out.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+#: Reasons a point can be dropped, in the order :func:`clean_scan` applies them.
+REASONS = (
+    "non_finite",
+    "table_band",
+    "below_table",
+    "outlier_sparse",
+    "outlier_disconnected",
+    "duplicate",
+    "decimated",
+)
+
+_GOLDEN64 = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing multiplier (2**64 / phi)
+
+
+# --------------------------------------------------------------------------------------------
+# helpers
+
+
+def _as_points(points: np.ndarray, name: str = "points") -> np.ndarray:
+    arr = np.asarray(points)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {arr.shape}")
+    if not np.issubdtype(arr.dtype, np.floating):
+        arr = arr.astype(np.float64)
+    return arr
+
+
+def _check_positive(name: str, value: float, upper: float = math.inf) -> None:
+    if not (np.isfinite(value) and 0.0 < value <= upper):
+        raise ValueError(f"{name} must be in (0, {upper}], got {value}")
+
+
+def _check_fraction(name: str, value: float) -> None:
+    if not (np.isfinite(value) and 0.0 <= value <= 1.0):
+        raise ValueError(f"{name} must be in [0, 1], got {value}")
+
+
+def _subsample_indices(n: int, m: int, rng: np.random.Generator) -> np.ndarray:
+    """Sorted random indices, about ``min(n, m)`` of them (drawn with replacement, deduplicated:
+    ``Generator.choice`` without replacement is far slower on 10 M points)."""
+    if n <= m:
+        return np.arange(n)
+    return np.unique(rng.integers(0, n, m))
+
+
+def finite_rows(points: np.ndarray) -> np.ndarray:
+    """(N,) bool, True where all three coordinates are finite.
+
+    One matrix-vector product instead of ``isfinite(points).all(1)`` (20 times faster): a NaN
+    or an infinity in a row makes its sum non-finite. Rows whose finite coordinates sum past
+    the float range (|x| ~ 1e38 m) also count as non-finite, which they are for any scanner.
+    """
+    with np.errstate(over="ignore", invalid="ignore"):
+        return np.isfinite(points @ np.ones(3, dtype=points.dtype))
+
+
+def _cell_column(column: np.ndarray, lo: float, inv: float, top: int) -> np.ndarray:
+    """(N,) int64 cell index ``floor((x - lo) * inv)`` clipped to ``[0, top]``, computed in
+    the column's float type (cell indices need no more precision than the coordinates)."""
+    f = column - column.dtype.type(lo)
+    f *= column.dtype.type(inv)
+    np.clip(f, 0, top, out=f)
+    return f.astype(np.int64)
+
+
+def _bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis min and max, (3,) float64 each (column by column: numpy's axis-0 reduction
+    of an (N, 3) array is 20 times slower)."""
+    lo = np.array([float(points[:, k].min()) for k in range(3)])
+    hi = np.array([float(points[:, k].max()) for k in range(3)])
+    return lo, hi
+
+
+def _median(values: np.ndarray) -> float:
+    """Upper median of a 1-D array via one partition (np.median costs more on short arrays)."""
+    k = values.size // 2
+    return float(np.partition(values, k)[k])
+
+
+def _voxel_keys(points: np.ndarray, size: float) -> np.ndarray:
+    """(N,) int64 linear voxel key of each point for cubic cells of ``size`` metres."""
+    lo, hi = _bounds(points)
+    span = hi - lo
+    dims = np.floor(span / size).astype(np.int64) + 1
+    if float(np.prod(dims.astype(np.float64))) >= 2.0**62:
+        raise ValueError(
+            f"voxel size {size} m is too small for a cloud spanning {span.max():.3g} m"
+        )
+    inv = 1.0 / size
+    key = _cell_column(points[:, 0], lo[0], inv, int(dims[0] - 1))
+    for axis in (1, 2):
+        key *= dims[axis]
+        key += _cell_column(points[:, axis], lo[axis], inv, int(dims[axis] - 1))
+    return key
+
+
+def _sorted_cells(points: np.ndarray, size: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Points ordered by voxel with one plain (SIMD) sort and no argsort.
+
+    The voxel key is hashed into the high bits of a uint64 and the point index packed into the
+    low bits, so sorting orders points by hashed cell, lowest index first. Returns ``key``
+    (N,) int64 per point, ``packed`` (N,) sorted uint64, ``repeat`` (R,) positions p in
+    ``packed`` whose point shares its cell with the point at p - 1 (the key is compared
+    exactly, so a hash collision never merges two cells) and the number of index bits.
+    """
+    n = points.shape[0]
+    key = _voxel_keys(points, size)
+    index_bits = max(1, int(n - 1).bit_length())
+    packed = (key.view(np.uint64) * _GOLDEN64) >> np.uint64(index_bits)
+    packed <<= np.uint64(index_bits)
+    packed |= np.arange(n, dtype=np.uint64)
+    packed.sort()
+    hashed = packed >> np.uint64(index_bits)
+    candidate = np.flatnonzero(hashed[1:] == hashed[:-1]) + 1
+    mask = np.uint64((1 << index_bits) - 1)
+    this = (packed[candidate] & mask).astype(np.int64)
+    prev = (packed[candidate - 1] & mask).astype(np.int64)
+    return key, packed, candidate[key[this] == key[prev]], index_bits
+
+
+# --------------------------------------------------------------------------------------------
+# per laser line
+
+
+@dataclass
+class LineCleanStats:
+    """Counts of one :func:`clean_line` call (or a sum of them: ``a + b``).
+
+    ``spacing`` and ``noise`` are the line's median point spacing and robust noise estimate in
+    metres (NaN when the line was too short to tell); in a sum they are those of the last line.
+    """
+
+    input_count: int = 0
+    non_finite: int = 0
+    spikes: int = 0
+    fragments: int = 0
+    kept: int = 0
+    spacing: float = math.nan
+    noise: float = math.nan
+
+    @property
+    def dropped(self) -> int:
+        return self.non_finite + self.spikes + self.fragments
+
+    def __add__(self, other: LineCleanStats) -> LineCleanStats:
+        return LineCleanStats(
+            self.input_count + other.input_count,
+            self.non_finite + other.non_finite,
+            self.spikes + other.spikes,
+            self.fragments + other.fragments,
+            self.kept + other.kept,
+            other.spacing,
+            other.noise,
+        )
+
+    def as_counts(self) -> dict[str, int]:
+        return {"non_finite": self.non_finite, "spike": self.spikes, "fragment": self.fragments}
+
+
+def clean_line_mask(
+    points: np.ndarray,
+    *,
+    spike_sigma: float = 6.0,
+    spike_spacing: float = 3.0,
+    spike_window: int = 5,
+    gap_factor: float = 5.0,
+    min_fragment: int = 5,
+) -> tuple[np.ndarray, LineCleanStats]:
+    """Which points of one ordered laser line to keep; see :func:`clean_line`.
+
+    Returns
+    -------
+    keep : (N,) bool
+    stats : LineCleanStats
+    """
+    pts = _as_points(points)
+    _check_positive("spike_sigma", spike_sigma)
+    _check_positive("spike_spacing", spike_spacing)
+    _check_positive("gap_factor", gap_factor)
+    if not (isinstance(spike_window, (int, np.integer)) and spike_window >= 3
+            and spike_window % 2 == 1):
+        raise ValueError(f"spike_window must be an odd integer >= 3, got {spike_window}")
+    if not (isinstance(min_fragment, (int, np.integer)) and min_fragment >= 1):
+        raise ValueError(f"min_fragment must be an integer >= 1, got {min_fragment}")
+
+    n = pts.shape[0]
+    finite = finite_rows(pts) if n else np.zeros(0, dtype=bool)
+    n_finite = int(np.count_nonzero(finite))
+    stats = LineCleanStats(input_count=n, non_finite=n - n_finite)
+    idx = None if n_finite == n else np.flatnonzero(finite)
+    p = (pts if idx is None else pts[idx]).astype(np.float64, copy=False)
+    m = p.shape[0]
+    keep_f = np.ones(m, dtype=bool)
+
+    if m >= spike_window:
+        centred = p - (np.ones(m) @ p) / m  # gemv: numpy's axis-0 mean of (m, 3) is slow
+        delta = centred[1:] - centred[:-1]
+        steps = np.sqrt(np.einsum("ij,ij->i", delta, delta))
+        positive = steps[steps > 0.0]
+        spacing = _median(positive) if positive.size else 0.0
+        # Coordinates across the line (in the laser plane, and out of it). Along a line each of
+        # them is locally monotonic or smooth, so a running median reproduces a surface point
+        # and ignores up to window//2 consecutive spikes.
+        _, vecs = np.linalg.eigh(centred.T @ centred)
+        across = vecs[:, :2].T @ centred.T  # (2, m): the two smallest-variance directions
+        # In the laser plane (the middle direction on a curved line): running median.
+        dev1 = across[1] - ndimage.median_filter(across[1], size=spike_window, mode="nearest")
+        noise = 1.4826 * _median(np.abs(dev1))
+        # Out of it: a laser line is planar, so the coordinate is plain noise about a constant
+        # and needs no filter; when it is not (a straight line, where the plane is undefined,
+        # or a non-planar line) it is filtered like the other.
+        dev0 = across[0] - _median(across[0])
+        if 1.4826 * _median(np.abs(dev0)) > 1.5 * noise:
+            dev0 = across[0] - ndimage.median_filter(across[0], size=spike_window,
+                                                     mode="nearest")
+        resid = np.hypot(dev0, dev1)
+        noise = 1.4826 * _median(resid)
+        threshold = max(spike_sigma * noise, spike_spacing * spacing)
+        spikes = resid > threshold if threshold > 0.0 else np.zeros(m, dtype=bool)
+        n_spikes = int(np.count_nonzero(spikes))
+        stats.spikes = n_spikes
+        stats.spacing, stats.noise = spacing, noise
+
+        if spacing > 0.0:
+            # Fragments: runs between gaps, steps longer than gap_factor times the local
+            # median spacing (only steps longer than gap_factor * spacing can be gaps, so the
+            # local medians are taken at those alone).
+            if n_spikes:
+                keep_f &= ~spikes
+                kept_idx = np.flatnonzero(keep_f)
+                q = centred[kept_idx]
+                delta = q[1:] - q[:-1]
+                steps = np.sqrt(np.einsum("ij,ij->i", delta, delta))
+            else:
+                kept_idx = None
+            cand = np.flatnonzero(steps > gap_factor * spacing)
+            if cand.size and steps.size >= 9:
+                window = np.clip(cand[:, None] + np.arange(-4, 5), 0, steps.size - 1)
+                local = np.partition(steps[window], 4, axis=1)[:, 4]
+                gaps = np.zeros(steps.size, dtype=bool)
+                gaps[cand[steps[cand] > gap_factor * np.maximum(local, spacing)]] = True
+                if gaps.any():
+                    run_id = np.concatenate(([0], np.cumsum(gaps)))
+                    short = np.bincount(run_id)[run_id] < min_fragment
+                    keep_f[short if kept_idx is None else kept_idx[short]] = False
+                    stats.fragments = int(np.count_nonzero(short))
+
+    if idx is None:
+        keep = keep_f
+    else:
+        keep = np.zeros(n, dtype=bool)
+        keep[idx[keep_f]] = True
+    stats.kept = int(np.count_nonzero(keep))
+    return keep, stats
+
+
+def clean_line(
+    points: np.ndarray,
+    *,
+    spike_sigma: float = 6.0,
+    spike_spacing: float = 3.0,
+    spike_window: int = 5,
+    gap_factor: float = 5.0,
+    min_fragment: int = 5,
+) -> tuple[np.ndarray, LineCleanStats]:
+    """Clean one laser line whose points are ordered along the line.
+
+    Drops, in this order and counted by reason:
+
+    - non-finite points (dropouts some scanners export as NaN);
+    - spikes: points farther from the running median (``spike_window`` points) of the
+      coordinates across the line than ``max(spike_sigma * noise, spike_spacing * spacing)``,
+      where ``noise`` is the line's robust (MAD) deviation from that median and ``spacing`` its
+      median point spacing. Up to ``spike_window // 2`` consecutive spikes are found;
+    - fragments: runs of fewer than ``min_fragment`` points between gaps (steps longer than
+      ``gap_factor`` times the local median spacing), only when the line has a gap at all.
+
+    Parameters
+    ----------
+    points : (N, 3) float32 or float64, metres, in line order
+    spike_sigma, spike_spacing : float > 0
+    spike_window : odd int >= 3
+    gap_factor : float > 0
+    min_fragment : int >= 1
+
+    Returns
+    -------
+    kept : (M, 3) array of the input dtype, in line order
+    stats : LineCleanStats
+    """
+    pts = _as_points(points)
+    keep, stats = clean_line_mask(
+        pts,
+        spike_sigma=spike_sigma,
+        spike_spacing=spike_spacing,
+        spike_window=spike_window,
+        gap_factor=gap_factor,
+        min_fragment=min_fragment,
+    )
+    return pts[keep], stats
+
+
+# --------------------------------------------------------------------------------------------
+# table plane
+
+
+@dataclass(frozen=True)
+class PlaneFit:
+    """A plane ``normal . p = offset`` (metres); ``normal`` points to the part's side.
+
+    ``rms`` is the RMS distance of the plane's inliers in the sample that found it, metres.
+    """
+
+    normal: np.ndarray
+    offset: float
+    inlier_count: int
+    rms: float
+    extent: float = 0.0
+
+    def height(self, points: np.ndarray) -> np.ndarray:
+        """(N,) float64 signed distance to the plane, positive on the part's side."""
+        pts = _as_points(points)
+        return pts @ self.normal.astype(pts.dtype) - pts.dtype.type(self.offset)
+
+
+def _plane_ransac(
+    sample: np.ndarray, threshold: float, iterations: int, rng: np.random.Generator
+) -> tuple[np.ndarray, float] | None:
+    """Best MSAC plane on ``sample`` (M, 3) float64, refined by least squares on its inliers.
+
+    ``sample`` should be ordered so that points near in the array are near in space."""
+    m = sample.shape[0]
+    if m < 3:
+        return None
+    best_cost, best = math.inf, None
+    # Scored at a quarter of the threshold: a flat patch keeps its points within it, a curved
+    # surface crossing the plane (a cylinder's flank) loses most of its band.
+    t2 = (0.25 * threshold) ** 2
+    # Hypotheses are scored on a few thousand points; the winner is polished on all of them.
+    score = sample[rng.integers(0, m, 3000)] if m > 3000 else sample
+    chunk = max(1, min(iterations, 2_000_000 // score.shape[0]))
+    for start in range(0, iterations, chunk):
+        k = min(chunk, iterations - start)
+        tri = rng.integers(0, m, size=(k, 3))
+        # Every other hypothesis is local: two more points within 20 places of the first in
+        # the (cell-ordered) sample.
+        local = tri[::2, 0:1] + rng.integers(-20, 21, size=(tri[::2].shape[0], 2))
+        tri[::2, 1:] = np.clip(local, 0, m - 1)
+        a, b, c = sample[tri[:, 0]], sample[tri[:, 1]], sample[tri[:, 2]]
+        normals = np.cross(b - a, c - a)
+        norm = np.linalg.norm(normals, axis=1)
+        ok = norm > 0.0
+        if not ok.any():
+            continue
+        normals = normals[ok] / norm[ok, None]
+        offsets = (normals * a[ok]).sum(axis=1)
+        dist = score @ normals.T - offsets
+        cost = np.minimum(dist * dist, t2).sum(axis=0)
+        j = int(np.argmin(cost))
+        if cost[j] < best_cost:
+            best_cost, best = float(cost[j]), (normals[j], float(offsets[j]))
+    if best is None:
+        return None
+    normal, offset = best
+    for _ in range(2):  # least-squares polish on the inliers
+        inl = np.abs(sample @ normal - offset) < threshold
+        if np.count_nonzero(inl) < 3:
+            break
+        pts = sample[inl]
+        centre = pts.mean(axis=0)
+        _, _, vt = np.linalg.svd(pts - centre, full_matrices=False)
+        normal = vt[2]
+        offset = float(normal @ centre)
+    return normal, offset
+
+
+def _is_curved(inliers: np.ndarray, normal: np.ndarray) -> bool:
+    """True when a plane's inlier band is a strip of a curved surface (a cylinder's flank, say)
+    rather than a flat patch: a quadratic height model then explains most of its spread."""
+    if inliers.shape[0] < 20:
+        return True
+    centre = inliers.mean(axis=0)
+    local = inliers - centre
+    helper = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(normal, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(normal, e1)
+    u, v, h = local @ e1, local @ e2, local @ normal
+    # Stray points far out in the plane would lever the quadratic: keep the 2-98 % box.
+    (u_lo, v_lo), (u_hi, v_hi) = np.percentile(np.stack([u, v], axis=1), [2.0, 98.0], axis=0)
+    box = (u >= u_lo) & (u <= u_hi) & (v >= v_lo) & (v <= v_hi)
+    if np.count_nonzero(box) < 20:
+        return True
+    u, v, h = u[box], v[box], h[box]
+    scale = max(float(np.sqrt(np.mean(u * u + v * v))), 1e-12)
+    u, v = u / scale, v / scale
+    design = np.stack([np.ones_like(u), u, v, u * u, v * v, u * v], axis=1)
+    coef, *_ = np.linalg.lstsq(design, h, rcond=None)
+    resid = h - design @ coef
+    # One robust pass: refit without the points the first fit explains worst.
+    mad = float(np.median(np.abs(resid)))
+    good = np.abs(resid) <= 4.0 * 1.4826 * mad
+    if np.count_nonzero(good) >= 20:
+        design, h = design[good], h[good]
+        coef, *_ = np.linalg.lstsq(design, h, rcond=None)
+        resid = h - design @ coef
+    quad = design[:, 3:] @ coef[3:]
+    quad -= quad.mean()
+    rms_quad = float(np.sqrt(np.mean(quad * quad)))
+    rms_resid = float(np.sqrt(np.mean(resid * resid)))
+    # Principal curvatures (1/m) of the fitted height: a table bends far less than 2/m (0.5 m
+    # radius), a part's flank (radius < 0.1 m) far more; a narrow strip's sagitta can be
+    # close to the noise, so a curvature that clearly shows counts too.
+    a, b, c = coef[3:] / (scale * scale)
+    kappa = float(np.abs(np.linalg.eigvalsh(np.array([[2 * a, c], [c, 2 * b]]))).max())
+    return rms_quad > 2.0 * rms_resid or (kappa > 2.0 and rms_quad > 0.5 * rms_resid)
+
+
+def _fill_fraction(inliers: np.ndarray, normal: np.ndarray) -> float:
+    """Share of the cells of a grid over the inliers' in-plane 2-98 % box that hold a point,
+    the grid sized for about 4 points per cell: near 1 for a plate (or a ring around the part),
+    small for a thin strip or curve."""
+    helper = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(normal, helper)
+    e1 /= np.linalg.norm(e1)
+    uv = inliers @ np.stack([e1, np.cross(normal, e1)], axis=1)
+    side = int(np.clip(math.sqrt(inliers.shape[0] / 4.0), 2, 32))
+    lo, hi = np.percentile(uv, [2.0, 98.0], axis=0)
+    cells = np.floor((uv - lo) / np.maximum(hi - lo, 1e-12) * side).astype(np.int64)
+    ok = ((cells >= 0) & (cells < side)).all(axis=1)
+    occupied = np.unique(cells[ok, 0] * side + cells[ok, 1]).size
+    return occupied / float(side * side)
+
+
+def find_table_plane(
+    points: np.ndarray,
+    rng: np.random.Generator | int | None = None,
+    *,
+    threshold: float = 2e-4,
+    band: float = 3e-4,
+    sample_size: int = 20_000,
+    iterations: int = 1000,
+    min_inlier_fraction: float = 0.03,
+    max_far_side_fraction: float = 0.1,
+    max_candidates: int = 5,
+) -> PlaneFit | None:
+    """Find the table plane the part stands on, or None when the scan has none.
+
+    MSAC planes are found one after another on a random subsample (each found plane's inliers
+    removed before the next). A candidate counts as a table when it holds at least
+    ``min_inlier_fraction`` of the sample, is flat (a quadratic height model does not explain its
+    spread: this rejects a strip along a cylinder's flank), and has the rest of the points on one
+    side (at most ``max_far_side_fraction`` of the points off the plane on the other side: the
+    outliers below the table), its inliers crowd near it (90 % within half the threshold) and
+    cover an area rather than a strip or a curve (a cylinder's flank crossing a plane fails
+    these). Of those, the widest (largest inlier area) wins: a visible end cap of the part is
+    flat and one-sided too, but no wider than the part.
+
+    Parameters
+    ----------
+    points : (N, 3) float, metres; non-finite rows are ignored
+    rng : numpy Generator, seed or None
+    threshold : float > 0, metres: inlier distance of the RANSAC
+    band : float > 0, metres: points closer than this count as on the plane for the side test
+    sample_size : int >= 100
+    iterations : int >= 1, plane hypotheses per candidate
+    min_inlier_fraction, max_far_side_fraction : float in [0, 1]
+    max_candidates : int >= 1
+
+    Returns
+    -------
+    PlaneFit with its normal pointing to the part, or None (no table found).
+    """
+    pts = _as_points(points)
+    _check_positive("threshold", threshold)
+    _check_positive("band", band)
+    _check_fraction("min_inlier_fraction", min_inlier_fraction)
+    _check_fraction("max_far_side_fraction", max_far_side_fraction)
+    if sample_size < 100:
+        raise ValueError(f"sample_size must be >= 100, got {sample_size}")
+    if iterations < 1:
+        raise ValueError(f"iterations must be >= 1, got {iterations}")
+    if max_candidates < 1:
+        raise ValueError(f"max_candidates must be >= 1, got {max_candidates}")
+    gen = np.random.default_rng(rng)
+
+    sample = pts[_subsample_indices(pts.shape[0], sample_size, gen)].astype(np.float64)
+    sample = sample[np.isfinite(sample).all(axis=1)]
+    m = sample.shape[0]
+    if m < 20:
+        return None
+    centre = sample.mean(axis=0)
+    local = sample - centre  # conditioning: work about the centroid
+    # Order the sample by coarse cell so that neighbours in the array are neighbours in space:
+    # the RANSAC then also draws local triples, which find a plane holding few of the points.
+    cell = max(float(np.linalg.norm(np.ptp(local, axis=0))) / 16.0, 1e-12)
+    local = local[np.argsort(_voxel_keys(local, cell), kind="stable")]
+    remaining = np.ones(m, dtype=bool)
+    best: PlaneFit | None = None
+    for _ in range(max_candidates):
+        pool = local[remaining]
+        if pool.shape[0] < max(20, min_inlier_fraction * m):
+            break
+        found = _plane_ransac(pool, threshold, iterations, gen)
+        if found is None:
+            break
+        normal, offset = found
+        dist = local @ normal - offset
+        inl = (np.abs(dist) < threshold) & remaining
+        n_inl = int(np.count_nonzero(inl))
+        remaining &= ~inl
+        if n_inl < min_inlier_fraction * m:
+            break
+        off = np.abs(dist) > band
+        n_off = int(np.count_nonzero(off))
+        n_pos = int(np.count_nonzero(dist[off] > 0.0))
+        if n_off and min(n_pos, n_off - n_pos) > max_far_side_fraction * n_off:
+            continue  # points on both sides: a plane through the part, not under it
+        # A flat patch holds its points near the plane (noise well inside the threshold); a
+        # curved surface crossing the plane spreads them across the band, and along a thin
+        # curve or strip rather than over an area.
+        if np.count_nonzero(np.abs(dist[inl]) < 0.5 * threshold) < 0.9 * n_inl:
+            continue
+        if _is_curved(local[inl], normal) or _fill_fraction(local[inl], normal) < 0.25:
+            continue
+        if n_pos < n_off - n_pos:
+            normal, offset, dist = -normal, -offset, -dist
+        on = local[inl]
+        flat = on - on.mean(axis=0)
+        flat -= np.outer(flat @ normal, normal)
+        eig = np.linalg.eigvalsh(flat.T @ flat / on.shape[0])
+        area = float(np.sqrt(max(eig[2], 0.0) * max(eig[1], 0.0)))
+        plane = PlaneFit(
+            normal=normal,
+            offset=float(offset + normal @ centre),
+            inlier_count=n_inl,
+            rms=float(np.sqrt(np.mean(dist[inl] ** 2))),
+            extent=area,
+        )
+        if best is None or plane.extent > best.extent:
+            best = plane
+    return best
+
+
+def table_mask(
+    points: np.ndarray, plane: PlaneFit, band: float = 3e-4
+) -> tuple[np.ndarray, dict[str, int]]:
+    """Keep mask for the points clear of the table.
+
+    Drops points within ``band`` metres of the plane (``table_band``) and all points beyond it,
+    on the side away from the part (``below_table``).
+
+    Returns
+    -------
+    keep : (N,) bool
+    counts : {"table_band": int, "below_table": int}
+    """
+    _check_positive("band", band)
+    h = plane.height(points)
+    below = h < -band
+    keep = h > band
+    n_below = int(np.count_nonzero(below))
+    return keep, {
+        "table_band": int(h.shape[0] - np.count_nonzero(keep) - n_below),
+        "below_table": n_below,
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# outliers
+
+
+def _auto_voxel(sample: np.ndarray, n_total: int, target: float) -> float:
+    """Voxel edge (m) at which a surface sampled like ``sample`` holds about ``target`` of the
+    ``n_total`` points per occupied cell: the surface area is estimated from the sample's
+    occupancy at a trial voxel, and points per cell grow with the cell's area."""
+    span = np.ptp(sample, axis=0)
+    diag = float(np.linalg.norm(span))
+    if diag <= 0.0:
+        return 1e-3
+    trial = diag / 64.0
+    cells = np.unique(np.floor((sample - sample.min(axis=0)) / trial).astype(np.int64)
+                      @ np.array([1 << 42, 1 << 21, 1], dtype=np.int64)).size
+    # A surface crosses about 1.5 cells per cell-area on average (oblique crossings).
+    area = cells * trial * trial / 1.5
+    return float(math.sqrt(target * area / max(n_total, 1)))
+
+
+def remove_outliers(
+    points: np.ndarray,
+    *,
+    voxel: float | None = None,
+    points_per_voxel: float = 20.0,
+    density_fraction: float = 0.05,
+    min_neighbourhood: int = 3,
+    min_cluster_fraction: float = 0.01,
+    cluster_gap: int = 1,
+    max_cells: int = 1 << 24,
+    sample_size: int = 100_000,
+    rng: np.random.Generator | int | None = None,
+) -> tuple[np.ndarray, dict[str, int]]:
+    """Keep mask without outliers and disconnected points (thesis 3.3.3), on a voxel grid.
+
+    The points are binned into a dense occupancy grid of cubic voxels. A point is a sparse
+    outlier (``outlier_sparse``) when its voxel and the 26 around it hold fewer than
+    ``max(min_neighbourhood, density_fraction * median)`` points (the median over all points of
+    the same count): outliers are scattered with a density well below the surface's. The kept
+    voxels are then grouped into 26-connected clusters, after bridging gaps of up to
+    ``cluster_gap`` voxels, and clusters holding fewer than ``min_cluster_fraction`` of the points
+    of the largest are dropped (``outlier_disconnected``), as are points outside the grid's box
+    (the 0.5-99.5 % quantile box of a subsample, widened by 10 % of its size each way).
+
+    Parameters
+    ----------
+    points : (N, 3) float, metres (finite)
+    voxel : float > 0 or None, metres; None picks it so that about ``points_per_voxel`` points
+        fall in an occupied surface voxel (then widened if the grid would exceed ``max_cells``)
+    points_per_voxel : float > 0
+    density_fraction, min_cluster_fraction : float in [0, 1]
+    min_neighbourhood : int >= 1
+    cluster_gap : int >= 0, voxels
+    max_cells : int >= 1000
+    sample_size : int >= 100
+    rng : numpy Generator, seed or None (the subsample for the box and the voxel size)
+
+    Returns
+    -------
+    keep : (N,) bool
+    counts : {"outlier_sparse": int, "outlier_disconnected": int}
+    """
+    pts = _as_points(points)
+    if voxel is not None:
+        _check_positive("voxel", voxel)
+    _check_positive("points_per_voxel", points_per_voxel)
+    _check_fraction("density_fraction", density_fraction)
+    _check_fraction("min_cluster_fraction", min_cluster_fraction)
+    if min_neighbourhood < 1:
+        raise ValueError(f"min_neighbourhood must be >= 1, got {min_neighbourhood}")
+    if cluster_gap < 0:
+        raise ValueError(f"cluster_gap must be >= 0, got {cluster_gap}")
+    if max_cells < 1000:
+        raise ValueError(f"max_cells must be >= 1000, got {max_cells}")
+    if sample_size < 100:
+        raise ValueError(f"sample_size must be >= 100, got {sample_size}")
+    n = pts.shape[0]
+    counts = {"outlier_sparse": 0, "outlier_disconnected": 0}
+    if n == 0:
+        return np.ones(0, dtype=bool), counts
+    gen = np.random.default_rng(rng)
+
+    sample = pts[_subsample_indices(n, sample_size, gen)].astype(np.float64)
+    q_lo, q_hi = np.quantile(sample, [0.005, 0.995], axis=0)
+    margin = 0.1 * (q_hi - q_lo)
+    lo, hi = q_lo - margin, q_hi + margin
+    span = np.maximum(hi - lo, 1e-9)
+    inside_s = ((sample >= lo) & (sample <= hi)).all(axis=1)
+    size = voxel if voxel is not None else _auto_voxel(sample[inside_s], n, points_per_voxel)
+    # The grid must fit in max_cells (padding of one cell each side included).
+    size = max(size, float(np.prod(span)) ** (1.0 / 3.0) / max_cells ** (1.0 / 3.0) * 1.01)
+    dims = np.floor(span / size).astype(np.int64) + 3
+    while int(np.prod(dims)) > max_cells:
+        size *= 1.05
+        dims = np.floor(span / size).astype(np.int64) + 3
+    # Recentre the box on the grid so the padding cells are exactly the border.
+    lo = lo - 0.5 * ((dims - 2) * size - span)
+
+    # Cell of each point; points beyond the box land in the one-cell border, which counts as
+    # outside (so the 27-neighbourhood gathers below never leave the grid).
+    inv = 1.0 / size
+    lin = _cell_column(pts[:, 0], lo[0] - size, inv, int(dims[0] - 1))
+    for axis in (1, 2):
+        lin *= dims[axis]
+        lin += _cell_column(pts[:, axis], lo[axis] - size, inv, int(dims[axis] - 1))
+    n_cells = int(np.prod(dims))
+    occupancy = np.bincount(lin, minlength=n_cells)
+    occupied = np.flatnonzero(occupancy)
+    ijk = np.stack(np.unravel_index(occupied, tuple(dims)), axis=1)
+    interior = ((ijk >= 1) & (ijk <= dims - 2)).all(axis=1)
+    border_cells, occupied, ijk = occupied[~interior], occupied[interior], ijk[interior]
+    occupancy[border_cells] = 0  # outside points are nobody's neighbours
+
+    # Points in each occupied voxel's 3x3x3 neighbourhood (gathers only at occupied cells).
+    sy, sz = int(dims[1] * dims[2]), int(dims[2])
+    offsets = np.array(
+        [dx * sy + dy * sz + dz for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)]
+    )
+    neighbourhood = np.zeros(occupied.size, dtype=np.int64)
+    for off in offsets:
+        neighbourhood += occupancy[occupied + off]
+    weights = occupancy[occupied]
+    order = np.argsort(neighbourhood, kind="stable")
+    cum = np.cumsum(weights[order])
+    median = float(neighbourhood[order[np.searchsorted(cum, cum[-1] / 2.0)]]) if cum.size else 0
+    threshold = max(float(min_neighbourhood), density_fraction * median)
+    dense = neighbourhood >= threshold
+
+    # 0 = empty, 1 = keep, 2 = sparse, 3 = disconnected (or outside the box).
+    code = np.zeros(n_cells, dtype=np.int8)
+    code[border_cells] = 3
+    code[occupied[~dense]] = 2
+    good_cells, good_ijk = occupied[dense], ijk[dense]
+    if good_cells.size:
+        # Clusters: 26-connected components on a grid coarser by 1 + cluster_gap, which
+        # bridges gaps of about cluster_gap voxels (cheaper than dilating the fine grid).
+        factor = 1 + cluster_gap
+        coarse = good_ijk // factor
+        cdims = coarse.max(axis=0) + 1
+        clin = np.ravel_multi_index(tuple(coarse.T), tuple(cdims))
+        grid = np.zeros(int(np.prod(cdims)), dtype=bool)
+        grid[clin] = True
+        labels, _ = ndimage.label(grid.reshape(tuple(cdims)),
+                                  structure=np.ones((3, 3, 3), dtype=bool))
+        cell_label = labels.reshape(-1)[clin]
+        sizes = np.bincount(cell_label, weights=occupancy[good_cells])
+        big = sizes >= min_cluster_fraction * sizes.max()
+        code[good_cells] = np.where(big[cell_label], 1, 3).astype(np.int8)
+
+    point_code = code[lin]
+    keep = point_code == 1
+    counts["outlier_sparse"] = int(np.count_nonzero(point_code == 2))
+    counts["outlier_disconnected"] = int(n - np.count_nonzero(keep) - counts["outlier_sparse"])
+    return keep, counts
+
+
+# --------------------------------------------------------------------------------------------
+# duplicates and decimation
+
+
+def remove_duplicates(
+    points: np.ndarray, *, tolerance: float = 2e-6
+) -> tuple[np.ndarray, dict[str, int]]:
+    """Keep mask with one point per cubic cell of ``tolerance`` metres (thesis 7.2).
+
+    Exact duplicates and points overlaid by overlapping passes closer than the cell merge into
+    the first of them (lowest index); the kept points are original, unmodified measurements.
+    Two points closer than ``tolerance`` but on either side of a cell boundary both stay.
+
+    Parameters
+    ----------
+    points : (N, 3) float, metres (finite)
+    tolerance : float > 0, metres
+
+    Returns
+    -------
+    keep : (N,) bool
+    counts : {"duplicate": int}
+    """
+    pts = _as_points(points)
+    _check_positive("tolerance", tolerance)
+    n = pts.shape[0]
+    if n < 2:
+        return np.ones(n, dtype=bool), {"duplicate": 0}
+    _, packed, repeat, index_bits = _sorted_cells(pts, tolerance)
+    keep = np.ones(n, dtype=bool)
+    keep[(packed[repeat] & np.uint64((1 << index_bits) - 1)).astype(np.int64)] = False
+    return keep, {"duplicate": int(repeat.size)}
+
+
+def decimate(
+    points: np.ndarray, voxel: float, *, method: str = "centroid"
+) -> tuple[np.ndarray, dict[str, int]]:
+    """One point per cubic voxel of ``voxel`` metres (thesis 3.3.1.1).
+
+    ``method="centroid"`` returns each voxel's mean point (it also averages the noise; its bias
+    on a surface of radius R is about ``voxel**2 / (8 R)``), ``"first"`` the voxel's
+    first measured point unchanged. Output is ordered by voxel, not by input.
+
+    Returns
+    -------
+    points : (M, 3) float64 (centroid) or the input dtype (first)
+    counts : {"decimated": N - M}
+    """
+    pts = _as_points(points)
+    _check_positive("voxel", voxel)
+    if method not in ("centroid", "first"):
+        raise ValueError(f"method must be 'centroid' or 'first', got {method!r}")
+    n = pts.shape[0]
+    if n < 2:
+        return pts.copy(), {"decimated": 0}
+    _, packed, repeat, index_bits = _sorted_cells(pts, voxel)
+    order = (packed & np.uint64((1 << index_bits) - 1)).astype(np.int64)
+    first = np.ones(n, dtype=bool)
+    first[repeat] = False
+    starts = np.flatnonzero(first)
+    if method == "first":
+        out = pts[order[starts]]
+    else:
+        # Cell number of each point, then weighted bincounts: no gather of the points.
+        group = np.empty(n, dtype=np.int64)
+        group[order] = np.cumsum(first) - 1
+        count = np.bincount(group, minlength=starts.size)
+        out = np.stack([np.bincount(group, weights=pts[:, k], minlength=starts.size)
+                        for k in range(3)], axis=1) / count[:, None]
+    return out, {"decimated": int(n - starts.size)}
+
+
+# --------------------------------------------------------------------------------------------
+# whole scan
+
+
+@dataclass(frozen=True)
+class CleanParams:
+    """Parameters of :func:`clean_scan` (metres). See the functions each one is passed to.
+
+    Attributes
+    ----------
+    find_table : bool
+        Look for the table plane and clip it.
+    table_threshold : float > 0
+        RANSAC inlier distance of the table plane.
+    table_band : float > 0
+        Least half-width of the band removed about the table; widened to 6 times the table's
+        RMS flatness when that is larger.
+    table_min_fraction : float in [0, 1]
+        Least share of the sample a plane must hold to count as the table.
+    outliers : bool
+    outlier_voxel : float > 0 or None (auto)
+    outlier_points_per_voxel : float > 0
+    outlier_density_fraction : float in [0, 1]
+    outlier_min_neighbourhood : int >= 1
+    min_cluster_fraction : float in [0, 1]
+    cluster_gap : int >= 0
+    duplicates : bool
+    duplicate_tolerance : float > 0
+    decimate_voxel : float > 0 or None (no decimation)
+    decimate_method : "centroid" or "first"
+    sample_size : int >= 100, subsample for the table search
+    """
+
+    find_table: bool = True
+    table_threshold: float = 2e-4
+    table_band: float = 3e-4
+    table_min_fraction: float = 0.03
+    outliers: bool = True
+    outlier_voxel: float | None = None
+    outlier_points_per_voxel: float = 20.0
+    outlier_density_fraction: float = 0.05
+    outlier_min_neighbourhood: int = 3
+    min_cluster_fraction: float = 0.01
+    cluster_gap: int = 1
+    duplicates: bool = True
+    duplicate_tolerance: float = 2e-6
+    decimate_voxel: float | None = None
+    decimate_method: str = "centroid"
+    sample_size: int = 20_000
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first parameter out of its range."""
+        _check_positive("table_threshold", self.table_threshold)
+        _check_positive("table_band", self.table_band)
+        _check_fraction("table_min_fraction", self.table_min_fraction)
+        if self.outlier_voxel is not None:
+            _check_positive("outlier_voxel", self.outlier_voxel)
+        _check_positive("outlier_points_per_voxel", self.outlier_points_per_voxel)
+        _check_fraction("outlier_density_fraction", self.outlier_density_fraction)
+        if self.outlier_min_neighbourhood < 1:
+            raise ValueError(
+                f"outlier_min_neighbourhood must be >= 1, got {self.outlier_min_neighbourhood}"
+            )
+        _check_fraction("min_cluster_fraction", self.min_cluster_fraction)
+        if self.cluster_gap < 0:
+            raise ValueError(f"cluster_gap must be >= 0, got {self.cluster_gap}")
+        _check_positive("duplicate_tolerance", self.duplicate_tolerance)
+        if self.decimate_voxel is not None:
+            _check_positive("decimate_voxel", self.decimate_voxel)
+        if self.decimate_method not in ("centroid", "first"):
+            raise ValueError(
+                f"decimate_method must be 'centroid' or 'first', got {self.decimate_method!r}"
+            )
+        if self.sample_size < 100:
+            raise ValueError(f"sample_size must be >= 100, got {self.sample_size}")
+
+
+@dataclass
+class CleanResult:
+    """What :func:`clean_scan` kept and why it dropped the rest.
+
+    ``points`` (M, 3) metres; ``counts`` maps each reason of :data:`REASONS` to the points it
+    dropped (they add up to ``input_count - len(points)``); ``table`` is the clipping plane or
+    None; ``timing_s`` the seconds per step.
+    """
+
+    points: np.ndarray
+    input_count: int
+    counts: dict[str, int] = field(default_factory=lambda: dict.fromkeys(REASONS, 0))
+    table: PlaneFit | None = None
+    warnings: list[str] = field(default_factory=list)
+    timing_s: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def kept_count(self) -> int:
+        return int(self.points.shape[0])
+
+    @property
+    def dropped_count(self) -> int:
+        return int(sum(self.counts.values()))
+
+
+def clean_scan(
+    points: np.ndarray,
+    params: CleanParams | None = None,
+    rng: np.random.Generator | int | None = None,
+) -> CleanResult:
+    """Clean a whole scan: non-finite, table, outliers, duplicates, optional decimation.
+
+    Parameters
+    ----------
+    points : (N, 3) float32 or float64, metres
+    params : CleanParams or None (defaults)
+    rng : numpy Generator, seed or None
+
+    Returns
+    -------
+    CleanResult; its ``warnings`` say when no table was found or when nothing is left.
+    """
+    params = params or CleanParams()
+    params.validate()
+    gen = np.random.default_rng(rng)
+    pts = _as_points(points)
+    result = CleanResult(points=pts, input_count=int(pts.shape[0]))
+    clock = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        result.timing_s[name] = now - clock
+        clock = now
+
+    finite = finite_rows(pts)
+    result.counts["non_finite"] = int(pts.shape[0] - np.count_nonzero(finite))
+    if result.counts["non_finite"]:
+        pts = pts[finite]
+    lap("non_finite")
+
+    if params.find_table and pts.shape[0]:
+        plane = find_table_plane(
+            pts,
+            gen,
+            threshold=params.table_threshold,
+            band=params.table_band,
+            sample_size=params.sample_size,
+            min_inlier_fraction=params.table_min_fraction,
+        )
+        result.table = plane
+        if plane is None:
+            result.warnings.append("no table plane found: nothing clipped below the part")
+        else:
+            band = max(params.table_band, 6.0 * plane.rms)
+            keep, counts = table_mask(pts, plane, band)
+            result.counts.update(counts)
+            pts = pts[keep]
+        lap("table")
+
+    if params.outliers and pts.shape[0]:
+        keep, counts = remove_outliers(
+            pts,
+            voxel=params.outlier_voxel,
+            points_per_voxel=params.outlier_points_per_voxel,
+            density_fraction=params.outlier_density_fraction,
+            min_neighbourhood=params.outlier_min_neighbourhood,
+            min_cluster_fraction=params.min_cluster_fraction,
+            cluster_gap=params.cluster_gap,
+            rng=gen,
+        )
+        result.counts.update(counts)
+        pts = pts[keep]
+        lap("outliers")
+
+    if params.duplicates and pts.shape[0] > 1:
+        keep, counts = remove_duplicates(pts, tolerance=params.duplicate_tolerance)
+        result.counts.update(counts)
+        if counts["duplicate"]:
+            pts = pts[keep]
+        lap("duplicates")
+
+    if params.decimate_voxel is not None and pts.shape[0] > 1:
+        pts, counts = decimate(pts, params.decimate_voxel, method=params.decimate_method)
+        result.counts.update(counts)
+        lap("decimate")
+
+    if pts.shape[0] == 0:
+        result.warnings.append("cleaning left no points")
+    result.points = pts
+    return result

@@ -1,0 +1,236 @@
+"""Tests of damage_inspection.fitting: MSAC cylinder detection and robust refinement."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from damage_inspection.fitting import CylinderFit, FailedFit, fit_cylinder
+from damage_inspection.frames import PartFrame, canonical_axis
+from damage_inspection.report import PartEstimate
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q *= np.sign(np.diag(r))
+    if np.linalg.det(q) < 0:
+        q[:, 0] *= -1
+    return q
+
+
+def make_cylinder(
+    seed: int,
+    radius: float = 12.5e-3,
+    length: float = 35e-3,
+    n: int = 50_000,
+    noise: float = 14e-6,
+    arc_deg: float = 220.0,
+    dent_depth: float = 0.8e-3,
+    dent_fraction: float = 0.05,
+    outlier_fraction: float = 0.01,
+    extra: np.ndarray | None = None,
+):
+    """Points on the visible arc of a cylinder (axis +z, bottom at z = 0), with a round dent
+    covering ``dent_fraction`` of the visible surface, radial noise and outliers in a box
+    around the part, then posed at a random rotation and offset.
+
+    Returns (points (N, 3), true axis (3,), true bottom centre (3,)).
+    """
+    rng = np.random.default_rng(seed)
+    start = rng.uniform(0.0, 2 * np.pi)
+    arc = math.radians(arc_deg)
+    theta = start + rng.uniform(0.0, arc, n)
+    z = rng.uniform(0.0, length, n)
+    rho = np.full(n, radius)
+    if dent_depth > 0:
+        half = math.sqrt(arc * radius * length * dent_fraction / np.pi)
+        du = np.angle(np.exp(1j * (theta - start - arc / 2))) * radius
+        q = (du**2 + (z - length / 2) ** 2) / half**2
+        rho -= np.where(q < 1.0, dent_depth * (1.0 - q), 0.0)
+    rho += rng.normal(0.0, noise, n)
+    pts = np.stack([rho * np.cos(theta), rho * np.sin(theta), z], axis=1)
+    n_out = int(outlier_fraction * n)
+    if n_out:
+        box = rng.uniform(-1.5, 1.5, (n_out, 3)) * [radius, radius, length / 2]
+        pts[rng.choice(n, n_out, replace=False)] = box + [0.0, 0.0, length / 2]
+    if extra is not None:
+        pts = np.concatenate([pts, extra])
+    rot = random_rotation(rng)
+    shift = rng.uniform(-0.3, 0.3, 3)
+    return pts @ rot.T + shift, rot[:, 2], shift
+
+
+def axis_error_deg(fit: CylinderFit, axis: np.ndarray) -> float:
+    return math.degrees(math.acos(min(1.0, abs(float(fit.axis @ axis)))))
+
+
+def test_thesis_part_within_5um():
+    # Thesis 7.1 part: diameter 25 mm, 35 mm high, 0.8 mm deep dent; 14 um noise, 1 % outliers.
+    pts, axis, bottom = make_cylinder(1, n=200_000, arc_deg=200.0)
+    fit = fit_cylinder(pts, 1)
+    assert fit
+    assert abs(fit.radius - 12.5e-3) < 5e-6
+    assert axis_error_deg(fit, axis) < 0.01
+    assert abs(fit.length - 35e-3) < 0.1e-3
+    assert 12e-6 < fit.rms_residual < 16e-6
+    assert 12e-6 < fit.noise < 16e-6
+    assert fit.form_error <= 2 * fit.inlier_threshold + 1e-12
+    # About 94 % inliers: the dent (5 %) and the outliers (1 %) are out.
+    assert 0.9 < fit.inlier_count / fit.point_count < 0.96
+    assert math.radians(190) < fit.arc_coverage < math.radians(210)
+    # The part frame: axis signed per frames.py, origin on the true axis at the end lowest
+    # along that axis (the generator's bottom, or its top when the sign flips the axis).
+    assert np.allclose(fit.axis, canonical_axis(axis))
+    lowest = bottom if canonical_axis(axis) @ axis > 0 else bottom + 35e-3 * axis
+    off = fit.origin - lowest
+    assert np.linalg.norm(off - (off @ axis) * axis) < 10e-6
+    assert abs(off @ axis) < 0.1e-3
+    z, _, _ = fit.frame.to_cylindrical(pts[fit.inlier_mask])
+    assert abs(z.min()) < 1e-9 and abs(z.max() - fit.length) < 1e-9
+    assert fit.warnings == []
+
+
+@pytest.mark.parametrize("radius", [5e-3, 25e-3, 60e-3])
+@pytest.mark.parametrize("length", [10e-3, 100e-3])
+def test_radii_and_lengths(radius, length):
+    pts, axis, _ = make_cylinder(int(radius * 1e4 + length * 1e3), radius=radius,
+                                 length=length, n=30_000)
+    fit = fit_cylinder(pts, 0)
+    assert fit
+    assert abs(fit.radius - radius) < 5e-6
+    assert axis_error_deg(fit, axis) < 0.01
+    assert abs(fit.length - length) < 0.2e-3
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_partial_arc_120_degrees(seed):
+    pts, axis, _ = make_cylinder(seed, arc_deg=120.0, n=50_000)
+    fit = fit_cylinder(pts, seed)
+    assert fit
+    assert abs(fit.radius - 12.5e-3) < 5e-6
+    assert axis_error_deg(fit, axis) < 0.01
+    assert math.radians(110) < fit.arc_coverage < math.radians(130)
+
+
+@pytest.mark.parametrize("n", [2_000, 5_000])
+def test_sparse_scan(n):
+    pts, axis, _ = make_cylinder(7, n=n)
+    fit = fit_cylinder(pts, 7)
+    assert fit
+    assert abs(fit.radius - 12.5e-3) < 5e-6
+    assert axis_error_deg(fit, axis) < 0.03
+
+
+def test_noise_50um():
+    pts, axis, _ = make_cylinder(3, noise=50e-6, n=100_000)
+    fit = fit_cylinder(pts, 3)
+    assert fit
+    assert abs(fit.radius - 12.5e-3) < 5e-6
+    assert axis_error_deg(fit, axis) < 0.01
+    assert 45e-6 < fit.noise < 55e-6
+
+
+def test_table_left_in_does_not_pull_the_cylinder():
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(-40e-3, 40e-3, (60_000, 2))
+    xy = xy[np.hypot(xy[:, 0], xy[:, 1]) > 12.5e-3]
+    table = np.column_stack([xy, rng.normal(0.0, 14e-6, len(xy))])
+    pts, axis, _ = make_cylinder(5, n=60_000, extra=table)
+    fit = fit_cylinder(pts, 5)
+    assert fit
+    assert abs(fit.radius - 12.5e-3) < 5e-6
+    assert axis_error_deg(fit, axis) < 0.01
+    assert abs(fit.length - 35e-3) < 0.2e-3
+
+
+def test_float32_and_non_finite_rows():
+    pts, axis, _ = make_cylinder(2, n=40_000)
+    pts = pts.astype(np.float32)
+    pts[::500] = np.nan
+    fit = fit_cylinder(pts, 2)
+    assert fit
+    assert abs(fit.radius - 12.5e-3) < 5e-6
+    assert fit.point_count == len(pts)
+    assert not fit.inlier_mask[::500].any()
+    assert fit.inlier_mask.sum() == fit.inlier_count
+
+
+def test_to_part_estimate():
+    pts, _, _ = make_cylinder(4, n=20_000)
+    fit = fit_cylinder(pts, 4)
+    est = fit.to_part_estimate()
+    assert isinstance(est, PartEstimate)
+    assert est.shape == "cylinder"
+    assert est.radius == fit.radius and est.length == fit.length
+    assert np.allclose(est.axis_direction, fit.axis)
+    assert np.allclose(est.axis_origin, fit.origin)
+    assert est.inlier_count == fit.inlier_count and est.point_count == len(pts)
+    assert est.form_error == fit.form_error and est.rms_residual == fit.rms_residual
+    assert isinstance(fit.frame, PartFrame)
+    assert abs(float(np.median(fit.residuals(pts[fit.inlier_mask])))) < 2e-6
+
+
+def test_return_mask_false():
+    pts, _, _ = make_cylinder(4, n=5_000)
+    assert fit_cylinder(pts, 4, return_mask=False).inlier_mask is None
+
+
+def test_seeded_runs_repeat():
+    pts, _, _ = make_cylinder(8, n=20_000)
+    a, b = fit_cylinder(pts, 11), fit_cylinder(pts, np.random.default_rng(11))
+    assert a.radius == b.radius and np.array_equal(a.axis, b.axis)
+
+
+@pytest.mark.parametrize("n", [0, 1, 29])
+def test_too_few_points(n):
+    fit = fit_cylinder(np.zeros((n, 3)) + np.arange(n)[:, None] * 1e-3, 0)
+    assert isinstance(fit, FailedFit) and not fit
+    assert "too few points" in fit.reason
+
+
+def test_all_nan_is_too_few():
+    fit = fit_cylinder(np.full((100, 3), np.nan), 0)
+    assert not fit and "too few" in fit.reason
+
+
+def test_identical_points():
+    fit = fit_cylinder(np.ones((500, 3)), 0)
+    assert not fit and "coincide" in fit.reason
+
+
+def test_plane_is_not_a_cylinder():
+    rng = np.random.default_rng(0)
+    pts = np.column_stack([rng.uniform(-0.02, 0.02, (20_000, 2)),
+                           rng.normal(0.0, 14e-6, 20_000)])
+    fit = fit_cylinder(pts @ random_rotation(rng).T, 0)
+    assert not fit
+    assert fit.reason
+
+
+def test_sphere_is_not_a_cylinder():
+    rng = np.random.default_rng(1)
+    v = rng.normal(size=(30_000, 3))
+    v[:, 2] = np.abs(v[:, 2])  # the visible half
+    pts = 12.5e-3 * v / np.linalg.norm(v, axis=1, keepdims=True)
+    pts += rng.normal(0.0, 14e-6, pts.shape)
+    fit = fit_cylinder(pts, 1)
+    assert not fit
+    assert "no cylinder" in fit.reason
+
+
+def test_bad_arguments():
+    pts, _, _ = make_cylinder(0, n=1000)
+    with pytest.raises(ValueError, match="points"):
+        fit_cylinder(pts[:, :2])
+    with pytest.raises(ValueError, match="threshold"):
+        fit_cylinder(pts, threshold=-1.0)
+    with pytest.raises(ValueError, match="min_inlier_fraction"):
+        fit_cylinder(pts, min_inlier_fraction=0.0)
+    with pytest.raises(ValueError, match="min_arc"):
+        fit_cylinder(pts, min_arc=7.0)
+    with pytest.raises(ValueError, match="hypotheses"):
+        fit_cylinder(pts, hypotheses=0)
+    with pytest.raises(ValueError, match="max_radius"):
+        fit_cylinder(pts, max_radius=0.0)
