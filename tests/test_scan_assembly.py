@@ -122,3 +122,16 @@ def test_discard_forgets_history_without_a_result() -> None:
     asm.start("old")
     asm.discard()
     assert not asm.active and asm.lines_received == 0
+
+
+def test_lines_that_overtake_their_started_marker_join_the_scan() -> None:
+    asm = ScanAssembler()
+    asm.add_line(line(seed=1))
+    asm.add_line(line(seed=2))
+    assert asm.start("overtaken") is None
+    asm.add_line(line(seed=3))
+    asm.end("overtaken", "COMPLETED", 3, 600)
+    scan = asm.finish()
+    assert scan.scan_id == "overtaken"
+    assert scan.complete and scan.warnings == []
+    assert scan.points.shape[0] == 600

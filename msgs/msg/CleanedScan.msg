@@ -12,6 +12,13 @@ uint64 points_received
 # Points removed, by reason: removed_reasons[i] removed removed_counts[i] points.
 string[] removed_reasons
 uint64[] removed_counts
+# The table plane the part stands on (normal . p = offset, normal towards the part), as found
+# by the cleaner, and the half-width of the band clipped about it, metres.
+bool table_found
+geometry_msgs/Vector3 table_normal
+float64 table_offset
+float64 table_rms
+float64 table_band
 string[] warnings
 string source
 string[] stage_names

@@ -135,8 +135,13 @@ def fit_stage(
     """
     fit = fit_cylinder(points, rng=params.seed + 1, return_mask=False)
     if fit and table is not None:
-        fit = seated_fit(fit, table, max(params.clean.table_band, 6.0 * table.rms))
+        fit = seated_fit(fit, table, table_band(params, table))
     return fit
+
+
+def table_band(params: DetectParams, table: PlaneFit) -> float:
+    """Half-width of the band the cleaner clipped about the table, metres."""
+    return max(params.clean.table_band, 6.0 * table.rms)
 
 
 def part_estimate(fit: CylinderFit | FailedFit | None) -> PartEstimate:

@@ -19,6 +19,8 @@ import numpy as np
 
 from damage_inspection.cleaning import LineCleanStats, clean_line
 
+_BEFORE_STARTED = "lines arrived before a STARTED marker"
+
 
 @dataclass
 class AssembledScan:
@@ -107,6 +109,13 @@ class ScanAssembler:
 
     def start(self, scan_id: str) -> AssembledScan | None:
         """A STARTED marker. Returns the previous scan, cut short, if one was still open."""
+        if self._implicit and not self.ended:
+            # Lines and markers travel on different topics, so the first lines can overtake
+            # their STARTED: they belong to this scan.
+            self.scan_id = scan_id
+            self._implicit = False
+            self._warnings.remove(_BEFORE_STARTED)
+            return None
         previous = None
         if self.active and (self._lines or self.ended):
             previous = self.finish(f"scan {scan_id!r} started before this one ended")
@@ -119,7 +128,7 @@ class ScanAssembler:
         if not self.active:
             self.scan_id = "unnamed-scan"
             self._implicit = True
-            self._warnings.append("lines arrived before a STARTED marker")
+            self._warnings.append(_BEFORE_STARTED)
         self._lines += 1
         n = int(points.shape[0])
         self._points += int(declared_points if declared_points is not None else n)
@@ -140,7 +149,7 @@ class ScanAssembler:
         if not self.active:
             self.scan_id = "unnamed-scan"
             self._implicit = True
-            self._warnings.append("lines arrived before a STARTED marker")
+            self._warnings.append(_BEFORE_STARTED)
         self._lines += 1
         self._points += int(max(declared_points, 0))
         self._malformed += 1

@@ -16,7 +16,7 @@ from typing import Any
 from rclpy.node import Node
 
 from damage_inspection.messages import header
-from damage_inspection.pipeline import clean_stage
+from damage_inspection.pipeline import clean_stage, table_band
 from damage_inspection.pointcloud import MalformedCloudError, cloud_to_xyz, xyz_to_cloud
 from damage_inspection.ros.node_main import run_node
 from damage_inspection.ros.params import declare, declare_detect_params
@@ -124,12 +124,15 @@ class Cleaner(Node):
     # -- output ---------------------------------------------------------------------------
     def _publish(self, scan: AssembledScan) -> None:
         from damage_inspection_msgs.msg import CleanedScan
+        from geometry_msgs.msg import Vector3
 
         t0 = time.perf_counter()
         cleaned = clean_stage(scan.points, self.params)
         removed = scan.removed_counts() | {k: v for k, v in cleaned.counts.items()}
         warnings = scan.warnings + cleaned.warnings
         stamp_ns = time.time_ns()
+        table = cleaned.table
+        normal = table.normal if table is not None else (0.0, 0.0, 0.0)
         msg = CleanedScan(
             header=header(self._frame_id, stamp_ns),
             scan_id=scan.scan_id,
@@ -141,6 +144,11 @@ class Cleaner(Node):
             points_received=scan.points_received,
             removed_reasons=list(removed),
             removed_counts=[int(v) for v in removed.values()],
+            table_found=table is not None,
+            table_normal=Vector3(x=float(normal[0]), y=float(normal[1]), z=float(normal[2])),
+            table_offset=float(table.offset) if table is not None else 0.0,
+            table_rms=float(table.rms) if table is not None else 0.0,
+            table_band=table_band(self.params, table) if table is not None else 0.0,
             warnings=warnings,
             source="",
             **timing_fields({"clean": time.perf_counter() - t0}),

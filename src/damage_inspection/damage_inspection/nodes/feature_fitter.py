@@ -8,10 +8,13 @@ it is handed on with ``part_found = false`` and the reason in its warnings.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from typing import Any
 
+import numpy as np
 from rclpy.node import Node
 
+from damage_inspection.cleaning import PlaneFit
 from damage_inspection.messages import header, part_to_msg
 from damage_inspection.pipeline import fit_stage, part_estimate
 from damage_inspection.pointcloud import cloud_to_xyz
@@ -38,7 +41,15 @@ class FeatureFitter(Node):
         t0 = time.perf_counter()
         points, _ = cloud_to_xyz(msg.cloud)
         warnings = list(msg.warnings)
-        fit = fit_stage(points, self.params) if points.shape[0] else None
+        table = params = None
+        if msg.table_found:
+            n = msg.table_normal
+            table = PlaneFit(normal=np.array([n.x, n.y, n.z]), offset=msg.table_offset,
+                             inlier_count=0, rms=msg.table_rms)
+            # Seat the part with the band the cleaner really clipped.
+            params = self.params.with_(clean=replace(self.params.clean,
+                                                     table_band=msg.table_band))
+        fit = fit_stage(points, params or self.params, table) if points.shape[0] else None
         if fit:
             warnings += fit.warnings
         else:

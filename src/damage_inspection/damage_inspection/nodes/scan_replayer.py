@@ -57,7 +57,7 @@ class ScanReplayer(Node):
         self.scan_id = declare(self, "scan_id", "", "scan id of synthesised markers "
                                "(default: the bag's file name)")
         self.frame_id = declare(self, "frame_id", "aacmm_base", "frame of synthesised markers")
-        self._publishers: dict[str, Any] = {}
+        self._topic_publishers: dict[str, Any] = {}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         if self.bag_path:
@@ -75,10 +75,10 @@ class ScanReplayer(Node):
 
     # -- replay ---------------------------------------------------------------------------
     def _publisher(self, topic: str, msg_type: type) -> Any:
-        if topic not in self._publishers:
+        if topic not in self._topic_publishers:
             qos = _QOS_BY_TOPIC.get(topic, QoSProfile(depth=100))
-            self._publishers[topic] = self.create_publisher(msg_type, topic, qos)
-        return self._publishers[topic]
+            self._topic_publishers[topic] = self.create_publisher(msg_type, topic, qos)
+        return self._topic_publishers[topic]
 
     def _wait_for_subscribers(self) -> None:
         from sensor_msgs.msg import PointCloud2
@@ -122,9 +122,10 @@ class ScanReplayer(Node):
         scan_id = self.scan_id or Path(self.bag_path).name.removesuffix(".mcap")
         if self.loop:
             scan_id = f"{scan_id}-{iteration}"
-        recorded_markers = False
-        synth_open = False
-        lines = points = 0
+        recorded_markers = synthesised = False
+        scan_open = False  # a STARTED (recorded or synthesised) not yet ended
+        lines = points = 0  # of the current scan
+        total_lines = 0
         first_log: int | None = None
         wall_start = time.monotonic()
         for topic, msg, log_ns in reader:
@@ -141,21 +142,29 @@ class ScanReplayer(Node):
                 if self.loop:
                     msg.scan_id = f"{msg.scan_id}-{iteration}"
                 scan_id = msg.scan_id
+                scan_open = msg.state == ScanStatus.STARTED
+                if scan_open:
+                    lines = points = 0
             elif topic == TOPIC_SCAN_LINES:
-                if not recorded_markers and not synth_open:
+                if not recorded_markers and not scan_open:
                     self._status(scan_id, ScanStatus.STARTED, 0, 0)
-                    synth_open = True
+                    scan_open = synthesised = True
                 lines += 1
+                total_lines += 1
                 points += int(msg.width) * int(msg.height)
             self._publisher(topic, type(msg)).publish(msg)
-        if reader.truncated or reader.error:
-            self.get_logger().error(f"bag damaged: {reader.error}; ending the scan as ABORTED")
+        if scan_open and (reader.truncated or reader.error):
+            # The bag ends inside a scan: say so, so the report is marked incomplete.
+            self.get_logger().error(f"bag damaged: {reader.error}; ending scan {scan_id!r} "
+                                    "as ABORTED")
             self._status(scan_id, ScanStatus.ABORTED, lines, points)
-        elif synth_open:
+        elif scan_open and synthesised:
             self._status(scan_id, ScanStatus.COMPLETED, lines, points)
+        elif reader.error:
+            self.get_logger().warning(f"bag damaged after its last scan: {reader.error}")
         self.get_logger().info(
-            f"replayed {reader.messages_read} messages ({lines} lines, {points} points) "
-            f"from {self.bag_path}" + (" with synthesised markers" if synth_open else ""))
+            f"replayed {reader.messages_read} messages ({total_lines} lines) from "
+            f"{self.bag_path}" + (" with synthesised markers" if synthesised else ""))
 
 
 def main(args: list[str] | None = None) -> None:

@@ -33,6 +33,17 @@ def truth_path(bag: Path) -> Path:
     return bag.with_name(bag.name.removesuffix(".mcap") + ".truth.json")
 
 
+def expected_scan_ids(bag: Path) -> set[str]:
+    """Scan ids the replayer will announce for a bag: its recorded STARTED markers, or the
+    bag's name (the id the replayer gives synthesised markers)."""
+    from damage_inspection.bagio import read_bag
+    from damage_inspection.ros.qos import TOPIC_SCAN_STATUS
+
+    ids = {msg.scan_id for _, msg, _ in read_bag(bag, [TOPIC_SCAN_STATUS], strict=False)
+           if msg.state == 0}
+    return ids or {bag.name.removesuffix(".mcap")}
+
+
 def run_suite(
     bag: Path,
     rate: float,
@@ -85,16 +96,19 @@ def run_suite(
                                  DAMAGE_REPORT)
         node.create_subscription(SliceProfiles, TOPIC_SLICES,
                                  lambda m: slices.__setitem__(m.scan_id, m), STAGE)
+        expected = expected_scan_ids(bag)
         launcher.start()
         deadline = time.monotonic() + timeout_s
-        while not reports and time.monotonic() < deadline:
+        mine: list[Any] = []
+        while not mine and time.monotonic() < deadline:
             rclpy.spin_once(node, timeout_sec=0.1)
-        if not reports:
-            print(f"damage-inspect run: error: no DamageReport within {timeout_s:g} s "
-                  f"(restarts: {launcher.restarts()})", file=sys.stderr)
+            mine = [r for r in reports if r.scan_id in expected]
+        if not mine:
+            print(f"damage-inspect run: error: no DamageReport for scan {sorted(expected)} "
+                  f"within {timeout_s:g} s (restarts: {launcher.restarts()})", file=sys.stderr)
             return 1
         # The slices message of the same scan travels alongside; give it a moment.
-        msg = reports[0]
+        msg = mine[0]
         settle = time.monotonic() + 2.0
         while msg.scan_id not in slices and time.monotonic() < settle:
             rclpy.spin_once(node, timeout_sec=0.05)

@@ -1,0 +1,347 @@
+"""Slice-sequence LSTM classifier: features, model, load/save and :func:`classify_slices`.
+
+Thesis 6.2.4 classified slices with a sequence-to-sequence LSTM (two LSTM layers, each followed
+by dropout 0.2, a fully connected layer, softmax over {good, damaged}). This module keeps that
+shape and adds two things that measurably help (docs/MODEL.md has the numbers): the LSTMs are
+bidirectional (a slice's label depends on the slices on both sides of it), and every slice first
+goes through a small encoder, a circular 1-D convolution over its deviation profile followed by a
+max and mean pool around the circle (so the encoding does not depend on where around the axis the
+damage sits).
+
+Inputs per slice (all noise-normalised, so that a model trained on one radius, noise or density
+applies to another):
+
+- **profile** ``(2, PROFILE_LEN)``: the slice's residual row (``dmap.residual``: deviation minus
+  the robust background) divided by ``dmap.map_sigma``, pooled to ``PROFILE_LEN`` equal sectors
+  around the circle by sign-preserving max-|.| (a dent of one bin survives any pooling), NaN
+  taken as 0, then compressed by :func:`compress` (linear to ~3 sigma, logarithmic beyond, so a
+  2 mm flat at 5 um noise does not saturate the network); channel 1 is the fraction of each
+  sector's bins that are finite (the mask: unseen sectors are not "flat").
+- **scalars** ``(N_SCALARS,)``: :data:`wavelets.FEATURE_NAMES` (the sigma-normalised ones
+  compressed, the fractions as they are), then two absolute-scale numbers:
+  ``log10(map_sigma / 10 um)`` and the slice's ``compress(max|r| / 10 um)``: the arm's
+  volumetric error (about 40 um) makes a 5-sigma deviation at 5 um noise less certain than the
+  same sigma count at 50 um, and only an absolute scale lets the network learn that.
+
+Weights are a plain ``state_dict`` plus metadata in one ``torch.save`` file that loads with
+``torch.load(path, weights_only=True)`` (no code is ever unpickled); anything else is refused
+with :class:`ModelError`.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from damage_inspection.slicing import DeviationMap
+from damage_inspection.wavelets import FEATURE_NAMES
+
+#: Sectors a slice profile is pooled to.
+PROFILE_LEN = 64
+#: Per-slice scalar inputs: the wavelet/deviation features plus two absolute-scale ones.
+SCALAR_NAMES: tuple[str, ...] = FEATURE_NAMES + ("log10_map_sigma_10um", "max_abs_dev_10um")
+N_SCALARS = len(SCALAR_NAMES)
+#: Columns of :data:`FEATURE_NAMES` that are fractions (left as they are, not compressed).
+_FRACTION_COLUMNS = tuple(i for i, n in enumerate(FEATURE_NAMES)
+                          if n.startswith("frac") or n in ("coverage", "observed_fraction"))
+#: File format marker and version of the saved weights.
+FORMAT = "damage_inspection.slice_lstm"
+FORMAT_VERSION = 1
+#: The model shipped in the package.
+DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "slice_lstm.pt"
+#: Absolute deviation scale of the absolute-scale inputs, metres.
+_ABS_SCALE = 1e-5
+
+
+class ModelError(ValueError):
+    """A model file that is not a slice-LSTM of ours (or cannot be read)."""
+
+
+# -- features ------------------------------------------------------------------------------
+
+
+def compress(x: np.ndarray, knee: float = 3.0) -> np.ndarray:
+    """Sign-preserving ``knee * log1p(|x| / knee)``: ~x for ``|x| << knee``, logarithmic above."""
+    x = np.asarray(x, dtype=np.float32)
+    return np.sign(x) * knee * np.log1p(np.abs(x) / knee)
+
+
+def _map_scale(dmap: DeviationMap) -> float:
+    for s in (dmap.map_sigma, dmap.noise_sigma):
+        if math.isfinite(s) and s > 0:
+            return float(s)
+    return 1e-6
+
+
+def slice_profiles(dmap: DeviationMap, length: int = PROFILE_LEN) -> np.ndarray:
+    """Pooled, normalised deviation profiles of every slice.
+
+    Parameters
+    ----------
+    dmap : DeviationMap
+    length : int
+        Sectors around the circle, in [4, dmap.angle_bins].
+
+    Returns
+    -------
+    (n_slices, 2, length) float32
+        Channel 0: ``compress(max-|.| of residual / map_sigma)`` per sector (0 where no bin is
+        finite); channel 1: fraction of the sector's bins that are finite.
+    """
+    n, n_ang = dmap.deviation.shape
+    if not 4 <= int(length) <= max(n_ang, 4):
+        raise ValueError(f"length must be in [4, angle_bins = {n_ang}], got {length}")
+    out = np.zeros((n, 2, int(length)), np.float32)
+    if n == 0 or n_ang == 0:
+        return out
+    r = dmap.residual.astype(np.float32) / np.float32(_map_scale(dmap))
+    finite = np.isfinite(r)
+    r = np.where(finite, r, np.float32(0.0))
+    starts = np.round(np.linspace(0, n_ang, int(length) + 1)).astype(np.int64)
+    widths = np.diff(starts)
+    hi = np.maximum.reduceat(r, starts[:-1], axis=1)
+    lo = np.minimum.reduceat(r, starts[:-1], axis=1)
+    out[:, 0] = compress(np.where(hi >= -lo, hi, lo))
+    out[:, 1] = np.add.reduceat(finite, starts[:-1], axis=1) / widths
+    return out
+
+
+def slice_scalars(dmap: DeviationMap, features: np.ndarray) -> np.ndarray:
+    """Per-slice scalar inputs (columns :data:`SCALAR_NAMES`).
+
+    Parameters
+    ----------
+    dmap : DeviationMap
+    features : (n_slices, len(FEATURE_NAMES)) array
+        :func:`wavelets.slice_features` of ``dmap``.
+
+    Returns
+    -------
+    (n_slices, N_SCALARS) float32
+    """
+    features = np.asarray(features, dtype=np.float32)
+    n = dmap.n_slices
+    if features.shape != (n, len(FEATURE_NAMES)):
+        raise ValueError(f"features must have shape ({n}, {len(FEATURE_NAMES)}), "
+                         f"got {features.shape}")
+    out = np.zeros((n, N_SCALARS), np.float32)
+    feats = np.nan_to_num(features, nan=0.0, posinf=1e6, neginf=-1e6)
+    out[:, :len(FEATURE_NAMES)] = compress(feats)
+    out[:, list(_FRACTION_COLUMNS)] = feats[:, list(_FRACTION_COLUMNS)]
+    sigma = _map_scale(dmap)
+    out[:, -2] = math.log10(sigma / _ABS_SCALE)
+    out[:, -1] = compress(feats[:, 0] * sigma / _ABS_SCALE)
+    return out
+
+
+# -- model ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture hyper-parameters (saved with the weights)."""
+
+    profile_len: int = PROFILE_LEN
+    n_scalars: int = N_SCALARS
+    conv_channels: int = 16
+    hidden: int = 32
+    bidirectional: bool = True
+    encoder: bool = True
+    dropout: float = 0.2
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first parameter out of its range."""
+        for name, lo, hi in (("profile_len", 4, 4096), ("n_scalars", 0, 1024),
+                             ("conv_channels", 1, 512), ("hidden", 1, 1024)):
+            value = getattr(self, name)
+            if not isinstance(value, int) or not lo <= value <= hi:
+                raise ValueError(f"{name} must be an int in [{lo}, {hi}], got {value!r}")
+        if not 0.0 <= float(self.dropout) < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+
+
+class SliceLSTM(nn.Module):
+    """Per-slice encoder, two (bi)LSTM layers each followed by dropout, a linear layer.
+
+    ``forward(profile (B, T, 2, P), scalars (B, T, S)) -> logits (B, T, 2)``; softmax of the
+    logits gives P(good), P(damaged) per slice.
+    """
+
+    def __init__(self, config: ModelConfig | None = None) -> None:
+        super().__init__()
+        self.config = config or ModelConfig()
+        self.config.validate()
+        c = self.config
+        if c.encoder:
+            self.conv = nn.Sequential(
+                nn.Conv1d(2, c.conv_channels, 5, padding=2, padding_mode="circular"),
+                nn.ReLU(),
+                nn.Conv1d(c.conv_channels, c.conv_channels, 5, padding=2,
+                          padding_mode="circular"),
+                nn.ReLU(),
+            )
+            enc = 2 * c.conv_channels + c.n_scalars
+        else:
+            enc = 2 * c.profile_len + c.n_scalars
+        dirs = 2 if c.bidirectional else 1
+        self.lstm1 = nn.LSTM(enc, c.hidden, batch_first=True, bidirectional=c.bidirectional)
+        self.drop1 = nn.Dropout(c.dropout)
+        self.lstm2 = nn.LSTM(dirs * c.hidden, c.hidden, batch_first=True,
+                             bidirectional=c.bidirectional)
+        self.drop2 = nn.Dropout(c.dropout)
+        self.fc = nn.Linear(dirs * c.hidden, 2)
+
+    def forward(self, profile: torch.Tensor, scalars: torch.Tensor) -> torch.Tensor:
+        b, t = profile.shape[:2]
+        if self.config.encoder:
+            h = self.conv(profile.reshape(b * t, 2, -1))
+            enc = torch.cat([h.amax(dim=2), h.mean(dim=2)], dim=1).reshape(b, t, -1)
+        else:
+            enc = profile.reshape(b, t, -1)
+        x = torch.cat([enc, scalars], dim=2)
+        x = self.drop1(self.lstm1(x)[0])
+        x = self.drop2(self.lstm2(x)[0])
+        return self.fc(x)
+
+
+# -- save / load ---------------------------------------------------------------------------
+
+
+def save_model(model: SliceLSTM, path: str | Path, metadata: dict[str, Any] | None = None
+               ) -> Path:
+    """Write ``model`` as a plain state_dict plus metadata (loads with ``weights_only=True``).
+
+    ``metadata`` must hold only str, int, float, bool, None, lists and dicts of those.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    blob = {
+        "format": FORMAT,
+        "version": FORMAT_VERSION,
+        "config": asdict(model.config),
+        "scalar_names": list(SCALAR_NAMES),
+        "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+        "metadata": dict(metadata or {}),
+    }
+    torch.save(blob, path)
+    return path
+
+
+def load_model(path: str | Path) -> tuple[SliceLSTM, dict[str, Any]]:
+    """Load a model written by :func:`save_model`, in eval mode.
+
+    Raises
+    ------
+    ModelError
+        Naming the file: missing, unreadable, not a weights-only file (a pickle that would run
+        code is refused without running it), not our format, wrong keys or shapes.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(f"{path}: no such model file")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for foreign or corrupt files
+        raise ModelError(f"{path}: not a slice-LSTM weights file "
+                         f"({type(exc).__name__}: {_first_line(exc)})") from None
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+        raise ModelError(f"{path}: not a slice-LSTM weights file (no '{FORMAT}' marker)")
+    if blob.get("version") != FORMAT_VERSION:
+        raise ModelError(f"{path}: format version {blob.get('version')!r}, this code reads "
+                         f"{FORMAT_VERSION}")
+    if list(blob.get("scalar_names", [])) != list(SCALAR_NAMES):
+        raise ModelError(f"{path}: trained on other features {blob.get('scalar_names')!r}")
+    try:
+        config = ModelConfig(**blob["config"])
+        config.validate()
+        model = SliceLSTM(config)
+        state = blob["state_dict"]
+        if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor)
+                                                  for v in state.values()):
+            raise ValueError("state_dict is not a dict of tensors")
+        model.load_state_dict(state, strict=True)
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise ModelError(f"{path}: weights do not fit the slice-LSTM "
+                         f"({type(exc).__name__}: {_first_line(exc)})") from None
+    model.eval()
+    meta = blob.get("metadata", {})
+    return model, meta if isinstance(meta, dict) else {}
+
+
+def _first_line(exc: BaseException) -> str:
+    lines = str(exc).strip().splitlines()
+    return lines[0][:300] if lines else "no message"
+
+
+_CACHE: dict[tuple[str, int, int], SliceLSTM] = {}
+_CACHE_LOCK = threading.Lock()
+
+
+def cached_model(model_path: str | Path = "") -> SliceLSTM:
+    """The model at ``model_path`` (empty: the shipped one), loaded once per process."""
+    path = Path(model_path) if str(model_path) else DEFAULT_MODEL
+    try:
+        st = path.stat()
+    except OSError:
+        raise ModelError(f"{path}: no such model file") from None
+    key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
+    with _CACHE_LOCK:
+        if key not in _CACHE:
+            _CACHE[key] = load_model(path)[0]
+        return _CACHE[key]
+
+
+# -- inference -----------------------------------------------------------------------------
+
+
+def predict(model: SliceLSTM, profiles: np.ndarray, scalars: np.ndarray) -> np.ndarray:
+    """P(damaged) per slice of one part: ``(T, 2, P)``, ``(T, S)`` -> ``(T,)`` float32."""
+    if profiles.shape[0] == 0:
+        return np.zeros(0, np.float32)
+    with torch.inference_mode():
+        logits = model(torch.from_numpy(np.ascontiguousarray(profiles, np.float32))[None],
+                       torch.from_numpy(np.ascontiguousarray(scalars, np.float32))[None])
+        return torch.softmax(logits[0], dim=1)[:, 1].numpy().astype(np.float32)
+
+
+def _classify_slices(dmap: DeviationMap, features: np.ndarray, model_path: str | Path = ""
+                     ) -> np.ndarray:
+    """Damage probability of every slice of ``dmap`` (the pipeline's classify hook).
+
+    Parameters
+    ----------
+    dmap : DeviationMap
+    features : (n_slices, len(FEATURE_NAMES)) array
+        :func:`wavelets.slice_features` of ``dmap``.
+    model_path : str or Path
+        Weights file; empty: the model shipped in the package (cached per process).
+
+    Returns
+    -------
+    (n_slices,) float32 in [0, 1]; zeros for an empty map.
+
+    Raises
+    ------
+    ModelError
+        When the weights file is missing or not ours.
+    """
+    model = cached_model(model_path)
+    n = dmap.n_slices
+    if n == 0 or not dmap:
+        return np.zeros(n, np.float32)
+    return predict(model, slice_profiles(dmap, model.config.profile_len),
+                   slice_scalars(dmap, features))
+
+
+def __getattr__(name: str) -> Any:
+    # TEMPORARY until the shipped model exists: the pipeline falls back to threshold.
+    if name == "classify_slices" and DEFAULT_MODEL.is_file():
+        return _classify_slices
+    raise AttributeError(name)

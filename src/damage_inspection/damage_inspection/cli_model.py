@@ -1,0 +1,179 @@
+"""``damage-inspect train`` and ``damage-inspect evaluate`` (the slice-LSTM subcommands)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from damage_inspection.evaluation import EVAL_SEED_BASE, TRAIN_SEED_BASE
+
+#: Version of the model card layout and of the training recipe.
+CARD_VERSION = "1.0"
+#: The shipped weights (as classifier.DEFAULT_MODEL, without importing torch for --help).
+DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "slice_lstm.pt"
+
+
+def _positive_int(name: str, value: int, lo: int = 1) -> int:
+    if value < lo:
+        raise ValueError(f"{name} must be >= {lo}, got {value}")
+    return value
+
+
+def train_command(args: argparse.Namespace) -> int:
+    """Generate (or reuse) the training scans, train, validate, save weights and card."""
+    import numpy as np
+    import torch
+
+    from damage_inspection import classifier, training
+
+    n = _positive_int("--scans", args.scans, 2)
+    _positive_int("--epochs", args.epochs)
+    if not 0 <= args.seed < 80:
+        raise ValueError(f"--seed must be in [0, 80) (keeps training and evaluation seeds "
+                         f"apart), got {args.seed}")
+    if not 0.0 < args.val_fraction < 1.0:
+        raise ValueError(f"--val-fraction must be in (0, 1), got {args.val_fraction}")
+    torch.set_num_threads(max(1, args.threads))
+    log = training.stderr_progress
+    t0 = time.perf_counter()
+    spec = training.DataSpec()
+    seeds = [TRAIN_SEED_BASE + 100_000 * args.seed + i for i in range(n)]
+    files = training.generate_dataset(seeds, args.cache, spec, progress=log)
+    t_data = time.perf_counter() - t0
+    scans = training.load_dataset(files)
+    rng = np.random.default_rng(args.seed)
+    order = rng.permutation(len(scans))
+    n_val = max(1, int(round(args.val_fraction * len(scans))))
+    val = [scans[i] for i in order[:n_val]]
+    train = [scans[i] for i in order[n_val:]]
+    if not train:
+        raise ValueError("--scans too small: nothing left to train on after the validation split")
+    config = classifier.ModelConfig(hidden=args.hidden, conv_channels=args.channels,
+                                    bidirectional=not args.unidirectional,
+                                    encoder=not args.no_encoder)
+    params = training.TrainParams(epochs=args.epochs, batch_size=args.batch,
+                                  window=args.window, lr=args.lr, seed=args.seed,
+                                  steps_per_epoch=args.steps)
+    t1 = time.perf_counter()
+    model, hist = training.train_model(train, val, params, config, progress=log)
+    t_train = time.perf_counter() - t1
+    val_metrics = training.evaluate_scans(model, val)
+    # Inference speed on a 2000-slice sequence (the longest training part).
+    prof = np.zeros((2000, 2, config.profile_len), np.float32)
+    sca = np.zeros((2000, classifier.N_SCALARS), np.float32)
+    classifier.predict(model, prof, sca)
+    t2 = time.perf_counter()
+    classifier.predict(model, prof, sca)
+    t_inf = time.perf_counter() - t2
+    file_seeds = [int(f.stem.rsplit("_", 1)[1]) for f in files]
+    val_idx = {int(i) for i in order[:n_val]}
+    card: dict[str, Any] = {
+        "name": "slice_lstm",
+        "card_version": CARD_VERSION,
+        "format": classifier.FORMAT,
+        "format_version": classifier.FORMAT_VERSION,
+        "created_unix": int(time.time()),
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "architecture": asdict(config),
+        "inputs": {
+            "profile": f"(2, {config.profile_len}): compress(max-|.| pooled residual / "
+                       "map_sigma), finite fraction",
+            "scalars": list(classifier.SCALAR_NAMES),
+        },
+        "data": {
+            "generator": "training.random_scan_case -> simulator.simulate_scan -> "
+                         "pipeline.detect_points(detector='threshold')",
+            "spec": {k: list(v) if isinstance(v, tuple) else v
+                     for k, v in asdict(spec).items()},
+            "kinds": list(training.KINDS),
+            "train_seeds": [s for i, s in enumerate(file_seeds) if i not in val_idx],
+            "val_seeds": [file_seeds[i] for i in sorted(val_idx)],
+            "evaluation_seed_base": EVAL_SEED_BASE,
+            "train_slices": hist["train_slices"],
+            "frame_dz_mm_abs_max": float(max(abs(float(s["frame_dz"])) for s in scans) * 1e3),
+        },
+        "training": {"params": hist["params"], "steps_per_epoch": hist["steps_per_epoch"],
+                     "history": hist["history"], "data_seconds": round(t_data, 1),
+                     "train_seconds": round(t_train, 1), "threads": args.threads},
+        "validation": {k: (None if isinstance(v, float) and math.isnan(v) else v)
+                       for k, v in val_metrics.items()},
+        "inference_2000_slices_s": round(t_inf, 4),
+    }
+    out = Path(args.out)
+    classifier.save_model(model, out, {"card": {k: card[k] for k in
+                                                ("name", "card_version", "validation")}})
+    card["size_bytes"] = out.stat().st_size
+    card_path = out.with_suffix(".json")
+    card_path.write_text(json.dumps(card, indent=1) + "\n")
+    print(f"model {out} ({out.stat().st_size / 1e3:.0f} kB), card {card_path}; validation "
+          + ", ".join(f"{k} {v:.4f}" for k, v in val_metrics.items())
+          + f"; data {t_data:.0f} s, training {t_train:.0f} s")
+    return 0
+
+
+def add_train(sub: argparse._SubParsersAction) -> None:
+    """Register ``damage-inspect train``."""
+    from damage_inspection.training import DEFAULT_CACHE
+
+    p = sub.add_parser("train", help="train the slice LSTM on simulated scans")
+    p.add_argument("--scans", type=int, default=900, help="simulated training scans")
+    p.add_argument("--epochs", type=int, default=12, help="training epochs")
+    p.add_argument("--seed", type=int, default=0, help="data and initialisation seed, 0-79")
+    p.add_argument("--out", type=Path, default=DEFAULT_MODEL, help="weights file (.pt)")
+    p.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help="generated-scan cache")
+    p.add_argument("--val-fraction", type=float, default=0.1, help="held-out scans")
+    p.add_argument("--batch", type=int, default=16, help="windows per batch")
+    p.add_argument("--window", type=int, default=256, help="slices per training window")
+    p.add_argument("--steps", type=int, default=0, help="steps per epoch (0: one pass)")
+    p.add_argument("--lr", type=float, default=3e-3, help="peak learning rate")
+    p.add_argument("--hidden", type=int, default=32, help="LSTM hidden units")
+    p.add_argument("--channels", type=int, default=16, help="encoder conv channels")
+    p.add_argument("--unidirectional", action="store_true", help="thesis-style one-way LSTMs")
+    p.add_argument("--no-encoder", action="store_true", help="no conv encoder (ablation)")
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.set_defaults(handler=train_command)
+
+
+def evaluate_command(args: argparse.Namespace) -> int:
+    """Run the evaluation suite and write the table."""
+    import torch
+
+    from damage_inspection import evaluation, training
+
+    _positive_int("--scans", args.scans)
+    if not 0 <= args.seed < 80:
+        raise ValueError(f"--seed must be in [0, 80), got {args.seed}")
+    if args.model and not Path(args.model).is_file():
+        raise FileNotFoundError(f"{args.model}: no such model file")
+    torch.set_num_threads(max(1, args.threads))
+    text, _ = evaluation.evaluate(args.scans, args.seed, args.model or "",
+                                  thesis=not args.no_thesis,
+                                  progress=training.stderr_progress)
+    header = (f"# damage-inspect evaluate --scans {args.scans} --seed {args.seed}"
+              f"{' --model ' + str(args.model) if args.model else ''}\n\n")
+    print(header + text)
+    if args.out is not None:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(header + text)
+        print(f"table written to {args.out}", file=sys.stderr)
+    return 0
+
+
+def add_evaluate(sub: argparse._SubParsersAction) -> None:
+    """Register ``damage-inspect evaluate``."""
+    p = sub.add_parser("evaluate", help="LSTM vs threshold detector on unseen simulated scans")
+    p.add_argument("--scans", type=int, default=60, help="random scans in the suite")
+    p.add_argument("--seed", type=int, default=0, help="suite seed, 0-79")
+    p.add_argument("--out", type=Path, default=None, help="markdown table to write")
+    p.add_argument("--model", default="", help="weights (default: the shipped model)")
+    p.add_argument("--no-thesis", action="store_true", help="skip the thesis experiments")
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.set_defaults(handler=evaluate_command)

@@ -1,0 +1,295 @@
+"""The evaluation suite: LSTM and threshold detector side by side on unseen simulated scans.
+
+Every scan goes through the real pipeline once (clean, fit, slice: :func:`pipeline.detect_points`
+with the threshold detector); its slices are then classified twice, by the threshold detector
+(the pipeline's own result) and by the LSTM (:func:`classifier.classify_slices` then
+:func:`ranges.extract_ranges`, as ``classify_stage``/``ranges_stage`` do for detector "lstm"),
+and both are scored against the exact truth with :mod:`metrics`.
+
+Seeds: the random suite uses ``EVAL_SEED_BASE + 100_000 * seed + i``; training uses
+``TRAIN_SEED_BASE + 100_000 * seed + i`` (:mod:`cli_model`), so the two never meet for
+``seed < 80``. The thesis experiments use their own fixed seeds (``7101...``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from damage_inspection import damage_shapes as ds
+from damage_inspection.metrics import ScanMetrics, scan_metrics, summarise
+from damage_inspection.report import DamageRange
+from damage_inspection.training import DataSpec, random_scan_case, slice_labels
+
+TRAIN_SEED_BASE = 1_000_000
+EVAL_SEED_BASE = 9_000_000
+#: Noise bins of the breakdown, metres (upper edges inclusive of the last).
+NOISE_BINS = (5e-6, 10e-6, 20e-6, 35e-6, 50e-6)
+#: Damage depth bins of the breakdown, metres.
+DEPTH_BINS = (0.0, 50e-6, 200e-6, 1e-3, 1.0)
+DETECTORS = ("lstm", "threshold")
+
+#: The thesis's figures (DESIGN.md section 4; thesis Tables 6.1-6.5, 6.2.5, 7.2).
+THESIS = {
+    "slice_accuracy": "73-98 % (Tables 6.1-6.3, 6.5; one network 60-75 %)",
+    "boundary_error": "mostly 0.05-0.7 mm, up to 2.2 mm (8.1); whole regions missed "
+                      "(Table 6.2 LSTM4: 4.05 and 29.05 mm)",
+    "noise": "no detection once scanner noise reaches 0.05 mm (6.2.5)",
+}
+
+
+@dataclass
+class CaseResult:
+    """One scan scored for both detectors."""
+
+    name: str
+    noise_sigma: float
+    metrics: dict[str, ScanMetrics]
+    detected: dict[str, list[DamageRange]]
+    truth: list[DamageRange]
+    seconds: dict[str, float] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+
+def score_points(points: np.ndarray, truth: Sequence[DamageRange], name: str,
+                 noise_sigma: float, model_path: str = "", seed: int = 0) -> CaseResult:
+    """Run the pipeline once on ``points`` and score both detectors against ``truth``."""
+    from damage_inspection.classifier import _classify_slices as classify_slices
+    from damage_inspection.pipeline import DetectParams, detect_points
+    from damage_inspection.ranges import extract_ranges
+
+    params = DetectParams(detector="threshold", seed=seed)
+    t0 = time.perf_counter()
+    res = detect_points(points, params)
+    t_pipe = time.perf_counter() - t0
+    truth = list(truth)
+    if res.slices is None or not res.slices.dmap:
+        empty = scan_metrics(np.zeros(0, bool), np.zeros(0, bool), [], truth)
+        return CaseResult(name, noise_sigma, {d: empty for d in DETECTORS},
+                          {d: [] for d in DETECTORS}, truth, {"pipeline": t_pipe},
+                          list(res.report.warnings))
+    dmap = res.slices.dmap
+    labels = slice_labels(dmap.z_edges, truth).astype(bool)
+    t1 = time.perf_counter()
+    prob = classify_slices(dmap, res.slices.features, model_path)
+    lstm_ranges = extract_ranges(dmap, prob, threshold=params.probability_threshold)
+    t_lstm = time.perf_counter() - t1
+    thr_prob = res.classification.probability
+    out = {
+        "lstm": scan_metrics(prob >= params.probability_threshold, labels, lstm_ranges, truth),
+        "threshold": scan_metrics(thr_prob >= params.probability_threshold, labels,
+                                  res.report.ranges, truth),
+    }
+    return CaseResult(name, noise_sigma, out,
+                      {"lstm": lstm_ranges, "threshold": list(res.report.ranges)}, truth,
+                      {"pipeline": t_pipe, "lstm": t_lstm}, list(res.report.warnings))
+
+
+def random_suite(n_scans: int, seed: int = 0, model_path: str = "",
+                 progress: Callable[[str], None] | None = None) -> list[CaseResult]:
+    """Random scans from the training distribution, unseen seeds; every 5th one undamaged."""
+    from damage_inspection.simulator import simulate_scan
+
+    if n_scans < 1:
+        raise ValueError(f"n_scans must be >= 1, got {n_scans}")
+    out = []
+    for i in range(n_scans):
+        s = EVAL_SEED_BASE + 100_000 * seed + i
+        spec = DataSpec(p_undamaged=1.0) if i % 5 == 0 else DataSpec(p_undamaged=0.0)
+        case = random_scan_case(s, spec)
+        sim = simulate_scan(case["part"], scan=case["scan"], rng=s)
+        out.append(score_points(sim.points(), sim.truth.ranges, f"random-{s}",
+                                case["info"]["noise_sigma"], model_path, seed=s))
+        if progress is not None:
+            progress(f"evaluate {i + 1}/{n_scans} scans")
+    return out
+
+
+def thesis_suite(model_path: str = "", progress: Callable[[str], None] | None = None
+                 ) -> list[CaseResult]:
+    """The thesis's experiments: ordered grid, random cylinder (noise 0 / 10 / 50 um) and the
+    validation part (7.1) at RS4 noise and at 50 um."""
+    from damage_inspection import simulator as sim
+
+    cases: list[CaseResult] = []
+    grid = sim.simulate_ordered_grid()
+    cases.append(score_points(grid.points(), grid.truth.ranges, "ordered grid (App. G)", 0.0,
+                              model_path))
+    for noise in (0.0, 10e-6, 50e-6):
+        rc = sim.simulate_random_cylinder(noise_sigma=noise, rng=6203)
+        cases.append(score_points(rc.points(), rc.truth.ranges,
+                                  f"random cylinder, noise {noise * 1e6:.0f} um", noise,
+                                  model_path))
+    mm, deg = 1e-3, math.pi / 180
+    part = sim.PartSpec(12.51 * mm, 35.0 * mm, [
+        ds.Dent(19.75 * mm, 90.0 * deg, width=4.05 * mm, height=2.4 * mm, depth=0.80 * mm),
+        ds.Dent(3.25 * mm, 250.0 * deg, width=2.4 * mm, height=2.9 * mm, depth=0.50 * mm),
+    ])
+    for noise in (14e-6, 50e-6):
+        for k in range(3):
+            scan = sim.simulate_scan(part, scan=sim.ScanSpec(target_points=200_000,
+                                                             noise_sigma=noise), rng=7101 + k)
+            cases.append(score_points(scan.points(), scan.truth.ranges,
+                                      f"validation part (7.1), noise {noise * 1e6:.0f} um",
+                                      noise, model_path))
+    if progress is not None:
+        progress(f"thesis experiments: {len(cases)} scans")
+    return cases
+
+
+# -- tables --------------------------------------------------------------------------------
+
+
+def _fmt(v: Any, pct: bool = False) -> str:
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "-"
+        return f"{100 * v:.1f} %" if pct else f"{v:.3g}"
+    return str(v)
+
+
+_ROWS = (
+    ("slice_accuracy", "slice accuracy", True, ""),
+    ("slice_f1", "slice F1", True, ">= 97 %"),
+    ("range_recall", "range recall", True, ""),
+    ("range_precision", "range precision", True, ""),
+    ("z_err_median_mm", "z boundary error median, mm", False, "<= 0.1"),
+    ("z_err_p95_mm", "z boundary error 95th pct, mm", False, "<= 0.25"),
+    ("angle_err_median_deg", "angle error median, deg", False, "<= 3"),
+    ("angle_err_p95_deg", "angle error 95th pct, deg", False, ""),
+    ("depth_err_median_um", "depth error median, um", False, "<= 15 + 10 %"),
+    ("depth_err_p95_um", "depth error 95th pct, um", False, ""),
+    ("false_ranges", "ranges on no damage (false)", False, ""),
+    ("undamaged_with_alarm", "undamaged scans with an alarm", False, "0"),
+)
+
+
+def summary_table(cases: Sequence[CaseResult]) -> str:
+    """Markdown table of the overall metrics, LSTM and threshold side by side."""
+    s = {d: summarise([c.metrics[d] for c in cases]) for d in DETECTORS}
+    n_und = s["lstm"]["undamaged_scans"]
+    lines = [f"{len(cases)} scans ({n_und} undamaged), {s['lstm']['true_damages']} damages",
+             "", "| metric | LSTM | threshold | target |", "| --- | --- | --- | --- |"]
+    for key, label, pct, target in _ROWS:
+        lines.append(f"| {label} | {_fmt(s['lstm'][key], pct)} | "
+                     f"{_fmt(s['threshold'][key], pct)} | {target} |")
+    rel = {d: _depth_rel_ok(cases, d) for d in DETECTORS}
+    lines.append(f"| depth within 15 um + 10 % | {_fmt(rel['lstm'], True)} | "
+                 f"{_fmt(rel['threshold'], True)} | 100 % |")
+    deep = {d: _recall_where(cases, d, lambda depth, noise: depth > 4 * noise) for d in DETECTORS}
+    lines.append(f"| recall, damage deeper than 4 noise sigma | {_fmt(deep['lstm'], True)} | "
+                 f"{_fmt(deep['threshold'], True)} | 100 % |")
+    return "\n".join(lines)
+
+
+def _depth_rel_ok(cases: Sequence[CaseResult], det: str) -> float:
+    from damage_inspection.metrics import match_ranges
+
+    ok = n = 0
+    for c in cases:
+        matches, _ = match_ranges(c.detected[det], c.truth)
+        for i, j in matches:
+            err = abs(c.detected[det][i].max_depth - c.truth[j].max_depth)
+            ok += err <= 15e-6 + 0.1 * c.truth[j].max_depth
+            n += 1
+    return ok / n if n else math.nan
+
+
+def _recall_where(cases: Sequence[CaseResult], det: str,
+                  keep: Callable[[float, float], bool]) -> float:
+    found = n = 0
+    for c in cases:
+        m = c.metrics[det]
+        for depth, f in zip(m.true_depths, m.found, strict=True):
+            if keep(depth, c.noise_sigma):
+                n += 1
+                found += f
+    return found / n if n else math.nan
+
+
+def breakdown_tables(cases: Sequence[CaseResult]) -> str:
+    """Markdown tables by noise level and by damage depth."""
+    lines = ["| noise, um | scans | slice F1 LSTM / thr | recall LSTM / thr | "
+             "z err median mm LSTM / thr | z err p95 mm LSTM / thr | alarms on undamaged "
+             "LSTM / thr |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for lo, hi in zip(NOISE_BINS[:-1], NOISE_BINS[1:], strict=True):
+        sub = [c for c in cases if lo <= c.noise_sigma < hi or (hi == NOISE_BINS[-1]
+                                                                 and c.noise_sigma == hi)]
+        if not sub:
+            continue
+        s = {d: summarise([c.metrics[d] for c in sub]) for d in DETECTORS}
+
+        def pair(key: str, pct: bool = False, s: dict = s) -> str:
+            return f"{_fmt(s['lstm'][key], pct)} / {_fmt(s['threshold'][key], pct)}"
+
+        lines.append(f"| {lo * 1e6:.0f}-{hi * 1e6:.0f} | {len(sub)} | {pair('slice_f1', True)} | "
+                     f"{pair('range_recall', True)} | {pair('z_err_median_mm')} | "
+                     f"{pair('z_err_p95_mm')} | {pair('undamaged_with_alarm')} |")
+    lines += ["", "| true depth | damages | recall LSTM | recall threshold |",
+              "| --- | --- | --- | --- |"]
+    for lo, hi in zip(DEPTH_BINS[:-1], DEPTH_BINS[1:], strict=True):
+        n = sum(1 for c in cases for d in c.metrics["lstm"].true_depths if lo <= d < hi)
+        if not n:
+            continue
+        r = {d: _recall_where(cases, d, lambda depth, _n, lo=lo, hi=hi: lo <= depth < hi)
+             for d in DETECTORS}
+        label = f"{lo * 1e3:g}-{hi * 1e3:g} mm" if hi < 1 else f">= {lo * 1e3:g} mm"
+        lines.append(f"| {label} | {n} | {_fmt(r['lstm'], True)} | "
+                     f"{_fmt(r['threshold'], True)} |")
+    for k_lo, k_hi in ((0, 2), (2, 4), (4, 10), (10, math.inf)):
+        n = sum(1 for c in cases for d in c.metrics["lstm"].true_depths
+                if k_lo * c.noise_sigma <= d < k_hi * c.noise_sigma)
+        if not n:
+            continue
+        r = {d: _recall_where(cases, d, lambda depth, noise, a=k_lo, b=k_hi:
+                              a * noise <= depth < b * noise) for d in DETECTORS}
+        lines.append(f"| {k_lo}-{k_hi} noise sigma | {n} | {_fmt(r['lstm'], True)} | "
+                     f"{_fmt(r['threshold'], True)} |")
+    return "\n".join(lines)
+
+
+def thesis_table(cases: Sequence[CaseResult]) -> str:
+    """Markdown table of the thesis experiments with the thesis's figures beside ours."""
+    lines = ["| experiment | detector | slice accuracy | found / true | z boundary errors, mm "
+             "| thesis |", "| --- | --- | --- | --- | --- | --- |"]
+    groups: dict[str, list[CaseResult]] = {}
+    for c in cases:
+        groups.setdefault(c.name, []).append(c)
+    for name, sub in groups.items():
+        thesis = THESIS["noise"] if "50 um" in name and "random" in name else (
+            THESIS["slice_accuracy"] + "; " + THESIS["boundary_error"])
+        for d in DETECTORS:
+            s = summarise([c.metrics[d] for c in sub])
+            z = [e for c in sub for e in c.metrics[d].z_errors]
+            zs = (f"{np.median(z) * 1e3:.3f} (max {np.max(z) * 1e3:.3f})" if z else "-")
+            found = sum(sum(c.metrics[d].found) for c in sub)
+            lines.append(f"| {name} ({len(sub)} scan{'s' if len(sub) > 1 else ''}) | {d} | "
+                         f"{_fmt(s['slice_accuracy'], True)} | {found} / {s['true_damages']} "
+                         f"| {zs} | {thesis if d == 'lstm' else ''} |")
+    return "\n".join(lines)
+
+
+def evaluate(n_scans: int = 60, seed: int = 0, model_path: str = "", thesis: bool = True,
+             progress: Callable[[str], None] | None = None) -> tuple[str, dict[str, Any]]:
+    """Run the suite; returns the markdown report and the raw summaries."""
+    t0 = time.perf_counter()
+    cases = random_suite(n_scans, seed, model_path, progress)
+    t_suite = time.perf_counter() - t0
+    lstm_s = [c.seconds.get("lstm", math.nan) for c in cases]
+    parts = [
+        "## Random suite (unseen seeds)", "", summary_table(cases), "",
+        "### By noise level and damage depth", "", breakdown_tables(cases), "",
+        f"LSTM classify + ranges per scan: median {1e3 * np.nanmedian(lstm_s):.1f} ms; "
+        f"suite {t_suite:.0f} s.",
+    ]
+    th: list[CaseResult] = []
+    if thesis:
+        th = thesis_suite(model_path, progress)
+        parts += ["", "## The thesis's experiments", "", thesis_table(th)]
+    raw = {d: summarise([c.metrics[d] for c in cases]) for d in DETECTORS}
+    return "\n".join(parts) + "\n", {"random": raw, "cases": cases, "thesis_cases": th}
