@@ -1,0 +1,221 @@
+"""The six nodes in separate processes over real DDS, driven by the bundled bags.
+
+Each test starts the suite through the rclpy-only launcher on this run's isolated domain,
+replays a bag, and checks the DamageReport on ``/inspection/damage_report`` against the bag's
+ground truth, or against what was done to the stream (a killed node, malformed lines).
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from damage_inspection.launcher import (
+    Launcher,
+    default_node_table,
+    default_params_file,
+    load_node_table,
+)
+from damage_inspection.report import read_report_json
+from tests.conftest import wait_for
+
+pytestmark = [pytest.mark.dds, pytest.mark.slow]
+
+BAGS = Path(__file__).resolve().parents[1] / "bags"
+
+
+class LogTap:
+    """Collects the launcher's prefixed output per node."""
+
+    def __init__(self) -> None:
+        self.lines: list[tuple[str, str]] = []
+
+    def __call__(self, node: str, line: str) -> None:
+        self.lines.append((node, line))
+
+    def text(self, node: str) -> str:
+        return "\n".join(line for name, line in self.lines if name == node)
+
+
+def start_suite(
+    child_env: dict[str, str], overrides: dict[str, dict[str, Any]], tmp_path: Path
+) -> tuple[Launcher, LogTap]:
+    tap = LogTap()
+    log = open(tmp_path / "suite.log", "w")  # noqa: SIM115 - closed at interpreter exit
+    launcher = Launcher(load_node_table(default_node_table()), default_params_file(),
+                        overrides=overrides, env=child_env, out=log, on_line=tap)
+    launcher.start()
+    return launcher, tap
+
+
+def receive_reports(predicate, timeout: float) -> list[Any]:  # noqa: ANN001
+    """Spin a subscriber on /inspection/damage_report until ``predicate(reports)``."""
+    import rclpy
+    from damage_inspection_msgs.msg import DamageReport
+    from rclpy.node import Node
+
+    from damage_inspection.ros.qos import DAMAGE_REPORT, TOPIC_DAMAGE_REPORT
+
+    rclpy.init()
+    node = Node("test_suite_listener")
+    reports: list[Any] = []
+    try:
+        node.create_subscription(DamageReport, TOPIC_DAMAGE_REPORT, reports.append,
+                                 DAMAGE_REPORT)
+        deadline = time.monotonic() + timeout
+        while not predicate(reports) and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.1)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return reports
+
+
+def overlaps(a0: float, a1: float, b0: float, b1: float) -> bool:
+    return a0 <= b1 and b0 <= a1
+
+
+def test_suite_replays_the_validation_part_and_reports_its_damage(
+    child_env, tmp_path: Path
+) -> None:
+    bag = BAGS / "validation_part.mcap"
+    truth = read_report_json(BAGS / "validation_part.truth.json")
+    launcher, tap = start_suite(
+        child_env, {"scan_replayer": {"bag_path": str(bag), "rate": 0.0}}, tmp_path)
+    try:
+        reports = receive_reports(
+            lambda rs: any(r.scan_id == "validation_part" for r in rs), 90)
+        restarts = launcher.restarts()
+    finally:
+        codes = launcher.stop()
+    assert reports, "no DamageReport within 90 s:\n" + (tmp_path / "suite.log").read_text()
+    report = next(r for r in reports if r.scan_id == "validation_part")
+    assert restarts == dict.fromkeys(restarts, 0)
+    assert report.complete, list(report.warnings)
+    assert report.header.frame_id == "aacmm_base"
+    assert report.part.shape == "cylinder"
+    assert report.part.radius == pytest.approx(truth.part.radius, abs=2e-5)
+    assert report.part.length == pytest.approx(truth.part.length, abs=2e-4)
+    assert report.slice_pitch == pytest.approx(5e-5)
+    assert report.slice_count == len(report.slice_damage_probability) > 600
+    # Every true damage is found where it is, with its depth.
+    for want in truth.ranges:
+        hits = [r for r in report.ranges
+                if overlaps(r.z_start, r.z_end, want.z_start, want.z_end)
+                and r.kind == want.kind]
+        assert hits, f"damage {want.id} at z {want.z_start * 1e3:.2f} mm not reported"
+        best = max(hits, key=lambda r: r.max_depth)
+        assert abs(best.z_start - want.z_start) <= 2.5e-4
+        assert abs(best.z_end - want.z_end) <= 2.5e-4
+        assert best.max_depth == pytest.approx(want.max_depth, abs=15e-6 + 0.1 * want.max_depth)
+        mid = 0.5 * (best.angle_start + best.angle_end)
+        assert abs(math.degrees(mid) - math.degrees(0.5 * (want.angle_start + want.angle_end))
+                   ) <= 3.0
+        assert best.volume > 0 and best.area > 0
+    # The damaged slices are the ones over the damage.
+    prob = np.asarray(report.slice_damage_probability)
+    z = (np.arange(prob.size) + 0.5) * report.slice_pitch
+    inside = np.zeros(prob.size, bool)
+    for want in truth.ranges:
+        inside |= (z >= want.z_start) & (z <= want.z_end)
+    assert np.mean((prob >= 0.5) == inside) > 0.95
+    # Every node logged its part and all of them stopped on SIGINT.
+    assert "validation_part" in tap.text("damage_publisher")
+    assert all(code is not None for code in codes.values())
+
+
+def test_killed_cleaner_is_restarted_and_the_report_says_what_was_lost(
+    child_env, tmp_path: Path
+) -> None:
+    bag = BAGS / "validation_part.mcap"
+    # Recorded timing at 2x: about 8 s of lines, time to kill the cleaner in the middle.
+    launcher, tap = start_suite(
+        child_env, {"scan_replayer": {"bag_path": str(bag), "rate": 2.0}}, tmp_path)
+    try:
+        wait_for(lambda: "started" in tap.text("cleaner") or "scan 'validation_part' started"
+                 in tap.text("cleaner"), 60, "the cleaner to see the scan start")
+        time.sleep(2.0)
+        pid = launcher.pid("cleaner")
+        assert pid is not None
+        import os
+
+        os.kill(pid, signal.SIGKILL)
+        wait_for(lambda: launcher.restarts()["cleaner"] == 1, 20, "the launcher's restart")
+        reports = receive_reports(
+            lambda rs: any(r.scan_id == "validation_part" for r in rs), 90)
+    finally:
+        launcher.stop()
+    report = next((r for r in reports if r.scan_id == "validation_part"), None)
+    assert report is not None, (tmp_path / "suite.log").read_text()
+    assert not report.complete
+    lost = [w for w in report.warnings if w.startswith("lost ")]
+    assert lost, list(report.warnings)
+    # "lost N of 1116 lines (...)": some lines, not all, were lost.
+    n_lost = int(lost[0].split()[1])
+    assert 0 < n_lost < 1116
+
+
+def test_malformed_lines_are_counted_and_reported(child_env, tmp_path: Path) -> None:
+    """A bad publisher joins the line stream: its messages are skipped, counted, reported."""
+    import rclpy
+    from damage_inspection_msgs.msg import ScanStatus
+    from rclpy.node import Node
+    from sensor_msgs.msg import PointCloud2, PointField
+
+    from damage_inspection.pointcloud import xyz_to_cloud
+    from damage_inspection.ros.qos import (
+        SCAN_LINES,
+        SCAN_STATUS,
+        TOPIC_SCAN_LINES,
+        TOPIC_SCAN_STATUS,
+    )
+    from damage_inspection.simulator import PartSpec, ScanSpec, simulate_scan
+
+    scan = simulate_scan(PartSpec(radius=0.008, length=0.02), scan=ScanSpec(target_points=60_000),
+                         rng=5)
+    lines = [ln for ln in scan.lines if ln.shape[0]]
+    launcher, tap = start_suite(child_env, {}, tmp_path)
+    rclpy.init()
+    node = Node("test_bad_scanner")
+    try:
+        pub = node.create_publisher(PointCloud2, TOPIC_SCAN_LINES, SCAN_LINES)
+        status = node.create_publisher(ScanStatus, TOPIC_SCAN_STATUS, SCAN_STATUS)
+        wait_for(lambda: pub.get_subscription_count() > 0, 60, "the cleaner to subscribe")
+        time.sleep(0.5)
+        status.publish(ScanStatus(scan_id="bad-lines", state=ScanStatus.STARTED))
+        time.sleep(0.2)
+        no_xyz = xyz_to_cloud(lines[0], "aacmm_base", 0)
+        no_xyz.fields = [PointField(name="i", offset=0, datatype=PointField.FLOAT32, count=1)]
+        short = xyz_to_cloud(lines[1], "aacmm_base", 0)
+        short.data = bytes(short.data)[:-7]
+        nan_line = lines[2].copy()
+        nan_line[::3] = np.nan
+        points = 0
+        for i, line in enumerate(lines):
+            pub.publish(xyz_to_cloud(nan_line if i == 2 else line, "aacmm_base", 0))
+            points += line.shape[0]
+        pub.publish(no_xyz)
+        pub.publish(short)
+        time.sleep(0.2)
+        status.publish(ScanStatus(scan_id="bad-lines", state=ScanStatus.COMPLETED,
+                                  lines_sent=len(lines) + 2,
+                                  points_sent=points + lines[0].shape[0] + lines[1].shape[0]))
+        node.destroy_node()
+        rclpy.try_shutdown()
+        reports = receive_reports(lambda rs: any(r.scan_id == "bad-lines" for r in rs), 60)
+    finally:
+        rclpy.try_shutdown()
+        launcher.stop()
+    report = next((r for r in reports if r.scan_id == "bad-lines"), None)
+    assert report is not None, (tmp_path / "suite.log").read_text()
+    assert not report.complete
+    assert any("2 malformed line messages skipped" in w for w in report.warnings), \
+        list(report.warnings)
+    assert report.part.radius == pytest.approx(0.008, abs=3e-5)  # the good lines still count
+    assert tap.text("cleaner").count("malformed PointCloud2 skipped") == 2  # once per kind
