@@ -35,14 +35,23 @@ class NodeSpec:
     extra_args: list[str] = field(default_factory=list)
 
 
+def _launch_dir() -> Path:
+    """``launch_scripts/`` of this checkout, or ``share/damage_inspection/launch`` installed."""
+    if (LAUNCH_DIR / "nodes.yaml").is_file():
+        return LAUNCH_DIR
+    from ament_index_python.packages import get_package_share_directory
+
+    return Path(get_package_share_directory("damage_inspection")) / "launch"
+
+
 def default_node_table() -> Path:
-    """``launch_scripts/nodes.yaml`` of this checkout."""
-    return LAUNCH_DIR / "nodes.yaml"
+    """The node table ``nodes.yaml``."""
+    return _launch_dir() / "nodes.yaml"
 
 
 def default_params_file() -> Path:
-    """``launch_scripts/params.yaml`` of this checkout."""
-    return LAUNCH_DIR / "params.yaml"
+    """The parameter file ``params.yaml``."""
+    return _launch_dir() / "params.yaml"
 
 
 def load_node_table(path: str | Path) -> list[NodeSpec]:

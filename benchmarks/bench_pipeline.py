@@ -1,0 +1,210 @@
+"""End-to-end speed of the suite (issue targets), printed as a table.
+
+1. Replay: the scan_replayer node plays a bag of full 7,520-point lines at 10x the RS4's real
+   rate (7.5 M points/s) and as fast as possible; a subscriber in this process counts lines.
+2. Latency: the six nodes run; a scan of 1 M (and 10 M with --big) points is replayed at 10x;
+   latency = DamageReport arrival - last line arrival, both seen by this process.
+3. Offline detect: ``damage-inspect detect`` on 1 M / 10 M points in a subprocess, wall time
+   and peak resident memory beside the raw cloud's size (float32 x y z).
+
+Run: ``.venv/bin/python benchmarks/bench_pipeline.py [--big] [--repeats 3]``. Medians; this
+machine is shared, so compare ratios within one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from damage_inspection.ros_env import ensure_ament_prefix, isolate_this_process
+
+REPO = Path(__file__).resolve().parents[1]
+RS4_POINTS_PER_S = 752_000
+
+
+def make_bag(path: Path, target_points: int, seed: int = 0, full_lines: bool = False) -> int:
+    """Simulate a damaged cylinder scan of about ``target_points`` into ``path``."""
+    from damage_inspection.damage_shapes import make_damage
+    from damage_inspection.scan_bags import write_scan_bag
+    from damage_inspection.simulator import PartSpec, ScanSpec, simulate_scan
+
+    part = PartSpec(radius=0.0125, length=0.035, damages=[
+        make_damage("dent", z_center=0.0197, angle_center=1.57, width=4e-3, height=2.4e-3,
+                    depth=8e-4)])
+    spec = ScanSpec(target_points=target_points)
+    if full_lines:
+        spec = ScanSpec(points_per_line=7520, line_spacing=4e-4)
+    scan = simulate_scan(part, scan=spec, rng=seed)
+    write_scan_bag(scan, path)
+    return scan.n_points
+
+
+def bench_replay(bag: Path, rate: float, env: dict[str, str]) -> dict[str, float]:
+    """Lines/points per second received from the replayer node, and lines lost."""
+    import rclpy
+    from rclpy.node import Node
+    from sensor_msgs.msg import PointCloud2
+
+    from damage_inspection.bagio import bag_summary
+    from damage_inspection.ros.qos import SCAN_LINES, TOPIC_SCAN_LINES
+
+    expected = bag_summary(bag).topics[TOPIC_SCAN_LINES].message_count
+    rclpy.init()
+    node = Node("bench_replay_listener")
+    arrivals: list[float] = []
+    points = [0]
+
+    def on_line(msg: PointCloud2) -> None:
+        arrivals.append(time.perf_counter())
+        points[0] += msg.width * msg.height
+
+    node.create_subscription(PointCloud2, TOPIC_SCAN_LINES, on_line, SCAN_LINES)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "damage_inspection.nodes.scan_replayer", "--ros-args",
+         "-p", f"bag_path:={bag}", "-p", f"rate:={rate}", "-p", "start_delay_s:=1.0"],
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while len(arrivals) < expected and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.05)
+            if arrivals and time.perf_counter() - arrivals[-1] > 10:
+                break  # the stream stopped short: the rest is lost
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    span = arrivals[-1] - arrivals[0] if len(arrivals) > 1 else float("nan")
+    return {"lines": len(arrivals), "expected": expected, "lost": expected - len(arrivals),
+            "points_per_s": points[0] / span if span > 0 else float("nan"),
+            "lines_per_s": (len(arrivals) - 1) / span if span > 0 else float("nan")}
+
+
+def bench_latency(bag: Path, env: dict[str, str], rate: float) -> dict[str, float]:
+    """Last line -> DamageReport, with the six nodes running."""
+    import rclpy
+    from damage_inspection_msgs.msg import DamageReport
+    from rclpy.node import Node
+    from sensor_msgs.msg import PointCloud2
+
+    from damage_inspection.launcher import (
+        Launcher,
+        default_node_table,
+        default_params_file,
+        load_node_table,
+    )
+    from damage_inspection.ros.qos import (
+        DAMAGE_REPORT,
+        SCAN_LINES,
+        TOPIC_DAMAGE_REPORT,
+        TOPIC_SCAN_LINES,
+    )
+
+    launcher = Launcher(load_node_table(default_node_table()), default_params_file(),
+                        overrides={"scan_replayer": {"bag_path": str(bag), "rate": rate,
+                                                     "wait_for_subscribers": 2}},
+                        env=env, out=open(os.devnull, "w"))  # noqa: SIM115
+    rclpy.init()
+    node = Node("bench_latency_listener")
+    last_line = [0.0]
+    report_at: list[float] = []
+    stages: list[dict[str, float]] = []
+
+    def on_report(msg: DamageReport) -> None:
+        report_at.append(time.perf_counter())
+        stages.append(dict(zip(msg.stage_names, msg.stage_seconds, strict=False)))
+
+    node.create_subscription(PointCloud2, TOPIC_SCAN_LINES,
+                             lambda _m: last_line.__setitem__(0, time.perf_counter()),
+                             SCAN_LINES)
+    node.create_subscription(DamageReport, TOPIC_DAMAGE_REPORT, on_report, DAMAGE_REPORT)
+    launcher.start()
+    try:
+        deadline = time.monotonic() + 300
+        while not report_at and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.02)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        launcher.stop()
+    if not report_at:
+        return {"latency_s": float("nan")}
+    return {"latency_s": report_at[0] - last_line[0], **{f"stage_{k}": v
+                                                         for k, v in stages[0].items()}}
+
+
+def bench_detect(bag: Path) -> dict[str, float]:
+    """``damage-inspect detect`` in a subprocess: wall time and peak RSS."""
+    out = Path(tempfile.mkdtemp()) / "r.json"
+    code = ("import resource, sys, time; from damage_inspection.cli import main; "
+            "t = time.perf_counter(); rc = main(['detect', sys.argv[1], '--report', sys.argv[2]"
+            "]); print('WALL', time.perf_counter() - t); print('RSS', resource.getrusage("
+            "resource.RUSAGE_SELF).ru_maxrss * 1024); sys.exit(rc)")
+    start = time.perf_counter()
+    result = subprocess.run([sys.executable, "-c", code, str(bag), str(out)],
+                            capture_output=True, text=True)
+    total = time.perf_counter() - start
+    values = dict(line.split() for line in result.stdout.splitlines()
+                  if line.startswith(("WALL", "RSS")))
+    return {"detect_s": float(values.get("WALL", "nan")), "process_s": total,
+            "peak_rss": float(values.get("RSS", "nan"))}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--big", action="store_true", help="also 10 M points")
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    isolate_this_process()
+    ensure_ament_prefix()
+    env = dict(os.environ)
+    work = Path(tempfile.mkdtemp(prefix="bench_pipeline_"))
+    sizes = [1_000_000] + ([10_000_000] if args.big else [])
+
+    print("== replay (scan_replayer node -> subscriber in another process)")
+    replay_bag = work / "replay.mcap"
+    n = make_bag(replay_bag, 2_000_000, full_lines=True)
+    print(f"bag: {n} points in full-width lines")
+    print(f"{'rate':>6} {'target Mpts/s':>13} {'got Mpts/s':>10} {'lines/s':>8} {'lost':>5}")
+    for rate in (10.0, 0.0):
+        runs = [bench_replay(replay_bag, rate, env) for _ in range(args.repeats)]
+        med = statistics.median(r["points_per_s"] for r in runs)
+        lps = statistics.median(r["lines_per_s"] for r in runs)
+        lost = max(r["lost"] for r in runs)
+        target = RS4_POINTS_PER_S * rate / 1e6 if rate else float("nan")
+        print(f"{rate or 'max':>6} {target:>13.2f} {med / 1e6:>10.2f} {lps:>8.0f} {lost:>5}")
+
+    print("\n== last line -> DamageReport (six nodes, replay at 10x)")
+    print(f"{'points':>10} {'latency s':>10}  stages (s, median)")
+    bags = {}
+    for size in sizes:
+        bags[size] = work / f"scan_{size}.mcap"
+        make_bag(bags[size], size, seed=1)
+        runs = [bench_latency(bags[size], env, 10.0) for _ in range(args.repeats)]
+        lat = statistics.median(r["latency_s"] for r in runs)
+        keys = [k for k in runs[0] if k.startswith("stage_")]
+        stages = "  ".join(f"{k[6:]} {statistics.median(r.get(k, np.nan) for r in runs):.3f}"
+                           for k in keys)
+        print(f"{size:>10} {lat:>10.3f}  {stages}")
+
+    print("\n== damage-inspect detect (one process)")
+    print(f"{'points':>10} {'detect s':>9} {'peak RSS MB':>11} {'raw cloud MB':>12} "
+          f"{'RSS/raw':>7}")
+    for size, bag in bags.items():
+        runs = [bench_detect(bag) for _ in range(args.repeats)]
+        wall = statistics.median(r["detect_s"] for r in runs)
+        rss = statistics.median(r["peak_rss"] for r in runs)
+        raw = size * 12
+        print(f"{size:>10} {wall:>9.2f} {rss / 1e6:>11.0f} {raw / 1e6:>12.0f} {rss / raw:>7.1f}")
+
+
+if __name__ == "__main__":
+    main()
