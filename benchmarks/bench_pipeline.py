@@ -30,7 +30,7 @@ REPO = Path(__file__).resolve().parents[1]
 RS4_POINTS_PER_S = 752_000
 
 
-def make_bag(path: Path, target_points: int, seed: int = 0, full_lines: bool = False) -> int:
+def make_bag(path: Path, target_points: int, seed: int = 0) -> int:
     """Simulate a damaged cylinder scan of about ``target_points`` into ``path``."""
     from damage_inspection.damage_shapes import make_damage
     from damage_inspection.scan_bags import write_scan_bag
@@ -39,12 +39,23 @@ def make_bag(path: Path, target_points: int, seed: int = 0, full_lines: bool = F
     part = PartSpec(radius=0.0125, length=0.035, damages=[
         make_damage("dent", z_center=0.0197, angle_center=1.57, width=4e-3, height=2.4e-3,
                     depth=8e-4)])
-    spec = ScanSpec(target_points=target_points)
-    if full_lines:
-        spec = ScanSpec(points_per_line=7520, line_spacing=4e-4)
-    scan = simulate_scan(part, scan=spec, rng=seed)
+    scan = simulate_scan(part, scan=ScanSpec(target_points=target_points), rng=seed)
     write_scan_bag(scan, path)
     return scan.n_points
+
+
+def make_full_rate_bag(path: Path, lines: int = 1000) -> int:
+    """The RS4 at its limit: ``lines`` lines of 7,520 points, 100 lines/s (752 k points/s)."""
+    from damage_inspection.bagio import BagWriter
+    from damage_inspection.pointcloud import xyz_to_cloud
+
+    x = np.linspace(-0.0575, 0.0575, 7520, dtype=np.float32)
+    with BagWriter(path) as writer:
+        for i in range(lines):
+            pts = np.column_stack([x, np.full_like(x, i * 1e-4), np.full_like(x, 0.165)])
+            stamp = 1_700_000_000_000_000_000 + i * 10_000_000
+            writer.write("/aacmm/scan_lines", xyz_to_cloud(pts, "aacmm_base", stamp), stamp)
+    return lines * 7520
 
 
 def bench_replay(bag: Path, rate: float, env: dict[str, str]) -> dict[str, float]:
@@ -56,7 +67,7 @@ def bench_replay(bag: Path, rate: float, env: dict[str, str]) -> dict[str, float
     from damage_inspection.bagio import bag_summary
     from damage_inspection.ros.qos import SCAN_LINES, TOPIC_SCAN_LINES
 
-    expected = bag_summary(bag).topics[TOPIC_SCAN_LINES].message_count
+    expected = bag_summary(bag).topics[TOPIC_SCAN_LINES].count
     rclpy.init()
     node = Node("bench_replay_listener")
     arrivals: list[float] = []
@@ -78,8 +89,12 @@ def bench_replay(bag: Path, rate: float, env: dict[str, str]) -> dict[str, float
             if arrivals and time.perf_counter() - arrivals[-1] > 10:
                 break  # the stream stopped short: the rest is lost
     finally:
-        proc.terminate()
-        proc.wait(timeout=10)
+        proc.send_signal(2)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
         node.destroy_node()
         rclpy.try_shutdown()
     span = arrivals[-1] - arrivals[0] if len(arrivals) > 1 else float("nan")
@@ -171,8 +186,8 @@ def main() -> None:
 
     print("== replay (scan_replayer node -> subscriber in another process)")
     replay_bag = work / "replay.mcap"
-    n = make_bag(replay_bag, 2_000_000, full_lines=True)
-    print(f"bag: {n} points in full-width lines")
+    n = make_full_rate_bag(replay_bag)
+    print(f"bag: {n} points in 1000 lines of 7,520 points at 100 lines/s (the RS4's limit)")
     print(f"{'rate':>6} {'target Mpts/s':>13} {'got Mpts/s':>10} {'lines/s':>8} {'lost':>5}")
     for rate in (10.0, 0.0):
         runs = [bench_replay(replay_bag, rate, env) for _ in range(args.repeats)]
