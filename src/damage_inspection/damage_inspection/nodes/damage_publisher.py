@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections import OrderedDict
 from typing import Any
 
 import numpy as np
@@ -33,6 +32,7 @@ from damage_inspection.ros.qos import (
     TOPIC_SLICES,
 )
 from damage_inspection.ros.stage_msgs import dmap_from_msg, timing_from
+from damage_inspection.scan_join import ScanJoiner
 
 
 class DamagePublisher(Node):
@@ -46,8 +46,7 @@ class DamagePublisher(Node):
         self.params = declare_detect_params(self)
         self.pending_limit = declare(self, "pending_scans", 4, "scans kept while waiting for "
                                      "their other half (slices or labels)", 1, 64)
-        self._slices: OrderedDict[str, Any] = OrderedDict()
-        self._labels: OrderedDict[str, Any] = OrderedDict()
+        self._joiner = ScanJoiner(self._publish, self.pending_limit, self._dropped)
         self._report_pub = self.create_publisher(DamageReport, TOPIC_DAMAGE_REPORT,
                                                  DAMAGE_REPORT)
         self._marker_pub = self.create_publisher(MarkerArray, TOPIC_DAMAGE_MARKERS,
@@ -55,24 +54,14 @@ class DamagePublisher(Node):
         self.create_subscription(SliceProfiles, TOPIC_SLICES, self._on_slices, STAGE)
         self.create_subscription(SliceLabels, TOPIC_LABELS, self._on_labels, STAGE)
 
-    def _remember(self, store: OrderedDict[str, Any], msg: Any) -> None:
-        store[msg.scan_id] = msg
-        store.move_to_end(msg.scan_id)
-        while len(store) > self.pending_limit:
-            dropped, _ = store.popitem(last=False)
-            self.get_logger().warning(f"scan {dropped!r}: gave up waiting for its other half")
+    def _dropped(self, scan_id: str) -> None:
+        self.get_logger().warning(f"scan {scan_id!r}: gave up waiting for its other half")
 
     def _on_slices(self, msg: Any) -> None:
-        self._remember(self._slices, msg)
-        self._try_join(msg.scan_id)
+        self._joiner.add_first(msg.scan_id, msg)
 
     def _on_labels(self, msg: Any) -> None:
-        self._remember(self._labels, msg)
-        self._try_join(msg.scan_id)
-
-    def _try_join(self, scan_id: str) -> None:
-        if scan_id in self._slices and scan_id in self._labels:
-            self._publish(self._slices.pop(scan_id), self._labels.pop(scan_id))
+        self._joiner.add_second(msg.scan_id, msg)
 
     def _publish(self, slices: Any, labels: Any) -> None:
         t0 = time.perf_counter()

@@ -63,7 +63,6 @@ class FeatureFitter(Node):
             scan_id=msg.scan_id,
             part=part_to_msg(part, frame_id, stamp_ns),
             part_found=bool(fit),
-            cloud=msg.cloud,
             complete=msg.complete,
             warnings=warnings,
             source=msg.source,

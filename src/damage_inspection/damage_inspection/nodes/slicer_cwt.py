@@ -17,30 +17,40 @@ from damage_inspection.messages import header, part_from_msg
 from damage_inspection.pipeline import slice_stage
 from damage_inspection.pointcloud import cloud_to_xyz
 from damage_inspection.ros.node_main import run_node
-from damage_inspection.ros.params import declare_detect_params
-from damage_inspection.ros.qos import STAGE, TOPIC_PART, TOPIC_SLICES
+from damage_inspection.ros.params import declare, declare_detect_params
+from damage_inspection.ros.qos import STAGE, TOPIC_CLEANED, TOPIC_PART, TOPIC_SLICES
 from damage_inspection.ros.stage_msgs import dmap_to_fields, timing_fields, timing_from
+from damage_inspection.scan_join import ScanJoiner
 
 
 class SlicerCwt(Node):
-    """InspectedPart -> SliceProfiles."""
+    """CleanedScan + InspectedPart (joined by scan_id) -> SliceProfiles."""
 
     def __init__(self) -> None:
         super().__init__("slicer_cwt")
-        from damage_inspection_msgs.msg import InspectedPart, SliceProfiles
+        from damage_inspection_msgs.msg import CleanedScan, InspectedPart, SliceProfiles
 
         self.params = declare_detect_params(self)
+        pending = declare(self, "pending_scans", 4, "scans kept while waiting for their other "
+                          "half (cloud or nominal)", 1, 64)
+        self._joiner = ScanJoiner(self._on_pair, pending, self._dropped)
         self._publisher = self.create_publisher(SliceProfiles, TOPIC_SLICES, STAGE)
-        self.create_subscription(InspectedPart, TOPIC_PART, self._on_part, STAGE)
+        self.create_subscription(CleanedScan, TOPIC_CLEANED,
+                                 lambda m: self._joiner.add_first(m.scan_id, m), STAGE)
+        self.create_subscription(InspectedPart, TOPIC_PART,
+                                 lambda m: self._joiner.add_second(m.scan_id, m), STAGE)
 
-    def _on_part(self, msg: Any) -> None:
+    def _dropped(self, scan_id: str) -> None:
+        self.get_logger().warning(f"scan {scan_id!r}: gave up waiting for its other half")
+
+    def _on_pair(self, cleaned: Any, msg: Any) -> None:
         from damage_inspection_msgs.msg import SliceProfiles
 
         t0 = time.perf_counter()
         warnings = list(msg.warnings)
         fields: dict[str, Any] = {"slice_pitch": self.params.slice_pitch}
         if msg.part_found:
-            points, _ = cloud_to_xyz(msg.cloud)
+            points, _ = cloud_to_xyz(cleaned.cloud)
             stage = slice_stage(points, part_from_msg(msg.part), self.params)
             warnings += stage.warnings
             fields = dmap_to_fields(stage.dmap, stage.features)
