@@ -125,7 +125,8 @@ def test_clean_line_drops_nan_spikes_and_fragments(seed, dtype):
     assert np.count_nonzero(~keep & (label == GOOD)) <= 3
     assert stats.non_finite == 30
     assert stats.input_count == len(pts) == stats.kept + stats.dropped
-    assert stats.spikes >= np.count_nonzero(label == SPIKE)
+    # A two-point spike is also a run floating between opposite cliffs (a ghost).
+    assert stats.spikes + stats.ghosts >= np.count_nonzero(label == SPIKE)
     assert stats.fragments >= np.count_nonzero(label == FRAGMENT)
     assert 14e-6 < stats.spacing < 30e-6
     kept, stats2 = clean_line(pts)
@@ -168,10 +169,11 @@ def test_clean_line_all_nan_and_duplicates():
 
 
 def test_line_stats_add():
-    total = LineCleanStats(10, 1, 2, 3, 4) + LineCleanStats(5, 0, 1, 0, 4)
-    assert (total.input_count, total.non_finite, total.spikes, total.fragments, total.kept) == (
-        15, 1, 3, 3, 8)
-    assert total.as_counts() == {"non_finite": 1, "spike": 3, "fragment": 3}
+    total = LineCleanStats(10, 1, 2, 3, 4, ghosts=2) + LineCleanStats(5, 0, 1, 0, 4, ghosts=1)
+    assert (total.input_count, total.non_finite, total.spikes, total.fragments, total.kept,
+            total.ghosts) == (15, 1, 3, 3, 8, 3)
+    assert total.as_counts() == {"non_finite": 1, "spike": 3, "fragment": 3, "ghost": 3}
+    assert total.dropped == 10
 
 
 def test_clean_line_bad_arguments():
@@ -183,6 +185,88 @@ def test_clean_line_bad_arguments():
         clean_line(np.zeros((5, 3)), min_fragment=0)
     with pytest.raises(ValueError, match="spike_sigma"):
         clean_line(np.zeros((5, 3)), spike_sigma=0.0)
+
+
+def scanner_line(seed: int, spacing: float = 0.18e-3, noise: float = 14e-6,
+                 radius: float = 12.5e-3, standoff: float = 165e-3,
+                 bump: tuple[float, float, float] | None = None):
+    """One laser line across a cylinder seen from a scanner at the origin: rays in a fan,
+    one return per ray (camera column), noise along the ray, in a random pose.
+
+    ``bump`` = (centre ray angle, rad; half-width, rad; height, m): a smooth real bump
+    (the surface rises towards the scanner, no cliffs). Returns (points (N, 3) float64 in
+    the random pose, unit ray directions (N, 3) in the same pose, rotation, shift).
+    """
+    rng = np.random.default_rng(seed)
+    centre = np.array([0.0, standoff, 0.0])
+    half = 0.9 * math.asin(radius / standoff)
+    beta = np.arange(-half, half, spacing / (standoff - radius))
+    d = np.stack([np.sin(beta), np.cos(beta), np.zeros_like(beta)], axis=1)
+    dc = d @ centre
+    t = dc - np.sqrt(dc**2 - centre @ centre + radius**2)
+    if bump is not None:
+        b0, bw, bh = bump
+        t -= bh * np.exp(-0.5 * ((beta - b0) / bw) ** 2)
+    t += rng.normal(0.0, noise, t.size)
+    rot = random_rotation(rng)
+    shift = rng.uniform(-0.3, 0.3, 3)
+    return (t[:, None] * d) @ rot.T + shift, d @ rot.T, rot, shift
+
+
+def _insert_ghosts(pts, rays, start, count, shift, replace):
+    """Ghost returns moved ``shift`` m towards the scanner along their rays, for ``count``
+    columns from ``start``: each right after its true point, or in its place."""
+    ghosts = pts[start:start + count] - shift * rays[start:start + count]
+    if replace:
+        out = pts.copy()
+        out[start:start + count] = ghosts
+        label = np.zeros(len(pts), dtype=int)
+        label[start:start + count] = 1
+        return out, label
+    out = np.insert(pts, np.arange(start, start + count) + 1, ghosts, axis=0)
+    label = np.zeros(len(out), dtype=int)
+    label[np.arange(count) * 2 + start + 1] = 1
+    return out, label
+
+
+@pytest.mark.parametrize("replace", [False, True])
+@pytest.mark.parametrize("shift", [0.5e-3, 1.2e-3, 4e-3])
+@pytest.mark.parametrize(("spacing", "count"), [(0.18e-3, 5), (0.18e-3, 41), (0.05e-3, 25)])
+def test_clean_line_drops_ghost_layers(replace, shift, spacing, count):
+    # A patch of ghost returns (multipath) in front of the surface, beside the true returns of
+    # the same columns or in their place: all of them go, no surface point does.
+    seed = int(1e6 * shift) + count
+    pts, rays, _, _ = scanner_line(seed, spacing=spacing)
+    start = len(pts) // 3
+    line, label = _insert_ghosts(pts, rays, start, count, shift, replace)
+    keep, stats = clean_line_mask(line)
+    assert not keep[label == 1].any()
+    assert keep[label == 0].all()
+    assert stats.ghosts + stats.spikes == np.count_nonzero(label == 1)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_clean_line_keeps_a_real_bump_beside_a_ghost_patch(seed):
+    # A smooth bump 0.3 mm high (real: no cliffs, rises out of the surface) and, a few mm
+    # along the line, a ghost patch 0.8 mm in front of the surface.
+    pts, rays, _, _ = scanner_line(seed, bump=(0.0, 0.004, 0.3e-3))
+    n = len(pts)
+    line, label = _insert_ghosts(pts, rays, n // 2 + 25, 20, 0.8e-3, replace=False)
+    keep, _ = clean_line_mask(line)
+    assert not keep[label == 1].any()
+    assert keep[label == 0].all()  # the bump's points included
+
+
+def test_clean_line_keeps_a_line_crossing_dropouts_and_a_step():
+    # Dropouts (missing columns) and a real step in the surface are not ghost layers.
+    pts, _, _, _ = scanner_line(7)
+    n = len(pts)
+    pts = np.delete(pts, np.r_[n // 5:n // 5 + 12, n // 2:n // 2 + 2], axis=0)
+    k = 3 * n // 4  # a 0.6 mm step in the surface, across the line
+    across = np.cross(pts[k + 1] - pts[k], np.cross(pts[k + 1] - pts[k], pts[k] - pts[0]))
+    pts[k:] += 0.6e-3 * across / np.linalg.norm(across)
+    keep, stats = clean_line_mask(pts)
+    assert keep.all() and stats.dropped == 0
 
 
 # --------------------------------------------------------------------------------------------

@@ -174,13 +174,38 @@ def test_background_absorbs_nominal_misfit():
 
 def test_end_face_points_and_nonfinite_rows_are_dropped():
     pts, frame = make_scan(200_000, seed=8)
+    # Face points more than half the radius inside (the default inward limit: a flat can cut
+    # deeper than the 0.2 R a point may stand proud).
     face = frame.from_cylindrical(np.full(5000, L), np.linspace(0, 6, 5000),
-                                  np.linspace(0, R * 0.7, 5000))
+                                  np.linspace(0, R * 0.45, 5000))
     bad = np.array([[np.nan, 0.0, 0.0], [np.inf, 1.0, 1.0]])
     m = build_deviation_map(np.vstack([pts, face, bad]), frame, R)
     assert m.n_points == 200_000
     assert any("non-finite" in w for w in m.warnings)
     assert any("not lateral surface" in w for w in m.warnings)
+
+
+def test_a_flat_deeper_than_a_fifth_of_the_radius_is_kept():
+    # The thesis's ordered-grid flat: a chord 1.6 mm deep on a 5 mm radius (0.32 R).
+    rng = np.random.default_rng(3)
+    radius, length, chord = 5e-3, 10e-3, 3.4e-3
+    frame = _frame(rng)
+    z = rng.uniform(0.0, length, 300_000)
+    z[0] = 0.0
+    a = rng.uniform(0.0, 2 * math.pi, z.size)
+    rho = np.full(z.size, radius)
+    cut = (z > 4.6e-3) & (z < 5.6e-3) & (np.sin(a) * radius > chord)
+    rho[cut] = chord / np.sin(a[cut])
+    rho += rng.normal(0.0, 5e-6, z.size)
+    m = build_deviation_map(frame.from_cylindrical(z, a, rho), frame, radius, detrend=False)
+    assert m.n_points == z.size
+    assert float(np.nanmin(m.deviation)) == pytest.approx(chord - radius, abs=2e-5)
+    # Anything past half the radius inside, or 0.2 R outside, is still not lateral surface.
+    far = frame.from_cylindrical(np.full(10, 5e-3), np.zeros(10), np.r_[[0.45 * radius] * 5,
+                                                                        [1.25 * radius] * 5])
+    m2 = build_deviation_map(np.vstack([frame.from_cylindrical(z, a, rho), far]), frame,
+                             radius, detrend=False)
+    assert m2.n_points == z.size
 
 
 def test_mean_statistic_and_z_range():

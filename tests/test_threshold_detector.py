@@ -110,6 +110,27 @@ def test_hysteresis_grows_from_core_only_and_bridges_pieces():
     assert signs.tolist() == [-1, -1]
 
 
+def test_growth_does_not_run_along_a_thin_streak_but_keeps_a_narrow_scratch():
+    r = np.zeros((60, 80))
+    r[20:30, 30:40] = -10.0  # core of a dent
+    r[18:32, 28:42] = np.where(r[18:32, 28:42] < 0, r[18:32, 28:42], -2.0)  # its flank
+    # A one-bin-wide streak just above the growth level leaving the flank diagonally (a
+    # laser line's drift): the region may take at most a few bins of it.
+    for k in range(25):
+        r[32 + k // 2, 40 + k] = -2.0
+    # A narrow scratch: one bin wide, its core broken by gaps of sub-core bins.
+    r[5:55, 70] = -2.0
+    r[5:55:4, 70] = -10.0
+    labels, signs = hysteresis_regions(r, 5.0, 1.0, min_core_bins=5)
+    assert signs.tolist() == [-1, -1]
+    dent, scratch = labels[25, 35], labels[20, 70]
+    assert dent != scratch and dent > 0 and scratch > 0
+    assert (labels[18:32, 28:42] == dent).all()
+    rows = np.flatnonzero((labels == dent).any(axis=1))
+    assert rows.max() <= 31 + 2  # the streak's bins beyond the flank: 3 at most
+    assert (labels[5:54, 70] == scratch).all()  # the whole scratch, gaps included
+
+
 def test_empty_map_and_bad_parameters():
     m = build_deviation_map(np.zeros((0, 3)), PartFrame(np.zeros(3), np.array([0, 0, 1.0])), R)
     res = threshold_detect(m)

@@ -152,6 +152,216 @@ def _sorted_cells(points: np.ndarray, size: float
 # --------------------------------------------------------------------------------------------
 # per laser line
 
+#: Skip links of the per-line chains reach this many points ahead (two returns per camera
+#: column interleave with a step of 2; 3 also bridges one stray point).
+_CHAIN_REACH = 3
+#: A floating segment bounded by cliffs is judged as a ghost only up to this many points.
+_MAX_GHOST_RUN = 64
+#: Points over which the local spacing of a line is a running median.
+_SPACING_WINDOW = 9
+
+
+def _line_noise(p: np.ndarray) -> float:
+    """Robust per-point noise of an ordered line from its second differences, metres.
+
+    The noise of a laser line is along the viewing ray, so ``p[i-1] - 2 p[i] + p[i+1]`` is
+    about one-dimensional with variance 6 sigma^2 (curvature over two steps is far smaller).
+    The smaller of that and the same over two-point steps is taken, so that two interleaved
+    layers (see :func:`_ghost_mask`) do not pass for noise; 0.6 is the ratio of the median of
+    that minimum to the median of one of them for correlated normal noise.
+    """
+    if p.shape[0] < 5:
+        return 0.0
+    stride = int(np.clip(p.shape[0] // 200, 1, 8))  # a median needs no more than 200
+    c = p[2:-2:stride]
+    dd = p[1:-3:stride] - 2.0 * c + p[3:-1:stride]
+    dd2 = p[:-4:stride] - 2.0 * c + p[4::stride]
+    small = np.minimum(np.einsum("ij,ij->i", dd, dd), np.einsum("ij,ij->i", dd2, dd2))
+    return math.sqrt(_median(small)) / (0.6 * 0.6745 * math.sqrt(6.0))
+
+
+def _may_have_layers(p: np.ndarray, step: np.ndarray, floor: float) -> bool:
+    """Whether two steps of an ordered line longer than ``floor`` and of opposite direction
+    lie within :data:`_MAX_GHOST_RUN` + 1 points of each other (cheap gate of
+    :func:`_ghost_mask`). ``step`` (m-1,) is the length of each step, metres."""
+    long_steps = np.flatnonzero(step > floor)
+    if long_steps.size < 2:
+        return False
+    if long_steps.size > 256:
+        return True
+    d = p[long_steps + 1] - p[long_steps]
+    close = np.abs(long_steps[:, None] - long_steps[None, :]) <= _MAX_GHOST_RUN + 1
+    return bool(np.any(close & (d @ d.T < 0.0)))
+
+
+def _ghost_mask(p: np.ndarray, cliff: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points of an ordered line that lie off the line's surface: a second layer, or spikes.
+
+    Parameters
+    ----------
+    p : (m, 3) float64, metres, in line order
+    cliff : (m,) float64, metres
+        A step from point ``i`` longer than ``cliff[i]`` is a cliff, not surface.
+
+    Returns
+    -------
+    ghost, spike : (m,) bool each
+        Second layers and floating runs; runs of one or two points the surface bridges.
+
+    A laser-line scanner returns one point per camera column, so along a line the surface is
+    one chain of points, each a short step from the next. Points are chained by
+    mutual-nearest links reaching up to :data:`_CHAIN_REACH` points ahead; these chains are
+    not surface:
+
+    - a chain interleaved with a larger one that runs on beyond it on one side at least:
+      a second return beside the true one in the same columns (ghost, multipath); or a run
+      of one or two points that the surrounding chain bridges (a spike). Dropped when most
+      of its points are beyond the cliff level from every point of other chains nearby.
+    - a contiguous run of at most :data:`_MAX_GHOST_RUN` points (and half the line) between
+      two cliffs of
+      opposite direction and similar size, whose outer neighbours agree with each other:
+      the chord between them continues the surface on either side and is as long as the
+      run plus its two steps, and the run is parallel to it and runs along it at its ends.
+      That is a copy of the missing piece of surface displaced along the viewing rays: a
+      ghost that replaced the true returns. (A real feature with walls parallel to the rays
+      looks the same to one line; the slicer's layer rule and other passes see real ones.)
+
+    Only the points within reach of a cliff are examined (windows about the cliffs), so a
+    clean line costs one pass.
+    """
+    m = p.shape[0]
+    ghost = np.zeros(m, dtype=bool)
+    spike = np.zeros(m, dtype=bool)
+    if m < 4:
+        return ghost, spike
+    d = p[1:] - p[:-1]
+    cliffs = np.flatnonzero(np.sqrt(np.einsum("ij,ij->i", d, d)) > cliff[:-1])
+    # Every layer or run off the surface leaves it by a cliff and comes back by an opposite
+    # one within the longest run; a dropout or the silhouette of a wide part does not.
+    pair = np.einsum("ij,ij->i", d[cliffs[:-1]], d[cliffs[1:]]) < 0.0
+    pair &= cliffs[1:] - cliffs[:-1] <= _MAX_GHOST_RUN + 1
+    if not pair.any():
+        return ghost, spike
+    steep = np.zeros(m - 1, dtype=bool)
+    steep[cliffs[:-1][pair]] = True
+    steep[cliffs[1:][pair]] = True
+    # Windows: points within half the longest run (plus the reach) of a cliff step; a run
+    # between two cliffs is then covered by their windows, which merge.
+    w = _MAX_GHOST_RUN // 2 + _CHAIN_REACH + 1
+    c = np.concatenate([[0], np.cumsum(steep)])
+    i = np.arange(m)
+    active = c[np.minimum(i + w, m - 1)] - c[np.maximum(i - w - 1, 0)] > 0
+    sub = np.flatnonzero(active)
+    q = p[sub]
+    cl = cliff[sub]
+    mq = sub.size
+    seg = np.concatenate([[0], np.cumsum(np.diff(sub) > 1)])
+    starts = np.flatnonzero(np.concatenate([[True], seg[1:] != seg[:-1]]))
+    ends = np.concatenate([starts[1:] - 1, [mq - 1]])
+    seg_lo, seg_hi = starts[seg], ends[seg]
+    k_max = _CHAIN_REACH
+    j = np.arange(mq)
+    dist = np.full((k_max, mq), np.inf)
+    back = np.full((k_max, mq), np.inf)
+    for k in range(1, k_max + 1):
+        if mq <= k:
+            break
+        d = q[k:] - q[:-k]
+        dk = np.sqrt(np.einsum("ij,ij->i", d, d))
+        dk[seg[k:] != seg[:-k]] = np.inf  # no link between windows
+        dist[k - 1, :mq - k] = dk
+        back[k - 1, k:] = dk
+    fk = np.argmin(dist, axis=0)
+    fwd = j + fk + 1
+    fd = dist[fk, j]
+    bwd = j - np.argmin(back, axis=0) - 1
+    fwd_c = np.minimum(fwd, mq - 1)
+    link = (fd <= cl) & (fwd < mq) & (bwd[fwd_c] == j)
+    # A chain is a path (one link out, one in, at most): its head is found by pointer
+    # doubling along the links back, and numbers it.
+    src = np.flatnonzero(link)
+    root = np.arange(mq)
+    root[fwd_c[src]] = src
+    for _ in range(max(1, int(mq).bit_length())):
+        nxt = root[root]
+        if np.array_equal(nxt, root):
+            break
+        root = nxt
+    is_head = root == j
+    lab = (np.cumsum(is_head) - 1)[root]
+    n_lab = int(np.count_nonzero(is_head))
+    size = np.bincount(lab, minlength=n_lab)
+    first = np.flatnonzero(is_head)
+    last = np.zeros(n_lab, dtype=np.int64)
+    tails = np.flatnonzero(~link)
+    last[lab[tails]] = tails
+    has_before = first > seg_lo[first]
+    has_after = last < seg_hi[last]
+    before = lab[np.maximum(first - 1, 0)]
+    after = lab[np.minimum(last + 1, mq - 1)]
+
+    # Distance of each point to the nearest point of another chain within the reach.
+    other = np.full(mq, np.inf)
+    for k in range(1, k_max + 1):
+        jj = np.minimum(j + k, mq - 1)
+        other = np.minimum(other, np.where(lab[jj] != lab, dist[k - 1], np.inf))
+        jj = np.maximum(j - k, 0)
+        other = np.minimum(other, np.where(lab[jj] != lab, back[k - 1], np.inf))
+    # Interleaved: most points have another chain's point within the reach; far: most of
+    # those are beyond the cliff level from it.
+    near_pt = np.isfinite(other)
+    near = np.bincount(lab, weights=near_pt, minlength=n_lab)
+    far = np.bincount(lab, weights=near_pt & (other > cl), minlength=n_lab)
+    far = (near >= 0.5 * size) & (far >= 0.5 * near)
+    contiguous = size == last - first + 1
+    # Interleaved with a larger chain that runs on beyond it: that one is the surface.
+    covered = (has_before & (last[before] > first) & (size[before] >= size)) | (
+        has_after & (first[after] < last) & (size[after] >= size))
+    bad = covered & ~contiguous & far
+    bridged = has_before & has_after & (before == after) & (size[before] >= size) & far
+    short = bridged & contiguous
+
+    # Contiguous runs between opposite cliffs whose outer neighbours agree.
+    cand = np.flatnonzero(has_before & has_after & ~bridged & ~bad & (before != after)
+                          & contiguous & (size <= min(_MAX_GHOST_RUN, m // 2)) & (size >= 2))
+    if cand.size:
+        a, b = first[cand], last[cand]
+        pa, pb, pl, pr = q[a], q[b], q[a - 1], q[b + 1]
+        j_in, j_out = pa - pl, pr - pb
+        n_in = np.linalg.norm(j_in, axis=1)
+        n_out = np.linalg.norm(j_out, axis=1)
+        chord = pr - pl
+        n_chord = np.linalg.norm(chord, axis=1)
+        run = pb - pa
+        n_run = np.linalg.norm(run, axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            # Opposite: each cliff is the shift along the ray plus one step along the line,
+            # so the two are 120 deg or more apart when the shift is at least two steps.
+            ok = np.einsum("ij,ij->i", j_in, j_out) < -0.5 * n_in * n_out
+            ok &= (n_in < 2.0 * n_out) & (n_out < 2.0 * n_in)  # similar
+            ok &= (n_in > cl[a - 1]) & (n_out > cl[b])  # cliffs
+            # The run fills the gap: a copy of the missing surface, about as long.
+            step = 0.5 * (cl[a - 1] + cl[b + 1])
+            ok &= np.abs(n_chord - n_run - step) <= step + 0.05 * n_run
+            ok &= np.einsum("ij,ij->i", run, chord) > 0.95 * n_run * n_chord
+            u = chord / n_chord[:, None]
+
+            def along(q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
+                dq = q1 - q0
+                return np.einsum("ij,ij->i", dq, u) > 0.7 * np.linalg.norm(dq, axis=1)
+
+            # The surface on either side runs along the chord, and so do the run's ends.
+            lo = np.maximum(a - 1 - k_max, seg_lo[a])
+            hi = np.minimum(b + 1 + k_max, seg_hi[b])
+            ok &= (lo < a - 1) & (hi > b + 1)
+            ok &= along(q[lo], pl) & along(pr, q[hi])
+            s = np.minimum(k_max, size[cand] - 1)
+            ok &= along(pa, q[a + s]) & along(q[b - s], pb)
+        bad[cand[ok]] = True
+    ghost[sub] = bad[lab]
+    spike[sub] = short[lab]
+    return ghost, spike
+
 
 @dataclass
 class LineCleanStats:
@@ -159,6 +369,8 @@ class LineCleanStats:
 
     ``spacing`` and ``noise`` are the line's median point spacing and robust noise estimate in
     metres (NaN when the line was too short to tell); in a sum they are those of the last line.
+    ``ghosts`` counts points dropped as a second layer off the line's surface (see
+    :func:`clean_line`).
     """
 
     input_count: int = 0
@@ -168,10 +380,11 @@ class LineCleanStats:
     kept: int = 0
     spacing: float = math.nan
     noise: float = math.nan
+    ghosts: int = 0
 
     @property
     def dropped(self) -> int:
-        return self.non_finite + self.spikes + self.fragments
+        return self.non_finite + self.spikes + self.fragments + self.ghosts
 
     def __add__(self, other: LineCleanStats) -> LineCleanStats:
         return LineCleanStats(
@@ -182,10 +395,12 @@ class LineCleanStats:
             self.kept + other.kept,
             other.spacing,
             other.noise,
+            self.ghosts + other.ghosts,
         )
 
     def as_counts(self) -> dict[str, int]:
-        return {"non_finite": self.non_finite, "spike": self.spikes, "fragment": self.fragments}
+        return {"non_finite": self.non_finite, "spike": self.spikes, "fragment": self.fragments,
+                "ghost": self.ghosts}
 
 
 def clean_line_mask(
@@ -196,6 +411,7 @@ def clean_line_mask(
     spike_window: int = 5,
     gap_factor: float = 5.0,
     min_fragment: int = 5,
+    ghost_spacing: float = 2.0,
 ) -> tuple[np.ndarray, LineCleanStats]:
     """Which points of one ordered laser line to keep; see :func:`clean_line`.
 
@@ -208,6 +424,7 @@ def clean_line_mask(
     _check_positive("spike_sigma", spike_sigma)
     _check_positive("spike_spacing", spike_spacing)
     _check_positive("gap_factor", gap_factor)
+    _check_positive("ghost_spacing", ghost_spacing)
     if not (isinstance(spike_window, (int, np.integer)) and spike_window >= 3
             and spike_window % 2 == 1):
         raise ValueError(f"spike_window must be an odd integer >= 3, got {spike_window}")
@@ -221,6 +438,36 @@ def clean_line_mask(
     idx = None if n_finite == n else np.flatnonzero(finite)
     p = (pts if idx is None else pts[idx]).astype(np.float64, copy=False)
     m = p.shape[0]
+    if m >= max(spike_window, 4):
+        # Second layers first: two returns in the same columns defeat a running median.
+        # Spacing per column: where two layers interleave, a column's next point is two
+        # steps on, so the shorter of the one- and two-point steps is taken.
+        delta = p[1:] - p[:-1]
+        step1 = np.sqrt(np.einsum("ij,ij->i", delta, delta))
+        delta = p[2:] - p[:-2]
+        steps = np.minimum(step1[:-1], np.sqrt(np.einsum("ij,ij->i", delta, delta)))
+        positive = steps[steps > 0.0]
+        spacing = _median(positive) if positive.size else 0.0
+        # Every cliff is longer than ``jump``, and a layer or run off the surface needs two
+        # of them: a line without such a pair (most lines) needs no more.
+        floor = ghost_spacing * spacing
+        if spacing > 0.0 and np.count_nonzero(step1 > floor) >= 2:
+            jump = max(spike_sigma * _line_noise(p), floor)
+        else:
+            jump = math.inf
+        if math.isfinite(jump) and _may_have_layers(p, step1, jump):
+            # Local spacing: it grows where the line runs steeply away from the scanner.
+            local = ndimage.median_filter(np.concatenate([steps[:1], steps, steps[-1:]]),
+                                          size=_SPACING_WINDOW, mode="nearest")
+            ghost, spike = _ghost_mask(p, np.maximum(ghost_spacing * local, jump))
+            off = ghost | spike
+            if off.any():
+                stats.ghosts = int(np.count_nonzero(ghost))
+                stats.spikes = int(np.count_nonzero(spike))
+                sub = np.flatnonzero(~off)
+                idx = sub if idx is None else idx[sub]
+                p = p[sub]
+                m = p.shape[0]
     keep_f = np.ones(m, dtype=bool)
 
     if m >= spike_window:
@@ -249,7 +496,7 @@ def clean_line_mask(
         threshold = max(spike_sigma * noise, spike_spacing * spacing)
         spikes = resid > threshold if threshold > 0.0 else np.zeros(m, dtype=bool)
         n_spikes = int(np.count_nonzero(spikes))
-        stats.spikes = n_spikes
+        stats.spikes += n_spikes
         stats.spacing, stats.noise = spacing, noise
 
         if spacing > 0.0:
@@ -293,12 +540,18 @@ def clean_line(
     spike_window: int = 5,
     gap_factor: float = 5.0,
     min_fragment: int = 5,
+    ghost_spacing: float = 2.0,
 ) -> tuple[np.ndarray, LineCleanStats]:
     """Clean one laser line whose points are ordered along the line.
 
     Drops, in this order and counted by reason:
 
     - non-finite points (dropouts some scanners export as NaN);
+    - ghosts: a second layer of points off the line's surface (see :func:`_ghost_mask`):
+      chains of points interleaved with, or bridged by, the surface chain through the same
+      columns, and runs displaced from the surface between two opposite cliffs whose outer
+      neighbours agree. A step is a cliff beyond ``max(spike_sigma * noise,
+      ghost_spacing * spacing)`` (``noise`` from the line's second differences);
     - spikes: points farther from the running median (``spike_window`` points) of the
       coordinates across the line than ``max(spike_sigma * noise, spike_spacing * spacing)``,
       where ``noise`` is the line's robust (MAD) deviation from that median and ``spacing`` its
@@ -313,6 +566,7 @@ def clean_line(
     spike_window : odd int >= 3
     gap_factor : float > 0
     min_fragment : int >= 1
+    ghost_spacing : float > 0
 
     Returns
     -------
@@ -327,6 +581,7 @@ def clean_line(
         spike_window=spike_window,
         gap_factor=gap_factor,
         min_fragment=min_fragment,
+        ghost_spacing=ghost_spacing,
     )
     return pts[keep], stats
 
@@ -463,6 +718,14 @@ def _fill_fraction(inliers: np.ndarray, normal: np.ndarray) -> float:
     return occupied / float(side * side)
 
 
+def _in_plane_extent(points: np.ndarray, normal: np.ndarray) -> float:
+    """Geometric mean of the two in-plane standard deviations of ``points`` (M, 3), metres."""
+    flat = points - points.mean(axis=0)
+    flat -= np.outer(flat @ normal, normal)
+    eig = np.linalg.eigvalsh(flat.T @ flat / points.shape[0])
+    return float(np.sqrt(max(eig[2], 0.0) * max(eig[1], 0.0)))
+
+
 def find_table_plane(
     points: np.ndarray,
     rng: np.random.Generator | int | None = None,
@@ -556,11 +819,7 @@ def find_table_plane(
             continue
         if n_pos < n_off - n_pos:
             normal, offset, dist = -normal, -offset, -dist
-        on = local[inl]
-        flat = on - on.mean(axis=0)
-        flat -= np.outer(flat @ normal, normal)
-        eig = np.linalg.eigvalsh(flat.T @ flat / on.shape[0])
-        area = float(np.sqrt(max(eig[2], 0.0) * max(eig[1], 0.0)))
+        area = _in_plane_extent(local[inl], normal)
         plane = PlaneFit(
             normal=normal,
             offset=float(offset + normal @ centre),

@@ -80,8 +80,10 @@ def end_face_mask(
 
     A face is a plane normal to the axis: its points inside the rim (``rho`` well below the
     radius) share one axial coordinate. The face's z is the median z of such points near each
-    end; the face points are those within ``4 * noise + 20 um`` of it and more than
-    ``4 * noise`` inside the rim, so lateral points at the very edge stay.
+    end; the face points are those within ``4 * noise + 20 um`` of it (widened to the face's
+    measured thickness, the 99.5 % quantile of the interior points' distance in a band five
+    times that, plus 2 noise: passes registered apart along the axis thicken a face) and more
+    than ``4 * noise`` inside the rim, so lateral points at the very edge stay.
 
     Parameters
     ----------
@@ -121,14 +123,21 @@ def end_face_mask(
         on_face = candidates & (np.abs(z - face_z) <= tolerance)
         if np.count_nonzero(on_face) < 0.5 * np.count_nonzero(candidates):
             continue
+        # Passes registered a few tens of um apart along the axis (or a slightly tilted axis)
+        # make the face thicker than the noise: the slab is widened to the face's measured
+        # thickness, from the interior points in a band several times the first one.
+        wide = candidates & (np.abs(z - face_z) <= max(5.0 * tolerance, 3e-4))
+        thickness = float(np.quantile(np.abs(z[wide] - face_z), 0.995))
+        half = max(tolerance, thickness + 2.0 * noise)
+        on_face = candidates & (np.abs(z - face_z) <= half)
         mask |= on_face
         counts[name] = int(np.count_nonzero(on_face))
         # Rim points of the face within the noise of the radius cannot be told from lateral
         # surface: the slab the face occupies is left out of the slices.
         if name == "top_face":
-            slab[1] = min(slab[1], face_z - tolerance)
+            slab[1] = min(slab[1], face_z - half)
         else:
-            slab[0] = max(slab[0], face_z + tolerance)
+            slab[0] = max(slab[0], face_z + half)
     return mask, counts, (slab[0], slab[1])
 
 

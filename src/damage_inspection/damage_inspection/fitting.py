@@ -515,10 +515,12 @@ def fit_cylinder(
             sigma = max(_MAD_TO_SIGMA * float(np.median(np.abs(near - np.median(near)))),
                         1e-9 * diag)
 
-    if sigma > max_noise_ratio * noise0:
+    # Noise-free data has noise0 == 0: compare against the same numerical floor as sigma.
+    noise_floor = max(noise0, 1e-9 * diag)
+    if sigma > max_noise_ratio * noise_floor:
         return FailedFit(
             f"no cylinder: the best candidate (radius {radius * 1e3:.3f} mm) leaves residuals "
-            f"of {sigma * 1e6:.1f} um, {sigma / noise0:.1f} times the local noise "
+            f"of {sigma * 1e6:.1f} um, {sigma / noise_floor:.1f} times the local noise "
             f"({noise0 * 1e6:.1f} um)",
             n_total,
         )

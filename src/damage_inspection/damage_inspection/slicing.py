@@ -492,7 +492,9 @@ def build_deviation_map(
         apart are interpolated, metres, >= 0 (default 0.5 mm). Larger holes stay NaN.
     max_deviation : float or None
         Points farther than this from the nominal radius are not part of the lateral surface
-        (end faces, fixtures, stray returns) and are ignored, metres, > 0. Default 0.2 * radius.
+        (end faces, fixtures, stray returns) and are ignored, metres, > 0. Default 0.2 * radius
+        outside and 0.5 * radius inside (a flat or a gouge can cut deep; nothing real stands
+        that proud).
     detrend : bool
         Estimate the robust low-order background (:func:`robust_background`).
 
@@ -512,8 +514,11 @@ def build_deviation_map(
         raise ValueError(f"min_fill must be in (0, 1], got {min_fill}")
     if not math.isfinite(float(max_gap)) or max_gap < 0.0:
         raise ValueError(f"max_gap must be a finite number >= 0 m, got {max_gap}")
-    max_dev = 0.2 * radius if max_deviation is None else _positive("max_deviation",
-                                                                   max_deviation)
+    if max_deviation is None:
+        # Material can be cut far deeper (a flat, a gouge) than it can stand proud.
+        max_out, max_in = 0.2 * radius, 0.5 * radius
+    else:
+        max_out = max_in = _positive("max_deviation", max_deviation)
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3), got {pts.shape}")
@@ -529,7 +534,7 @@ def build_deviation_map(
         z, ang, rho = frame.to_cylindrical(pts)
         dev = rho - radius
     # Non-finite input rows come out as NaN z or rho; the comparisons below drop them.
-    on_surface = np.abs(dev) <= max_dev
+    on_surface = (dev <= max_out) & (dev >= -max_in)
     finite = np.isfinite(z)
     keep = on_surface & finite
     n_bad = int(z.size - np.count_nonzero(finite & np.isfinite(dev)))
@@ -542,8 +547,9 @@ def build_deviation_map(
         keep = keep & (z >= z_lo) & (z <= z_hi)
     n_off = int(dev.size - np.count_nonzero(on_surface)) - n_bad
     if n_off:
-        warnings.append(f"{n_off} points farther than {max_dev * 1e3:.3g} mm from the nominal "
-                        "radius ignored (not lateral surface)")
+        warnings.append(f"{n_off} points more than {max_out * 1e3:.3g} mm outside or "
+                        f"{max_in * 1e3:.3g} mm inside the nominal radius ignored (not lateral "
+                        "surface)")
     if not keep.all():
         z, ang, dev = z[keep], ang[keep], dev[keep]
     if z.size == 0:

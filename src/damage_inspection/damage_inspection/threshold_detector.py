@@ -40,6 +40,8 @@ MIN_TOLERANCE = 3.0 * ARM_VOLUMETRIC_ERROR
 #: chance cluster of 5 touching noise bins is vanishingly rare.
 MIN_CORE_BINS = 5
 _EIGHT = np.ones((3, 3), dtype=bool)
+#: Bins a region grows beyond its core and its thick (3 x 3 wide) part, see hysteresis_regions.
+_FRINGE_BINS = 3
 
 
 @dataclass
@@ -156,6 +158,16 @@ def _dilate_wrapped(mask: np.ndarray, radius: int) -> np.ndarray:
     return out[:, radius:radius + mask.shape[1]]
 
 
+def _open_wrapped(mask: np.ndarray) -> np.ndarray:
+    """Binary opening by a 3 x 3 square, wrapping in angle, edges replicated in z: what is
+    left is the union of the 3 x 3 blocks that fit in ``mask``."""
+    pad = np.pad(mask, ((1, 1), (0, 0)), mode="edge")
+    pad = np.concatenate([pad[:, -1:], pad, pad[:, :1]], axis=1)
+    eroded = ndimage.minimum_filter(pad, size=3, mode="nearest")
+    opened = ndimage.maximum_filter(eroded, size=3, mode="nearest")
+    return opened[1:-1, 1:-1]
+
+
 def hysteresis_regions(residual: np.ndarray, high: float, low: float | np.ndarray,
                        min_core_bins: int, bridge: int = 1, observed: np.ndarray | None = None
                        ) -> tuple[np.ndarray, np.ndarray]:
@@ -168,7 +180,9 @@ def hysteresis_regions(residual: np.ndarray, high: float, low: float | np.ndarra
         Core level: bins with ``|r| > high`` (metres).
     low : float or (n_slices, n_angles) array
         Growth level (< high): a region is the connected set of same-sign bins with
-        ``|r| > low`` that contains at least ``min_core_bins`` core bins.
+        ``|r| > low`` that contains at least ``min_core_bins`` core bins; it reaches at most
+        :data:`_FRINGE_BINS` bins beyond its core and the parts of that set at least 3 x 3
+        bins wide (thin streaks of noise bins do not carry it away).
     min_core_bins : int
         Least number of core bins, counting only ``observed`` ones when given: interpolated
         bins copy their neighbours, so one stray point in a sparse scan would otherwise
@@ -190,7 +204,15 @@ def hysteresis_regions(residual: np.ndarray, high: float, low: float | np.ndarra
     with np.errstate(invalid="ignore"):
         for sign in (-1, 1):
             r = sign * residual
-            grown, n = label_wrapped(r > low)
+            # Growth runs freely through areas at least 3 x 3 bins wide (a damage's flank),
+            # and only _FRINGE_BINS bins beyond them and beyond the core (a narrow scratch is
+            # its core and that fringe): a thin streak of noise bins just above the level (a
+            # laser line's drift, a pass boundary) would otherwise lead a region far off.
+            above = r > low
+            grown = (r > high) | _open_wrapped(above)
+            for _ in range(_FRINGE_BINS):
+                grown |= _dilate_wrapped(grown, 1) & above
+            grown, n = label_wrapped(grown)
             if n == 0:
                 continue
             is_core = r > high
