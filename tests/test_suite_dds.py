@@ -92,6 +92,9 @@ def test_suite_replays_the_validation_part_and_reports_its_damage(
         reports = receive_reports(
             lambda rs: any(r.scan_id == "validation_part" for r in rs), 90)
         restarts = launcher.restarts()
+        # One log line per range from the publisher (its output may trail the message).
+        wait_for(lambda: "validation_part" in tap.text("damage_publisher"), 10,
+                 "the damage publisher's log")
     finally:
         codes = launcher.stop()
     assert reports, "no DamageReport within 90 s:\n" + (tmp_path / "suite.log").read_text()
@@ -125,8 +128,8 @@ def test_suite_replays_the_validation_part_and_reports_its_damage(
     for want in truth.ranges:
         inside |= (z >= want.z_start) & (z <= want.z_end)
     assert np.mean((prob >= 0.5) == inside) > 0.95
-    # Every node logged its part and all of them stopped on SIGINT.
-    assert "validation_part" in tap.text("damage_publisher")
+    assert tap.text("damage_publisher").count("  #") == len(report.ranges)
+    # All of them stopped on SIGINT.
     assert all(code is not None for code in codes.values())
 
 
