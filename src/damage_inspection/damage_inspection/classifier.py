@@ -58,6 +58,12 @@ FORMAT_VERSION = 1
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "slice_lstm.pt"
 #: Absolute deviation scale of the absolute-scale inputs, metres.
 _ABS_SCALE = 1e-5
+#: Least noise scale the inputs are normalised by, metres (the training maps' least
+#: ``map_sigma`` was 2.9 um; 1 % of them were below 3.4 um).
+SIGMA_FLOOR = 3e-6
+#: Columns of :data:`FEATURE_NAMES` proportional to 1 / map_sigma (rescaled to the floor).
+_LINEAR_COLUMNS = tuple(i for i, n in enumerate(FEATURE_NAMES)
+                        if n.endswith("_dev") or n.startswith(("robust", "row_", "col_")))
 
 
 class ModelError(ValueError):
@@ -73,11 +79,17 @@ def compress(x: np.ndarray, knee: float = 3.0) -> np.ndarray:
     return np.sign(x) * knee * np.log1p(np.abs(x) / knee)
 
 
-def _map_scale(dmap: DeviationMap) -> float:
+def _raw_scale(dmap: DeviationMap) -> float:
     for s in (dmap.map_sigma, dmap.noise_sigma):
         if math.isfinite(s) and s > 0:
             return float(s)
-    return 1e-6
+    return SIGMA_FLOOR
+
+
+def _map_scale(dmap: DeviationMap) -> float:
+    # Never below the least map noise of the training scans: a noiseless map (the thesis's
+    # ordered grid) would otherwise make every deviation look like hundreds of sigmas.
+    return max(_raw_scale(dmap), SIGMA_FLOOR)
 
 
 def slice_profiles(dmap: DeviationMap, length: int = PROFILE_LEN) -> np.ndarray:
@@ -133,6 +145,8 @@ def slice_scalars(dmap: DeviationMap, features: np.ndarray) -> np.ndarray:
                          f"got {features.shape}")
     out = np.zeros((n, N_SCALARS), np.float32)
     feats = np.nan_to_num(features, nan=0.0, posinf=1e6, neginf=-1e6)
+    # wavelets.slice_features divides by the map noise itself: bring it to the floored scale.
+    feats[:, list(_LINEAR_COLUMNS)] *= np.float32(_raw_scale(dmap) / _map_scale(dmap))
     out[:, :len(FEATURE_NAMES)] = compress(feats)
     out[:, list(_FRACTION_COLUMNS)] = feats[:, list(_FRACTION_COLUMNS)]
     sigma = _map_scale(dmap)
@@ -311,8 +325,8 @@ def predict(model: SliceLSTM, profiles: np.ndarray, scalars: np.ndarray) -> np.n
         return torch.softmax(logits[0], dim=1)[:, 1].numpy().astype(np.float32)
 
 
-def _classify_slices(dmap: DeviationMap, features: np.ndarray, model_path: str | Path = ""
-                     ) -> np.ndarray:
+def classify_slices(dmap: DeviationMap, features: np.ndarray, model_path: str | Path = ""
+                    ) -> np.ndarray:
     """Damage probability of every slice of ``dmap`` (the pipeline's classify hook).
 
     Parameters
@@ -339,9 +353,3 @@ def _classify_slices(dmap: DeviationMap, features: np.ndarray, model_path: str |
     return predict(model, slice_profiles(dmap, model.config.profile_len),
                    slice_scalars(dmap, features))
 
-
-def __getattr__(name: str) -> Any:
-    # TEMPORARY until the shipped model exists: the pipeline falls back to threshold.
-    if name == "classify_slices" and DEFAULT_MODEL.is_file():
-        return _classify_slices
-    raise AttributeError(name)

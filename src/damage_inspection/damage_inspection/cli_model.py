@@ -16,6 +16,8 @@ from damage_inspection.evaluation import EVAL_SEED_BASE, TRAIN_SEED_BASE
 
 #: Version of the model card layout and of the training recipe.
 CARD_VERSION = "1.0"
+#: Largest |fitted - true| origin offset along the axis of a training scan, metres.
+MAX_FRAME_DZ = 2e-4
 #: The shipped weights (as classifier.DEFAULT_MODEL, without importing torch for --help).
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "slice_lstm.pt"
 
@@ -48,6 +50,12 @@ def train_command(args: argparse.Namespace) -> int:
     files = training.generate_dataset(seeds, args.cache, spec, progress=log)
     t_data = time.perf_counter() - t0
     scans = training.load_dataset(files)
+    # A fit whose origin is far off the truth (it happens on short, wide parts) would teach
+    # shifted labels: leave such scans out.
+    keep = [i for i, sc in enumerate(scans) if abs(float(sc["frame_dz"])) <= MAX_FRAME_DZ]
+    dropped = [int(files[i].stem.rsplit("_", 1)[1]) for i in range(len(files)) if i not in keep]
+    files = [files[i] for i in keep]
+    scans = [scans[i] for i in keep]
     rng = np.random.default_rng(args.seed)
     order = rng.permutation(len(scans))
     n_val = max(1, int(round(args.val_fraction * len(scans))))
@@ -98,6 +106,7 @@ def train_command(args: argparse.Namespace) -> int:
             "val_seeds": [file_seeds[i] for i in sorted(val_idx)],
             "evaluation_seed_base": EVAL_SEED_BASE,
             "train_slices": hist["train_slices"],
+            "dropped_seeds_frame_offset": dropped,
             "frame_dz_mm_abs_max": float(max(abs(float(s["frame_dz"])) for s in scans) * 1e3),
         },
         "training": {"params": hist["params"], "steps_per_epoch": hist["steps_per_epoch"],

@@ -34,12 +34,11 @@ NOISE_BINS = (5e-6, 10e-6, 20e-6, 35e-6, 50e-6)
 DEPTH_BINS = (0.0, 50e-6, 200e-6, 1e-3, 1.0)
 DETECTORS = ("lstm", "threshold")
 
-#: The thesis's figures (DESIGN.md section 4; thesis Tables 6.1-6.5, 6.2.5, 7.2).
+#: The thesis's figures (DESIGN.md section 4; thesis Tables 6.1-6.5, 6.2.5, 8.1).
 THESIS = {
-    "slice_accuracy": "73-98 % (Tables 6.1-6.3, 6.5; one network 60-75 %)",
-    "boundary_error": "mostly 0.05-0.7 mm, up to 2.2 mm (8.1); whole regions missed "
-                      "(Table 6.2 LSTM4: 4.05 and 29.05 mm)",
-    "noise": "no detection once scanner noise reaches 0.05 mm (6.2.5)",
+    "slice_accuracy": "73-98 % (one network 60-75 %)",
+    "boundary_error": "0.05-0.7 mm, up to 2.2 mm; whole regions missed",
+    "noise": "no detection at 0.05 mm noise",
 }
 
 
@@ -59,7 +58,7 @@ class CaseResult:
 def score_points(points: np.ndarray, truth: Sequence[DamageRange], name: str,
                  noise_sigma: float, model_path: str = "", seed: int = 0) -> CaseResult:
     """Run the pipeline once on ``points`` and score both detectors against ``truth``."""
-    from damage_inspection.classifier import _classify_slices as classify_slices
+    from damage_inspection.classifier import classify_slices
     from damage_inspection.pipeline import DetectParams, detect_points
     from damage_inspection.ranges import extract_ranges
 
@@ -261,7 +260,7 @@ def thesis_table(cases: Sequence[CaseResult]) -> str:
     for c in cases:
         groups.setdefault(c.name, []).append(c)
     for name, sub in groups.items():
-        thesis = THESIS["noise"] if "50 um" in name and "random" in name else (
+        thesis = THESIS["noise"] if "50 um" in name else (
             THESIS["slice_accuracy"] + "; " + THESIS["boundary_error"])
         for d in DETECTORS:
             s = summarise([c.metrics[d] for c in sub])

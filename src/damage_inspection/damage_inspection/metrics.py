@@ -3,8 +3,10 @@
 All inputs are SI (metres, radians); the summaries report millimetres and degrees, as the
 evaluation table does. A detected range *matches* a true damage when their z intervals and
 their angle intervals both overlap (angle intervals may wrap through 0: ``end < start``).
-Matching is one-to-one, greedy by overlap; a true damage covered by several detections (a
-damage split in two) counts as found, the extra pieces neither as false alarms nor as misses.
+Recall counts the true damages that some detection overlaps, precision the detections that
+overlap some true damage (so one range over two touching damages finds both, and a damage
+split in two is no false alarm); boundary, angle and depth errors come from one-to-one
+matches, greedy by overlap, so a merged or split range shows up there.
 """
 
 from __future__ import annotations
@@ -149,7 +151,9 @@ def scan_metrics(pred_slices: np.ndarray, true_slices: np.ndarray,
     matches, covering = match_ranges(detected, truth)
     m = ScanMetrics(slice_confusion(pred_slices, true_slices), len(truth), len(detected),
                     len(matches), len(detected) - len(covering))
-    matched_t = {j for _, j in matches}
+    # Recall counts every true damage some detection overlaps (DESIGN.md section 4); the
+    # boundary and depth errors come from the one-to-one best matches.
+    matched_t = {j for j, t in enumerate(truth) if any(_overlaps(d, t) for d in detected)}
     for i, j in matches:
         d, t = detected[i], truth[j]
         m.z_errors += [abs(d.z_start - t.z_start), abs(d.z_end - t.z_end)]
@@ -185,7 +189,7 @@ def summarise(scans: Sequence[ScanMetrics], undamaged: Sequence[bool] | None = N
     acc, f1 = accuracy_f1(c)
     n_true = sum(s.n_true for s in scans)
     n_det = sum(s.n_detected for s in scans)
-    n_match = sum(s.n_matched for s in scans)
+    n_match = sum(sum(s.found) for s in scans)
     n_false = sum(s.n_false for s in scans)
     z = [e for s in scans for e in s.z_errors]
     a = [e for s in scans for e in s.angle_errors]

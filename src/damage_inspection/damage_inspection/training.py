@@ -195,16 +195,24 @@ def generate_scan(seed: int, spec: DataSpec | None = None) -> dict[str, Any] | N
 def generate_dataset(seeds: Sequence[int], cache: str | Path = DEFAULT_CACHE,
                      spec: DataSpec | None = None,
                      progress: Callable[[str], None] | None = None) -> list[Path]:
-    """Generate (or reuse from ``cache``) one ``.npz`` per seed; returns the files made."""
+    """Generate (or reuse from ``cache``) one ``.npz`` per seed; returns the files made.
+
+    A seed whose scan gave no deviation map (no cylinder found) leaves a ``.failed`` marker
+    and is skipped from then on.
+    """
     cache = Path(cache)
     cache.mkdir(parents=True, exist_ok=True)
     files: list[Path] = []
     t0 = time.perf_counter()
     for i, seed in enumerate(seeds):
         path = cache / f"scan_{int(seed):07d}.npz"
+        failed = path.with_suffix(".failed")
+        if failed.is_file():
+            continue  # the pipeline found no cylinder in this scan before: do not retry
         if not path.is_file():
             arrays = generate_scan(int(seed), spec)
             if arrays is None:
+                failed.write_text("no deviation map (the fit failed)\n")
                 continue
             tmp = path.with_suffix(".tmp.npz")
             np.savez_compressed(tmp, **arrays)

@@ -1,0 +1,190 @@
+"""Tests for classifier: features, save/load, refused files, the shipped model."""
+
+from __future__ import annotations
+
+import math
+import pickle
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from damage_inspection import classifier
+from damage_inspection.classifier import (
+    DEFAULT_MODEL,
+    ModelConfig,
+    ModelError,
+    SliceLSTM,
+    load_model,
+    save_model,
+    slice_profiles,
+    slice_scalars,
+)
+from damage_inspection.metrics import match_ranges
+from damage_inspection.slicing import DeviationMap
+from damage_inspection.wavelets import FEATURE_NAMES, slice_features
+
+torch.set_num_threads(2)
+
+
+def _map(residual: np.ndarray, sigma: float) -> DeviationMap:
+    n_slices, n_ang = residual.shape
+    finite = np.isfinite(residual)
+    return DeviationMap(
+        deviation=residual.astype(np.float32), counts=finite.astype(np.int32),
+        observed=finite, z_edges=np.arange(n_slices + 1) * 5e-5, angle_bins=n_ang,
+        slice_pitch=5e-5, radius=0.0125, noise_sigma=sigma,
+        coverage=float(finite.mean()) if finite.size else 0.0, map_sigma=sigma)
+
+
+@pytest.mark.parametrize("n_ang", [360, 1000, 7000])
+def test_profiles_pool_sign_preserving_with_mask(n_ang):
+    sigma = 1e-5
+    r = np.zeros((3, n_ang))
+    r[0, 5] = -10 * sigma       # one deep bin survives pooling, with its sign
+    r[1, n_ang // 2] = 4 * sigma
+    r[1, n_ang // 2 + 1] = -2 * sigma
+    r[2, : n_ang // 4] = np.nan  # a quarter unseen
+    p = slice_profiles(_map(r, sigma))
+    assert p.shape == (3, 2, classifier.PROFILE_LEN) and p.dtype == np.float32
+    assert p[0, 0].min() == pytest.approx(float(classifier.compress(-10.0)))
+    assert p[0, 0].max() == 0.0
+    assert p[1, 0].max() == pytest.approx(float(classifier.compress(4.0)))
+    assert np.all(np.isfinite(p))
+    assert p[2, 1].mean() == pytest.approx(0.75, abs=0.02)
+    assert np.all(p[:2, 1] == 1.0)
+    with pytest.raises(ValueError, match="length"):
+        slice_profiles(_map(r, sigma), length=2)
+
+
+def test_features_are_noise_normalised():
+    rng = np.random.default_rng(0)
+    base = rng.standard_normal((50, 400))
+    a = _map(base * 5e-6, 5e-6)
+    b = _map(base * 5e-5, 5e-5)
+    np.testing.assert_allclose(slice_profiles(a), slice_profiles(b), atol=1e-5)
+    sa = slice_scalars(a, slice_features(a))
+    sb = slice_scalars(b, slice_features(b))
+    k = len(FEATURE_NAMES)
+    np.testing.assert_allclose(sa[:, :k], sb[:, :k], atol=1e-4)
+    assert sa[0, k] == pytest.approx(math.log10(0.5), abs=1e-6)
+    assert sb[0, k] == pytest.approx(math.log10(5.0), abs=1e-6)
+    with pytest.raises(ValueError, match="features"):
+        slice_scalars(a, np.zeros((3, k)))
+
+
+def _tiny():
+    torch.manual_seed(0)
+    return SliceLSTM(ModelConfig(hidden=4, conv_channels=3)).eval()
+
+
+def _inputs(t=30):
+    rng = np.random.default_rng(1)
+    return (rng.normal(size=(t, 2, classifier.PROFILE_LEN)).astype(np.float32),
+            rng.normal(size=(t, classifier.N_SCALARS)).astype(np.float32))
+
+
+def test_save_load_round_trip(tmp_path):
+    model = _tiny()
+    path = save_model(model, tmp_path / "m.pt", {"note": "test", "val": [1.0, 2.0]})
+    loaded, meta = load_model(path)
+    assert meta == {"note": "test", "val": [1.0, 2.0]}
+    assert loaded.config == model.config and not loaded.training
+    prof, sca = _inputs()
+    p0 = classifier.predict(model, prof, sca)
+    p1 = classifier.predict(loaded, prof, sca)
+    np.testing.assert_array_equal(p0, p1)
+    assert p0.shape == (30,) and np.all((p0 >= 0) & (p0 <= 1))
+    assert classifier.predict(loaded, prof[:0], sca[:0]).shape == (0,)
+    # The file is a plain weights-only file.
+    assert isinstance(torch.load(path, weights_only=True)["state_dict"], dict)
+
+
+class _Evil:
+    def __reduce__(self):
+        import os
+        return (os.system, ("touch EVIL_MARKER_SHOULD_NOT_EXIST",))
+
+
+def _blob(model):
+    return {"format": classifier.FORMAT, "version": classifier.FORMAT_VERSION,
+            "config": dict(model.config.__dict__), "scalar_names": list(classifier.SCALAR_NAMES),
+            "state_dict": model.state_dict(), "metadata": {}}
+
+
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol")
+def test_refused_files(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    model = _tiny()
+    cases = {}
+    blob = _blob(model)
+    blob["state_dict"] = {**model.state_dict(), "extra.weight": torch.zeros(2)}
+    cases["wrong_keys.pt"] = blob
+    blob = _blob(model)
+    blob["config"] = {**blob["config"], "hidden": 5}
+    cases["wrong_shapes.pt"] = blob
+    cases["foreign.pt"] = {"state_dict": model.state_dict()}
+    blob = _blob(model)
+    blob["scalar_names"] = ["a"]
+    cases["other_features.pt"] = blob
+    for name, b in cases.items():
+        torch.save(b, tmp_path / name)
+    with open(tmp_path / "evil.pt", "wb") as f:
+        pickle.dump({"format": classifier.FORMAT, "x": _Evil()}, f)
+    torch.save({"format": classifier.FORMAT, "x": _Evil()}, tmp_path / "evil_torch.pt")
+    (tmp_path / "garbage.pt").write_bytes(np.random.default_rng(0).bytes(4000))
+    (tmp_path / "empty.pt").write_bytes(b"")
+    messages = {"wrong_keys.pt": "do not fit", "wrong_shapes.pt": "do not fit",
+                "foreign.pt": "marker", "other_features.pt": "other features",
+                "evil.pt": "not a slice-LSTM", "evil_torch.pt": "not a slice-LSTM",
+                "garbage.pt": "not a slice-LSTM", "empty.pt": "not a slice-LSTM",
+                "missing.pt": "no such"}
+    for name, msg in messages.items():
+        with pytest.raises(ModelError, match=msg) as err:
+            load_model(tmp_path / name)
+        assert name in str(err.value)
+        assert isinstance(err.value, ValueError)
+    assert not (tmp_path / "EVIL_MARKER_SHOULD_NOT_EXIST").exists()
+
+
+def test_shipped_model_loads_and_is_small():
+    model, meta = load_model(DEFAULT_MODEL)
+    assert DEFAULT_MODEL.stat().st_size < 2_000_000
+    assert meta["card"]["validation"]["f1"] > 0.75
+    prof = np.zeros((2000, 2, model.config.profile_len), np.float32)
+    sca = np.zeros((2000, classifier.N_SCALARS), np.float32)
+    best = math.inf
+    for _ in range(3):
+        t = time.perf_counter()
+        classifier.predict(model, prof, sca)
+        best = min(best, time.perf_counter() - t)
+    assert best < 0.3  # 2000 slices (a 100 mm part): 0.015 s on an idle core, 2 threads
+
+
+def test_shipped_model_finds_a_dent_in_the_pipeline():
+    from damage_inspection.damage_shapes import make_damage
+    from damage_inspection.pipeline import DetectParams, detect_points
+    from damage_inspection.simulator import PartSpec, ScanSpec, simulate_scan
+
+    part = PartSpec(8e-3, 16e-3, [make_damage("dent", z_center=8e-3, angle_center=2.0,
+                                              width=3e-3, height=2e-3, depth=2.5e-4)])
+    scan = simulate_scan(part, scan=ScanSpec(target_points=120_000), rng=5)
+    res = detect_points(scan.points(), DetectParams())
+    assert res.report.detector == "lstm"
+    prob = res.classification.probability
+    z = res.slices.dmap.z_centers
+    inside = (z > 7.3e-3) & (z < 8.7e-3)
+    far = (np.abs(z - 8e-3) > 2e-3) & (z > 1e-3) & (z < 15e-3)
+    assert prob[inside].mean() > 0.9
+    assert prob[far].max() < 0.5
+    z_damaged = z[prob >= 0.5]
+    assert abs(z_damaged[0] - 7e-3) < 1e-4 and abs(z_damaged[-1] - 9e-3) < 1e-4
+    # The main range is the dent; ranges.py adds one-slice pieces for the rim slices where
+    # no bin stands out (at the largest |deviation| of the slice: not always on the dent).
+    (truth,) = scan.truth.ranges
+    main = max(res.report.ranges, key=lambda r: r.z_end - r.z_start)
+    assert match_ranges([main], [truth])[0]
+    assert all(r.slice_end == r.slice_start for r in res.report.ranges if r is not main)
+    assert abs(main.z_start - 7e-3) < 1.5e-4 and abs(main.z_end - 9e-3) < 1.5e-4
+    assert abs(main.max_depth - 2.5e-4) < 4e-5

@@ -1,0 +1,97 @@
+"""Tests for metrics: slice scores, wrapping angle intervals, range matching, summaries."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from damage_inspection.metrics import (
+    accuracy_f1,
+    angle_error,
+    angle_overlap,
+    match_ranges,
+    scan_metrics,
+    slice_confusion,
+    summarise,
+)
+from damage_inspection.report import DamageRange
+
+DEG = math.pi / 180
+
+
+def rng_(z0, z1, a0, a1, depth=1e-4):
+    return DamageRange(z_start=z0, z_end=z1, angle_start=a0 * DEG, angle_end=a1 * DEG,
+                       max_depth=depth)
+
+
+def test_slice_confusion_and_f1():
+    pred = np.array([1, 1, 0, 0, 1], bool)
+    truth = np.array([1, 0, 1, 0, 1], bool)
+    c = slice_confusion(pred, truth)
+    assert c == {"tp": 2, "fp": 1, "fn": 1, "tn": 1}
+    acc, f1 = accuracy_f1(c)
+    assert acc == pytest.approx(0.6) and f1 == pytest.approx(4 / 6)
+    acc, f1 = accuracy_f1(slice_confusion(np.zeros(3, bool), np.zeros(3, bool)))
+    assert acc == 1.0 and math.isnan(f1)
+    with pytest.raises(ValueError, match="same shape"):
+        slice_confusion(np.zeros(2, bool), np.zeros(3, bool))
+
+
+@pytest.mark.parametrize("a,b,expect", [
+    ((10, 20), (15, 30), 5),
+    ((350, 10), (5, 20), 5),       # a wraps through 0
+    ((350, 10), (340, 355), 5),
+    ((350, 10), (355, 5), 10),     # both wrap
+    ((10, 20), (30, 40), 0),
+    ((350, 10), (20, 340), 0),
+])
+def test_angle_overlap_wraps(a, b, expect):
+    got = angle_overlap((a[0] * DEG, a[1] * DEG), (b[0] * DEG, b[1] * DEG)) / DEG
+    assert got == pytest.approx(expect, abs=1e-9)
+
+
+def test_angle_error_is_circular():
+    assert angle_error(359 * DEG, 1 * DEG) / DEG == pytest.approx(2)
+    assert angle_error(0.0, math.pi) == pytest.approx(math.pi)
+
+
+def test_matching_needs_z_and_angle_overlap_and_is_one_to_one():
+    truth = [rng_(1e-3, 2e-3, 350, 10), rng_(5e-3, 6e-3, 90, 100)]
+    det = [rng_(1.1e-3, 2.05e-3, 355, 8),   # matches truth 0 through the wrap
+           rng_(5e-3, 6e-3, 200, 210),      # right z, wrong angle: a false range
+           rng_(1.5e-3, 1.8e-3, 0, 5)]      # second piece of truth 0: covering, not false
+    matches, covering = match_ranges(det, truth)
+    assert matches == [(0, 0)]
+    assert covering == {0, 2}
+    m = scan_metrics(np.zeros(4, bool), np.zeros(4, bool), det, truth)
+    assert (m.n_matched, m.n_false, m.found) == (1, 1, [True, False])
+    assert sorted(m.z_errors) == pytest.approx([5e-5, 1e-4])
+    assert sorted(np.degrees(m.angle_errors)) == pytest.approx([2, 5])
+
+
+def test_no_detections_and_no_truth():
+    none = scan_metrics(np.zeros(5, bool), np.zeros(5, bool), [], [])
+    miss = scan_metrics(np.zeros(5, bool), np.array([0, 1, 1, 0, 0], bool), [],
+                        [rng_(0, 1e-4, 0, 10)])
+    alarm = scan_metrics(np.array([1, 0, 0, 0, 0], bool), np.zeros(5, bool),
+                         [rng_(0, 5e-5, 0, 10)], [])
+    s = summarise([none, miss, alarm])
+    assert s["true_damages"] == 1 and s["range_recall"] == 0.0
+    assert s["range_precision"] == 0.0 and s["false_ranges"] == 1
+    assert s["undamaged_scans"] == 2 and s["undamaged_with_alarm"] == 1
+    assert math.isnan(s["z_err_median_mm"])
+    assert s["slice_accuracy"] == pytest.approx(12 / 15)
+    empty = summarise([none])
+    assert math.isnan(empty["range_recall"]) and math.isnan(empty["range_precision"])
+
+
+def test_summary_units_mm_deg_um():
+    truth = [rng_(1e-3, 2e-3, 10, 20, depth=2e-4)]
+    det = [rng_(1.1e-3, 2.2e-3, 12, 23, depth=2.1e-4)]
+    s = summarise([scan_metrics(np.ones(3, bool), np.ones(3, bool), det, truth)])
+    assert s["z_err_median_mm"] == pytest.approx(0.15)
+    assert s["angle_err_median_deg"] == pytest.approx(2.5)
+    assert s["depth_err_median_um"] == pytest.approx(10)
+    assert s["slice_f1"] == 1.0 and s["range_recall"] == 1.0
