@@ -202,7 +202,7 @@ def test_bag_folder(tmp_path: Path, with_metadata: bool) -> None:
         assert_same(m, m2)
 
 
-@pytest.mark.parametrize("compression", ["zstd", "none"])
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
 def test_truncated_bag_yields_prefix_and_says_so(tmp_path: Path, compression: str) -> None:
     msgs = _messages(40, 300)
     path = _write(tmp_path / "t.mcap", msgs, compression=compression, chunk_size=20_000)
@@ -235,15 +235,19 @@ def _summary_start(raw: bytes) -> int:
     return int(np.frombuffer(raw[-28:-20], dtype="<u8")[0])
 
 
-def test_truncated_inside_one_big_chunk_salvages_its_front(tmp_path: Path) -> None:
-    # zstd decodes block by block (<= 128 KiB), so the cut must be a few blocks in.
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+def test_truncated_inside_one_big_chunk_salvages_its_front(tmp_path: Path,
+                                                           compression: str) -> None:  # fmt: skip
+    # mcap drops the cut chunk; bagio decodes its front. zstd/lz4 decode block by block
+    # (<= 128 KiB / 64 KiB), so the cut must be a few blocks in.
     msgs = _messages(120, 300)
-    path = _write(tmp_path / "one.mcap", msgs, chunk_size=1 << 30)
+    path = _write(tmp_path / "one.mcap", msgs, compression=compression, chunk_size=1 << 30)
     raw = path.read_bytes()
     (tmp_path / "half.mcap").write_bytes(raw[: _summary_start(raw) // 2])
     reader = read_bag(tmp_path / "half.mcap", strict=False)
     got = list(reader)
     assert reader.truncated and 0.3 * len(msgs) < len(got) < len(msgs)
+    assert [s for _, _, s in got] == [s for _, _, s in msgs[: len(got)]]
 
 
 @pytest.mark.parametrize("cut", [3, 8, 12])
@@ -274,6 +278,14 @@ def test_corrupt_chunk(tmp_path: Path) -> None:
     lenient = read_bag(tmp_path / "bad.mcap", strict=False)
     got = list(lenient)
     assert 0 < len(got) < len(msgs) and not lenient.truncated and "corrupt" in lenient.error
+
+
+def test_unknown_chunk_compression_is_corrupt(tmp_path: Path) -> None:
+    raw = _write(tmp_path / "z.mcap", _messages(2, 10)).read_bytes()
+    at = raw.index(b"\x04\x00\x00\x00zstd")  # the first chunk's compression string
+    (tmp_path / "x.mcap").write_bytes(raw[:at] + b"\x04\x00\x00\x00zstx" + raw[at + 8 :])
+    with pytest.raises(BagError, match=r"x\.mcap: corrupt: unknown chunk compression 'zstx'"):
+        list(read_bag(tmp_path / "x.mcap", strict=False))
 
 
 @pytest.mark.parametrize(

@@ -180,15 +180,40 @@ def test_classifier_probabilities_select_regions():
     assert len(extract_ranges(m, th.slice_probability, damage_mask=th.mask)) == 2
 
 
-def test_damaged_slices_without_a_region_still_give_a_range():
+def test_damaged_slices_over_plain_noise_give_no_range_but_a_warning():
     m = scan([], seed=24, n=300_000)
     prob = np.zeros(m.n_slices)
     prob[100:120] = 1.0
     warnings: list[str] = []
+    assert extract_ranges(m, prob, warnings=warnings) == []
+    assert len(warnings) == 1 and "20 slices labelled damaged show no deviation" in warnings[0]
+
+
+def test_a_shallow_damage_below_tolerance_still_gives_a_range_where_it_is():
+    # 80 um: under the 120 um tolerance floor, but far above the map noise.
+    shallow = Dent(0.012, 2.0, 8e-5, 1.5e-3, 2e-3)
+    m = scan([shallow], seed=26, n=600_000)
+    prob = np.zeros(m.n_slices)
+    prob[(m.z_centers > 0.0105) & (m.z_centers < 0.0135)] = 1.0
+    warnings: list[str] = []
     (rng,) = extract_ranges(m, prob, warnings=warnings)
-    assert (rng.slice_start, rng.slice_end) == (100, 119)
-    assert rng.z_start == pytest.approx(m.z_edges[100]) and rng.max_depth < 6e-5
+    assert rng.kind == report.DENT
+    assert abs(rng.z_start - 0.0105) <= 1e-4 and abs(rng.z_end - 0.0135) <= 1e-4
+    mid = rng.angle_start + ((rng.angle_end - rng.angle_start) % TWO_PI) / 2
+    assert _angle_err(mid, 2.0) <= 3.0
+    assert rng.max_depth == pytest.approx(8e-5, abs=15e-6 + 8e-6)
     assert warnings and "no out-of-tolerance region" in warnings[0]
+
+
+def test_classifier_slices_just_beyond_a_region_keep_the_maps_boundary():
+    dent = Dent(0.010, 1.0, 3e-4, 1.5e-3, 2e-3)
+    m = scan([dent], seed=27)
+    prob = np.zeros(m.n_slices)
+    prob[(m.z_centers > 0.0084) & (m.z_centers < 0.0116)] = 1.0  # two slices too wide
+    warnings: list[str] = []
+    (rng,) = extract_ranges(m, prob, warnings=warnings)
+    assert abs(rng.z_start - 0.0085) <= 1e-4 and abs(rng.z_end - 0.0115) <= 1e-4
+    assert any("keep the deviation map's boundaries" in w for w in warnings)
 
 
 def test_degenerate_and_invalid_inputs():

@@ -14,9 +14,10 @@ What is written is what Jazzy's ``ros2 bag record -s mcap`` writes:
 A path ending in ``.mcap`` is a single file that stands on its own; any other path is a bag
 folder (``<name>_0.mcap`` + ``metadata.yaml``).
 
-Reading uses a small sequential MCAP parser of its own rather than the summary index, so a bag
-cut short (a recorder killed, a copy interrupted) still yields every message before the damage,
-including the complete records inside the last, partial chunk, and says that it was truncated.
+Reading goes through the records in file order with ``mcap``'s ``StreamReader`` rather than the
+summary index, so a bag cut short (a recorder killed, a copy interrupted) still yields every
+message before the damage and says that it was truncated; the whole records at the front of the
+chunk the cut went through, which ``mcap`` drops with it, are decompressed and read too.
 rclpy (``rclpy.serialization``) and the message packages are imported lazily.
 """
 
@@ -25,12 +26,10 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import json
-import mmap
 import os
 import re
 import struct
 import sys
-import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from functools import cache
@@ -53,8 +52,6 @@ __all__ = [
 ]
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-_OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 1, 2, 3, 4, 5, 6
-_OP_DATA_END = 0x0F
 DEFAULT_CHUNK_SIZE = 768 * 1024  # rosbag2's MCAP default
 _DELIMITER = "=" * 80 + "\n"
 #: rmw's "infinite" duration as Jazzy's rosbag2 writes it into offered_qos_profiles.
@@ -439,146 +436,96 @@ class BagWriter:
 
 
 # --------------------------------------------------------------------------------------------
-# reading: a sequential MCAP record parser that survives truncation
+# reading: mcap's StreamReader, plus the front of a chunk that a truncation cut through
 # --------------------------------------------------------------------------------------------
 
 
 @dataclass
-class _Schema:
-    name: str
-    encoding: str
+class _FileState:
+    """The ``mcap.records`` Schema and Channel records of one file read so far, by id."""
+
+    schemas: dict[int, Any] = field(default_factory=dict)
+    channels: dict[int, Any] = field(default_factory=dict)
 
 
-@dataclass
-class _Channel:
-    topic: str
-    schema_id: int
-    message_encoding: str
-    metadata: dict[str, str]
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
 
 
-@dataclass
-class _ScanState:
-    path: Path
-    schemas: dict[int, _Schema] = field(default_factory=dict)
-    channels: dict[int, _Channel] = field(default_factory=dict)
-    messages: int = 0
-    clean_end: bool = False
+def _sort_out(records: Iterable[Any], st: _FileState) -> Iterator[Any]:
+    """Keep schemas and channels in ``st``; yield the messages."""
+    from mcap.records import Channel, Message, Schema
+
+    for rec in records:
+        if isinstance(rec, Message):
+            yield rec
+        elif isinstance(rec, Channel):
+            st.channels[rec.id] = rec
+        elif isinstance(rec, Schema):
+            st.schemas[rec.id] = rec
 
 
-def _str(b: bytes, o: int) -> tuple[str, int]:
-    (n,) = struct.unpack_from("<I", b, o)
-    end = o + 4 + n
-    if end > len(b):
-        raise _CorruptError("string past the end of its record")
-    return b[o + 4 : end].decode("utf-8", errors="replace"), end
+def _salvage_chunk(path: Path, offset: int) -> list[Any]:
+    """The records wholly inside the front of the cut Chunk record at byte ``offset``.
 
-
-def _parse_schema(b: bytes, st: _ScanState) -> None:
-    (sid,) = struct.unpack_from("<H", b, 0)
-    name, o = _str(b, 2)
-    encoding, o = _str(b, o)
-    st.schemas[sid] = _Schema(name, encoding)
-
-
-def _parse_channel(b: bytes, st: _ScanState) -> None:
-    cid, sid = struct.unpack_from("<HH", b, 0)
-    topic, o = _str(b, 4)
-    enc, o = _str(b, o)
-    (mlen,) = struct.unpack_from("<I", b, o)
-    o += 4
-    end = o + mlen
-    meta = {}
-    while o < end:
-        k, o = _str(b, o)
-        v, o = _str(b, o)
-        meta[k] = v
-    st.channels[cid] = _Channel(topic, sid, enc, meta)
-
-
-def _records(b: bytes, st: _ScanState, partial: bool) -> Iterator[tuple[int, int, int, bytes]]:
-    """Schemas/channels are stored in ``st``; messages are yielded as (channel, log, pub, data).
-
-    ``partial``: ``b`` is the salvaged front of a cut chunk; stop quietly at the first record
-    that does not fit.
+    mcap's readers drop a record the file ends inside; for a chunk (768 KiB by rosbag2's
+    default: all of a small bag) that loses every message in it, though zstd and lz4 decode
+    the front of a cut stream. Returns [] when the record at ``offset`` is not a chunk.
     """
-    pos, n = 0, len(b)
-    while pos < n:
-        if pos + 9 > n:
-            if partial:
-                return
-            raise _CorruptError("chunk records end inside a record header")
-        op, length = struct.unpack_from("<BQ", b, pos)
-        start, end = pos + 9, pos + 9 + length
-        if end > n:
-            if partial:
-                return
-            raise _CorruptError(f"chunk record of {length} bytes past the end of its chunk")
+    from mcap.data_stream import ReadDataStream
+    from mcap.exceptions import EndOfFile
+    from mcap.opcode import Opcode
+    from mcap.records import Chunk
+    from mcap.stream_reader import breakup_chunk
+
+    with open(path, "rb") as f:
+        f.seek(offset)
+        stream = ReadDataStream(f)
         try:
-            if op == _OP_MESSAGE:
-                cid, _seq, log, pub = struct.unpack_from("<HIQQ", b, start)
-                yield cid, log, pub, b[start + 22 : end]
-            elif op == _OP_SCHEMA:
-                _parse_schema(b[start:end], st)
-            elif op == _OP_CHANNEL:
-                _parse_channel(b[start:end], st)
-        except struct.error:
-            raise _CorruptError(f"record (opcode {op}) shorter than its fields") from None
-        pos = end
-
-
-def _decompress(compression: str, data: bytes, size: int, partial: bool) -> bytes:
+            if stream.read1() != Opcode.CHUNK:
+                return []
+            stream.read8()
+            cut = Chunk.read(stream)  # its data is what the file holds of it
+        except (EndOfFile, struct.error, UnicodeDecodeError):
+            return []
     try:
-        if compression == "":
-            return data
-        if compression == "zstd":
+        if cut.compression == "zstd":
             import zstandard
 
-            if partial:
-                return zstandard.ZstdDecompressor().decompressobj().decompress(data)
-            return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
-        if compression == "lz4":
+            plain = zstandard.ZstdDecompressor().decompressobj().decompress(cut.data)
+        elif cut.compression == "lz4":
             import lz4.frame
 
-            if partial:
-                return lz4.frame.LZ4FrameDecompressor().decompress(data)
-            return lz4.frame.decompress(data)
-    except ImportError:
-        raise _CorruptError(f"chunk compression {compression!r} needs a missing package") from None
-    except Exception as exc:  # noqa: BLE001 - zstd/lz4 raise their own error types
-        if partial:
-            return b""
-        raise _CorruptError(f"chunk does not decompress ({exc})") from None
-    raise _CorruptError(f"unknown chunk compression {compression!r}")
-
-
-def _chunk(body: bytes, st: _ScanState, partial: bool) -> Iterator[tuple[int, int, int, bytes]]:
+            plain = lz4.frame.LZ4FrameDecompressor().decompress(cut.data)
+        else:
+            plain = cut.data if cut.compression == "" else b""
+    except Exception:  # noqa: BLE001 - zstd/lz4 errors: the cut is inside the frame header
+        return []
+    # Keep the whole records only: a record's 9-byte header is opcode (u8) and length (u64).
+    pos = 0
+    while pos + 9 <= len(plain):
+        (length,) = struct.unpack_from("<Q", plain, pos + 1)
+        if pos + 9 + length > len(plain):
+            break
+        pos += 9 + length
+    whole = Chunk(compression="", data=plain[:pos], message_start_time=0, message_end_time=0,
+                  uncompressed_crc=0, uncompressed_size=pos)  # fmt: skip
     try:
-        _t0, _t1, usize, ucrc = struct.unpack_from("<QQQI", body, 0)
-        compression, o = _str(body, 28)
-        (rlen,) = struct.unpack_from("<Q", body, o)
-    except (struct.error, _CorruptError):
-        if partial:
-            return
-        raise _CorruptError("chunk header shorter than its fields") from None
-    o += 8
-    data = body[o : o + rlen]
-    if not partial and len(data) != rlen:
-        raise _CorruptError("chunk records past the end of the chunk")
-    plain = _decompress(compression, data, usize, partial)
-    if not partial:
-        if len(plain) != usize:
-            raise _CorruptError(f"chunk decompressed to {len(plain)} bytes, header says {usize}")
-        if ucrc and zlib.crc32(plain) != ucrc:
-            raise _CorruptError("chunk CRC mismatch")
-    yield from _records(plain, st, partial)
+        return breakup_chunk(whole)
+    except (EndOfFile, struct.error, UnicodeDecodeError):
+        return []
 
 
-def _scan_mcap(path: Path, st: _ScanState) -> Iterator[tuple[int, int, int, bytes]]:
-    """Yield (channel_id, log_time, publish_time, data) in file order.
+def _scan_mcap(path: Path, st: _FileState) -> Iterator[Any]:
+    """Yield the file's ``mcap.records.Message`` records in file order; ``st`` gets the rest.
 
-    Raises ``_TruncatedError`` (after yielding what could be salvaged) or ``_CorruptError``.
+    Raises ``BagError`` (unreadable, empty, not MCAP), ``_TruncatedError`` (after yielding what
+    could be salvaged) or ``_CorruptError``.
     """
+    from mcap.exceptions import EndOfFile, InvalidMagic, McapError
+    from mcap.records import Chunk, DataEnd, Footer
+    from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
+
     try:
         f = open(path, "rb")  # noqa: SIM115 - closed below, generator-safe
     except OSError as exc:
@@ -587,55 +534,52 @@ def _scan_mcap(path: Path, st: _ScanState) -> Iterator[tuple[int, int, int, byte
         size = os.fstat(f.fileno()).st_size
         if size == 0:
             raise BagError(f"{path}: empty file (0 bytes), not an MCAP bag")
-        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mm:
-            head = mm[:8]
-            if head != MCAP_MAGIC:
-                if size < 8 and MCAP_MAGIC.startswith(head):
-                    raise _TruncatedError("inside the magic bytes")
-                raise BagError(f"{path}: not an MCAP file (bad magic bytes)")
-            pos = 8
-            while True:
-                if pos + 9 > size:
-                    raise _TruncatedError(f"at byte {pos} (no DataEnd record)")
-                op, length = struct.unpack_from("<BQ", mm, pos)
-                start, end = pos + 9, pos + 9 + length
-                if end > size:
-                    if op == _OP_CHUNK:
-                        yield from _chunk(mm[start:size], st, partial=True)
-                    raise _TruncatedError(f"at byte {size} inside a record of {length} bytes "
-                                     f"starting at byte {pos}")  # fmt: skip
-                if op == _OP_MESSAGE:
-                    body = mm[start:end]
-                    try:
-                        cid, _seq, log, pub = struct.unpack_from("<HIQQ", body, 0)
-                    except struct.error:
-                        raise _CorruptError(f"message record at byte {pos} too short") from None
-                    yield cid, log, pub, body[22:]
-                elif op == _OP_CHUNK:
-                    try:
-                        yield from _chunk(mm[start:end], st, partial=False)
-                    except _CorruptError as exc:
-                        raise _CorruptError(f"{exc} (chunk at byte {pos})") from None
-                elif op in (_OP_SCHEMA, _OP_CHANNEL):
-                    try:
-                        (_parse_schema if op == _OP_SCHEMA else _parse_channel)(mm[start:end], st)
-                    except (struct.error, _CorruptError) as exc:
-                        raise _CorruptError(f"bad record at byte {pos} ({exc})") from None
-                elif op == _OP_DATA_END:
-                    (crc,) = struct.unpack_from("<I", mm, start) if length >= 4 else (0,)
-                    if crc:
-                        with memoryview(mm) as view:
-                            actual = zlib.crc32(view[:pos])
-                        if actual != crc:
-                            raise _CorruptError("data section CRC mismatch")
-                    st.clean_end = True
-                    return
-                elif op == _OP_FOOTER:
-                    st.clean_end = True
-                    return
-                elif op == 0:
-                    raise _CorruptError(f"invalid record opcode 0 at byte {pos}")
-                pos = end
+        # emit_chunks: a chunk that does not decode is then told apart from a cut file;
+        # validate_crcs: the data section CRC (DataEnd), where one was written.
+        records = StreamReader(f, emit_chunks=True, validate_crcs=True).records
+        end = len(MCAP_MAGIC)  # where the last record read whole ends: the next one starts
+        while True:
+            start = end
+            try:
+                record = next(records)
+            except InvalidMagic:
+                raise BagError(f"{path}: not an MCAP file (bad magic bytes)") from None
+            except (EndOfFile, struct.error, UnicodeDecodeError) as exc:
+                # mcap reads a field the file ends inside short (EndOfFile, struct.error, a cut
+                # UTF-8 string); a short read anywhere else is an inconsistent record.
+                if f.tell() < size:
+                    raise _CorruptError(f"bad record at byte {start} ({_one_line(exc)})") from None
+                if size < len(MCAP_MAGIC):
+                    f.seek(0)
+                    if not MCAP_MAGIC.startswith(f.read()):
+                        raise BagError(f"{path}: not an MCAP file (bad magic bytes)") from None
+                    raise _TruncatedError("inside the magic bytes") from None
+                yield from _sort_out(_salvage_chunk(path, start), st)
+                raise _TruncatedError(f"at byte {size} inside the record starting at byte "
+                                      f"{start}") from None  # fmt: skip
+            except CRCValidationError:
+                raise _CorruptError("data section CRC mismatch") from None
+            except McapError as exc:  # e.g. a record length over mcap's 4 GiB limit
+                raise _CorruptError(f"bad record at byte {start} ({_one_line(exc)})") from None
+            except StopIteration:  # past the Footer: not reached, Footer returns below
+                return
+            end = f.tell()
+            if isinstance(record, Chunk):
+                if record.compression not in ("", "zstd", "lz4"):
+                    raise _CorruptError(f"unknown chunk compression {record.compression!r} "
+                                        f"(chunk at byte {start})")  # fmt: skip
+                try:
+                    inner = breakup_chunk(record, validate_crc=True)
+                except CRCValidationError:
+                    raise _CorruptError(f"chunk CRC mismatch (chunk at byte {start})") from None
+                except Exception as exc:  # noqa: BLE001 - zstd/lz4/short-record errors
+                    raise _CorruptError(f"chunk at byte {start} does not decode "
+                                        f"({_one_line(exc)})") from None  # fmt: skip
+                yield from _sort_out(inner, st)
+            elif isinstance(record, (DataEnd, Footer)):
+                return  # the summary section only repeats what was read
+            else:
+                yield from _sort_out((record,), st)
 
 
 def _bag_files(path: Path) -> list[Path]:
@@ -698,10 +642,11 @@ class BagReader:
     def __iter__(self) -> Iterator[tuple[str, Any, int]]:
         self._reset()
         for file in self.files:
-            st = _ScanState(file)
+            st = _FileState()
             classes: dict[int, Any] = {}
             try:
-                for cid, log, _pub, data in _scan_mcap(file, st):
+                for message in _scan_mcap(file, st):
+                    cid, log, data = message.channel_id, message.log_time, message.data
                     self.messages_seen += 1
                     channel = st.channels.get(cid)
                     if channel is None:
@@ -730,7 +675,7 @@ class BagReader:
         if self.strict or self.messages_seen == 0:
             raise BagError(self.error)
 
-    def _channel_class(self, file: Path, st: _ScanState, channel: _Channel) -> Any:
+    def _channel_class(self, file: Path, st: _FileState, channel: Any) -> Any:
         schema = st.schemas.get(channel.schema_id)
         if schema is None:
             raise BagError(f"{file}: topic {channel.topic} has no schema")
@@ -746,7 +691,7 @@ class BagReader:
             raise BagError(f"{file}: topic {channel.topic}: unknown schema: {exc}") from None
 
     @staticmethod
-    def _deserialize(file: Path, data: bytes, cls: Any, channel: _Channel) -> Any:
+    def _deserialize(file: Path, data: bytes, cls: Any, channel: Any) -> Any:
         from rclpy.serialization import deserialize_message
 
         try:

@@ -191,12 +191,18 @@ def classify_stage(stage: SliceStage, params: DetectParams) -> Classification:
 
 
 def ranges_stage(
-    stage: SliceStage, labels: Classification, params: DetectParams
+    stage: SliceStage, labels: Classification, params: DetectParams,
+    warnings: list[str] | None = None,
 ) -> list[DamageRange]:
-    """Damaged slices and the deviation map inside them -> damage ranges."""
+    """Damaged slices and the deviation map inside them -> damage ranges.
+
+    The regions are always found again from the map (not taken from the classifier), so the
+    node path, where only the probabilities travel, gives the same ranges as ``detect``.
+    What could not be turned into a range is said in ``warnings``.
+    """
     return extract_ranges(
-        stage.dmap, labels.probability, damage_mask=labels.damage_mask,
-        threshold=params.probability_threshold,
+        stage.dmap, labels.probability, threshold=params.probability_threshold,
+        warnings=warnings,
     )
 
 
@@ -298,7 +304,7 @@ def detect_points(
     labels = classify_stage(stage, params)
     notes += labels.warnings
     lap("classify")
-    ranges = ranges_stage(stage, labels, params)
+    ranges = ranges_stage(stage, labels, params, notes)
     lap("ranges")
     timing["total"] = sum(timing.values())
     report = build_report(scan_id, part, params, stage, labels, ranges, complete, notes,

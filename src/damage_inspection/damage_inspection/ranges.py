@@ -36,6 +36,13 @@ from .threshold_detector import (
 _TWO_PI = 2.0 * math.pi
 
 
+#: Damaged slices this close to a region's slices are its boundary, not a damage of their own.
+EDGE_SLICES = 3
+#: A damaged run with no region under it is reported only if its largest deviation is at least
+#: this many map sigmas (the largest of a few hundred noise bins is about 3.5 sigma).
+FALLBACK_MIN_SIGMA = 5.0
+
+
 def _runs(flags: np.ndarray) -> list[tuple[int, int]]:
     """Inclusive (start, end) index pairs of the runs of True."""
     d = np.diff(np.concatenate([[0], flags.astype(np.int8), [0]]))
@@ -145,14 +152,32 @@ def extract_ranges(
                             prob)
         covered[rng.slice_start:rng.slice_end + 1] = True
         out.append(rng)
+    sigma = dmap.map_sigma if math.isfinite(dmap.map_sigma) and dmap.map_sigma > 0 else tol
+    significant = FALLBACK_MIN_SIGMA * sigma
+    edge_slices = quiet_slices = 0
     for a, b in _runs(damaged & ~covered):
         # Only the parts of a damaged run that no region explains.
-        rng = _fallback_range(dmap, residual, a, b, prob, low[a:b + 1])
+        if _touches(covered, a, b, EDGE_SLICES):
+            # The classifier's boundary a few slices off a region's: the map's boundary stands.
+            edge_slices += b - a + 1
+            continue
+        rng = _fallback_range(dmap, residual, a, b, prob, low[a:b + 1], peak[:, a:b + 1])
+        if rng.max_depth < significant:
+            # Nothing beyond the noise there: reporting it would be reporting noise as damage.
+            quiet_slices += b - a + 1
+            continue
         warn.append(
             f"slices {a}-{b} (z {dmap.z_edges[a] * 1e3:.3f}-{dmap.z_edges[b + 1] * 1e3:.3f} mm) "
             "are labelled damaged but no out-of-tolerance region lies there; reported with the "
             "classifier's z interval and the angles of the largest deviation")
         out.append(rng)
+    if edge_slices:
+        warn.append(f"{edge_slices} slices labelled damaged just beyond reported ranges show no "
+                    "out-of-tolerance deviation; the ranges keep the deviation map's boundaries")
+    if quiet_slices:
+        warn.append(f"{quiet_slices} slices labelled damaged show no deviation above "
+                    f"{FALLBACK_MIN_SIGMA:g} sigma ({significant * 1e6:.0f} um): no range "
+                    "reported for them")
     out.sort(key=lambda r: (r.z_start, r.angle_start))
     for i, r in enumerate(out):
         r.id = i
@@ -218,9 +243,19 @@ def _region_range(dmap: DeviationMap, residual: np.ndarray, peak: np.ndarray,
         slice_start=int(r0), slice_end=int(r1), confidence=float(np.mean(prob[r0:r1 + 1])))
 
 
+def _touches(covered: np.ndarray, a: int, b: int, reach: int) -> bool:
+    """Whether slices ``a..b`` lie within ``reach`` slices of a covered slice."""
+    lo, hi = max(0, a - reach), min(covered.size, b + reach + 1)
+    return bool(covered[lo:a].any() or covered[b + 1:hi].any())
+
+
 def _fallback_range(dmap: DeviationMap, residual: np.ndarray, a: int, b: int, prob: np.ndarray,
-                    low: np.ndarray) -> report.DamageRange:
-    """A range for damaged slices ``a..b`` that no region explains."""
+                    low: np.ndarray, peak: np.ndarray) -> report.DamageRange:
+    """A range for damaged slices ``a..b`` that no region explains.
+
+    ``peak`` is :func:`_peak_map` over those slices: the depth is read from it, as for regions,
+    so the maximum is not the noisiest single bin.
+    """
     block = residual[a:b + 1]
     finite = np.isfinite(block)
     if not finite.any():
@@ -237,6 +272,8 @@ def _fallback_range(dmap: DeviationMap, residual: np.ndarray, a: int, b: int, pr
     region = grown == lab if lab > 0 else np.zeros_like(finite)
     region[i, j] = True
     vals = np.abs(block[region]).astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        deepest = float(np.nanmax(sign * peak[:, region]))
     c0, c1 = _circular_interval(region.any(axis=0))
     step = dmap.angle_step
     full = bool(region.any(axis=0).all())
@@ -244,6 +281,7 @@ def _fallback_range(dmap: DeviationMap, residual: np.ndarray, a: int, b: int, pr
         kind=report.DENT if sign < 0 else report.BUMP, z_start=float(dmap.z_edges[a]),
         z_end=float(dmap.z_edges[b + 1]), angle_start=0.0 if full else c0 * step,
         angle_end=_TWO_PI if full else ((c1 + 1) * step) % _TWO_PI,
-        max_depth=float(vals.max()), mean_depth=float(vals.mean()),
+        max_depth=max(deepest, 0.0) if math.isfinite(deepest) else float(vals.max()),
+        mean_depth=float(vals.mean()),
         area=float(vals.size * dmap.bin_area), volume=float(vals.sum() * dmap.bin_area),
         slice_start=a, slice_end=b, confidence=float(np.mean(prob[a:b + 1])))

@@ -75,7 +75,7 @@ class DamagePublisher(Node):
             stage = SliceStage(dmap, features)
             classification = Classification(
                 np.asarray(labels.damage_probability, np.float32), labels.detector)
-            ranges = ranges_stage(stage, classification, self.params)
+            ranges = ranges_stage(stage, classification, self.params, warnings)
         timing["ranges"] = time.perf_counter() - t0
         report = build_report(
             slices.scan_id, part, self.params, stage, classification, ranges,
