@@ -4,9 +4,10 @@ Run from the repository root::
 
     PYTHONPATH=src/damage_inspection /tmp/probe-venv/bin/python benchmarks/bench_io.py [--big]
 
-``--big`` adds the 10 M-line text file (about 330 MB in a temporary folder). Prints a table of
-median seconds and writes ``benchmarks/results/bench_io.json``. Open3D needs libusb, loaded from
-the ``libusb-package`` wheel when the system has none.
+``--big`` adds the 10 M-line text file (about 330 MB in a temporary folder); ``--bag-only`` runs
+only the bag cases. Prints a table of median seconds and writes
+``benchmarks/results/bench_io.json`` (``bench_io_bag.json`` with ``--bag-only``). Open3D needs
+libusb, loaded from the ``libusb-package`` wheel when the system has none.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from damage_inspection.bagio import BagWriter, read_bag
+from damage_inspection.bagio import BagWriter, bag_summary, read_bag
 from damage_inspection.pointcloud import cloud_to_xyz, xyz_to_cloud
 from damage_inspection.pointfiles import read_point_file, write_point_file
 
@@ -54,6 +55,7 @@ def median_time(fn: Callable[[], object], repeat: int) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--big", action="store_true", help="also the 10 M-line text file")
+    parser.add_argument("--bag-only", action="store_true", help="only the bag cases")
     parser.add_argument("--repeat", type=int, default=3)
     args = parser.parse_args()
     o3d = _open3d()
@@ -66,64 +68,66 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         tmpdir = Path(tmp)
-        sizes = [1_000_000] + ([10_000_000] if args.big else [])
-        for n in sizes:
-            pts = rng.normal(size=(n, 3)) * 0.02
-            path = write_point_file(tmpdir / f"scan{n}.xyz", pts)
-            label = f"xyz text {n / 1e6:g} M lines"
-            rep = args.repeat if n <= 1_000_000 else 1
-            got = read_point_file(path)
-            row(label, "read_point_file", median_time(lambda p=path: read_point_file(p), rep),
-                f"{len(got)} pts")  # fmt: skip
-            row(label, "np.loadtxt", median_time(lambda p=path: np.loadtxt(p), rep))
-            if o3d is not None:
-                cnt = len(o3d.io.read_point_cloud(str(path), format="xyz").points)
-                row(label, "open3d read_point_cloud",
-                    median_time(lambda p=path: o3d.io.read_point_cloud(str(p), format="xyz"),
-                                rep), f"{cnt} pts")  # fmt: skip
-            if n == 1_000_000:
-                junk = tmpdir / "junk.xyz"
-                junk.write_bytes(b"header line\n# units mm\n1000000\n" + path.read_bytes()
-                                 + b"END\n")  # fmt: skip
-                got = read_point_file(junk)
-                row("xyz 1 M lines + header/junk", "read_point_file",
-                    median_time(lambda j=junk: read_point_file(j), rep),
-                    f"{len(got)} pts, {got.skipped_lines} skipped")  # fmt: skip
+        if not args.bag_only:
+            sizes = [1_000_000] + ([10_000_000] if args.big else [])
+            for n in sizes:
+                pts = rng.normal(size=(n, 3)) * 0.02
+                path = write_point_file(tmpdir / f"scan{n}.xyz", pts)
+                label = f"xyz text {n / 1e6:g} M lines"
+                rep = args.repeat if n <= 1_000_000 else 1
+                got = read_point_file(path)
+                row(label, "read_point_file", median_time(lambda p=path: read_point_file(p), rep),
+                    f"{len(got)} pts")  # fmt: skip
+                row(label, "np.loadtxt", median_time(lambda p=path: np.loadtxt(p), rep))
+                if o3d is not None:
+                    cnt = len(o3d.io.read_point_cloud(str(path), format="xyz").points)
+                    row(label, "open3d read_point_cloud",
+                        median_time(lambda p=path: o3d.io.read_point_cloud(str(p), format="xyz"),
+                                    rep), f"{cnt} pts")  # fmt: skip
+                if n == 1_000_000:
+                    junk = tmpdir / "junk.xyz"
+                    junk.write_bytes(b"header line\n# units mm\n1000000\n" + path.read_bytes()
+                                     + b"END\n")  # fmt: skip
+                    got = read_point_file(junk)
+                    row("xyz 1 M lines + header/junk", "read_point_file",
+                        median_time(lambda j=junk: read_point_file(j), rep),
+                        f"{len(got)} pts, {got.skipped_lines} skipped")  # fmt: skip
 
-        pts = rng.normal(size=(1_000_000, 3)) * 0.02
-        for suffix, enc in [(".pcd", "ascii"), (".pcd", "binary"), (".pcd", "binary_compressed"),
-                            (".ply", "ascii"), (".ply", "binary")]:  # fmt: skip
-            path = write_point_file(tmpdir / f"c_{enc}{suffix}", pts, encoding=enc)
-            label = f"{suffix[1:]} {enc} 1 M"
-            row(label, "read_point_file", median_time(lambda p=path: read_point_file(p), 3))
+            pts = rng.normal(size=(1_000_000, 3)) * 0.02
+            for suffix, enc in [(".pcd", "ascii"), (".pcd", "binary"),
+                                (".pcd", "binary_compressed"), (".ply", "ascii"),
+                                (".ply", "binary")]:  # fmt: skip
+                path = write_point_file(tmpdir / f"c_{enc}{suffix}", pts, encoding=enc)
+                label = f"{suffix[1:]} {enc} 1 M"
+                row(label, "read_point_file", median_time(lambda p=path: read_point_file(p), 3))
+                if o3d is not None:
+                    cnt = len(o3d.io.read_point_cloud(str(path)).points)
+                    row(label, "open3d (our file)",
+                        median_time(lambda p=path: o3d.io.read_point_cloud(str(p)), 3),
+                        f"{cnt} pts read by open3d")  # fmt: skip
             if o3d is not None:
-                cnt = len(o3d.io.read_point_cloud(str(path)).points)
-                row(label, "open3d (our file)",
-                    median_time(lambda p=path: o3d.io.read_point_cloud(str(p)), 3),
-                    f"{cnt} pts read by open3d")  # fmt: skip
-        if o3d is not None:
-            cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts * 1e3))
-            path = tmpdir / "o3d_compressed.pcd"
-            o3d.io.write_point_cloud(str(path), cloud, compressed=True)
-            got = read_point_file(path)
-            err = float(np.abs(got.points - pts).max())
-            row("pcd binary_compressed 1 M (open3d)", "read_point_file (LZF)",
-                median_time(lambda: read_point_file(path), 3), f"max err {err:.1e} m")
-            row("pcd binary_compressed 1 M (open3d)", "open3d",
-                median_time(lambda: o3d.io.read_point_cloud(str(path)), 3))
-            bad = tmpdir / "truncated.pcd"
-            bad.write_bytes(path.read_bytes()[:-1000])
-            cnt = len(o3d.io.read_point_cloud(str(bad)).points)
-            row("truncated compressed pcd", "open3d", 0.0, f"returns {cnt} pts, no exception")
+                cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts * 1e3))
+                path = tmpdir / "o3d_compressed.pcd"
+                o3d.io.write_point_cloud(str(path), cloud, compressed=True)
+                got = read_point_file(path)
+                err = float(np.abs(got.points - pts).max())
+                row("pcd binary_compressed 1 M (open3d)", "read_point_file (LZF)",
+                    median_time(lambda: read_point_file(path), 3), f"max err {err:.1e} m")
+                row("pcd binary_compressed 1 M (open3d)", "open3d",
+                    median_time(lambda: o3d.io.read_point_cloud(str(path)), 3))
+                bad = tmpdir / "truncated.pcd"
+                bad.write_bytes(path.read_bytes()[:-1000])
+                cnt = len(o3d.io.read_point_cloud(str(bad)).points)
+                row("truncated compressed pcd", "open3d", 0.0, f"returns {cnt} pts, no exception")
 
-        for n in (7520, 1_000_000):
-            p32 = (rng.normal(size=(n, 3)) * 0.02).astype(np.float32)
-            rep = 200 if n == 7520 else 10
-            row(f"xyz_to_cloud {n}", "pointcloud", median_time(
-                lambda p=p32: xyz_to_cloud(p, "aacmm_base", 0), rep))  # fmt: skip
-            msg = xyz_to_cloud(p32, "aacmm_base", 0)
-            row(f"cloud_to_xyz {n}", "pointcloud (zero copy)",
-                median_time(lambda m=msg: cloud_to_xyz(m), rep))  # fmt: skip
+            for n in (7520, 1_000_000):
+                p32 = (rng.normal(size=(n, 3)) * 0.02).astype(np.float32)
+                rep = 200 if n == 7520 else 10
+                row(f"xyz_to_cloud {n}", "pointcloud", median_time(
+                    lambda p=p32: xyz_to_cloud(p, "aacmm_base", 0), rep))  # fmt: skip
+                msg = xyz_to_cloud(p32, "aacmm_base", 0)
+                row(f"cloud_to_xyz {n}", "pointcloud (zero copy)",
+                    median_time(lambda m=msg: cloud_to_xyz(m), rep))  # fmt: skip
 
         lines = [xyz_to_cloud((rng.normal(size=(7520, 3)) * 0.02).astype(np.float32),
                               "aacmm_base", k) for k in range(133)]  # fmt: skip
@@ -141,7 +145,10 @@ def main() -> None:
         def ours() -> int:
             return sum(len(cloud_to_xyz(m)[0]) for _, m, _ in read_bag(bag))
 
-        row("bag read + cloud_to_xyz 1 M pts", "read_bag", median_time(ours, 3), f"{ours()} pts")
+        row("bag read + cloud_to_xyz 1 M pts", "read_bag", median_time(ours, 5), f"{ours()} pts")
+        row("bag read raw 1 M pts", "read_bag(raw=True)",
+            median_time(lambda: list(read_bag(bag, raw=True)), 5))  # fmt: skip
+        row("bag summary 1 M pts", "bag_summary", median_time(lambda: bag_summary(bag), 5))
         try:
             from mcap_ros2.reader import read_ros2_messages
 
@@ -152,7 +159,8 @@ def main() -> None:
 
     out = Path(__file__).resolve().parent / "results"
     out.mkdir(exist_ok=True)
-    (out / "bench_io.json").write_text(json.dumps(
+    name = "bench_io_bag.json" if args.bag_only else "bench_io.json"
+    (out / name).write_text(json.dumps(
         [{"case": c, "impl": i, "median_s": s, "note": n} for c, i, s, n in rows], indent=1))
 
 

@@ -110,3 +110,13 @@ def test_bad_input_is_one_line_and_exit_status_2(tmp_path, name, content, expect
 def test_missing_input_is_exit_status_2(tmp_path: Path) -> None:
     result = run_cli("detect", str(tmp_path / "absent.mcap"), "--report", "r.json")
     assert result.returncode == 2 and "no such file" in result.stderr
+
+
+def test_a_model_file_that_is_not_ours_is_refused_in_one_line(tmp_path: Path) -> None:
+    bad = tmp_path / "model.pt"
+    bad.write_bytes(b"PK\x03\x04 definitely not torch weights")
+    result = run_cli("detect", str(Path(__file__).parents[1] / "bags" / "undamaged_part.mcap"),
+                     "--report", str(tmp_path / "r.json"), "--model", str(bad))
+    assert result.returncode == 2, result.stderr
+    lines = [ln for ln in result.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "model.pt" in lines[0] and "Traceback" not in result.stderr

@@ -51,7 +51,8 @@ def detect_command(args: Any) -> int:
     params = DetectParams(
         slice_pitch=args.slice_pitch_mm * 1e-3,
         angle_bins=args.angle_bins,
-        detector=args.detector,
+        # A model named on the command line is meant to be used: a bad file is an error.
+        detector="lstm" if args.model and args.detector == "auto" else args.detector,
         model_path=args.model or "",
         seed=args.seed,
     )

@@ -169,25 +169,44 @@ def slice_stage(points: np.ndarray, part: PartEstimate, params: DetectParams) ->
 
 
 def classify_stage(stage: SliceStage, params: DetectParams) -> Classification:
-    """Per-slice damage probability: the LSTM when available and asked for, else threshold."""
+    """Per-slice damage probability: the LSTM when asked for ("lstm", "auto"), else threshold.
+
+    With "auto", a model file that does not load (not ours, damaged) falls back to the
+    threshold detector and says so in the warnings; with "lstm" it is an error.
+    """
     warnings: list[str] = []
     if params.detector in ("auto", "lstm"):
+        from damage_inspection.classifier import ModelError, classify_slices
+
         try:
-            from damage_inspection.classifier import classify_slices
-        except ImportError:
-            classify_slices = None
-        if classify_slices is not None:
             probability = classify_slices(stage.dmap, stage.features, params.model_path)
             return Classification(np.asarray(probability, np.float32), "lstm")
-        if params.detector == "lstm":
-            raise ValueError("detector 'lstm' asked for, but no LSTM model is available")
-        warnings.append("no LSTM model shipped yet: slices labelled by the classical "
-                        "deviation-threshold detector")
+        except ModelError as exc:
+            if params.detector == "lstm":
+                raise
+            warnings.append(f"LSTM model not usable ({exc}): slices labelled by the classical "
+                            "deviation-threshold detector")
     result = threshold_detect(stage.dmap, k_sigma=params.k_sigma)
     return Classification(
         np.asarray(result.slice_probability, np.float32), "threshold",
         damage_mask=result.mask, warnings=warnings,
     )
+
+
+def preload_classifier(params: DetectParams) -> str | None:
+    """Load the LSTM now (torch import and weights, ~1 s) rather than on the first scan.
+
+    Returns None when ready (or not needed), else the reason it cannot be used.
+    """
+    if params.detector not in ("auto", "lstm"):
+        return None
+    from damage_inspection.classifier import ModelError, cached_model
+
+    try:
+        cached_model(params.model_path)
+    except ModelError as exc:
+        return str(exc)
+    return None
 
 
 def ranges_stage(

@@ -14,7 +14,7 @@ import numpy as np
 from rclpy.node import Node
 
 from damage_inspection.messages import header
-from damage_inspection.pipeline import SliceStage, classify_stage
+from damage_inspection.pipeline import SliceStage, classify_stage, preload_classifier
 from damage_inspection.ros.node_main import run_node
 from damage_inspection.ros.params import declare_detect_params
 from damage_inspection.ros.qos import STAGE, TOPIC_LABELS, TOPIC_SLICES
@@ -29,6 +29,13 @@ class LstmClassifier(Node):
         from damage_inspection_msgs.msg import SliceLabels, SliceProfiles
 
         self.params = declare_detect_params(self)
+        problem = preload_classifier(self.params)
+        if problem is None:
+            self.get_logger().info(f"detector {self.params.detector}: ready")
+        elif self.params.detector == "lstm":
+            raise ValueError(f"detector 'lstm': {problem}")
+        else:
+            self.get_logger().warning(f"{problem}: using the threshold detector")
         self._publisher = self.create_publisher(SliceLabels, TOPIC_LABELS, STAGE)
         self.create_subscription(SliceProfiles, TOPIC_SLICES, self._on_slices, STAGE)
 
