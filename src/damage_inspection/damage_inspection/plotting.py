@@ -8,6 +8,7 @@ and z interval; the per-slice damage probability beside it on the same z axis.
 from __future__ import annotations
 
 import math
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -127,8 +128,10 @@ def plot_report(
     ax_p.set_title("per slice", fontsize=10)
     plt.setp(ax_p.get_yticklabels(), visible=False)
     if report.warnings:
-        fig.text(0.01, 0.005, "warnings: " + "; ".join(report.warnings)[:300], fontsize=7,
-                 color="darkred", va="bottom")
+        lines = textwrap.wrap("warnings: " + "; ".join(report.warnings), 190)
+        if len(lines) > 5:
+            lines = [*lines[:4], f"... and more: see the report's {len(report.warnings)} warnings"]
+        fig.text(0.01, -0.01, "\n".join(lines), fontsize=7, color="darkred", va="top")
     fig.savefig(path, bbox_inches="tight")
     plt.close(fig)
     return path
