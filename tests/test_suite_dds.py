@@ -222,3 +222,49 @@ def test_malformed_lines_are_counted_and_reported(child_env, tmp_path: Path) -> 
         list(report.warnings)
     assert report.part.radius == pytest.approx(0.008, abs=3e-5)  # the good lines still count
     assert tap.text("cleaner").count("malformed PointCloud2 skipped") == 2  # once per kind
+
+
+def test_a_converted_point_file_without_a_cylinder_gives_a_report_saying_so(
+    child_env, tmp_path: Path
+) -> None:
+    """A bag with no ScanStatus markers (a converted point file) of a flat plate.
+
+    The plate is written 1000x too large (metres taken for millimetres, a common export
+    mistake): 40 m across. Whatever the stages make of it, the suite must report on it.
+    """
+    from damage_inspection.pointfiles import write_point_file
+    from damage_inspection.scan_bags import convert_point_file
+
+    rng = np.random.default_rng(8)
+    x, y = np.meshgrid(np.linspace(0, 40, 300), np.linspace(0, 30, 200))
+    plate = np.column_stack([x.ravel(), y.ravel(), rng.normal(0, 0.01, x.size)])
+    xyz = tmp_path / "plate.xyz"
+    write_point_file(xyz, plate, units="mm")  # plate is in mm, written as if metres
+    bag = tmp_path / "plate.mcap"
+    convert_point_file(xyz, bag, units="mm")
+    from damage_inspection.bagio import read_bag
+
+    # convert writes markers; strip them to test the replayer's synthesis.
+    assert any(t == "/aacmm/scan_status" for t, _, _ in read_bag(bag))
+    stripped = tmp_path / "plate_nomarkers.mcap"
+    from damage_inspection.bagio import BagWriter
+
+    with BagWriter(stripped) as writer:
+        for topic, msg, stamp in read_bag(bag):
+            if topic == "/aacmm/scan_lines":
+                writer.write(topic, msg, stamp)
+    launcher, _tap = start_suite(
+        child_env, {"scan_replayer": {"bag_path": str(stripped), "rate": 0.0}}, tmp_path)
+    try:
+        reports = receive_reports(
+            lambda rs: any(r.scan_id == "plate_nomarkers" for r in rs), 60)
+        restarts = launcher.restarts()
+    finally:
+        launcher.stop()
+    assert restarts == dict.fromkeys(restarts, 0), "a node died on the plate"
+    report = next((r for r in reports if r.scan_id == "plate_nomarkers"), None)
+    assert report is not None, (tmp_path / "suite.log").read_text()
+    assert report.complete  # the synthesised COMPLETED announced exactly what was sent
+    assert report.slice_count == 0 and list(report.ranges) == []
+    assert any(w.startswith("no cylinder found") for w in report.warnings), \
+        list(report.warnings)

@@ -15,10 +15,11 @@ from typing import Any
 
 from rclpy.node import Node
 
+from damage_inspection.cleaning import CleanResult
 from damage_inspection.messages import header
 from damage_inspection.pipeline import clean_stage, table_band
 from damage_inspection.pointcloud import MalformedCloudError, cloud_to_xyz, xyz_to_cloud
-from damage_inspection.ros.node_main import run_node
+from damage_inspection.ros.node_main import run_node, stage_failure
 from damage_inspection.ros.params import declare, declare_detect_params
 from damage_inspection.ros.qos import (
     SCAN_LINES,
@@ -127,9 +128,14 @@ class Cleaner(Node):
         from geometry_msgs.msg import Vector3
 
         t0 = time.perf_counter()
-        cleaned = clean_stage(scan.points, self.params)
+        warnings = list(scan.warnings)
+        try:
+            cleaned = clean_stage(scan.points, self.params)
+        except Exception as exc:  # noqa: BLE001 - one bad scan must not stop the node
+            warnings.append(stage_failure(self, "cleaning", exc))
+            cleaned = CleanResult(points=scan.points[:0], input_count=int(scan.points.shape[0]))
         removed = scan.removed_counts() | {k: v for k, v in cleaned.counts.items()}
-        warnings = scan.warnings + cleaned.warnings
+        warnings += cleaned.warnings
         stamp_ns = time.time_ns()
         table = cleaned.table
         normal = table.normal if table is not None else (0.0, 0.0, 0.0)

@@ -20,7 +20,7 @@ from damage_inspection.marker_geometry import range_label_point, range_outline
 from damage_inspection.messages import header, part_from_msg, report_to_msg
 from damage_inspection.pipeline import Classification, SliceStage, build_report, ranges_stage
 from damage_inspection.report import BUMP, KIND_NAMES, DamageReportData
-from damage_inspection.ros.node_main import run_node
+from damage_inspection.ros.node_main import run_node, stage_failure
 from damage_inspection.ros.params import declare, declare_detect_params
 from damage_inspection.ros.qos import (
     DAMAGE_MARKERS,
@@ -70,12 +70,17 @@ class DamagePublisher(Node):
         timing = timing_from(labels)
         stage = classification = None
         ranges = []
-        if slices.part_found and slices.slice_count:
-            dmap, features = dmap_from_msg(slices, part.radius)
-            stage = SliceStage(dmap, features)
-            classification = Classification(
-                np.asarray(labels.damage_probability, np.float32), labels.detector)
-            ranges = ranges_stage(stage, classification, self.params, warnings)
+        if slices.part_found and slices.slice_count and len(labels.damage_probability):
+            try:
+                dmap, features = dmap_from_msg(slices, part.radius)
+                stage = SliceStage(dmap, features)
+                classification = Classification(
+                    np.asarray(labels.damage_probability, np.float32), labels.detector)
+                ranges = ranges_stage(stage, classification, self.params, warnings)
+            except Exception as exc:  # noqa: BLE001 - one bad scan must not stop the node
+                warnings.append(stage_failure(self, "range extraction", exc))
+                stage = classification = None
+                ranges = []
         timing["ranges"] = time.perf_counter() - t0
         report = build_report(
             slices.scan_id, part, self.params, stage, classification, ranges,

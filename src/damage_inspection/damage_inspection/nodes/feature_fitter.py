@@ -18,7 +18,7 @@ from damage_inspection.cleaning import PlaneFit
 from damage_inspection.messages import header, part_to_msg
 from damage_inspection.pipeline import fit_stage, part_estimate
 from damage_inspection.pointcloud import cloud_to_xyz
-from damage_inspection.ros.node_main import run_node
+from damage_inspection.ros.node_main import run_node, stage_failure
 from damage_inspection.ros.params import declare_detect_params
 from damage_inspection.ros.qos import STAGE, TOPIC_CLEANED, TOPIC_PART
 from damage_inspection.ros.stage_msgs import timing_fields, timing_from
@@ -49,7 +49,11 @@ class FeatureFitter(Node):
             # Seat the part with the band the cleaner really clipped.
             params = self.params.with_(clean=replace(self.params.clean,
                                                      table_band=msg.table_band))
-        fit = fit_stage(points, params or self.params, table) if points.shape[0] else None
+        try:
+            fit = fit_stage(points, params or self.params, table) if points.shape[0] else None
+        except Exception as exc:  # noqa: BLE001 - one bad scan must not stop the node
+            warnings.append(stage_failure(self, "cylinder fit", exc))
+            fit = None
         if fit:
             warnings += fit.warnings
         else:

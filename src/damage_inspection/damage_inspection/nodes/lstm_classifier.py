@@ -15,7 +15,7 @@ from rclpy.node import Node
 
 from damage_inspection.messages import header
 from damage_inspection.pipeline import SliceStage, classify_stage, preload_classifier
-from damage_inspection.ros.node_main import run_node
+from damage_inspection.ros.node_main import run_node, stage_failure
 from damage_inspection.ros.params import declare_detect_params
 from damage_inspection.ros.qos import STAGE, TOPIC_LABELS, TOPIC_SLICES
 from damage_inspection.ros.stage_msgs import dmap_from_msg, timing_fields, timing_from
@@ -47,9 +47,13 @@ class LstmClassifier(Node):
         detector = ""
         probability = np.zeros(0, np.float32)
         if msg.part_found and msg.slice_count:
-            dmap, features = dmap_from_msg(msg, msg.part.radius)
-            labels = classify_stage(SliceStage(dmap, features), self.params)
-            probability, detector, warnings = labels.probability, labels.detector, labels.warnings
+            try:
+                dmap, features = dmap_from_msg(msg, msg.part.radius)
+                labels = classify_stage(SliceStage(dmap, features), self.params)
+                probability, detector = labels.probability, labels.detector
+                warnings = labels.warnings
+            except Exception as exc:  # noqa: BLE001 - one bad scan must not stop the node
+                warnings.append(stage_failure(self, "slice classification", exc))
         out = SliceLabels(
             header=header(msg.header.frame_id, time.time_ns()),
             scan_id=msg.scan_id,

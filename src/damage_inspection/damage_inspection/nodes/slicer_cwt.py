@@ -16,7 +16,7 @@ from rclpy.node import Node
 from damage_inspection.messages import header, part_from_msg
 from damage_inspection.pipeline import slice_stage
 from damage_inspection.pointcloud import cloud_to_xyz
-from damage_inspection.ros.node_main import run_node
+from damage_inspection.ros.node_main import run_node, stage_failure
 from damage_inspection.ros.params import declare, declare_detect_params
 from damage_inspection.ros.qos import STAGE, TOPIC_CLEANED, TOPIC_PART, TOPIC_SLICES
 from damage_inspection.ros.stage_msgs import dmap_to_fields, timing_fields, timing_from
@@ -50,10 +50,13 @@ class SlicerCwt(Node):
         warnings = list(msg.warnings)
         fields: dict[str, Any] = {"slice_pitch": self.params.slice_pitch}
         if msg.part_found:
-            points, _ = cloud_to_xyz(cleaned.cloud)
-            stage = slice_stage(points, part_from_msg(msg.part), self.params)
-            warnings += stage.warnings
-            fields = dmap_to_fields(stage.dmap, stage.features)
+            try:
+                points, _ = cloud_to_xyz(cleaned.cloud)
+                stage = slice_stage(points, part_from_msg(msg.part), self.params)
+                warnings += stage.warnings
+                fields = dmap_to_fields(stage.dmap, stage.features)
+            except Exception as exc:  # noqa: BLE001 - one bad scan must not stop the node
+                warnings.append(stage_failure(self, "slicing", exc))
         out = SliceProfiles(
             header=header(msg.header.frame_id, time.time_ns()),
             scan_id=msg.scan_id,

@@ -25,3 +25,16 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> None
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+
+
+def stage_failure(node: Node, stage: str, exc: BaseException) -> str:
+    """Log a stage's unexpected failure on one scan; the warning to carry into its report.
+
+    A stage node must outlive one bad scan: the failure travels downstream as a warning, so the
+    report on that scan says what went wrong instead of never coming.
+    """
+    import traceback
+
+    node.get_logger().error(f"{stage} failed on this scan: {exc!r}\n"
+                            + "".join(traceback.format_exception(exc))[-2000:])
+    return f"{stage} failed on this scan ({type(exc).__name__}: {exc})"
