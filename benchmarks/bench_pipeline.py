@@ -156,21 +156,27 @@ def bench_latency(bag: Path, env: dict[str, str], rate: float) -> dict[str, floa
                                                          for k, v in stages[0].items()}}
 
 
-def bench_detect(bag: Path) -> dict[str, float]:
-    """``damage-inspect detect`` in a subprocess: wall time and peak RSS."""
-    out = Path(tempfile.mkdtemp()) / "r.json"
-    code = ("import resource, sys, time; from damage_inspection.cli import main; "
+def bench_detect(bag: Path, work: Path) -> dict[str, float]:
+    """``damage-inspect detect`` in a subprocess: wall time and the child's peak RSS.
+
+    The peak RSS comes from ``os.wait4`` on the child (its own high-water mark; getrusage
+    inside the child also counted what the interpreter inherited and reported too much).
+    """
+    out = work / "r.json"
+    code = ("import sys, time; from damage_inspection.cli import main; "
             "t = time.perf_counter(); rc = main(['detect', sys.argv[1], '--report', sys.argv[2]"
-            "]); print('WALL', time.perf_counter() - t); print('RSS', resource.getrusage("
-            "resource.RUSAGE_SELF).ru_maxrss * 1024); sys.exit(rc)")
+            "]); print('WALL', time.perf_counter() - t); sys.exit(rc)")
     start = time.perf_counter()
-    result = subprocess.run([sys.executable, "-c", code, str(bag), str(out)],
-                            capture_output=True, text=True)
+    proc = subprocess.Popen([sys.executable, "-c", code, str(bag), str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    stdout = proc.stdout.read() if proc.stdout else ""
+    _, _status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(_status)
     total = time.perf_counter() - start
-    values = dict(line.split() for line in result.stdout.splitlines()
-                  if line.startswith(("WALL", "RSS")))
+    values = dict(line.split() for line in stdout.splitlines() if line.startswith("WALL"))
+    # ru_maxrss is in KiB on Linux.
     return {"detect_s": float(values.get("WALL", "nan")), "process_s": total,
-            "peak_rss": float(values.get("RSS", "nan"))}
+            "peak_rss": float(usage.ru_maxrss * 1024)}
 
 
 def main() -> None:
@@ -181,7 +187,12 @@ def main() -> None:
     isolate_this_process()
     ensure_ament_prefix()
     env = dict(os.environ)
-    work = Path(tempfile.mkdtemp(prefix="bench_pipeline_"))
+    with tempfile.TemporaryDirectory(prefix="bench_pipeline_") as tmp:
+        run_all(Path(tmp), args, env)
+
+
+def run_all(work: Path, args: argparse.Namespace, env: dict[str, str]) -> None:
+    """The three benchmarks, with the bags simulated into ``work`` (deleted afterwards)."""
     sizes = [1_000_000] + ([10_000_000] if args.big else [])
 
     print("== replay (scan_replayer node -> subscriber in another process)")
@@ -214,7 +225,7 @@ def main() -> None:
     print(f"{'points':>10} {'detect s':>9} {'peak RSS MB':>11} {'raw cloud MB':>12} "
           f"{'RSS/raw':>7}")
     for size, bag in bags.items():
-        runs = [bench_detect(bag) for _ in range(args.repeats)]
+        runs = [bench_detect(bag, work) for _ in range(args.repeats)]
         wall = statistics.median(r["detect_s"] for r in runs)
         rss = statistics.median(r["peak_rss"] for r in runs)
         raw = size * 12

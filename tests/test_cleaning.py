@@ -406,3 +406,18 @@ def test_decimate_keeps_the_surface():
     assert {tuple(p) for p in first.tolist()} <= {tuple(p) for p in pts.tolist()}
     with pytest.raises(ValueError, match="method"):
         decimate(pts, 1e-3, method="median")
+
+
+@pytest.mark.parametrize("n", [1, 2, 4, 5, 6, 1240])
+@pytest.mark.parametrize("ties", [False, True])
+def test_running_median_of_five_matches_ndimage(n, ties):
+    from scipy import ndimage
+
+    from damage_inspection.cleaning import _running_median
+
+    rng = np.random.default_rng(n)
+    for _ in range(20):
+        x = rng.integers(0, 3, n).astype(float) if ties else rng.normal(size=n)
+        assert np.array_equal(_running_median(x, 5),
+                              ndimage.median_filter(x, size=5, mode="nearest"))
+    assert _running_median(np.zeros(0), 5).size == 0

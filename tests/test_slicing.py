@@ -246,3 +246,20 @@ def test_bad_points_shape_raises():
     with pytest.raises(ValueError, match="points"):
         build_deviation_map(np.zeros((5, 2)), PartFrame(np.zeros(3), np.array([0, 0, 1.0])),
                             R)
+
+
+@pytest.mark.parametrize("n", [1, 50, 20_000])
+def test_precomputed_cylindrical_gives_the_same_map(n):
+    pts, frame = make_scan(n, seed=7, dent=(0.01, 1.0, 3e-4, 2e-3))
+    ref = build_deviation_map(pts, frame, R)
+    got = build_deviation_map(pts, frame, R, cylindrical=frame.to_cylindrical(pts))
+    assert np.array_equal(ref.deviation, got.deviation, equal_nan=True)
+    assert np.array_equal(ref.counts, got.counts)
+    assert ref.warnings == got.warnings
+
+
+def test_precomputed_cylindrical_of_wrong_length_is_refused():
+    pts, frame = make_scan(100, seed=8)
+    z, a, rho = frame.to_cylindrical(pts)
+    with pytest.raises(ValueError, match="cylindrical"):
+        build_deviation_map(pts, frame, R, cylindrical=(z[:-1], a[:-1], rho[:-1]))

@@ -7,8 +7,11 @@ ground truth, or against what was done to the stream (a killed node, malformed l
 
 from __future__ import annotations
 
+import json
 import math
 import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -95,6 +98,11 @@ def test_suite_replays_the_validation_part_and_reports_its_damage(
         # One log line per range from the publisher (its output may trail the message).
         wait_for(lambda: "validation_part" in tap.text("damage_publisher"), 10,
                  "the damage publisher's log")
+        # The latched markers, read the way a user would (`topics echo` joins late).
+        echo = subprocess.run(
+            [sys.executable, "-m", "damage_inspection.cli", "topics", "echo",
+             "/inspection/damage_markers", "--count", "1", "--timeout", "20", "--full"],
+            env=child_env, capture_output=True, text=True, timeout=60)
     finally:
         codes = launcher.stop()
     assert reports, "no DamageReport within 90 s:\n" + (tmp_path / "suite.log").read_text()
@@ -129,6 +137,25 @@ def test_suite_replays_the_validation_part_and_reports_its_damage(
         inside |= (z >= want.z_start) & (z <= want.z_end)
     assert np.mean((prob >= 0.5) == inside) > 0.95
     assert tap.text("damage_publisher").count("  #") == len(report.ranges)
+    assert echo.returncode == 0, echo.stderr
+    markers = json.loads(echo.stdout.split("\n---\n")[0])["markers"]
+    outlines = [m for m in markers if m["ns"] == "damage" and m["type"] == 4]  # LINE_STRIP
+    labels = [m for m in markers if m["type"] == 9]  # TEXT_VIEW_FACING
+    assert len(outlines) == len(labels) == len(report.ranges)
+    assert [m for m in markers if m["ns"] == "nominal"][0]["scale"]["x"] == pytest.approx(
+        2 * report.part.radius)
+    assert all(m["header"]["frame_id"] == "aacmm_base" for m in markers)
+    # Each outline lies on the nominal surface (lifted 0.2 mm), closed.
+    axis = np.array([report.part.axis_direction.x, report.part.axis_direction.y,
+                     report.part.axis_direction.z])
+    origin = np.array([report.part.axis_origin.x, report.part.axis_origin.y,
+                       report.part.axis_origin.z])
+    for m in outlines:
+        pts = np.array([[p["x"], p["y"], p["z"]] for p in m["points"]])
+        rel = pts - origin
+        rho = np.linalg.norm(rel - np.outer(rel @ axis, axis), axis=1)
+        np.testing.assert_allclose(rho, report.part.radius + 2e-4, atol=1e-6)
+        np.testing.assert_allclose(pts[0], pts[-1])
     # All of them stopped on SIGINT.
     assert all(code is not None for code in codes.values())
 

@@ -142,10 +142,14 @@ def end_face_mask(
 
 
 def drop_end_faces(
-    points: np.ndarray, frame: PartFrame, radius: float, noise: float
+    points: np.ndarray, frame: PartFrame, radius: float, noise: float,
+    cylindrical: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, dict[str, int], tuple[float, float]]:
-    """``points`` without their end-face points; counts by face; the sliceable z interval."""
-    z, _, rho = frame.to_cylindrical(points)
+    """``points`` without their end-face points; counts by face; the sliceable z interval.
+
+    ``cylindrical``: ``frame.to_cylindrical(points)`` when the caller has it already.
+    """
+    z, _, rho = frame.to_cylindrical(points) if cylindrical is None else cylindrical
     mask, counts, slab = end_face_mask(z, rho, radius, noise)
     return (points[~mask] if mask.any() else points), counts, slab
 

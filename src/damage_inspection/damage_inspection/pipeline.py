@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from damage_inspection.cleaning import CleanParams, CleanResult, PlaneFit, clean_scan
-from damage_inspection.end_faces import drop_end_faces, seated_fit
+from damage_inspection.end_faces import end_face_mask, seated_fit
 from damage_inspection.fitting import CylinderFit, FailedFit, fit_cylinder
 from damage_inspection.frames import PartFrame
 from damage_inspection.ranges import extract_ranges
@@ -154,14 +154,24 @@ def part_estimate(fit: CylinderFit | FailedFit | None) -> PartEstimate:
 def slice_stage(points: np.ndarray, part: PartEstimate, params: DetectParams) -> SliceStage:
     """Deviation map at ``slice_pitch`` and the classifier features of every slice."""
     frame = PartFrame(np.asarray(part.axis_origin), np.asarray(part.axis_direction))
-    points, faces, (z_lo, z_hi) = drop_end_faces(points, frame, part.radius,
-                                                  part.rms_residual)
+    # The part-frame coordinates are computed once, for the end faces and the map (on 10 M
+    # points each conversion costs ~0.5 s).
+    with np.errstate(invalid="ignore", over="ignore"):  # non-finite rows: the map drops them
+        z, ang, rho = frame.to_cylindrical(points)
+    mask, faces, (z_lo, z_hi) = end_face_mask(z, rho, part.radius, part.rms_residual)
+    if mask.any():
+        keep = ~mask
+        # One at a time, so each full-length array is freed as its copy is made.
+        points = points[keep]
+        z = z[keep]
+        ang = ang[keep]
+        rho = rho[keep]
     # Slices start at the part-frame origin; an end face's slab is left out at either end.
     z_lo = max(0.0, z_lo)
     z_hi = min(part.length, z_hi) if z_hi > z_lo else part.length
     dmap = build_deviation_map(
         points, frame, part.radius, slice_pitch=params.slice_pitch,
-        angle_bins=params.angle_bins or None, z_range=(0.0, z_hi),
+        angle_bins=params.angle_bins or None, z_range=(0.0, z_hi), cylindrical=(z, ang, rho),
     )
     features = slice_features(dmap) if dmap else np.zeros((dmap.n_slices, 0), np.float32)
     return SliceStage(dmap=dmap, features=features, warnings=list(dmap.warnings),

@@ -463,6 +463,7 @@ def build_deviation_map(
     max_gap: float = 5e-4,
     max_deviation: float | None = None,
     detrend: bool = True,
+    cylindrical: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> DeviationMap:
     """Unwrap a scan of a cylinder into the deviation map ``D[slice, angle]``.
 
@@ -497,6 +498,10 @@ def build_deviation_map(
         that proud).
     detrend : bool
         Estimate the robust low-order background (:func:`robust_background`).
+    cylindrical : ((N,), (N,), (N,)) float arrays or None
+        ``frame.to_cylindrical(points)`` already computed by the caller (z, angle in
+        [0, 2*pi), rho; metres, radians), so a caller that needs them too converts once;
+        ``points`` is then only checked for its shape.
 
     Returns
     -------
@@ -531,7 +536,13 @@ def build_deviation_map(
                           warnings)
 
     with np.errstate(invalid="ignore", over="ignore"):  # non-finite rows, dropped below
-        z, ang, rho = frame.to_cylindrical(pts)
+        if cylindrical is None:
+            z, ang, rho = frame.to_cylindrical(pts)
+        else:
+            z, ang, rho = (np.asarray(c) for c in cylindrical)
+            if not z.shape == ang.shape == rho.shape == (pts.shape[0],):
+                raise ValueError(f"cylindrical must hold three ({pts.shape[0]},) arrays, got "
+                                 f"{[np.shape(c) for c in cylindrical]}")
         dev = rho - radius
     # Non-finite input rows come out as NaN z or rho; the comparisons below drop them.
     on_surface = (dev <= max_out) & (dev >= -max_in)
