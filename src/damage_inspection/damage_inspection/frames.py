@@ -21,6 +21,8 @@ import numpy as np
 _PERPENDICULAR_COS = 1e-9
 #: +x within this angle of the axis is too close to define angle 0; +y is used instead.
 _REFERENCE_MIN_ANGLE_RAD = np.deg2rad(10.0)
+#: Points converted at a time by :meth:`PartFrame.to_cylindrical`.
+_CHUNK = 1 << 20
 
 
 def canonical_axis(direction: np.ndarray) -> np.ndarray:
@@ -109,16 +111,24 @@ class PartFrame:
         rho : (N,) float64, metres from the axis
         """
         pts = np.asarray(points)
+        n = pts.shape[0]
         rot = self.rotation()
-        # Column by column instead of ``(p - o) @ R.T``: a multi-threaded BLAS call on an
-        # (N, 3) product is 3-6x slower than this on a loaded 2-core machine.
-        d = [pts[:, k].astype(np.float64) - self.origin[k] for k in range(3)]
-        x, y, z = (rot[i, 0] * d[0] + rot[i, 1] * d[1] + rot[i, 2] * d[2] for i in range(3))
-        angle = np.mod(np.arctan2(y, x), 2.0 * np.pi)
-        # arctan2 can return exactly 2*pi after the mod for tiny negative inputs.
-        angle[angle >= 2.0 * np.pi] = 0.0
-        rho = np.hypot(x, y)
-        return z, angle, rho
+        z_out, angle_out, rho_out = (np.empty(n) for _ in range(3))
+        # In chunks, so the float64 temporaries of a 10 M-point scan stay small; column by
+        # column instead of ``(p - o) @ R.T``, whose multi-threaded BLAS call is 3-6x slower
+        # than this on a loaded 2-core machine.
+        for lo in range(0, n, _CHUNK):
+            hi = min(n, lo + _CHUNK)
+            d = [pts[lo:hi, k].astype(np.float64) - self.origin[k] for k in range(3)]
+            x, y, z = (rot[i, 0] * d[0] + rot[i, 1] * d[1] + rot[i, 2] * d[2]
+                       for i in range(3))
+            z_out[lo:hi] = z
+            np.hypot(x, y, out=rho_out[lo:hi])
+            angle = np.arctan2(y, x, out=angle_out[lo:hi])
+            np.mod(angle, 2.0 * np.pi, out=angle)
+            # arctan2 can return exactly 2*pi after the mod for tiny negative inputs.
+            angle[angle >= 2.0 * np.pi] = 0.0
+        return z_out, angle_out, rho_out
 
     def from_cylindrical(
         self, z: np.ndarray, angle: np.ndarray, rho: np.ndarray

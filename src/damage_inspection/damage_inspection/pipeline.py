@@ -162,7 +162,6 @@ def slice_stage(points: np.ndarray, part: PartEstimate, params: DetectParams) ->
     if mask.any():
         keep = ~mask
         # One at a time, so each full-length array is freed as its copy is made.
-        points = points[keep]
         z = z[keep]
         ang = ang[keep]
         rho = rho[keep]
@@ -170,7 +169,7 @@ def slice_stage(points: np.ndarray, part: PartEstimate, params: DetectParams) ->
     z_lo = max(0.0, z_lo)
     z_hi = min(part.length, z_hi) if z_hi > z_lo else part.length
     dmap = build_deviation_map(
-        points, frame, part.radius, slice_pitch=params.slice_pitch,
+        None, frame, part.radius, slice_pitch=params.slice_pitch,
         angle_bins=params.angle_bins or None, z_range=(0.0, z_hi), cylindrical=(z, ang, rho),
     )
     features = slice_features(dmap) if dmap else np.zeros((dmap.n_slices, 0), np.float32)

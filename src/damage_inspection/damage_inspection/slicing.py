@@ -469,7 +469,7 @@ def build_deviation_map(
 
     Parameters
     ----------
-    points : (N, 3) array_like, metres, measurement frame
+    points : (N, 3) array_like, metres, measurement frame (None when ``cylindrical`` is given)
         Cleaned surface points; non-finite rows are dropped (and counted in the warnings).
     frame : PartFrame
         The part frame (origin at the lowest axial coordinate, canonical axis).
@@ -501,7 +501,7 @@ def build_deviation_map(
     cylindrical : ((N,), (N,), (N,)) float arrays or None
         ``frame.to_cylindrical(points)`` already computed by the caller (z, angle in
         [0, 2*pi), rho; metres, radians), so a caller that needs them too converts once;
-        ``points`` is then only checked for its shape.
+        ``points`` is then only checked for its shape, and may be None.
 
     Returns
     -------
@@ -524,13 +524,19 @@ def build_deviation_map(
         max_out, max_in = 0.2 * radius, 0.5 * radius
     else:
         max_out = max_in = _positive("max_deviation", max_deviation)
-    pts = np.asarray(points)
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise ValueError(f"points must have shape (N, 3), got {pts.shape}")
+    if points is None:
+        if cylindrical is None:
+            raise ValueError("points may be None only when cylindrical is given")
+        n_points = int(np.shape(cylindrical[0])[0])
+    else:
+        pts = np.asarray(points)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"points must have shape (N, 3), got {pts.shape}")
+        n_points = int(pts.shape[0])
     warnings: list[str] = []
     auto_bins = angle_bins is None
     n_ang = int(angle_bins) if angle_bins is not None else auto_angle_bins(radius, slice_pitch)
-    if pts.shape[0] == 0:
+    if n_points == 0:
         warnings.append("no points: no deviation map")
         return _empty_map(MIN_ANGLE_BINS if auto_bins else n_ang, slice_pitch, radius, 0.0,
                           warnings)
@@ -540,8 +546,8 @@ def build_deviation_map(
             z, ang, rho = frame.to_cylindrical(pts)
         else:
             z, ang, rho = (np.asarray(c) for c in cylindrical)
-            if not z.shape == ang.shape == rho.shape == (pts.shape[0],):
-                raise ValueError(f"cylindrical must hold three ({pts.shape[0]},) arrays, got "
+            if not z.shape == ang.shape == rho.shape == (n_points,):
+                raise ValueError(f"cylindrical must hold three ({n_points},) arrays, got "
                                  f"{[np.shape(c) for c in cylindrical]}")
         dev = rho - radius
     # Non-finite input rows come out as NaN z or rho; the comparisons below drop them.
@@ -578,8 +584,9 @@ def build_deviation_map(
             f"slice_pitch {slice_pitch} m over {z_hi - z_lo:.4g} m with {n_ang} angle_bins "
             f"needs {n_slices * n_ang} cells (> {MAX_CELLS}); increase slice_pitch or set "
             "angle_bins")
-    si = np.minimum(((z - z_lo) * (1.0 / slice_pitch)).astype(np.int64), n_slices - 1)
-    ai = np.minimum((ang * (n_ang / (2.0 * math.pi))).astype(np.int64), n_ang - 1)
+    # int32 indices: MAX_CELLS keeps every bin number below 2**31, and halves the memory.
+    si = np.minimum(((z - z_lo) * (1.0 / slice_pitch)).astype(np.int32), n_slices - 1)
+    ai = np.minimum((ang * (n_ang / (2.0 * math.pi))).astype(np.int32), n_ang - 1)
     del z, ang
 
     if auto_bins:
