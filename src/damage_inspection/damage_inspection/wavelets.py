@@ -38,8 +38,8 @@ from .slicing import DeviationMap
 
 #: The wavelet (see the module docstring for why not Morse / Morlet).
 WAVELET = "mexh"
-#: Rows per FFT block: bounds the working memory (block x n_fft complex64).
-_BLOCK_CELLS = 2_000_000
+#: Samples per FFT block: keeps a block's spectra and transforms in cache (block x n_fft).
+_BLOCK_CELLS = 65_536
 
 #: Column names of :func:`slice_features`; ``s`` is the map noise (``DeviationMap.map_sigma``),
 #: ``r`` the residual deviation (deviation minus the robust background) of one slice.
@@ -95,36 +95,57 @@ def _fill_nan_lines(a: np.ndarray, periodic: bool) -> np.ndarray:
 
     Edge runs of non-periodic lines take the nearest finite value; all-NaN lines become 0.
     A linear bridge gives no Mexican-hat response (two vanishing moments), so holes do not
-    produce energy of their own.
+    produce energy of their own. Returns ``a`` itself when it has no NaN, else a filled copy
+    of the same dtype. Works run by run: a few boolean passes over the map, then work per NaN
+    cell only (holes are a small part of a real map).
     """
-    finite = np.isfinite(a)
-    if finite.all():
+    nan = ~np.isfinite(a)
+    if not nan.any():
         return a
     m, n = a.shape
-    big = 1 << 40
+    first = nan.copy()
+    first[:, 1:] &= ~nan[:, :-1]
+    last = nan.copy()
+    last[:, :-1] &= ~nan[:, 1:]
+    row, s = np.divmod(np.flatnonzero(first), n)  # runs in row-major order, both lists
+    e = np.flatnonzero(last) % n
+    lo, hi = s - 1, e + 1  # the finite neighbours (columns) either side of each run
+    at_lo, at_hi = s == 0, e == n - 1
+    empty = at_lo & at_hi  # an all-NaN line is one run over it all
     if periodic:
-        f2 = np.concatenate([finite, finite], axis=1)
-        idx = np.arange(-n, n)
-        prev = np.maximum.accumulate(np.where(f2, idx, -big), axis=1)[:, n:]
-        idx = np.arange(0, 2 * n)
-        nxt = np.minimum.accumulate(np.where(f2, idx, big)[:, ::-1], axis=1)[:, ::-1][:, :n]
+        # Wrap: a run at the start of a line bridges from the line's last finite sample (to
+        # the left of column 0), one at its end to the first finite sample (right of n-1).
+        wrap = (at_lo | at_hi) & ~empty
+        fin = ~nan[row[wrap]]
+        lo[wrap & at_lo] = (n - 1 - np.argmax(fin[:, ::-1], axis=1) - n)[at_lo[wrap]]
+        hi[wrap & at_hi] = (np.argmax(fin, axis=1) + n)[at_hi[wrap]]
     else:
-        idx = np.arange(n)
-        prev = np.maximum.accumulate(np.where(finite, idx, -big), axis=1)
-        nxt = np.minimum.accumulate(np.where(finite, idx, big)[:, ::-1], axis=1)[:, ::-1]
-        prev = np.where(prev < 0, nxt, prev)
-        nxt = np.where(nxt >= big, prev, nxt)
-    ok = (prev > -big) & (nxt < big)
-    rows = np.arange(m)[:, None]
-    safe_p = np.where(ok, np.mod(prev, n), 0)
-    safe_q = np.where(ok, np.mod(nxt, n), 0)
-    vp = np.where(ok, a[rows, safe_p], 0.0)
-    vq = np.where(ok, a[rows, safe_q], 0.0)
-    pos = np.arange(n)[None, :]
-    span = np.where(ok & (nxt != prev), nxt - prev, 1)
-    t = np.where(nxt != prev, (pos - prev) / span, 0.0)
-    bridged = np.where(ok, vp + t * (vq - vp), 0.0)
-    return np.where(finite, a, bridged)
+        lo = np.where(at_lo, hi, lo)
+        hi = np.where(at_hi, lo, hi)
+    v_lo = a[row, np.where(empty, 0, lo % n)]
+    v_hi = a[row, np.where(empty, 0, hi % n)]
+    v_lo[empty] = 0.0
+    v_hi[empty] = 0.0
+    length = e - s + 1
+    cells = np.flatnonzero(nan)
+    pos = cells % n
+    lo_c, span = np.repeat(lo, length), np.repeat(hi - lo, length)
+    t = np.where(span != 0, (pos - lo_c) / np.where(span != 0, span, 1), 0.0)
+    v0 = np.repeat(v_lo, length)
+    out = a.copy()
+    out.ravel()[cells] = v0 + t * (np.repeat(v_hi, length) - v0)
+    return out
+
+
+@lru_cache(maxsize=32)
+def _kernel_spectra(n_scales: int, n_fft: int) -> np.ndarray:
+    """(n_scales, n_fft // 2 + 1) complex64 real FFT of the taps, lag ``m`` at ``m mod n_fft``."""
+    taps, h = _kernels(n_scales)
+    kern = np.zeros((taps.shape[0], n_fft))
+    np.add.at(kern, (slice(None), np.mod(np.arange(-h, h + 1), n_fft)), taps)
+    kf = scipy.fft.rfft(kern, axis=-1).astype(np.complex64)
+    kf.flags.writeable = False
+    return kf
 
 
 def fine_scale_energy(
@@ -156,9 +177,9 @@ def fine_scale_energy(
     (M, L) float32
         Energy per sample; exactly 0 at NaN samples, and NaN samples do not contribute to the
         smoothing of their neighbours (they are bridged linearly before the transform, which
-        the wavelet does not see).
+        the wavelet does not see). Computed in float32 (relative round-off ~1e-6).
     """
-    a = np.asarray(profiles, dtype=np.float64)
+    a = np.asarray(profiles)
     if a.ndim != 2:
         raise ValueError(f"profiles must be 2-D (M, L), got shape {a.shape}")
     if axis not in (0, 1, -1, -2):
@@ -167,61 +188,64 @@ def fine_scale_energy(
         raise ValueError(f"n_scales must be an integer >= 1, got {n_scales}")
     if int(smooth) != smooth or smooth < 1:
         raise ValueError(f"smooth must be an integer >= 1, got {smooth}")
-    a = np.moveaxis(a, axis, -1)
+    # One cast-and-copy into contiguous float32 lines (profiles along the last axis).
+    lines = np.ascontiguousarray(np.moveaxis(a, axis, -1), dtype=np.float32)
+    return np.moveaxis(_line_energy(lines, int(n_scales), int(smooth), periodic), -1, axis)
+
+
+def _line_energy(a: np.ndarray, n_scales: int, smooth: int, periodic: bool) -> np.ndarray:
+    """:func:`fine_scale_energy` of C-contiguous float32 lines ``(M, L)`` (profiles in rows)."""
     m, n = a.shape
     if a.size == 0:
-        return np.zeros(np.moveaxis(a, -1, axis).shape, np.float32)
+        return np.zeros((m, n), np.float32)
     valid = np.isfinite(a)
+    all_valid = bool(valid.all())
     x = _fill_nan_lines(a, periodic)
-    taps, h = _kernels(int(n_scales))
+    _, h = _kernels(n_scales)
     if periodic:
         # A closed profile is transformed circularly; a short one is tiled first so that the
         # filters (2h+1 taps) wrap onto the profile itself.
         reps = -(-(2 * h + 1) // n)
         n_fft, pad = n * reps, 0
     else:
-        # Extend the ends (pad <= n-1 for np.pad's reflect), then zero-extend so the circular
-        # FFT convolution cannot wrap the far end onto the data.
-        pad = min(h, n - 1)
-        n_fft = scipy.fft.next_fast_len(n + 2 * pad + 2 * h, real=True)
-    kern = np.zeros((taps.shape[0], n_fft))
-    kern[:, np.mod(np.arange(-h, h + 1), n_fft)] = taps  # tap for lag m at index m mod n_fft
-    kf = scipy.fft.rfft(kern, axis=-1).astype(np.complex64)
+        # Extend the ends (pad <= n-1 for np.pad's reflect), then zero-extend so that no tap
+        # of an output sample wraps onto the data: n_fft >= n + pad + h suffices.
+        reps, pad = 1, min(h, n - 1)
+        n_fft = scipy.fft.next_fast_len(n + pad + h, real=True)
+    kf = _kernel_spectra(n_scales, n_fft)
     energy = np.empty((m, n), np.float32)
+    # Blocks of rows small enough for the spectra and transforms to stay in cache.
     block = max(1, _BLOCK_CELLS // n_fft)
     for r0 in range(0, m, block):
-        xb = x[r0:r0 + block].astype(np.float32)
-        if periodic and reps > 1:
+        xb = x[r0:r0 + block]
+        if reps > 1:
             xb = np.tile(xb, (1, reps))
         elif pad:
             # Odd reflection continues a linear trend, which the wavelet does not see.
             xb = np.pad(xb, ((0, 0), (pad, pad)), mode="reflect", reflect_type="odd")
-        xf = scipy.fft.rfft(xb, n=n_fft, axis=-1)
-        acc = np.zeros((xb.shape[0], n), np.float32)
+        xf = scipy.fft.rfft(xb, n=n_fft, axis=-1, workers=1)
+        prod = np.empty_like(xf)
+        acc = energy[r0:r0 + block]
+        acc[...] = 0.0
+        mag = np.empty_like(acc)
         for kfs in kf:
-            acc += np.abs(scipy.fft.irfft(xf * kfs, n=n_fft, axis=-1)[:, pad:pad + n])
-        energy[r0:r0 + block] = acc
+            np.multiply(xf, kfs, out=prod)
+            w = scipy.fft.irfft(prod, n=n_fft, axis=-1, overwrite_x=True, workers=1)
+            np.abs(w[:, pad:pad + n], out=mag)
+            acc += mag
     if smooth > 1:
         mode = "wrap" if periodic else "nearest"
-        wsum = uniform_filter1d(valid.astype(np.float32), smooth, axis=-1, mode=mode)
-        esum = uniform_filter1d(np.where(valid, energy, 0.0).astype(np.float32), smooth,
-                                axis=-1, mode=mode)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            energy = np.where(wsum > 1e-6, esum / wsum, 0.0).astype(np.float32)
-    energy[~valid] = 0.0
-    return np.moveaxis(energy, -1, axis)
-
-
-def _row_stat(values: np.ndarray, valid: np.ndarray, fn: str) -> np.ndarray:
-    """Max or mean over each row's valid entries (0 for rows with none)."""
-    count = valid.sum(axis=1)
-    if fn == "max":
-        out = np.where(valid, values, -np.inf).max(axis=1, initial=-np.inf)
-    elif fn == "min":
-        out = np.where(valid, values, np.inf).min(axis=1, initial=np.inf)
-    else:
-        out = np.where(valid, values, 0.0).sum(axis=1) / np.maximum(count, 1)
-    return np.where(count > 0, out, 0.0)
+        if all_valid:
+            energy = uniform_filter1d(energy, smooth, axis=-1, mode=mode)
+        else:
+            energy[~valid] = 0.0
+            wsum = uniform_filter1d(valid.astype(np.float32), smooth, axis=-1, mode=mode)
+            esum = uniform_filter1d(energy, smooth, axis=-1, mode=mode)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                energy = np.where(wsum > 1e-6, esum / wsum, np.float32(0.0))
+    if not all_valid:
+        energy[~valid] = 0.0
+    return energy
 
 
 def _row_median(values: np.ndarray, count: np.ndarray) -> np.ndarray:
@@ -260,22 +284,28 @@ def slice_features(dmap: DeviationMap, n_scales: int = 20, smooth: int = 10) -> 
     r = dmap.residual.astype(np.float64) / sigma
     valid = np.isfinite(r)
     rz = np.where(valid, r, 0.0)
+    abs_rz = np.abs(rz)
     count = valid.sum(axis=1)
-    out[:, 0] = _row_stat(np.abs(rz), valid, "max")
-    out[:, 1] = _row_stat(rz, valid, "min")
-    out[:, 2] = _row_stat(rz, valid, "max")
+    has = count > 0
+    # |r| >= 0 and energies >= 0 are 0 at NaN bins, so plain row reductions equal the
+    # reductions over the finite bins (and give 0 on empty rows).
+    out[:, 0] = abs_rz.max(axis=1)
+    out[:, 1] = np.where(has, np.fmin.reduce(r, axis=1), 0.0)
+    out[:, 2] = np.where(has, np.fmax.reduce(r, axis=1), 0.0)
     out[:, 3] = 1.4826 * _row_median(np.abs(r - _row_median(r, count)[:, None]), count)
     denom = np.maximum(count, 1)
-    out[:, 4] = (valid & (np.abs(rz) > 3.0)).sum(axis=1) / denom
-    out[:, 5] = (valid & (np.abs(rz) > 6.0)).sum(axis=1) / denom
+    out[:, 4] = (abs_rz > 3.0).sum(axis=1) / denom
+    out[:, 5] = (abs_rz > 6.0).sum(axis=1) / denom
     norm = noise_energy(n_scales)
-    e_row = fine_scale_energy(r, axis=1, n_scales=n_scales, smooth=smooth, periodic=True) / norm
-    e_col = fine_scale_energy(r, axis=0, n_scales=n_scales, smooth=smooth,
-                              periodic=False) / norm
-    out[:, 6] = _row_stat(e_row, valid, "max")
-    out[:, 7] = _row_stat(e_row, valid, "mean")
-    out[:, 8] = _row_stat(e_col, valid, "max")
-    out[:, 9] = _row_stat(e_col, valid, "mean")
+    r32 = r.astype(np.float32)
+    e_row = _line_energy(r32, int(n_scales), int(smooth), periodic=True)
+    # Column profiles as contiguous lines (n_ang, n_slices): reduce over axis 0.
+    e_col = _line_energy(np.ascontiguousarray(r32.T), int(n_scales), int(smooth),
+                         periodic=False)
+    out[:, 6] = e_row.max(axis=1) / norm
+    out[:, 7] = e_row.sum(axis=1, dtype=np.float64) / denom / norm
+    out[:, 8] = e_col.max(axis=0) / norm
+    out[:, 9] = e_col.sum(axis=0, dtype=np.float64) / denom / norm
     out[:, 10] = count / n_ang
     out[:, 11] = dmap.observed.sum(axis=1) / n_ang
     return out
