@@ -234,3 +234,98 @@ def test_bad_arguments():
         fit_cylinder(pts, hypotheses=0)
     with pytest.raises(ValueError, match="max_radius"):
         fit_cylinder(pts, max_radius=0.0)
+
+
+def make_short_wide(
+    seed: int,
+    radius: float = 50e-3,
+    length: float = 12e-3,
+    n_flank: int = 30_000,
+    n_top: int = 70_000,
+    n_table: int = 40_000,
+    noise: float = 15e-6,
+    arc_deg: float = 300.0,
+    table_margin: float = 15e-3,
+):
+    """A ring / disc standing on a table: the visible arc of its flank, its whole top face and
+    an annulus of table around it, with noise, posed at a random rotation and offset. The
+    points come face first, then table, then flank, as a scan that starts above the part.
+
+    Returns (points (N, 3), true axis (3,), true bottom centre (3,)).
+    """
+    rng = np.random.default_rng(seed)
+    theta = rng.uniform(0.0, 2 * np.pi) + rng.uniform(0.0, math.radians(arc_deg), n_flank)
+    rho = radius + rng.normal(0.0, noise, n_flank)
+    flank = np.stack([rho * np.cos(theta), rho * np.sin(theta),
+                      rng.uniform(0.0, length, n_flank)], axis=1)
+    r_top = radius * np.sqrt(rng.uniform(0.0, 1.0, n_top))
+    a_top = rng.uniform(0.0, 2 * np.pi, n_top)
+    top = np.stack([r_top * np.cos(a_top), r_top * np.sin(a_top),
+                    length + rng.normal(0.0, noise, n_top)], axis=1)
+    r_tab = np.sqrt(rng.uniform(radius**2, (radius + table_margin) ** 2, n_table))
+    a_tab = rng.uniform(0.0, 2 * np.pi, n_table)
+    table = np.stack([r_tab * np.cos(a_tab), r_tab * np.sin(a_tab),
+                      rng.normal(0.0, noise, n_table)], axis=1)
+    pts = np.concatenate([top, table, flank])
+    rot = random_rotation(rng)
+    shift = rng.uniform(-0.3, 0.3, 3)
+    return pts @ rot.T + shift, rot[:, 2], shift
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_short_wide_part_with_top_face_and_table(seed):
+    # Radius 50 mm, 12 mm high: the flank is a fifth of the points, the face and table the
+    # rest (the fit used to take the face's tangent strip for a huge cylinder, or reject the
+    # right one for explaining under 25 % of the points).
+    pts, axis, bottom = make_short_wide(seed)
+    fit = fit_cylinder(pts, seed)
+    assert fit
+    assert abs(fit.radius - 50e-3) < 10e-6
+    assert axis_error_deg(fit, axis) < 0.02
+    lowest = bottom if canonical_axis(axis) @ axis > 0 else bottom + 12e-3 * axis
+    assert np.linalg.norm(fit.origin - lowest) < 0.1e-3
+    assert abs(fit.length - 12e-3) < 0.1e-3
+    # The table is no part of it; the lateral inliers are the flank (~21 % of the points).
+    assert 0.19 < fit.inlier_count / fit.point_count < 0.25
+    assert 12e-6 < fit.noise < 18e-6
+
+
+@pytest.mark.parametrize(("radius", "length", "n_flank"), [
+    (60e-3, 10e-3, 12_000),  # flange: the flank 10 % of the points
+    (40e-3, 30e-3, 40_000),
+    (30e-3, 6e-3, 8_000),  # disc
+])
+def test_face_dominated_parts(radius, length, n_flank):
+    pts, axis, bottom = make_short_wide(int(radius * 1e3), radius=radius, length=length,
+                                        n_flank=n_flank, n_top=60_000, n_table=40_000)
+    fit = fit_cylinder(pts, 3)
+    assert fit
+    assert abs(fit.radius - radius) < 10e-6
+    assert axis_error_deg(fit, axis) < 0.03
+    lowest = bottom if canonical_axis(axis) @ axis > 0 else bottom + length * axis
+    assert np.linalg.norm(fit.origin - lowest) < 0.1e-3
+
+
+def test_face_points_count_only_on_a_face_normal_to_the_axis():
+    # 8 000 flank points under a 47 000-point top face: explained when the face is normal to
+    # the axis, not when it is tilted 10 deg (a cone, a chamfer, clutter): then the flank is
+    # 15 % of the points, under the 25 % asked for.
+    ring, axis, bottom = make_short_wide(4, n_flank=8_000, n_top=0, n_table=0)
+    e1 = np.cross(axis, [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    basis = np.stack([e1, np.cross(axis, e1), axis])
+    rng = np.random.default_rng(4)
+    uv = rng.uniform(-50e-3, 50e-3, (60_000, 2))
+    uv = uv[np.hypot(uv[:, 0], uv[:, 1]) < 49.5e-3]
+    height = 12e-3 + rng.normal(0.0, 15e-6, len(uv))
+    for tilt_deg, found in ((0.0, True), (10.0, False)):
+        face = np.column_stack([uv, height + math.tan(math.radians(tilt_deg)) * uv[:, 0]])
+        fit = fit_cylinder(np.concatenate([bottom + face @ basis, ring]), 4)
+        assert bool(fit) is found
+        if found:
+            assert abs(fit.radius - 50e-3) < 10e-6
+            assert axis_error_deg(fit, axis) < 0.02
+            assert 0.1 < fit.inlier_count / fit.point_count < 0.2
+            assert fit.warnings == []
+        else:
+            assert "explains only" in fit.reason

@@ -7,12 +7,15 @@ The thesis (5.2.1) needed a hand-drawn region of interest before MATLAB's ``pcfi
    ``pool_size`` points, queried at ``seed_count`` seeds);
 2. MSAC over minimal two-points-with-normals hypotheses: the axis is ``n1 x n2``, the centre
    where the two normal lines cross in the plane normal to it, the radius the mean distance;
-   hypotheses are scored on a random evaluation subsample;
+   hypotheses are scored on a random evaluation subsample. Big flat planes (the end face of a
+   ring or a disc, table left in) are found first and left out of the hypotheses and their
+   scoring: a huge cylinder tangent to a face otherwise outscores a short part's flank;
 3. robust least squares (``scipy.optimize.least_squares``, soft-L1 loss) over the axis direction
    (2 parameters), the axis position (2) and the radius (1), on a larger subsample, re-selecting
    the inliers with the refined model a few times, so damage and clutter do not pull the nominal;
 4. residuals of all points, vectorised: the inliers, the part frame (:mod:`frames`), length,
-   RMS residual and form error.
+   RMS residual and form error; the inlier share that must reach ``min_inlier_fraction``
+   counts the flat end faces normal to the axis as part of the part.
 
 Units are metres and radians.
 """
@@ -203,6 +206,65 @@ def _hypotheses(p: np.ndarray, n: np.ndarray, pairs: np.ndarray, min_sin: float,
     return centres[good], axes[good], radii[good]
 
 
+def _dominant_planes(points: np.ndarray, seeds: np.ndarray, normals: np.ndarray,
+                     threshold: float, noise: float, rng: np.random.Generator,
+                     min_share: float = 0.1, max_planes: int = 2, tries: int = 300
+                     ) -> list[tuple[np.ndarray, float, float]]:
+    """Flat planes that hold at least ``min_share`` of ``points`` (M, 3) each.
+
+    Hypotheses are the seeds' tangent planes (``seeds``, ``normals`` (S, 3)), scored loosely
+    (a PCA normal is a fraction of a degree off, which tilts a 100 mm face by tenths of a mm),
+    the best few polished by least squares on their inliers. A plane counts only when its
+    points scatter about it no more than twice the local ``noise``: a strip along a curved
+    flank spreads across its band. Returns ``(normal (3,), offset, half_width)`` per plane,
+    points within ``half_width`` of ``normal . p = offset`` being its inliers (metres).
+    """
+    planes: list[tuple[np.ndarray, float, float]] = []
+    left = np.ones(points.shape[0], dtype=bool)
+    loose = 10.0 * threshold
+    for _ in range(max_planes):
+        rest = points[left]
+        if rest.shape[0] < max(50, min_share * points.shape[0]):
+            break
+        pick = rng.integers(0, seeds.shape[0], min(tries, seeds.shape[0]))
+        n, off = normals[pick], (normals[pick] * seeds[pick]).sum(axis=1)
+        score = rest[:: max(1, rest.shape[0] // 1000)]
+        d = score @ n.T - off
+        cost = np.minimum(d * d, loose * loose).sum(axis=0)
+        found = None
+        for j in np.argsort(cost)[:3]:
+            normal, offset, band = n[j], float(off[j]), loose
+            sigma = math.inf
+            for _ in range(5):
+                inl = rest[np.abs(rest @ normal - offset) < band]
+                if inl.shape[0] < 10:
+                    break
+                centre = inl.mean(axis=0)
+                normal = np.linalg.svd(inl - centre, full_matrices=False)[2][2]
+                offset = float(normal @ centre)
+                d = inl @ normal - offset
+                sigma = _MAD_TO_SIGMA * float(np.median(np.abs(d)))
+                band = max(threshold, 4.0 * sigma)
+            count = int(np.count_nonzero(np.abs(rest @ normal - offset) < band))
+            if sigma <= 2.0 * noise + 1e-12 and (found is None or count > found[0]):
+                found = (count, normal, offset, band)
+        if found is None or found[0] < min_share * points.shape[0]:
+            break
+        _, normal, offset, band = found
+        planes.append((normal, offset, band))
+        left &= np.abs(points @ normal - offset) >= band
+    return planes
+
+
+def _off_planes(points: np.ndarray, planes: list[tuple[np.ndarray, float, float]]
+                ) -> np.ndarray:
+    """(M,) bool: True where a point lies on none of ``planes`` (see _dominant_planes)."""
+    keep = np.ones(points.shape[0], dtype=bool)
+    for normal, offset, band in planes:
+        keep &= np.abs(points @ normal - offset) >= band
+    return keep
+
+
 def _msac_costs(points: np.ndarray, centres: np.ndarray, axes: np.ndarray,
                 radii: np.ndarray, threshold: float) -> np.ndarray:
     """(K,) MSAC cost of each hypothesis on ``points`` (M, 3), with matrix products."""
@@ -265,6 +327,39 @@ def _main_run(z: np.ndarray, bins: int = 400, min_share: float = 0.02, max_gap: 
     weights = np.array([hist[s:e + 1].sum() for s, e in zip(run_starts, run_ends, strict=True)])
     j = int(np.argmax(weights))
     return float(edges[run_starts[j]]), float(edges[run_ends[j] + 1])
+
+
+def _end_face_count(z: np.ndarray, rho: np.ndarray, radius: float, z_lo: float, z_hi: float,
+                    tolerance: float, max_tilt: float = math.radians(2.0),
+                    min_points: int = 50) -> int:
+    """Number of points on the flat end faces of a fitted cylinder.
+
+    A face is a plane nearly normal to the axis (tilted at most ``max_tilt``) at either end of
+    the lateral inliers' run ``[z_lo, z_hi]``, inside the rim (``rho < radius - tolerance``,
+    so no lateral inlier counts twice). ``z, rho`` (N,) are the points' axial coordinate and
+    distance to the axis, ``tolerance`` the inlier threshold (metres). A short wide part (ring,
+    flange, disc) shows more face than flank: its face points are part, not clutter.
+    """
+    inside = rho < radius - tolerance
+    reach = max(1e-3, 0.05 * (z_hi - z_lo))
+    count = 0
+    for end in (z_lo, z_hi):
+        near = inside & (np.abs(z - end) <= reach)
+        n_near = int(np.count_nonzero(near))
+        if n_near < min_points:
+            continue
+        zn = z[near]
+        dev = np.abs(zn - np.median(zn))
+        # The face's own thickness (noise, a squareness error, passes registered apart), from
+        # the points' spread about its median.
+        half = max(tolerance, 3.0 * _MAD_TO_SIGMA * float(np.median(dev)))
+        if half > tolerance + radius * math.tan(max_tilt):
+            continue  # a thick slab or a cone, not a face
+        on_face = int(np.count_nonzero(dev <= half))
+        # A face is flat: most interior points near the end lie in its slab.
+        if on_face >= 0.5 * n_near:
+            count += on_face
+    return count
 
 
 # --------------------------------------------------------------------------------------------
@@ -385,7 +480,10 @@ def fit_cylinder(
     min_points : int >= 10
         Fewer finite points give ``FailedFit("too few points ...")``.
     min_inlier_fraction : float in (0, 1]
-        Least share of the points the cylinder must explain (a plane or a sphere does not).
+        Least share of the points the cylinder must explain (a plane or a sphere does not):
+        its lateral inliers plus the points on its flat end faces (planes normal to the axis at
+        the ends of the inliers, inside the rim), which outnumber the lateral surface on a
+        short wide part.
     min_arc : float in (0, 2 pi], radians
         Least angle around the axis the inliers must cover (a flat patch fits any huge cylinder).
     max_radius : float > 0 or None, metres
@@ -457,6 +555,23 @@ def fit_cylinder(
     noise0 = float(np.median(spread)) * math.sqrt(k / max(k - 3, 1))
     t = threshold if threshold is not None else max(3.0 * noise0, 1e-9 * diag)
 
+    evaluation = pool[_subsample(pool.shape[0], eval_size, gen)]
+    # Big flat planes (the end face of a ring or a disc, a table left in) are no cylinder, but
+    # a huge cylinder tangent to one explains a strip of it: on a short wide part that strip
+    # outscores the flank, whose pairs are then also a small share of all pairs. The planes'
+    # points are left out of the hypotheses and of their scoring (unless nearly nothing else
+    # is left: then the scan is a plane, and the checks below say so).
+    planes = _dominant_planes(evaluation, seeds, normals, t, noise0, gen)
+    if planes:
+        seeds_off = _off_planes(seeds, planes)
+        eval_off = _off_planes(evaluation, planes)
+        if min(np.count_nonzero(seeds_off) / seeds.shape[0],
+               np.count_nonzero(eval_off) / evaluation.shape[0]) >= 0.05:
+            seeds, normals, evaluation = seeds[seeds_off], normals[seeds_off], \
+                evaluation[eval_off]
+        else:
+            planes = []
+
     # MSAC over two-points-with-normals hypotheses.
     pairs = gen.integers(0, seeds.shape[0], size=(hypotheses, 2))
     pairs = pairs[pairs[:, 0] != pairs[:, 1]]
@@ -466,8 +581,9 @@ def fit_cylinder(
         return FailedFit("no cylinder hypothesis: the normals are (nearly) parallel, "
                          "the points look like a plane", n_total)
     # Score every hypothesis on a small evaluation sample, the best few on a larger one.
-    evaluation = pool[_subsample(pool.shape[0], eval_size, gen)]
-    screen = evaluation[: max(50, eval_size // 8)]
+    # A stride, not a prefix: the subsample is sorted, so its first rows are the first laser
+    # lines in scan order (one end face, say), not a random share of the part.
+    screen = evaluation[:: max(1, evaluation.shape[0] // max(50, eval_size // 8))]
     costs = _chunked_costs(screen, centres, axes, radii, t)
     top = np.argsort(costs)[: max(3, min(radii.size, 64))]
     costs = _chunked_costs(evaluation, centres[top], axes[top], radii[top], t)
@@ -476,6 +592,8 @@ def fit_cylinder(
     refine_pts = take(_subsample(n_finite, refine_size, gen)) - centroid
     # The candidates compete on about 15 000 of them (a stride of a random subset is random).
     small = refine_pts[:: max(1, refine_pts.shape[0] // 15_000)]
+    if planes:
+        small = small[_off_planes(small, planes)]
     best = None
     for j in top[:3]:
         centre, axis, radius = centres[j], axes[j], float(radii[j])
@@ -545,11 +663,17 @@ def fit_cylinder(
     angles = frame.to_cylindrical(inl_pts)[1] if inl_pts.size else np.zeros(0)
     n_inl = int(np.count_nonzero(inl))
     warnings: list[str] = []
-    share = n_inl / n_finite
+    # The end faces are part of the part: a ring or a disc shows more face than flank.
+    # Counted on a stride of the points (a share needs no more), scaled back.
+    step = max(1, z_all.size // 500_000)
+    n_face = step * _end_face_count(z_all[::step], rho_all[::step], radius, z_lo, z_hi,
+                                    thr) if z_in.size else 0
+    share = (n_inl + n_face) / n_finite
     if share < min_inlier_fraction:
         return FailedFit(
             f"no cylinder: the best candidate (radius {radius * 1e3:.3f} mm) explains only "
-            f"{100 * share:.1f} % of the points, need {100 * min_inlier_fraction:.0f} %",
+            f"{100 * share:.1f} % of the points (lateral surface and end faces), "
+            f"need {100 * min_inlier_fraction:.0f} %",
             n_total,
         )
     coverage = _arc_coverage(angles)
@@ -563,7 +687,8 @@ def fit_cylinder(
         warnings.append(f"the inliers cover only {math.degrees(coverage):.0f} deg around the "
                         "axis: radius and axis are less certain")
     if share < 0.5:
-        warnings.append(f"the cylinder explains only {100 * share:.0f} % of the points")
+        warnings.append(f"the cylinder explains only {100 * share:.0f} % of the points "
+                        f"({100 * n_inl / n_finite:.0f} % lateral surface)")
 
     res_in = res_all[inl]
     mask = None
