@@ -19,6 +19,12 @@ from damage_inspection.scan_assembly import ScanAssembler
 POINT_FILE_SUFFIXES = {".xyz", ".txt", ".csv", ".asc", ".pcd", ".ply"}
 
 
+def _hand_over(holder: Any) -> Any:
+    """``holder.points``, with the holder's reference dropped, so the pipeline can free it."""
+    points, holder.points = holder.points, None
+    return points
+
+
 def detect_input(
     path: str | Path, params: DetectParams | None = None, units: str = "mm"
 ) -> DetectResult:
@@ -33,14 +39,14 @@ def detect_input(
             warnings.append(f"{data.skipped_lines} lines of {path.name} were not points and "
                             "were skipped")
         timing = {"read": time.perf_counter() - t0}
-        return detect_points(data.points, params, scan_id=path.stem, source=str(path),
+        return detect_points(_hand_over(data), params, scan_id=path.stem, source=str(path),
                              warnings=warnings, timing_s=timing)
     if path.is_dir() or path.suffix.lower() == ".mcap":
         from damage_inspection.scan_bags import feed_bag_to_assembler
 
         scan, _info = feed_bag_to_assembler(path, ScanAssembler(clean_lines=params.clean_lines))
         timing = {"read": time.perf_counter() - t0}
-        return detect_points(scan.points, params, scan_id=scan.scan_id, source=str(path),
+        return detect_points(_hand_over(scan), params, scan_id=scan.scan_id, source=str(path),
                              complete=scan.complete, warnings=scan.warnings, timing_s=timing)
     raise ValueError(f"{path}: unknown input type {path.suffix!r} (a .mcap bag or one of "
                      f"{', '.join(sorted(POINT_FILE_SUFFIXES))})")

@@ -313,6 +313,9 @@ def detect_points(
         clock = now
 
     cleaned = clean_stage(np.asarray(points), params)
+    # The raw cloud is not needed past cleaning: if the caller handed over its only reference
+    # (``detect_file`` does), a 10 M-point scan frees 120 MB here.
+    del points
     notes += cleaned.warnings
     lap("clean")
     fit = fit_stage(cleaned.points, params, cleaned.table) if cleaned.points.shape[0] else None
