@@ -159,24 +159,24 @@ def bench_latency(bag: Path, env: dict[str, str], rate: float) -> dict[str, floa
 def bench_detect(bag: Path, work: Path) -> dict[str, float]:
     """``damage-inspect detect`` in a subprocess: wall time and the child's peak RSS.
 
-    The peak RSS comes from ``os.wait4`` on the child (its own high-water mark; getrusage
-    inside the child also counted what the interpreter inherited and reported too much).
+    The peak RSS is the child's own ``VmHWM`` (/proc/self/status), the high-water mark of its
+    address space since exec: ``wait4``/``getrusage`` also count the pages a forked child
+    shares with this (large) benchmark process, and reported the same 1.6 GB for every size.
     """
     out = work / "r.json"
     code = ("import sys, time; from damage_inspection.cli import main; "
             "t = time.perf_counter(); rc = main(['detect', sys.argv[1], '--report', sys.argv[2]"
-            "]); print('WALL', time.perf_counter() - t); sys.exit(rc)")
+            "]); print('WALL', time.perf_counter() - t); "
+            "print('HWM', [ln.split()[1] for ln in open('/proc/self/status') "
+            "if ln.startswith('VmHWM')][0]); sys.exit(rc)")
     start = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-c", code, str(bag), str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    stdout = proc.stdout.read() if proc.stdout else ""
-    _, _status, usage = os.wait4(proc.pid, 0)
-    proc.returncode = os.waitstatus_to_exitcode(_status)
+    result = subprocess.run([sys.executable, "-c", code, str(bag), str(out)],
+                            capture_output=True, text=True)
     total = time.perf_counter() - start
-    values = dict(line.split() for line in stdout.splitlines() if line.startswith("WALL"))
-    # ru_maxrss is in KiB on Linux.
+    values = dict(line.split() for line in result.stdout.splitlines()
+                  if line.startswith(("WALL", "HWM")))
     return {"detect_s": float(values.get("WALL", "nan")), "process_s": total,
-            "peak_rss": float(usage.ru_maxrss * 1024)}
+            "peak_rss": float(values.get("HWM", "nan")) * 1024}  # VmHWM is in kB
 
 
 def main() -> None:
