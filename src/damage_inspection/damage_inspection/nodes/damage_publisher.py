@@ -20,7 +20,7 @@ from damage_inspection.marker_geometry import range_label_point, range_outline
 from damage_inspection.messages import header, part_from_msg, report_to_msg
 from damage_inspection.pipeline import Classification, SliceStage, build_report, ranges_stage
 from damage_inspection.report import BUMP, KIND_NAMES, DamageReportData
-from damage_inspection.ros.node_main import run_node, stage_failure
+from damage_inspection.ros.node_main import HistoryFilter, run_node, stage_failure
 from damage_inspection.ros.params import declare, declare_detect_params
 from damage_inspection.ros.qos import (
     DAMAGE_MARKERS,
@@ -47,6 +47,7 @@ class DamagePublisher(Node):
         self.pending_limit = declare(self, "pending_scans", 4, "scans kept while waiting for "
                                      "their other half (slices or labels)", 1, 64)
         self._joiner = ScanJoiner(self._publish, self.pending_limit, self._dropped)
+        self._history = HistoryFilter(self)
         self._report_pub = self.create_publisher(DamageReport, TOPIC_DAMAGE_REPORT,
                                                  DAMAGE_REPORT)
         self._marker_pub = self.create_publisher(MarkerArray, TOPIC_DAMAGE_MARKERS,
@@ -58,10 +59,12 @@ class DamagePublisher(Node):
         self.get_logger().warning(f"scan {scan_id!r}: gave up waiting for its other half")
 
     def _on_slices(self, msg: Any) -> None:
-        self._joiner.add_first(msg.scan_id, msg)
+        if not self._history.is_history(msg):
+            self._joiner.add_first(msg.scan_id, msg)
 
     def _on_labels(self, msg: Any) -> None:
-        self._joiner.add_second(msg.scan_id, msg)
+        if not self._history.is_history(msg):
+            self._joiner.add_second(msg.scan_id, msg)
 
     def _publish(self, slices: Any, labels: Any) -> None:
         t0 = time.perf_counter()

@@ -18,7 +18,7 @@ from damage_inspection.cleaning import PlaneFit
 from damage_inspection.messages import header, part_to_msg
 from damage_inspection.pipeline import fit_stage, part_estimate
 from damage_inspection.pointcloud import cloud_to_xyz
-from damage_inspection.ros.node_main import run_node, stage_failure
+from damage_inspection.ros.node_main import HistoryFilter, run_node, stage_failure
 from damage_inspection.ros.params import declare_detect_params
 from damage_inspection.ros.qos import STAGE, TOPIC_CLEANED, TOPIC_PART
 from damage_inspection.ros.stage_msgs import timing_fields, timing_from
@@ -32,12 +32,15 @@ class FeatureFitter(Node):
         from damage_inspection_msgs.msg import CleanedScan, InspectedPart
 
         self.params = declare_detect_params(self)
+        self._history = HistoryFilter(self)
         self._publisher = self.create_publisher(InspectedPart, TOPIC_PART, STAGE)
         self.create_subscription(CleanedScan, TOPIC_CLEANED, self._on_scan, STAGE)
 
     def _on_scan(self, msg: Any) -> None:
         from damage_inspection_msgs.msg import InspectedPart
 
+        if self._history.is_history(msg):
+            return
         t0 = time.perf_counter()
         points, _ = cloud_to_xyz(msg.cloud)
         warnings = list(msg.warnings)

@@ -15,7 +15,7 @@ from rclpy.node import Node
 
 from damage_inspection.messages import header
 from damage_inspection.pipeline import SliceStage, classify_stage, preload_classifier
-from damage_inspection.ros.node_main import run_node, stage_failure
+from damage_inspection.ros.node_main import HistoryFilter, run_node, stage_failure
 from damage_inspection.ros.params import declare_detect_params
 from damage_inspection.ros.qos import STAGE, TOPIC_LABELS, TOPIC_SLICES
 from damage_inspection.ros.stage_msgs import dmap_from_msg, timing_fields, timing_from
@@ -29,6 +29,10 @@ class LstmClassifier(Node):
         from damage_inspection_msgs.msg import SliceLabels, SliceProfiles
 
         self.params = declare_detect_params(self)
+        self._history = HistoryFilter(self)
+        # Subscribe first: what arrives while torch and the weights load waits in the reader.
+        self._publisher = self.create_publisher(SliceLabels, TOPIC_LABELS, STAGE)
+        self.create_subscription(SliceProfiles, TOPIC_SLICES, self._on_slices, STAGE)
         problem = preload_classifier(self.params)
         if problem is None:
             self.get_logger().info(f"detector {self.params.detector}: ready")
@@ -36,12 +40,12 @@ class LstmClassifier(Node):
             raise ValueError(f"detector 'lstm': {problem}")
         else:
             self.get_logger().warning(f"{problem}: using the threshold detector")
-        self._publisher = self.create_publisher(SliceLabels, TOPIC_LABELS, STAGE)
-        self.create_subscription(SliceProfiles, TOPIC_SLICES, self._on_slices, STAGE)
 
     def _on_slices(self, msg: Any) -> None:
         from damage_inspection_msgs.msg import SliceLabels
 
+        if self._history.is_history(msg):
+            return
         t0 = time.perf_counter()
         warnings: list[str] = []
         detector = ""

@@ -16,7 +16,7 @@ from rclpy.node import Node
 from damage_inspection.messages import header, part_from_msg
 from damage_inspection.pipeline import slice_stage
 from damage_inspection.pointcloud import cloud_to_xyz
-from damage_inspection.ros.node_main import run_node, stage_failure
+from damage_inspection.ros.node_main import HistoryFilter, run_node, stage_failure
 from damage_inspection.ros.params import declare, declare_detect_params
 from damage_inspection.ros.qos import STAGE, TOPIC_CLEANED, TOPIC_PART, TOPIC_SLICES
 from damage_inspection.ros.stage_msgs import dmap_to_fields, timing_fields, timing_from
@@ -35,10 +35,17 @@ class SlicerCwt(Node):
                           "half (cloud or nominal)", 1, 64)
         self._joiner = ScanJoiner(self._on_pair, pending, self._dropped)
         self._publisher = self.create_publisher(SliceProfiles, TOPIC_SLICES, STAGE)
-        self.create_subscription(CleanedScan, TOPIC_CLEANED,
-                                 lambda m: self._joiner.add_first(m.scan_id, m), STAGE)
-        self.create_subscription(InspectedPart, TOPIC_PART,
-                                 lambda m: self._joiner.add_second(m.scan_id, m), STAGE)
+        self._history = HistoryFilter(self)
+        self.create_subscription(CleanedScan, TOPIC_CLEANED, self._on_cleaned, STAGE)
+        self.create_subscription(InspectedPart, TOPIC_PART, self._on_part, STAGE)
+
+    def _on_cleaned(self, msg: Any) -> None:
+        if not self._history.is_history(msg):
+            self._joiner.add_first(msg.scan_id, msg)
+
+    def _on_part(self, msg: Any) -> None:
+        if not self._history.is_history(msg):
+            self._joiner.add_second(msg.scan_id, msg)
 
     def _dropped(self, scan_id: str) -> None:
         self.get_logger().warning(f"scan {scan_id!r}: gave up waiting for its other half")

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import time
 from collections.abc import Callable
+from typing import Any
 
 import rclpy
 from rclpy.executors import ExternalShutdownException
@@ -25,6 +28,51 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> None
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+
+
+_IMPORTED_NS = time.time_ns()
+
+
+def process_start_ns() -> int:
+    """Wall-clock time this process started, ns (Linux /proc; else when this module loaded).
+
+    Taken from the kernel rather than from the node's constructor, so a message published
+    while this process was still importing is not mistaken for history.
+    """
+    try:
+        with open("/proc/self/stat") as stat:
+            # Field 22 (starttime, clock ticks since boot), after the parenthesised command.
+            ticks = int(stat.read().rsplit(")", 1)[1].split()[19])
+        with open("/proc/stat") as kernel:
+            boot_s = next(int(ln.split()[1]) for ln in kernel if ln.startswith("btime"))
+        start_ns = int((boot_s + ticks / os.sysconf("SC_CLK_TCK")) * 1e9)
+    except (OSError, ValueError, IndexError, StopIteration):
+        return _IMPORTED_NS
+    # btime has one-second resolution: never later than what this process has seen itself.
+    return min(start_ns, _IMPORTED_NS)
+
+
+class HistoryFilter:
+    """Tells stage messages published before this node started (transient-local history).
+
+    A stage node that is restarted must not redo, and republish, scans that were finished
+    before it came up; one that was merely slow to start must still get the scan it missed.
+    The stage messages' header stamps are wall-clock publish times on the same machine.
+    """
+
+    def __init__(self, node: Node) -> None:
+        self._node = node
+        self._started_ns = process_start_ns()
+
+    def is_history(self, msg: Any) -> bool:
+        """True (and logged) for a message stamped before this node started."""
+        stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+        if stamp >= self._started_ns:
+            return False
+        self._node.get_logger().info(
+            f"ignoring {type(msg).__name__} of scan {getattr(msg, 'scan_id', '?')!r}: "
+            "published before this node started")
+        return True
 
 
 def stage_failure(node: Node, stage: str, exc: BaseException) -> str:

@@ -25,12 +25,14 @@ SCAN_STATUS = QoSProfile(
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
 )
 
-#: Internal whole-scan stage topics: reliable, keep the last 4 (a scan is one message a stage).
+#: Internal whole-scan stage topics: reliable, keep the last 4 (a scan is one message a stage),
+#: transient local so a stage node still starting up (the classifier loads torch) gets the scan
+#: it missed; history from before a node (re)started is dropped by ``ros.node_main.is_history``.
 STAGE = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=4,
     reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
 )
 
 #: /inspection/damage_report: reliable, transient local, depth 10: a CAM planner that joins late

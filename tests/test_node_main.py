@@ -1,0 +1,42 @@
+"""Stage nodes tell transient-local history from scans they merely started late for."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from damage_inspection.ros.node_main import HistoryFilter, process_start_ns
+
+pytestmark = pytest.mark.dds
+
+
+def test_process_start_is_before_now_and_not_in_the_distant_past() -> None:
+    start = process_start_ns()
+    assert start <= time.time_ns()
+    assert time.time_ns() - start < 3600 * 1_000_000_000  # this pytest run started recently
+
+
+def test_messages_from_before_the_process_started_are_history() -> None:
+    import rclpy
+    from damage_inspection_msgs.msg import SliceLabels
+    from rclpy.node import Node
+
+    from damage_inspection.messages import header
+
+    rclpy.init()
+    node = Node("test_history_filter")
+    try:
+        history = HistoryFilter(node)
+        old = SliceLabels(scan_id="old", header=header("aacmm_base",
+                                                      process_start_ns() - 5_000_000_000))
+        fresh = SliceLabels(scan_id="fresh", header=header("aacmm_base", time.time_ns()))
+        # Published after this process started but before the node existed: not history.
+        early = SliceLabels(scan_id="early", header=header("aacmm_base",
+                                                          process_start_ns() + 1_000_000))
+        assert history.is_history(old)
+        assert not history.is_history(fresh)
+        assert not history.is_history(early)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
