@@ -102,7 +102,6 @@ class Classification:
 
     probability: np.ndarray
     detector: str
-    damage_mask: np.ndarray | None = None
     warnings: list[str] = field(default_factory=list)
 
 
@@ -197,8 +196,7 @@ def classify_stage(stage: SliceStage, params: DetectParams) -> Classification:
                             "deviation-threshold detector")
     result = threshold_detect(stage.dmap, k_sigma=params.k_sigma)
     return Classification(
-        np.asarray(result.slice_probability, np.float32), "threshold",
-        damage_mask=result.mask, warnings=warnings,
+        np.asarray(result.slice_probability, np.float32), "threshold", warnings=warnings,
     )
 
 
