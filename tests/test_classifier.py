@@ -22,20 +22,13 @@ from damage_inspection.classifier import (
     slice_scalars,
 )
 from damage_inspection.metrics import match_ranges
-from damage_inspection.slicing import DeviationMap
 from damage_inspection.wavelets import FEATURE_NAMES, slice_features
+from tests.synthetic_maps import map_from_residual
 
 torch.set_num_threads(2)
 
 
-def _map(residual: np.ndarray, sigma: float) -> DeviationMap:
-    n_slices, n_ang = residual.shape
-    finite = np.isfinite(residual)
-    return DeviationMap(
-        deviation=residual.astype(np.float32), counts=finite.astype(np.int32),
-        observed=finite, z_edges=np.arange(n_slices + 1) * 5e-5, angle_bins=n_ang,
-        slice_pitch=5e-5, radius=0.0125, noise_sigma=sigma,
-        coverage=float(finite.mean()) if finite.size else 0.0, map_sigma=sigma)
+_map = map_from_residual
 
 
 @pytest.mark.parametrize("n_ang", [360, 1000, 7000])

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 import pywt
 
-from damage_inspection.slicing import DeviationMap
 from damage_inspection.wavelets import (
     FEATURE_NAMES,
     fine_scale_energy,
@@ -16,18 +15,9 @@ from damage_inspection.wavelets import (
     scales,
     slice_features,
 )
+from tests.synthetic_maps import map_from_residual
 
-
-def _map(residual: np.ndarray, sigma: float) -> DeviationMap:
-    """A DeviationMap around given deviations (every finite bin observed by one point)."""
-    n_slices, n_ang = residual.shape
-    finite = np.isfinite(residual)
-    return DeviationMap(
-        deviation=residual.astype(np.float32), counts=finite.astype(np.int32),
-        observed=finite, z_edges=np.arange(n_slices + 1) * 5e-5, angle_bins=n_ang,
-        slice_pitch=5e-5, radius=0.0125, noise_sigma=sigma,
-        coverage=float(finite.mean()) if finite.size else 0.0,
-        map_sigma=sigma)
+_map = map_from_residual
 
 
 @pytest.mark.parametrize("periodic", [True, False])
