@@ -1202,6 +1202,12 @@ class CleanResult:
         return int(sum(self.counts.values()))
 
 
+def clipped_band(params: CleanParams, plane: PlaneFit) -> float:
+    """Half-width of the band clipped about the table: ``table_band``, widened to 6 times the
+    table's RMS flatness when that is larger (metres)."""
+    return max(params.table_band, 6.0 * plane.rms)
+
+
 def clean_scan(
     points: np.ndarray,
     params: CleanParams | None = None,
@@ -1251,7 +1257,7 @@ def clean_scan(
         if plane is None:
             result.warnings.append("no table plane found: nothing clipped below the part")
         else:
-            band = max(params.table_band, 6.0 * plane.rms)
+            band = clipped_band(params, plane)
             keep, counts = table_mask(pts, plane, band)
             result.counts.update(counts)
             pts = pts[keep]

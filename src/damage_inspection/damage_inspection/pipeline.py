@@ -16,7 +16,13 @@ from typing import Any
 
 import numpy as np
 
-from damage_inspection.cleaning import CleanParams, CleanResult, PlaneFit, clean_scan
+from damage_inspection.cleaning import (
+    CleanParams,
+    CleanResult,
+    PlaneFit,
+    clean_scan,
+    clipped_band,
+)
 from damage_inspection.end_faces import end_face_mask, seated_fit
 from damage_inspection.fitting import CylinderFit, FailedFit, fit_cylinder
 from damage_inspection.frames import PartFrame
@@ -140,7 +146,7 @@ def fit_stage(
 
 def table_band(params: DetectParams, table: PlaneFit) -> float:
     """Half-width of the band the cleaner clipped about the table, metres."""
-    return max(params.clean.table_band, 6.0 * table.rms)
+    return clipped_band(params.clean, table)
 
 
 def part_estimate(fit: CylinderFit | FailedFit | None) -> PartEstimate:
