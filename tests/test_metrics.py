@@ -95,3 +95,16 @@ def test_summary_units_mm_deg_um():
     assert s["angle_err_median_deg"] == pytest.approx(2.5)
     assert s["depth_err_median_um"] == pytest.approx(10)
     assert s["slice_f1"] == 1.0 and s["range_recall"] == 1.0
+
+
+def test_unseen_damage_is_neither_missed_nor_a_false_alarm():
+    seen = [rng_(1e-3, 2e-3, 10, 20)]
+    unseen = [rng_(5e-3, 6e-3, 200, 210)]
+    det = [rng_(1e-3, 2e-3, 10, 20), rng_(5.2e-3, 5.5e-3, 205, 208)]  # 2nd lies on the unseen
+    m = scan_metrics(np.zeros(3, bool), np.zeros(3, bool), det, seen, unseen)
+    assert (m.n_true, m.n_false, m.n_unseen, m.found) == (1, 0, 1, [True])
+    s = summarise([m])
+    assert s["unseen_damages"] == 1 and s["range_recall"] == 1.0
+    assert s["range_precision"] == 1.0
+    # Without the unseen list the second detection is a false range.
+    assert scan_metrics(np.zeros(3, bool), np.zeros(3, bool), det, seen).n_false == 1

@@ -99,3 +99,76 @@ def test_cli_refuses_bad_arguments(capsys):
     assert "--scans must be >= 1" in capsys.readouterr().err
     assert main(["train", "--scans", "10", "--seed", "90"]) == 2
     assert "--seed must be in [0, 80)" in capsys.readouterr().err
+
+
+def _one_dent_scan(angle_deg, seed=3, target_points=120_000):
+    from damage_inspection.damage_shapes import make_damage
+    from damage_inspection.simulator import PartSpec, ScanSpec, simulate_scan
+
+    dent = make_damage("dent", z_center=10e-3, angle_center=np.radians(angle_deg),
+                       width=3e-3, height=3e-3, depth=3e-4)
+    part = PartSpec(radius=10e-3, length=20e-3, damages=[dent])
+    return simulate_scan(part, scan=ScanSpec(target_points=target_points, passes=3),
+                         rng=seed)
+
+
+def test_seen_truth_keeps_a_scanned_damage_whole():
+    sim = _one_dent_scan(90.0)
+    seen = training.seen_truth(sim)
+    assert seen.seen == [True] and seen.index == [0]
+    (r,), (t,) = seen.ranges, sim.truth.ranges
+    # Densely scanned: the support is kept to the metre and the sampled depth is near exact.
+    assert (r.z_start, r.z_end, r.angle_start, r.angle_end) == \
+        (t.z_start, t.z_end, t.angle_start, t.angle_end)
+    assert 0.9 * t.max_depth <= r.max_depth <= t.max_depth
+
+
+def test_seen_truth_drops_a_damage_no_point_lies_on():
+    from damage_inspection.simulator import SURFACE
+
+    sim = _one_dent_scan(90.0)
+    # Remove every surface point on the dent, as an occluded side would.
+    dent, = sim.part.damages
+    for k, (line, lab) in enumerate(zip(sim.lines, sim.labels, strict=True)):
+        z, a, _ = sim.frame.to_cylindrical(line.astype(np.float64))
+        on = (dent.deviation(z, a, sim.part.radius) != 0) & (lab == SURFACE)
+        sim.lines[k], sim.labels[k] = line[~on], lab[~on]
+    seen = training.seen_truth(sim)
+    assert seen.seen == [False] and seen.ranges == [] and seen.index == []
+
+
+def test_seen_truth_cuts_back_an_unscanned_part():
+    from damage_inspection.simulator import SURFACE
+
+    sim = _one_dent_scan(90.0)
+    dent, = sim.part.damages
+    for k, (line, lab) in enumerate(zip(sim.lines, sim.labels, strict=True)):
+        z, _a, _ = sim.frame.to_cylindrical(line.astype(np.float64))
+        gone = (z > 10.2e-3) & (lab == SURFACE)  # the top of the dent was never scanned
+        sim.lines[k], sim.labels[k] = line[~gone], lab[~gone]
+    (r,) = training.seen_truth(sim).ranges
+    t = sim.truth.ranges[0]
+    assert r.z_start == t.z_start
+    assert 10.0e-3 < r.z_end <= 10.2e-3 < t.z_end - training.UNSEEN_MARGIN
+
+
+def test_detect_simulated_cleans_line_by_line():
+    from damage_inspection.cleaning import clean_line
+    from damage_inspection.pipeline import DetectParams, detect_points
+    from damage_inspection.simulator import simulate_ordered_grid
+
+    sim = _one_dent_scan(90.0, target_points=60_000)
+    params = DetectParams(detector="threshold", seed=1)
+    by_line = training.detect_simulated(sim, params)
+    kept = np.concatenate([clean_line(line)[0] for line in sim.lines])
+    assert kept.shape[0] < sim.n_points  # the line stage removes something on this scan
+    by_hand = detect_points(kept, params)
+    assert len(by_line.report.ranges) == 1
+    assert [(r.z_start, r.z_end, r.angle_start, r.max_depth) for r in by_line.report.ranges] == \
+        [(r.z_start, r.z_end, r.angle_start, r.max_depth) for r in by_hand.report.ranges]
+    # The thesis's ring modes have no laser lines: their points go in as they are.
+    grid = simulate_ordered_grid()
+    ring = training.detect_simulated(grid, params)
+    direct = detect_points(grid.points(), params)
+    assert [r.z_start for r in ring.report.ranges] == [r.z_start for r in direct.report.ranges]
+    assert ring.report.part.radius == direct.report.part.radius

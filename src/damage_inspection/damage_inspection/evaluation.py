@@ -24,7 +24,13 @@ import numpy as np
 from damage_inspection import damage_shapes as ds
 from damage_inspection.metrics import ScanMetrics, scan_metrics, summarise
 from damage_inspection.report import DamageRange
-from damage_inspection.training import DataSpec, random_scan_case, slice_labels
+from damage_inspection.training import (
+    DataSpec,
+    detect_simulated,
+    random_scan_case,
+    seen_truth,
+    slice_labels,
+)
 
 TRAIN_SEED_BASE = 1_000_000
 EVAL_SEED_BASE = 9_000_000
@@ -55,20 +61,28 @@ class CaseResult:
     warnings: list[str] = field(default_factory=list)
 
 
-def score_points(points: np.ndarray, truth: Sequence[DamageRange], name: str,
-                 noise_sigma: float, model_path: str = "", seed: int = 0) -> CaseResult:
-    """Run the pipeline once on ``points`` and score both detectors against ``truth``."""
+def score_simulation(sim: Any, name: str, noise_sigma: float, model_path: str = "",
+                     seed: int = 0) -> CaseResult:
+    """Run the pipeline once on a simulated scan and score both detectors against its truth.
+
+    The scan goes through the pipeline as a bag does (:func:`training.detect_simulated`: per-line
+    cleaning, then the whole-scan stages). The truth scored against is what the scan saw of
+    each damage (:func:`training.seen_truth`); damages it holds no points of are counted apart
+    (``ScanMetrics.n_unseen``), neither missed nor false alarms when something overlaps them.
+    """
     from damage_inspection.classifier import classify_slices
-    from damage_inspection.pipeline import DetectParams, detect_points
+    from damage_inspection.pipeline import DetectParams
     from damage_inspection.ranges import extract_ranges
 
     params = DetectParams(detector="threshold", seed=seed)
     t0 = time.perf_counter()
-    res = detect_points(points, params)
+    res = detect_simulated(sim, params)
     t_pipe = time.perf_counter() - t0
-    truth = list(truth)
+    seen = seen_truth(sim)
+    truth = list(seen.ranges)
+    unseen = [t for t, s in zip(sim.truth.ranges, seen.seen, strict=True) if not s]
     if res.slices is None or not res.slices.dmap:
-        empty = scan_metrics(np.zeros(0, bool), np.zeros(0, bool), [], truth)
+        empty = scan_metrics(np.zeros(0, bool), np.zeros(0, bool), [], truth, unseen)
         return CaseResult(name, noise_sigma, {d: empty for d in DETECTORS},
                           {d: [] for d in DETECTORS}, truth, {"pipeline": t_pipe},
                           list(res.report.warnings))
@@ -80,9 +94,10 @@ def score_points(points: np.ndarray, truth: Sequence[DamageRange], name: str,
     t_lstm = time.perf_counter() - t1
     thr_prob = res.classification.probability
     out = {
-        "lstm": scan_metrics(prob >= params.probability_threshold, labels, lstm_ranges, truth),
+        "lstm": scan_metrics(prob >= params.probability_threshold, labels, lstm_ranges, truth,
+                             unseen),
         "threshold": scan_metrics(thr_prob >= params.probability_threshold, labels,
-                                  res.report.ranges, truth),
+                                  res.report.ranges, truth, unseen),
     }
     return CaseResult(name, noise_sigma, out,
                       {"lstm": lstm_ranges, "threshold": list(res.report.ranges)}, truth,
@@ -102,8 +117,8 @@ def random_suite(n_scans: int, seed: int = 0, model_path: str = "",
         spec = DataSpec(p_undamaged=1.0) if i % 5 == 0 else DataSpec(p_undamaged=0.0)
         case = random_scan_case(s, spec)
         sim = simulate_scan(case["part"], scan=case["scan"], rng=s)
-        out.append(score_points(sim.points(), sim.truth.ranges, f"random-{s}",
-                                case["info"]["noise_sigma"], model_path, seed=s))
+        out.append(score_simulation(sim, f"random-{s}", case["info"]["noise_sigma"],
+                                    model_path, seed=s))
         if progress is not None:
             progress(f"evaluate {i + 1}/{n_scans} scans")
     return out
@@ -117,13 +132,11 @@ def thesis_suite(model_path: str = "", progress: Callable[[str], None] | None = 
 
     cases: list[CaseResult] = []
     grid = sim.simulate_ordered_grid()
-    cases.append(score_points(grid.points(), grid.truth.ranges, "ordered grid (App. G)", 0.0,
-                              model_path))
+    cases.append(score_simulation(grid, "ordered grid (App. G)", 0.0, model_path))
     for noise in (0.0, 10e-6, 50e-6):
         rc = sim.simulate_random_cylinder(noise_sigma=noise, rng=6203)
-        cases.append(score_points(rc.points(), rc.truth.ranges,
-                                  f"random cylinder, noise {noise * 1e6:.0f} um", noise,
-                                  model_path))
+        cases.append(score_simulation(rc, f"random cylinder, noise {noise * 1e6:.0f} um",
+                                      noise, model_path))
     mm, deg = 1e-3, math.pi / 180
     part = sim.PartSpec(12.51 * mm, 35.0 * mm, [
         ds.Dent(19.75 * mm, 90.0 * deg, width=4.05 * mm, height=2.4 * mm, depth=0.80 * mm),
@@ -133,9 +146,8 @@ def thesis_suite(model_path: str = "", progress: Callable[[str], None] | None = 
         for k in range(3):
             scan = sim.simulate_scan(part, scan=sim.ScanSpec(target_points=200_000,
                                                              noise_sigma=noise), rng=7101 + k)
-            cases.append(score_points(scan.points(), scan.truth.ranges,
-                                      f"validation part (7.1), noise {noise * 1e6:.0f} um",
-                                      noise, model_path))
+            cases.append(score_simulation(
+                scan, f"validation part (7.1), noise {noise * 1e6:.0f} um", noise, model_path))
     if progress is not None:
         progress(f"thesis experiments: {len(cases)} scans")
     return cases
@@ -172,7 +184,10 @@ def summary_table(cases: Sequence[CaseResult]) -> str:
     """Markdown table of the overall metrics, LSTM and threshold side by side."""
     s = {d: summarise([c.metrics[d] for c in cases]) for d in DETECTORS}
     n_und = s["lstm"]["undamaged_scans"]
-    lines = [f"{len(cases)} scans ({n_und} undamaged), {s['lstm']['true_damages']} damages",
+    lines = [f"{len(cases)} scans ({n_und} undamaged), {s['lstm']['true_damages']} damages "
+             f"seen by the scans ({s['lstm']['unseen_damages']} more lay where the scanner took "
+             "no point: left out; the truth of a seen damage is cut back to what was scanned "
+             "of it, `training.seen_truth`)",
              "", "| metric | LSTM | threshold | target |", "| --- | --- | --- | --- |"]
     for key, label, pct, target in _ROWS:
         lines.append(f"| {label} | {_fmt(s['lstm'][key], pct)} | "

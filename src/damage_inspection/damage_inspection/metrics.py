@@ -135,10 +135,12 @@ class ScanMetrics:
     depth_errors: list[float] = field(default_factory=list)  # metres
     true_depths: list[float] = field(default_factory=list)  # metres, of every true damage
     found: list[bool] = field(default_factory=list)  # per true damage
+    n_unseen: int = 0  # true damages the scan did not see (not in recall, not false alarms)
 
 
 def scan_metrics(pred_slices: np.ndarray, true_slices: np.ndarray,
-                 detected: Sequence[DamageRange], truth: Sequence[DamageRange]) -> ScanMetrics:
+                 detected: Sequence[DamageRange], truth: Sequence[DamageRange],
+                 unseen: Sequence[DamageRange] = ()) -> ScanMetrics:
     """All section-4 metrics of one scan.
 
     Parameters
@@ -147,10 +149,14 @@ def scan_metrics(pred_slices: np.ndarray, true_slices: np.ndarray,
         Damaged slices predicted and true.
     detected, truth : sequences of DamageRange
         Reported and true ranges (part frame, SI).
+    unseen : sequence of DamageRange
+        True damages the scan holds no points of: neither missed nor, when a detection
+        overlaps one, a false alarm.
     """
     matches, covering = match_ranges(detected, truth)
+    covering |= {i for i, d in enumerate(detected) if any(_overlaps(d, t) for t in unseen)}
     m = ScanMetrics(slice_confusion(pred_slices, true_slices), len(truth), len(detected),
-                    len(matches), len(detected) - len(covering))
+                    len(matches), len(detected) - len(covering), n_unseen=len(unseen))
     # Recall counts every true damage some detection overlaps (DESIGN.md section 4); the
     # boundary and depth errors come from the one-to-one best matches.
     matched_t = {j for j, t in enumerate(truth) if any(_overlaps(d, t) for d in detected)}
@@ -202,6 +208,7 @@ def summarise(scans: Sequence[ScanMetrics], undamaged: Sequence[bool] | None = N
         "slice_accuracy": acc,
         "slice_f1": f1,
         "true_damages": n_true,
+        "unseen_damages": sum(s.n_unseen for s in scans),
         "range_recall": n_match / n_true if n_true else math.nan,
         "range_precision": (n_det - n_false) / n_det if n_det else math.nan,
         "z_err_median_mm": _pct(z, 50, 1e3),

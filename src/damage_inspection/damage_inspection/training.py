@@ -153,6 +153,82 @@ def random_scan_case(seed: int, spec: DataSpec | None = None) -> dict[str, Any]:
     return {"part": part, "scan": scan, "info": info}
 
 
+#: A damage is seen when at least this many surface points of the scan lie on it.
+SEEN_MIN_POINTS = 5
+#: A support boundary farther than this (metres, on the surface) from every point lying on the
+#: damage was not scanned: the seen extent stops at the points. Nearer, it is point spacing,
+#: and the boundary error is charged to the detector.
+UNSEEN_MARGIN = 1e-3
+
+
+@dataclass
+class SeenTruth:
+    """What a simulated scan saw of its true damages (:func:`seen_truth`).
+
+    ``seen[i]`` says damage ``i`` of the truth was scanned; ``ranges`` holds the seen ones,
+    their support cut back to the scanned part and ``max_depth`` to the deepest sampled point;
+    ``index[k]`` is the truth index of ``ranges[k]``.
+    """
+
+    seen: list[bool]
+    ranges: list[report.DamageRange]
+    index: list[int]
+
+
+def seen_truth(sim: Any) -> SeenTruth:
+    """Cut each true damage back to what the scanner's surface points sampled of it.
+
+    A damage with fewer than :data:`SEEN_MIN_POINTS` surface points on it (true deviation
+    non-zero where the point lies; shallow damages are not left out for being shallow) was
+    not seen: it lay on the occluded side of the part or fell between the lines. A seen damage
+    keeps its exact support except where a boundary is more than :data:`UNSEEN_MARGIN` from
+    every sampled point on it (the scan stopped short of it there); its depth is the deepest
+    sampled deviation.
+
+    Parameters
+    ----------
+    sim : simulator.SimulatedScan
+    """
+    import dataclasses
+
+    from damage_inspection.simulator import SURFACE
+
+    part, frame = sim.part, sim.frame
+    pts = sim.points()
+    surf = sim.point_labels() == SURFACE
+    z, ang, _rho = frame.to_cylindrical(pts[surf].astype(np.float64))
+    radius = float(part.radius)
+    out = SeenTruth([], [], [])
+    for i, (shape, true) in enumerate(zip(part.damages, sim.truth.ranges, strict=True)):
+        z0, z1 = true.z_start, true.z_end
+        box = (z >= z0) & (z <= z1)
+        dev = shape.deviation(z[box], ang[box], radius)
+        on = dev != 0.0
+        if np.count_nonzero(on) < SEEN_MIN_POINTS:
+            out.seen.append(False)
+            continue
+        zs, us = z[box][on], np.mod(ang[box][on] - true.angle_start, 2.0 * math.pi)
+        width = math.fmod(true.angle_end - true.angle_start + 4.0 * math.pi, 2.0 * math.pi)
+        width = width or 2.0 * math.pi
+        us = np.minimum(us, width)
+        zmin, zmax = float(zs.min()), float(zs.max())
+        umin, umax = float(us.min()), float(us.max())
+        a_start, a_end = true.angle_start, true.angle_end
+        if umin * radius > UNSEEN_MARGIN:
+            a_start = math.fmod(true.angle_start + umin, 2.0 * math.pi)
+        if (width - umax) * radius > UNSEEN_MARGIN:
+            a_end = math.fmod(true.angle_start + umax, 2.0 * math.pi)
+        out.seen.append(True)
+        out.index.append(i)
+        out.ranges.append(dataclasses.replace(
+            true,
+            z_start=zmin if zmin - z0 > UNSEEN_MARGIN else z0,
+            z_end=zmax if z1 - zmax > UNSEEN_MARGIN else z1,
+            angle_start=a_start, angle_end=a_end,
+            max_depth=float(np.max(np.abs(dev[on])))))
+    return out
+
+
 def slice_labels(z_edges: np.ndarray, truth_ranges: Sequence[report.DamageRange]) -> np.ndarray:
     """(n_slices,) uint8: 1 where slice ``[z_edges[i], z_edges[i+1])`` overlaps a damage."""
     z_edges = np.asarray(z_edges, dtype=np.float64)
@@ -170,19 +246,59 @@ def map_arrays(dmap: DeviationMap, features: np.ndarray) -> dict[str, np.ndarray
             "scalars": slice_scalars(dmap, features).astype(np.float32)}
 
 
+def detect_simulated(sim: Any, params: Any) -> Any:
+    """Run a simulated scan through the pipeline as a bag would go: line by line.
+
+    Laser-line scans (``sim.line_pass`` from :func:`simulator.simulate_scan`) go through the
+    cleaner's per-line stage (:class:`scan_assembly.ScanAssembler`: spikes, fragments, ghost
+    returns along the line) and then :func:`pipeline.detect_points`; the thesis's ring
+    modes have no laser lines, so their points go straight to ``detect_points``.
+
+    Parameters
+    ----------
+    sim : simulator.SimulatedScan
+    params : pipeline.DetectParams
+
+    Returns
+    -------
+    pipeline.DetectResult
+    """
+    from damage_inspection.pipeline import detect_points
+    from damage_inspection.scan_assembly import ScanAssembler
+
+    laser_lines = bool(np.all(np.isfinite(sim.scanner_origins))) and len(sim.lines) > 0
+    if not (laser_lines and params.clean_lines):
+        return detect_points(sim.points(), params)
+    assembler = ScanAssembler(clean_lines=True)
+    scan_id = sim.truth.scan_id or "simulated"
+    assembler.start(scan_id)
+    for line in sim.lines:
+        assembler.add_line(line)
+    assembler.end(scan_id, "COMPLETED", len(sim.lines), sim.n_points)
+    scan = assembler.finish()
+    return detect_points(scan.points, params, scan_id=scan.scan_id, warnings=scan.warnings)
+
+
 def generate_scan(seed: int, spec: DataSpec | None = None) -> dict[str, Any] | None:
-    """Simulate, run the pipeline and label one training scan (None if no map came out)."""
-    from damage_inspection.pipeline import DetectParams, detect_points
+    """Simulate, run the pipeline and label one training scan (None if no map came out).
+
+    Labels come from what the scan saw of each damage (:func:`seen_truth`): a damage the
+    scanner never looked at, or its unscanned part, is not a damaged slice the network could
+    have recognised, and training it to say so would teach it to guess.
+    """
+    from damage_inspection.pipeline import DetectParams
     from damage_inspection.simulator import simulate_scan
 
     case = random_scan_case(seed, spec)
     sim = simulate_scan(case["part"], scan=case["scan"], rng=seed)
-    res = detect_points(sim.points(), DetectParams(detector="threshold", seed=seed))
+    res = detect_simulated(sim, DetectParams(detector="threshold", seed=seed))
     if res.slices is None or not res.slices.dmap:
         return None
     dmap = res.slices.dmap
     out = map_arrays(dmap, res.slices.features)
-    out["labels"] = slice_labels(dmap.z_edges, sim.truth.ranges)
+    seen = seen_truth(sim)
+    out["labels"] = slice_labels(dmap.z_edges, seen.ranges)
+    out["labels_all"] = slice_labels(dmap.z_edges, sim.truth.ranges)
     # The fitted frame's origin against the true one, along the true axis (label accuracy).
     fitted = np.asarray(res.report.part.axis_origin)
     out["frame_dz"] = np.float32((fitted - sim.frame.origin) @ sim.frame.axis)
