@@ -189,8 +189,9 @@ def test_damaged_slices_over_plain_noise_give_no_range_but_a_warning():
     assert len(warnings) == 1 and "20 slices labelled damaged show no deviation" in warnings[0]
 
 
-def test_a_shallow_damage_below_tolerance_still_gives_a_range_where_it_is():
-    # 80 um: under the 120 um tolerance floor, but far above the map noise.
+def test_a_shallow_damage_below_tolerance_is_found_inside_the_damaged_slices():
+    # 80 um: under the 120 um tolerance floor, but far above the map noise. Inside the slices
+    # the classifier marks the core level drops to the inside floor: the map's region stands.
     shallow = Dent(0.012, 2.0, 8e-5, 1.5e-3, 2e-3)
     m = scan([shallow], seed=26, n=600_000)
     prob = np.zeros(m.n_slices)
@@ -198,9 +199,25 @@ def test_a_shallow_damage_below_tolerance_still_gives_a_range_where_it_is():
     warnings: list[str] = []
     (rng,) = extract_ranges(m, prob, warnings=warnings)
     assert rng.kind == report.DENT
-    assert abs(rng.z_start - 0.0105) <= 1e-4 and abs(rng.z_end - 0.0135) <= 1e-4
+    # The true support is z 10.5-13.5 mm (its steep rim stands out of the noise).
+    assert abs(rng.z_start - shallow.truth()[0]) <= 1e-4
+    assert abs(rng.z_end - shallow.truth()[1]) <= 1e-4
     mid = rng.angle_start + ((rng.angle_end - rng.angle_start) % TWO_PI) / 2
     assert _angle_err(mid, 2.0) <= 3.0
+    assert rng.max_depth == pytest.approx(8e-5, abs=15e-6 + 8e-6)
+    assert not any("no out-of-tolerance region" in w for w in warnings)
+    # The same dent over slices the classifier did not mark is not reported: the floor holds.
+    assert extract_ranges(m, np.zeros(m.n_slices)) == []
+
+
+def test_one_level_everywhere_falls_back_to_the_classifiers_slices():
+    shallow = Dent(0.012, 2.0, 8e-5, 1.5e-3, 2e-3)
+    m = scan([shallow], seed=26, n=600_000)
+    prob = np.zeros(m.n_slices)
+    prob[(m.z_centers > 0.0105) & (m.z_centers < 0.0135)] = 1.0
+    warnings: list[str] = []
+    (rng,) = extract_ranges(m, prob, inside_min_tolerance=None, warnings=warnings)
+    assert abs(rng.z_start - 0.0105) <= 1e-4 and abs(rng.z_end - 0.0135) <= 1e-4
     assert rng.max_depth == pytest.approx(8e-5, abs=15e-6 + 8e-6)
     assert warnings and "no out-of-tolerance region" in warnings[0]
 

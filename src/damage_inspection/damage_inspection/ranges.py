@@ -38,6 +38,8 @@ _TWO_PI = 2.0 * math.pi
 
 #: Damaged slices this close to a region's slices are its boundary, not a damage of their own.
 EDGE_SLICES = 3
+#: Least core level inside the damaged slices, metres (see ``extract_ranges``).
+INSIDE_MIN_TOLERANCE = 60e-6
 #: A damaged run with no region under it is reported only if its largest deviation is at least
 #: this many map sigmas (the largest of a few hundred noise bins is about 3.5 sigma).
 FALLBACK_MIN_SIGMA = 5.0
@@ -78,6 +80,7 @@ def extract_ranges(
     min_area: float | None = None,
     grow_sigma: float = 2.5,
     min_tolerance: float = MIN_TOLERANCE,
+    inside_min_tolerance: float | None = INSIDE_MIN_TOLERANCE,
     warnings: list[str] | None = None,
 ) -> list[report.DamageRange]:
     """Turn per-slice damage probabilities and a deviation map into damage ranges.
@@ -97,6 +100,12 @@ def extract_ranges(
         Core level, metres, > 0; ``None``: :func:`threshold_detector.auto_tolerance`.
     k_sigma, min_area, grow_sigma, min_tolerance
         As :func:`threshold_detector.threshold_detect`.
+    inside_min_tolerance : float or None
+        Inside the damaged slices the core level drops to ``k_sigma`` map sigmas, but not below
+        this (metres): the classifier has already said a damage is there, so a region there
+        only has to stand out of the map's own noise, not the arm-error floor
+        (``min_tolerance``) that keeps pass-registration steps out of the rest of the part.
+        None: one level everywhere. Ignored when ``tolerance`` is given.
     warnings : list of str or None
         Appended to with what could not be resolved (damaged slices with no region under them).
 
@@ -128,10 +137,18 @@ def extract_ranges(
     residual = dmap.residual
     tol = auto_tolerance(dmap, k_sigma, min_tolerance) if tolerance is None else float(tolerance)
     low = grow_level(dmap, tol, grow_sigma)
+    high: float | np.ndarray = tol
+    if tolerance is None and inside_min_tolerance is not None:
+        tol_in = min(tol, auto_tolerance(dmap, k_sigma, float(inside_min_tolerance),
+                                         sigma=dmap.map_sigma))
+        if tol_in < tol:
+            rows = damaged[:, None]
+            high = np.where(rows, np.float32(tol_in), np.float32(tol))
+            low = np.where(rows, grow_level(dmap, tol_in, grow_sigma), low)
     if damage_mask is None:
         min_bins = MIN_CORE_BINS if min_area is None else max(1, math.ceil(
             min_area / dmap.bin_area - 1e-9))
-        labels, signs = hysteresis_regions(residual, tol, low, min_bins,
+        labels, signs = hysteresis_regions(residual, high, low, min_bins,
                                            observed=dmap.observed)
     else:
         labels, signs = _split_by_sign(np.asarray(damage_mask, bool), residual)

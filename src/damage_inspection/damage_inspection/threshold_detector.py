@@ -88,9 +88,13 @@ def _finite_positive(name: str, value: float) -> float:
 
 
 def auto_tolerance(dmap: DeviationMap, k_sigma: float = 4.0,
-                   min_tolerance: float = MIN_TOLERANCE) -> float:
-    """``max(k_sigma * noise_sigma, min_tolerance)`` metres (``min_tolerance`` if no sigma)."""
-    sigma = dmap.noise_sigma if math.isfinite(dmap.noise_sigma) else dmap.map_sigma
+                   min_tolerance: float = MIN_TOLERANCE, sigma: float | None = None) -> float:
+    """``max(k_sigma * sigma, min_tolerance)`` metres (``min_tolerance`` if no sigma).
+
+    ``sigma`` defaults to the map's per-point noise (its map sigma when that is unknown).
+    """
+    if sigma is None or not math.isfinite(sigma):
+        sigma = dmap.noise_sigma if math.isfinite(dmap.noise_sigma) else dmap.map_sigma
     if not math.isfinite(sigma):
         return float(min_tolerance)
     return float(max(k_sigma * sigma, min_tolerance))
@@ -168,7 +172,8 @@ def _open_wrapped(mask: np.ndarray) -> np.ndarray:
     return opened[1:-1, 1:-1]
 
 
-def hysteresis_regions(residual: np.ndarray, high: float, low: float | np.ndarray,
+def hysteresis_regions(residual: np.ndarray, high: float | np.ndarray,
+                       low: float | np.ndarray,
                        min_core_bins: int, bridge: int = 1, observed: np.ndarray | None = None
                        ) -> tuple[np.ndarray, np.ndarray]:
     """Signed hysteresis regions of a residual map.
@@ -176,7 +181,7 @@ def hysteresis_regions(residual: np.ndarray, high: float, low: float | np.ndarra
     Parameters
     ----------
     residual : (n_slices, n_angles) float, metres, NaN unseen
-    high : float
+    high : float or (n_slices, n_angles) array
         Core level: bins with ``|r| > high`` (metres).
     low : float or (n_slices, n_angles) array
         Growth level (< high): a region is the connected set of same-sign bins with
