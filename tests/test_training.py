@@ -172,3 +172,30 @@ def test_detect_simulated_cleans_line_by_line():
     direct = detect_points(grid.points(), params)
     assert [r.z_start for r in ring.report.ranges] == [r.z_start for r in direct.report.ranges]
     assert ring.report.part.radius == direct.report.part.radius
+
+
+def test_calibration_moves_the_boundary_into_the_weights():
+    torch.set_num_threads(2)
+    rng = np.random.default_rng(0)
+    train, val = _toy_scans(8, rng), _toy_scans(4, rng)
+    val[0]["labels"][:] = 0  # an undamaged validation scan
+    val[0]["profiles"][:, 0] = rng.normal(0, 1, val[0]["profiles"][:, 0].shape)
+    params = training.TrainParams(epochs=2, batch_size=4, window=64, steps_per_epoch=12,
+                                  lr=1e-2)
+    model, _ = training.train_model(train, val, params,
+                                    classifier.ModelConfig(hidden=8, conv_channels=4))
+    # Push the trained model's boundary off against "damaged": calibration must bring it back.
+    with torch.no_grad():
+        model.fc.bias[0] += 1.5
+        model.fc.bias[1] -= 1.5
+    before = training.evaluate_scans(model, val)["f1"]
+    margins = training._logit_margins(model, val)
+    info = training.calibrate_threshold(model, val)
+    after = training.evaluate_scans(model, val)["f1"]
+    assert info["shift"] > 0.0
+    assert after == pytest.approx(info["val_f1_after"]) and after > before
+    assert info["val_f1_before"] == pytest.approx(before)
+    assert info["undamaged_alarms_after"] <= info["undamaged_alarms_before"]
+    # Folded into the biases: every margin moved by exactly the shift.
+    for m0, m1 in zip(margins, training._logit_margins(model, val), strict=True):
+        assert np.allclose(m1 - m0, info["shift"], atol=1e-4)

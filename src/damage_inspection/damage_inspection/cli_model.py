@@ -72,6 +72,9 @@ def train_command(args: argparse.Namespace) -> int:
     t1 = time.perf_counter()
     model, hist = training.train_model(train, val, params, config, progress=log)
     t_train = time.perf_counter() - t1
+    calibration = (training.calibrate_threshold(model, val) if not args.no_calibrate
+                   else {"shift": 0.0})
+    log(f"decision boundary shift {calibration['shift']:+.2f} (logit margin)")
     val_metrics = training.evaluate_scans(model, val)
     # Inference speed on a 2000-slice sequence (the longest training part).
     prof = np.zeros((2000, 2, config.profile_len), np.float32)
@@ -98,7 +101,9 @@ def train_command(args: argparse.Namespace) -> int:
         },
         "data": {
             "generator": "training.random_scan_case -> simulator.simulate_scan -> "
-                         "pipeline.detect_points(detector='threshold')",
+                         "training.detect_simulated (per-line cleaning, then "
+                         "pipeline.detect_points, detector='threshold')",
+            "labels": "training.seen_truth: the scanned part of each damage",
             "spec": {k: list(v) if isinstance(v, tuple) else v
                      for k, v in asdict(spec).items()},
             "kinds": list(training.KINDS),
@@ -111,7 +116,8 @@ def train_command(args: argparse.Namespace) -> int:
         },
         "training": {"params": hist["params"], "steps_per_epoch": hist["steps_per_epoch"],
                      "history": hist["history"], "data_seconds": round(t_data, 1),
-                     "train_seconds": round(t_train, 1), "threads": args.threads},
+                     "train_seconds": round(t_train, 1), "threads": args.threads,
+                     "calibration": calibration},
         "validation": {k: (None if isinstance(v, float) and math.isnan(v) else v)
                        for k, v in val_metrics.items()},
         "inference_2000_slices_s": round(t_inf, 4),
@@ -148,6 +154,8 @@ def add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--unidirectional", action="store_true", help="thesis-style one-way LSTMs")
     p.add_argument("--no-encoder", action="store_true", help="no conv encoder (ablation)")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--no-calibrate", action="store_true",
+                   help="keep the 0.5 decision boundary (no validation calibration)")
     p.set_defaults(handler=train_command)
 
 

@@ -494,6 +494,74 @@ def train_model(
                    "train_slices": n_slices, "params": asdict(params)}
 
 
+def _logit_margins(model: Any, scans: list[dict[str, np.ndarray]]) -> list[np.ndarray]:
+    """Per scan, ``logit(damaged) - logit(good)`` of every slice."""
+    import torch
+
+    model.eval()
+    out = []
+    with torch.inference_mode():
+        for sc in scans:
+            logits = model(torch.from_numpy(sc["profiles"].astype(np.float32))[None],
+                           torch.from_numpy(np.ascontiguousarray(sc["scalars"],
+                                                                 np.float32))[None])[0]
+            out.append((logits[:, 1] - logits[:, 0]).numpy().astype(np.float64))
+    return out
+
+
+def _alarm_scans(margins: list[np.ndarray], scans: list[dict[str, np.ndarray]], shift: float,
+                 run: int) -> int:
+    """Undamaged scans with ``run`` or more consecutive slices called damaged."""
+    n = 0
+    for m, sc in zip(margins, scans, strict=True):
+        if sc["labels"].any():
+            continue
+        pos = (m + shift >= 0).astype(np.int8)
+        if pos.sum() >= run and np.convolve(pos, np.ones(run, np.int8), "valid").max() >= run:
+            n += 1
+    return n
+
+
+def calibrate_threshold(model: Any, val: list[dict[str, np.ndarray]],
+                        shifts: Sequence[float] = tuple(np.arange(-3.0, 3.01, 0.25)),
+                        alarm_run: int = 3) -> dict[str, float]:
+    """Move the model's decision boundary to the best validation F1, folded into its weights.
+
+    The network is trained with equal class weights, so ``P(damaged) >= 0.5`` is not
+    necessarily the best operating point. A shift ``c`` added to the damaged-minus-good logit
+    margin is chosen on the validation scans to maximise slice F1, among the shifts that put
+    no more undamaged validation scans into alarm (``alarm_run`` consecutive damaged slices)
+    than ``c = 0`` does; it is then folded into the final layer's biases (``+c/2``, ``-c/2``)
+    so that the pipeline's 0.5 threshold stays the decision rule.
+
+    Returns
+    -------
+    dict with ``shift`` and the validation F1 and undamaged alarms before and after.
+    """
+    import torch
+
+    margins = _logit_margins(model, val)
+    labels = np.concatenate([sc["labels"] for sc in val]) if val else np.zeros(0)
+    allm = np.concatenate(margins) if margins else np.zeros(0)
+
+    def f1(c: float) -> float:
+        return slice_scores(1.0 / (1.0 + np.exp(-(allm + c))), labels)["f1"]
+
+    base_alarms = _alarm_scans(margins, val, 0.0, alarm_run)
+    best_c, best_f1 = 0.0, f1(0.0)
+    for c in shifts:
+        score = f1(float(c))
+        if score == score and score > best_f1 + 1e-4 and \
+                _alarm_scans(margins, val, float(c), alarm_run) <= base_alarms:
+            best_c, best_f1 = float(c), score
+    with torch.no_grad():
+        model.fc.bias[1] += 0.5 * best_c
+        model.fc.bias[0] -= 0.5 * best_c
+    return {"shift": best_c, "val_f1_before": f1(0.0), "val_f1_after": best_f1,
+            "undamaged_alarms_before": base_alarms,
+            "undamaged_alarms_after": _alarm_scans(margins, val, best_c, alarm_run)}
+
+
 def stderr_progress(line: str) -> None:
     """Progress on stderr, one line each."""
     print(line, file=sys.stderr, flush=True)
