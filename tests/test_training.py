@@ -199,3 +199,21 @@ def test_calibration_moves_the_boundary_into_the_weights():
     # Folded into the biases: every margin moved by exactly the shift.
     for m0, m1 in zip(margins, training._logit_margins(model, val), strict=True):
         assert np.allclose(m1 - m0, info["shift"], atol=1e-4)
+
+
+def test_train_command_end_to_end(tmp_path):
+    import json
+
+    from damage_inspection.cli import main
+
+    out = tmp_path / "m.pt"
+    assert main(["train", "--scans", "3", "--epochs", "1", "--steps", "2", "--batch", "2",
+                 "--window", "64", "--hidden", "8", "--channels", "4", "--threads", "1",
+                 "--cache", str(tmp_path / "cache"), "--out", str(out)]) == 0
+    card = json.loads(out.with_suffix(".json").read_text())
+    assert card["architecture"]["hidden"] == 8
+    assert len(card["data"]["train_seeds"]) + len(card["data"]["val_seeds"]) <= 3
+    assert "shift" in card["training"]["calibration"]
+    assert "seen_truth" in card["data"]["labels"]
+    model, _meta = classifier.load_model(out)
+    assert model.config.hidden == 8
