@@ -108,3 +108,17 @@ def test_unseen_damage_is_neither_missed_nor_a_false_alarm():
     assert s["range_precision"] == 1.0
     # Without the unseen list the second detection is a false range.
     assert scan_metrics(np.zeros(3, bool), np.zeros(3, bool), det, seen).n_false == 1
+
+
+def test_ignored_slices_get_a_score_apart():
+    pred = np.array([1, 1, 0, 0, 0, 0], bool)
+    true = np.array([1, 1, 1, 1, 0, 0], bool)  # slices 2-3: a faint damage, missed
+    faint = np.array([0, 0, 1, 1, 0, 0], bool)
+    m = scan_metrics(pred, true, [], [], ignore_slices=faint)
+    assert m.confusion == {"tp": 2, "fp": 0, "fn": 2, "tn": 2}
+    assert m.confusion_marked == {"tp": 2, "fp": 0, "fn": 0, "tn": 2}
+    s = summarise([m])
+    assert s["slice_f1"] == pytest.approx(2 / 3) and s["slice_f1_marked"] == 1.0
+    # Without a mask both scores are the same.
+    plain = summarise([scan_metrics(pred, true, [], [])])
+    assert plain["slice_f1_marked"] == plain["slice_f1"]

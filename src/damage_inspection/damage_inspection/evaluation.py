@@ -39,6 +39,8 @@ NOISE_BINS = (5e-6, 10e-6, 20e-6, 35e-6, 50e-6)
 #: Damage depth bins of the breakdown, metres.
 DEPTH_BINS = (0.0, 50e-6, 200e-6, 1e-3, 1.0)
 DETECTORS = ("lstm", "threshold")
+#: Damages no deeper than this many noise sigmas are "faint": their slices get a score apart.
+FAINT_SIGMA = 4.0
 
 #: The thesis's figures (DESIGN.md section 4; thesis Tables 6.1-6.5, 6.2.5, 8.1).
 THESIS = {
@@ -88,6 +90,10 @@ def score_simulation(sim: Any, name: str, noise_sigma: float, model_path: str = 
                           list(res.report.warnings))
     dmap = res.slices.dmap
     labels = slice_labels(dmap.z_edges, truth).astype(bool)
+    # Slices where only damages no deeper than FAINT_SIGMA noise sigmas lie: scored apart.
+    strong = slice_labels(dmap.z_edges, [t for t in truth
+                                         if t.max_depth > FAINT_SIGMA * noise_sigma])
+    faint = labels & ~strong.astype(bool)
     t1 = time.perf_counter()
     prob = classify_slices(dmap, res.slices.features, model_path)
     lstm_ranges = extract_ranges(dmap, prob, threshold=params.probability_threshold)
@@ -95,9 +101,9 @@ def score_simulation(sim: Any, name: str, noise_sigma: float, model_path: str = 
     thr_prob = res.classification.probability
     out = {
         "lstm": scan_metrics(prob >= params.probability_threshold, labels, lstm_ranges, truth,
-                             unseen),
+                             unseen, faint),
         "threshold": scan_metrics(thr_prob >= params.probability_threshold, labels,
-                                  res.report.ranges, truth, unseen),
+                                  res.report.ranges, truth, unseen, faint),
     }
     return CaseResult(name, noise_sigma, out,
                       {"lstm": lstm_ranges, "threshold": list(res.report.ranges)}, truth,
@@ -167,6 +173,7 @@ def _fmt(v: Any, pct: bool = False) -> str:
 _ROWS = (
     ("slice_accuracy", "slice accuracy", True, ""),
     ("slice_f1", "slice F1", True, ">= 97 %"),
+    ("slice_f1_marked", "slice F1, slices of damages <= 4 sigma left out", True, ">= 97 %"),
     ("range_recall", "range recall", True, ""),
     ("range_precision", "range precision", True, ""),
     ("z_err_median_mm", "z boundary error median, mm", False, "<= 0.1"),

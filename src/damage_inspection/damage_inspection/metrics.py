@@ -136,11 +136,14 @@ class ScanMetrics:
     true_depths: list[float] = field(default_factory=list)  # metres, of every true damage
     found: list[bool] = field(default_factory=list)  # per true damage
     n_unseen: int = 0  # true damages the scan did not see (not in recall, not false alarms)
+    #: Slice counts with the slices of the faint damages (see ``scan_metrics``) left out.
+    confusion_marked: dict[str, int] = field(default_factory=dict)
 
 
 def scan_metrics(pred_slices: np.ndarray, true_slices: np.ndarray,
                  detected: Sequence[DamageRange], truth: Sequence[DamageRange],
-                 unseen: Sequence[DamageRange] = ()) -> ScanMetrics:
+                 unseen: Sequence[DamageRange] = (),
+                 ignore_slices: np.ndarray | None = None) -> ScanMetrics:
     """All section-4 metrics of one scan.
 
     Parameters
@@ -152,11 +155,18 @@ def scan_metrics(pred_slices: np.ndarray, true_slices: np.ndarray,
     unseen : sequence of DamageRange
         True damages the scan holds no points of: neither missed nor, when a detection
         overlaps one, a false alarm.
+    ignore_slices : (n_slices,) bool or None
+        Slices left out of ``confusion_marked`` (e.g. those only a damage fainter than the
+        noise lies on): a second slice score beside the full one.
     """
     matches, covering = match_ranges(detected, truth)
     covering |= {i for i, d in enumerate(detected) if any(_overlaps(d, t) for t in unseen)}
     m = ScanMetrics(slice_confusion(pred_slices, true_slices), len(truth), len(detected),
                     len(matches), len(detected) - len(covering), n_unseen=len(unseen))
+    if ignore_slices is not None:
+        keep = ~np.asarray(ignore_slices, dtype=bool)
+        m.confusion_marked = slice_confusion(np.asarray(pred_slices, bool)[keep],
+                                             np.asarray(true_slices, bool)[keep])
     # Recall counts every true damage some detection overlaps (DESIGN.md section 4); the
     # boundary and depth errors come from the one-to-one best matches.
     matched_t = {j for j, t in enumerate(truth) if any(_overlaps(d, t) for d in detected)}
@@ -193,6 +203,11 @@ def summarise(scans: Sequence[ScanMetrics], undamaged: Sequence[bool] | None = N
         for k in c:
             c[k] += s.confusion[k]
     acc, f1 = accuracy_f1(c)
+    cm = {"tp": 0, "fp": 0, "fn": 0, "tn": 0}
+    for s in scans:
+        for k in cm:
+            cm[k] += (s.confusion_marked or s.confusion)[k]
+    _acc_marked, f1_marked = accuracy_f1(cm)
     n_true = sum(s.n_true for s in scans)
     n_det = sum(s.n_detected for s in scans)
     n_match = sum(sum(s.found) for s in scans)
@@ -207,6 +222,7 @@ def summarise(scans: Sequence[ScanMetrics], undamaged: Sequence[bool] | None = N
         "scans": len(scans),
         "slice_accuracy": acc,
         "slice_f1": f1,
+        "slice_f1_marked": f1_marked,
         "true_damages": n_true,
         "unseen_damages": sum(s.n_unseen for s in scans),
         "range_recall": n_match / n_true if n_true else math.nan,
