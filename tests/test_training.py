@@ -207,12 +207,14 @@ def test_train_command_end_to_end(tmp_path):
     from damage_inspection.cli import main
 
     out = tmp_path / "m.pt"
-    assert main(["train", "--scans", "3", "--epochs", "1", "--steps", "2", "--batch", "2",
-                 "--window", "64", "--hidden", "8", "--channels", "4", "--threads", "1",
+    assert main(["train", "--scans", "3", "--low-noise-scans", "1", "--epochs", "1",
+                 "--steps", "2", "--batch", "2", "--window", "64", "--hidden", "8",
+                 "--channels", "4", "--threads", "1",
                  "--cache", str(tmp_path / "cache"), "--out", str(out)]) == 0
     card = json.loads(out.with_suffix(".json").read_text())
     assert card["architecture"]["hidden"] == 8
-    assert len(card["data"]["train_seeds"]) + len(card["data"]["val_seeds"]) <= 3
+    assert len(card["data"]["train_seeds"]) + len(card["data"]["val_seeds"]) <= 4
+    assert card["data"]["low_noise_scans"] == 1
     assert "shift" in card["training"]["calibration"]
     assert "seen_truth" in card["data"]["labels"]
     model, _meta = classifier.load_model(out)

@@ -36,6 +36,7 @@ def train_command(args: argparse.Namespace) -> int:
     from damage_inspection import classifier, training
 
     n = _positive_int("--scans", args.scans, 2)
+    _positive_int("--low-noise-scans", args.low_noise_scans, 0)
     _positive_int("--epochs", args.epochs)
     if not 0 <= args.seed < 80:
         raise ValueError(f"--seed must be in [0, 80) (keeps training and evaluation seeds "
@@ -48,6 +49,11 @@ def train_command(args: argparse.Namespace) -> int:
     spec = training.DataSpec()
     seeds = [TRAIN_SEED_BASE + 100_000 * args.seed + i for i in range(n)]
     files = training.generate_dataset(seeds, args.cache, spec, progress=log)
+    if args.low_noise_scans:
+        base = TRAIN_SEED_BASE + 100_000 * args.seed + training.LOW_NOISE_SEED_OFFSET
+        files += training.generate_dataset(
+            [base + i for i in range(args.low_noise_scans)], args.cache,
+            training.LOW_NOISE_SPEC, progress=log)
     t_data = time.perf_counter() - t0
     scans = training.load_dataset(files)
     # A fit whose origin is far off the truth (it happens on short, wide parts) would teach
@@ -106,6 +112,9 @@ def train_command(args: argparse.Namespace) -> int:
             "labels": "training.seen_truth: the scanned part of each damage",
             "spec": {k: list(v) if isinstance(v, tuple) else v
                      for k, v in asdict(spec).items()},
+            "low_noise_scans": args.low_noise_scans,
+            "low_noise_spec": {k: list(v) if isinstance(v, tuple) else v
+                               for k, v in asdict(training.LOW_NOISE_SPEC).items()},
             "kinds": list(training.KINDS),
             "train_seeds": [s for i, s in enumerate(file_seeds) if i not in val_idx],
             "val_seeds": [file_seeds[i] for i in sorted(val_idx)],
@@ -140,6 +149,8 @@ def add_train(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("train", help="train the slice LSTM on simulated scans")
     p.add_argument("--scans", type=int, default=900, help="simulated training scans")
+    p.add_argument("--low-noise-scans", type=int, default=100,
+                   help="extra scans with noise 0.5-5 um (below the main 5-50 um range)")
     p.add_argument("--epochs", type=int, default=12, help="training epochs")
     p.add_argument("--seed", type=int, default=0, help="data and initialisation seed, 0-79")
     p.add_argument("--out", type=Path, default=DEFAULT_MODEL, help="weights file (.pt)")

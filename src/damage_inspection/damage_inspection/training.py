@@ -63,6 +63,13 @@ class DataSpec:
             raise ValueError(f"p_undamaged must be in [0, 1], got {self.p_undamaged}")
 
 
+#: Extra training scans below the issue's 5-50 um noise range, so that noise-free data (the
+#: thesis's own experiments, a very good scanner) is not outside what the network has seen.
+LOW_NOISE_SPEC = DataSpec(noise_sigma=(0.5e-6, 5e-6))
+#: Seed offset of the low-noise scans within a training seed block.
+LOW_NOISE_SEED_OFFSET = 50_000
+
+
 def _loguniform(rng: np.random.Generator, lo: float, hi: float) -> float:
     return float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
 
