@@ -219,3 +219,18 @@ def test_train_command_end_to_end(tmp_path):
     assert "seen_truth" in card["data"]["labels"]
     model, _meta = classifier.load_model(out)
     assert model.config.hidden == 8
+
+
+def test_points_that_measure_the_rim_do_not_sample_the_damage():
+    from damage_inspection.simulator import SURFACE
+
+    sim = _one_dent_scan(90.0)
+    dent, = sim.part.damages
+    r = sim.part.radius
+    for line, lab in zip(sim.lines, sim.labels, strict=True):
+        z, a, _ = sim.frame.to_cylindrical(line.astype(np.float64))
+        on = (dent.deviation(z, a, r) != 0) & (lab == SURFACE)
+        # The rays over the dent measure the nominal surface (as rays that cannot reach the
+        # floor of a narrow deep pit measure its rim).
+        line[on] = sim.frame.from_cylindrical(z[on], a[on], np.full(on.sum(), r))
+    assert training.seen_truth(sim).seen == [False]

@@ -162,6 +162,9 @@ def random_scan_case(seed: int, spec: DataSpec | None = None) -> dict[str, Any]:
 
 #: A damage is seen when at least this many surface points of the scan lie on it.
 SEEN_MIN_POINTS = 5
+#: Slack (metres) between a point's measured and true deviation beyond the noise, see
+#: :func:`seen_truth`.
+SAMPLE_SLACK = 20e-6
 #: A support boundary farther than this (metres, on the surface) from every point lying on the
 #: damage was not scanned: the seen extent stops at the points. Nearer, it is point spacing,
 #: and the boundary error is charged to the detector.
@@ -185,9 +188,14 @@ class SeenTruth:
 def seen_truth(sim: Any) -> SeenTruth:
     """Cut each true damage back to what the scanner's surface points sampled of it.
 
-    A damage with fewer than :data:`SEEN_MIN_POINTS` surface points on it (true deviation
-    non-zero where the point lies; shallow damages are not left out for being shallow) was
-    not seen: it lay on the occluded side of the part or fell between the lines. A seen damage
+    A point samples a damage when the true deviation is non-zero where it lies and its
+    measured deviation agrees with it (within 3 sigmas of the scan's noise and registration
+    error, plus :data:`SAMPLE_SLACK`): a ray that grazes the rim of a narrow deep pit lands
+    over the pit's footprint but measures the rim. A damage with fewer than
+    :data:`SEEN_MIN_POINTS` sampling points (deeper than the slack, for a damage deeper than
+    twice the slack) was not seen: it lay on the occluded side of the
+    part, fell between the lines or was too narrow for the rays to reach its floor (shallow
+    damages are not left out for being shallow: every point on them agrees). A seen damage
     keeps its exact support except where a boundary is more than :data:`UNSEEN_MARGIN` from
     every sampled point on it (the scan stopped short of it there); its depth is the deepest
     sampled deviation.
@@ -203,15 +211,21 @@ def seen_truth(sim: Any) -> SeenTruth:
     part, frame = sim.part, sim.frame
     pts = sim.points()
     surf = sim.point_labels() == SURFACE
-    z, ang, _rho = frame.to_cylindrical(pts[surf].astype(np.float64))
+    z, ang, rho = frame.to_cylindrical(pts[surf].astype(np.float64))
     radius = float(part.radius)
+    info = getattr(sim, "info", {}) or {}
+    slack = 3.0 * math.hypot(float(info.get("noise_sigma", 0.0)),
+                             float(info.get("registration_sigma", 0.0))) + SAMPLE_SLACK
     out = SeenTruth([], [], [])
     for i, (shape, true) in enumerate(zip(part.damages, sim.truth.ranges, strict=True)):
         z0, z1 = true.z_start, true.z_end
         box = (z >= z0) & (z <= z1)
         dev = shape.deviation(z[box], ang[box], radius)
-        on = dev != 0.0
-        if np.count_nonzero(on) < SEEN_MIN_POINTS:
+        on = (dev != 0.0) & (np.abs(rho[box] - radius - dev) <= slack)
+        # Near the rim any point agrees; a damage deeper than the slack must have some of its
+        # depth measured.
+        evidence = on & (np.abs(dev) > slack) if true.max_depth > 2.0 * slack else on
+        if np.count_nonzero(evidence) < SEEN_MIN_POINTS:
             out.seen.append(False)
             continue
         zs, us = z[box][on], np.mod(ang[box][on] - true.angle_start, 2.0 * math.pi)
