@@ -9,6 +9,10 @@ Prints the median of ``--repeats`` runs of each step on synthetic scans (a 25 mm
 220 degrees visible, with a 0.8 mm dent, on a table, with outliers and an overlapping pass, in
 a random pose, float32 as a scanner sends it), and on the first size the Open3D 0.20 steps
 that do the same jobs: statistical outlier removal, voxel down-sampling and plane RANSAC.
+
+Then the per-line cleaning of a simulated laser scan of ``--line-points`` points (0: skip):
+``clean_line_mask`` line by line (the cleaner node, as lines arrive) against ``clean_lines``
+on all the lines at once (offline ``detect`` on a bag), which must give the same mask.
 """
 
 from __future__ import annotations
@@ -22,6 +26,8 @@ import time
 import numpy as np
 
 from damage_inspection.cleaning import (
+    clean_line_mask,
+    clean_lines,
     clean_scan,
     decimate,
     find_table_plane,
@@ -82,6 +88,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--sizes", type=int, nargs="+", default=[1_000_000, 5_000_000])
     parser.add_argument("--no-open3d", action="store_true")
+    parser.add_argument("--line-points", type=int, default=1_000_000)
     args = parser.parse_args()
 
     rows: list[tuple[str, int, float, str]] = []
@@ -141,6 +148,36 @@ def main() -> None:
         peer_s = f"{peer:>9.3f}" if peer is not None else f"{'-':>9}"
         ratio = f"{peer / ours[key]:>12.1f}x" if peer is not None else f"{'-':>13}"
         print(f"{label:<30}{ours[key]:>9.3f}{peer_s}{ratio}  {note}")
+
+
+    if args.line_points:
+        bench_lines(args.line_points, args.repeats)
+
+
+def bench_lines(n: int, repeats: int) -> None:
+    """Per-line cleaning, line by line and batched, on a simulated scan of about ``n``."""
+    from damage_inspection.damage_shapes import make_damage
+    from damage_inspection.simulator import PartSpec, ScanSpec, simulate_scan
+
+    part = PartSpec(radius=0.0125, length=0.035, damages=[
+        make_damage("dent", z_center=0.0197, angle_center=1.57, width=4e-3, height=2.4e-3,
+                    depth=8e-4)])
+    lines = [line for line in simulate_scan(part, scan=ScanSpec(target_points=n), rng=1).lines
+             if len(line)]
+    points = np.concatenate(lines)
+    starts = np.cumsum([0] + [len(line) for line in lines[:-1]])
+
+    def per_line() -> np.ndarray:
+        return np.concatenate([clean_line_mask(line)[0] for line in lines])
+
+    t_line, keep_line = median_time(per_line, repeats)
+    t_batch, (keep_batch, _) = median_time(lambda: clean_lines(points, starts), repeats)
+    same = np.array_equal(keep_line, keep_batch)
+    print(f"\nper-line cleaning of {len(points):,} points in {len(lines):,} lines, median of "
+          f"{repeats} (seconds)")
+    print(f"{'clean_line_mask, per line':<30}{t_line:>9.3f}")
+    print(f"{'clean_lines, all at once':<30}{t_batch:>9.3f}  {t_line / t_batch:.2f}x, "
+          f"same mask: {same}, {np.count_nonzero(~keep_batch):,} dropped")
 
 
 if __name__ == "__main__":

@@ -5,10 +5,19 @@
 2. Latency: the six nodes run; a scan of 1 M (and 10 M with --big) points is replayed at 10x;
    latency = DamageReport arrival - last line arrival, both seen by this process.
 3. Offline detect: ``damage-inspect detect`` on 1 M / 10 M points in a subprocess, wall time
-   and peak resident memory beside the raw cloud's size (float32 x y z).
+   (and CPU time, steadier on a shared machine) and peak resident memory beside the raw
+   cloud's size (float32 x y z).
 
 Run: ``.venv/bin/python benchmarks/bench_pipeline.py [--big] [--repeats 3]``. Medians; this
 machine is shared, so compare ratios within one run.
+
+Options for working on one part: ``--only detect`` (repeatable: replay, latency, detect) runs
+only those benchmarks; ``--sizes 10000 10000000`` replaces the scan sizes (the 10 k scan gives
+detect's fixed overhead: imports, model); ``--bag-dir DIR`` keeps the simulated bags there and
+reuses them on the next run (a 10 M bag takes a minute to simulate); ``--src DIR`` (repeatable)
+runs detect with the package imported from ``DIR`` instead of the installed one (e.g. a copy
+of an older ``src/damage_inspection``; ``--src installed`` is the installed one), alternating
+between them in each repeat so that old and new are compared in the same run.
 """
 
 from __future__ import annotations
@@ -156,7 +165,7 @@ def bench_latency(bag: Path, env: dict[str, str], rate: float) -> dict[str, floa
                                                          for k, v in stages[0].items()}}
 
 
-def bench_detect(bag: Path, work: Path) -> dict[str, float]:
+def bench_detect(bag: Path, work: Path, src: str = "installed") -> dict[str, float]:
     """``damage-inspect detect`` in a subprocess: wall time and the child's peak RSS.
 
     The peak RSS is the child's own ``VmHWM`` (/proc/self/status), the high-water mark of its
@@ -165,17 +174,25 @@ def bench_detect(bag: Path, work: Path) -> dict[str, float]:
     """
     out = work / "r.json"
     code = ("import sys, time; from damage_inspection.cli import main; "
-            "t = time.perf_counter(); rc = main(['detect', sys.argv[1], '--report', sys.argv[2]"
-            "]); print('WALL', time.perf_counter() - t); "
+            "t = time.perf_counter(); c = time.process_time(); "
+            "rc = main(['detect', sys.argv[1], '--report', sys.argv[2]]); "
+            "print('WALL', time.perf_counter() - t); print('CPU', time.process_time() - c); "
             "print('HWM', [ln.split()[1] for ln in open('/proc/self/status') "
             "if ln.startswith('VmHWM')][0]); sys.exit(rc)")
+    env = dict(os.environ)
+    if src != "installed":
+        # A path entry comes before the editable install's finder (appended to meta_path).
+        env["PYTHONPATH"] = os.pathsep.join(filter(None, [src, env.get("PYTHONPATH")]))
     start = time.perf_counter()
     result = subprocess.run([sys.executable, "-c", code, str(bag), str(out)],
-                            capture_output=True, text=True)
+                            capture_output=True, text=True, env=env)
+    if result.returncode:
+        raise RuntimeError(f"detect failed ({src}):\n{result.stderr[-2000:]}")
     total = time.perf_counter() - start
     values = dict(line.split() for line in result.stdout.splitlines()
-                  if line.startswith(("WALL", "HWM")))
+                  if line.startswith(("WALL", "CPU", "HWM")))
     return {"detect_s": float(values.get("WALL", "nan")), "process_s": total,
+            "cpu_s": float(values.get("CPU", "nan")),
             "peak_rss": float(values.get("HWM", "nan")) * 1024}  # VmHWM is in kB
 
 
@@ -183,6 +200,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--big", action="store_true", help="also 10 M points")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--only", action="append", choices=BENCHES,
+                        help="run only this benchmark (repeatable; default all)")
+    parser.add_argument("--sizes", type=int, nargs="+",
+                        help="scan sizes, points (default 1 M, plus 10 M with --big)")
+    parser.add_argument("--bag-dir", type=Path,
+                        help="keep the simulated bags here and reuse them")
+    parser.add_argument("--src", action="append",
+                        help="detect with the package from this directory ('installed': the "
+                             "installed one); repeatable, compared in the same run")
     args = parser.parse_args()
     isolate_this_process()
     ensure_ament_prefix()
@@ -191,10 +217,34 @@ def main() -> None:
         run_all(Path(tmp), args, env)
 
 
-def run_all(work: Path, args: argparse.Namespace, env: dict[str, str]) -> None:
-    """The three benchmarks, with the bags simulated into ``work`` (deleted afterwards)."""
-    sizes = [1_000_000] + ([10_000_000] if args.big else [])
+BENCHES = ("replay", "latency", "detect")
 
+
+def scan_bag(size: int, work: Path, bag_dir: Path | None) -> Path:
+    """The simulated scan of ``size`` points (seed 1), made once per ``bag_dir``."""
+    folder = bag_dir or work
+    folder.mkdir(parents=True, exist_ok=True)
+    bag = folder / f"scan_{size}.mcap"
+    if not bag.is_file():
+        make_bag(bag, size, seed=1)
+    return bag
+
+
+def run_all(work: Path, args: argparse.Namespace, env: dict[str, str]) -> None:
+    """The benchmarks, with the bags simulated into ``work`` (deleted afterwards) or
+    ``--bag-dir``."""
+    sizes = args.sizes or [1_000_000] + ([10_000_000] if args.big else [])
+    only = set(args.only or BENCHES)
+    bags = {size: scan_bag(size, work, args.bag_dir) for size in sizes}
+    if "replay" in only:
+        bench_replay_table(work, args, env)
+    if "latency" in only:
+        bench_latency_table(bags, args, env)
+    if "detect" in only:
+        bench_detect_table(bags, work, args)
+
+
+def bench_replay_table(work: Path, args: argparse.Namespace, env: dict[str, str]) -> None:
     print("== replay (scan_replayer node -> subscriber in another process)")
     replay_bag = work / "replay.mcap"
     n = make_full_rate_bag(replay_bag)
@@ -208,12 +258,12 @@ def run_all(work: Path, args: argparse.Namespace, env: dict[str, str]) -> None:
         target = RS4_POINTS_PER_S * rate / 1e6 if rate else float("nan")
         print(f"{rate or 'max':>6} {target:>13.2f} {med / 1e6:>10.2f} {lps:>8.0f} {lost:>5}")
 
+
+def bench_latency_table(bags: dict[int, Path], args: argparse.Namespace,
+                        env: dict[str, str]) -> None:
     print("\n== last line -> DamageReport (six nodes, replay at 10x)")
     print(f"{'points':>10} {'latency s':>10}  stages (s, median)")
-    bags = {}
-    for size in sizes:
-        bags[size] = work / f"scan_{size}.mcap"
-        make_bag(bags[size], size, seed=1)
+    for size in bags:
         runs = [bench_latency(bags[size], env, 10.0) for _ in range(args.repeats)]
         lat = statistics.median(r["latency_s"] for r in runs)
         keys = [k for k in runs[0] if k.startswith("stage_")]
@@ -221,15 +271,25 @@ def run_all(work: Path, args: argparse.Namespace, env: dict[str, str]) -> None:
                            for k in keys)
         print(f"{size:>10} {lat:>10.3f}  {stages}")
 
+
+def bench_detect_table(bags: dict[int, Path], work: Path, args: argparse.Namespace) -> None:
+    srcs = args.src or ["installed"]
     print("\n== damage-inspect detect (one process)")
-    print(f"{'points':>10} {'detect s':>9} {'peak RSS MB':>11} {'raw cloud MB':>12} "
-          f"{'RSS/raw':>7}")
+    print(f"{'points':>10} {'detect s':>9} {'cpu s':>6} {'peak RSS MB':>11} {'raw cloud MB':>12} "
+          f"{'RSS/raw':>7}  {'runs (s / MB)':<30} src")
     for size, bag in bags.items():
-        runs = [bench_detect(bag, work) for _ in range(args.repeats)]
-        wall = statistics.median(r["detect_s"] for r in runs)
-        rss = statistics.median(r["peak_rss"] for r in runs)
+        runs: dict[str, list[dict[str, float]]] = {src: [] for src in srcs}
+        for _ in range(args.repeats):
+            for src in srcs:  # alternate, so load changes hit every source alike
+                runs[src].append(bench_detect(bag, work, src))
         raw = size * 12
-        print(f"{size:>10} {wall:>9.2f} {rss / 1e6:>11.0f} {raw / 1e6:>12.0f} {rss / raw:>7.1f}")
+        for src in srcs:
+            wall = statistics.median(r["detect_s"] for r in runs[src])
+            cpu = statistics.median(r["cpu_s"] for r in runs[src])
+            rss = statistics.median(r["peak_rss"] for r in runs[src])
+            each = " ".join(f"{r['detect_s']:.2f}/{r['peak_rss'] / 1e6:.0f}" for r in runs[src])
+            print(f"{size:>10} {wall:>9.2f} {cpu:>6.2f} {rss / 1e6:>11.0f} {raw / 1e6:>12.0f} "
+                  f"{rss / raw:>7.1f}  {each:<30} {src}")
 
 
 if __name__ == "__main__":

@@ -350,6 +350,27 @@ def test_clean_scan_float32_and_params():
     assert set(result.timing_s) >= {"table", "outliers", "decimate"}
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_clean_scan_overwrite_input_gives_the_same_cloud(dtype):
+    # With the input given away the kept rows are moved within it instead of copied; the
+    # result is the same, and without overwrite_input the input is left as it was.
+    pts, *_ = make_scene(2)
+    pts[::997] = np.nan
+    pts = np.concatenate([pts, pts[:3000]]).astype(dtype)  # duplicates too
+    before = pts.copy()
+    ref = clean_scan(pts, rng=2)
+    np.testing.assert_array_equal(pts, before)
+    given = pts.copy()
+    got = clean_scan(given, rng=2, overwrite_input=True)
+    np.testing.assert_array_equal(got.points, ref.points)
+    assert got.counts == ref.counts and min(got.counts["non_finite"],
+                                             got.counts["duplicate"]) > 0
+    # The result is an array of its own (the given one can be freed), its rows the given
+    # array's first ones.
+    assert got.points.base is None and got.points.dtype == dtype
+    np.testing.assert_array_equal(given[:got.kept_count], got.points)
+
+
 def test_clean_scan_empty_and_bad_params():
     result = clean_scan(np.zeros((0, 3)))
     assert result.kept_count == 0 and "cleaning left no points" in result.warnings

@@ -135,3 +135,61 @@ def test_lines_that_overtake_their_started_marker_join_the_scan() -> None:
     assert scan.scan_id == "overtaken"
     assert scan.complete and scan.warnings == []
     assert scan.points.shape[0] == 600
+
+
+def _messy_lines(n_lines: int = 12) -> list[np.ndarray]:
+    """Lines with NaNs, spikes and an empty one."""
+    lines = []
+    for i in range(n_lines):
+        pts = line(150 + 20 * i, seed=i)
+        if i % 3 == 0:
+            pts[5 + i] = np.nan
+        if i % 4 == 1:
+            pts[40, 2] += 3e-3
+        lines.append(pts)
+    lines[5] = lines[5][:0]
+    return lines
+
+
+@pytest.mark.parametrize("clean_lines", [True, False])
+def test_add_lines_is_add_line_on_each_line(clean_lines: bool) -> None:
+    lines = _messy_lines()
+    one = ScanAssembler(clean_lines=clean_lines)
+    for i, pts in enumerate(lines):
+        one.add_line(pts, declared_points=len(pts) + (i == 2))
+    one.end("s", "COMPLETED", len(lines), 0)
+    ref = one.finish()
+    many = ScanAssembler(clean_lines=clean_lines)
+    starts = np.cumsum([0] + [len(p) for p in lines[:-1]])
+    declared = np.array([len(p) + (i == 2) for i, p in enumerate(lines)])
+    many.add_lines(np.concatenate(lines[:7]), starts[:7], declared[:7])
+    many.add_lines(np.concatenate(lines[7:]), starts[7:] - starts[7], declared[7:])
+    many.end("s", "COMPLETED", len(lines), 0)
+    got = many.finish()
+    np.testing.assert_array_equal(got.points, ref.points)
+    assert got.points.dtype == np.float32
+    assert (got.lines_received, got.points_received) == (ref.lines_received,
+                                                        ref.points_received) == (12, 2871)
+    assert got.removed_counts() == ref.removed_counts()
+    assert got.line_stats.kept == ref.line_stats.kept == got.points.shape[0]
+    assert got.line_stats.input_count == ref.line_stats.input_count == 2870
+    assert got.warnings == ref.warnings
+    if clean_lines:
+        assert got.removed_counts()["line_spike"] >= 2
+    assert got.removed_counts()["line_non_finite"] == 4
+
+
+def test_point_store_joins_blocks_and_frees_them(monkeypatch: pytest.MonkeyPatch) -> None:
+    from damage_inspection.scan_assembly import PointStore
+
+    monkeypatch.setattr(PointStore, "BLOCK", 100)
+    store = PointStore()
+    rng = np.random.default_rng(0)
+    parts = [rng.normal(size=(k, 3)) for k in (0, 30, 250, 70, 100, 1)]
+    for part in parts:
+        store.append(part)
+    assert store.count == 451 and len(store._blocks) == 5
+    out = store.take()
+    np.testing.assert_array_equal(out, np.concatenate(parts).astype(np.float32))
+    assert out.dtype == np.float32 and out.flags.c_contiguous and out.flags.owndata
+    assert store.count == 0 and store._blocks == [] and store.take().shape == (0, 3)

@@ -397,3 +397,71 @@ def test_lines_lost_before_completed_are_reported(tmp_path: Path) -> None:
     assert not scan.complete and scan.lines_expected == 10 and scan.lines_received == 8
     assert any("lost 2 of 10 lines" in w for w in scan.warnings)
     assert not read_scan_lines(path).complete
+
+
+@pytest.mark.parametrize("batch", [None, 150])
+def test_feed_bag_cleans_lines_in_batches_as_one_by_one(
+    simulated: tuple[sim.SimulatedScan, Path], tmp_path: Path, batch: int | None,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # The bag's lines go through ScanAssembler.add_lines in batches (150 points: most lines
+    # alone, some too long for the batch); the result is add_line's on each line in turn.
+    from damage_inspection import scan_bags
+
+    if batch is not None:
+        monkeypatch.setattr(scan_bags, "LINE_BATCH_POINTS", batch)
+    _, path = simulated
+    bad = tmp_path / "bad_line.mcap"
+    _bare_bag(bad, 5, malformed_at=2)
+    for bag in (path, bad):
+        got, _ = feed_bag_to_assembler(bag, ScanAssembler())
+        ref = ScanAssembler()
+        ref.start(got.scan_id)
+        back = read_scan_lines(bag)
+        for i, pts in enumerate(back.lines):
+            if bag == bad and i == 2:
+                ref.add_malformed(back.malformed[0][1], 50)
+            ref.add_line(pts, len(pts))
+        ref.end(got.scan_id, "COMPLETED", got.lines_expected, got.points_expected)
+        want = ref.finish()
+        np.testing.assert_array_equal(got.points, want.points)
+        assert got.removed_counts() == want.removed_counts()
+        assert (got.lines_received, got.points_received, got.malformed_lines, got.complete) \
+            == (want.lines_received, want.points_received, want.malformed_lines, want.complete)
+    assert want.malformed_lines == 1 and want.lines_received == 5
+
+
+def test_point_cloud_cdr_reader_matches_rclpy() -> None:
+    # Lines are read from their CDR directly; every attribute is rclpy's, and anything
+    # unexpected is left to rclpy (None).
+    from rclpy.serialization import deserialize_message, serialize_message
+    from sensor_msgs.msg import PointCloud2, PointField
+
+    from damage_inspection.scan_bags import _cloud_from_cdr
+
+    rng = np.random.default_rng(3)
+    plain = xyz_to_cloud(rng.normal(size=(7, 3)).astype(np.float32), "aacmm_base", 12345)
+    extra = xyz_to_cloud(rng.normal(size=(5, 3)).astype(np.float32), "frame_é", 7,
+                         {"intensity": rng.random(5).astype(np.float32)})
+    odd = PointCloud2(height=2, width=3, is_bigendian=True, point_step=25, row_step=80,
+                      is_dense=True, data=bytes(range(160)), fields=[
+                          PointField(name=n, offset=o, datatype=8, count=1)
+                          for n, o in (("x", 0), ("y", 8), ("zz", 16))])
+    empty = PointCloud2()
+    for msg in (plain, extra, odd, empty):
+        data = serialize_message(msg)
+        ref, got = deserialize_message(data, PointCloud2), _cloud_from_cdr(data)
+        assert got is not None
+        assert (got.header.stamp.sec, got.header.stamp.nanosec, got.header.frame_id) == (
+            ref.header.stamp.sec, ref.header.stamp.nanosec, ref.header.frame_id)
+        assert [(f.name, f.offset, f.datatype, f.count) for f in got.fields] == [
+            (f.name, f.offset, f.datatype, f.count) for f in ref.fields]
+        assert (got.height, got.width, got.is_bigendian, got.point_step, got.row_step,
+                got.is_dense) == (ref.height, ref.width, ref.is_bigendian, ref.point_step,
+                                  ref.row_step, ref.is_dense)
+        assert bytes(got.data) == bytes(ref.data)
+    data = bytearray(serialize_message(plain))
+    assert _cloud_from_cdr(bytes(data[:-3])) is None  # cut short
+    data[-1] = 7  # is_dense neither 0 nor 1
+    assert _cloud_from_cdr(bytes(data)) is None
+    assert _cloud_from_cdr(b"\x00\x00" + bytes(data[2:])) is None  # big-endian CDR

@@ -2,7 +2,8 @@
 
 Per line (:func:`clean_line`): the points of one laser line are ordered along the line, so
 non-finite points, isolated spikes and tiny fragments left between dropouts are found in one
-vectorised pass along the line.
+vectorised pass along the line. :func:`clean_lines` does the same to many lines at once (a
+bag read offline), with the same masks and counts, without numpy's per-call cost per line.
 
 Whole scan (:func:`clean_scan` chains these, each point dropped is counted once, by the first
 reason that drops it):
@@ -23,7 +24,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 from scipy import ndimage
@@ -84,13 +85,19 @@ def finite_rows(points: np.ndarray) -> np.ndarray:
         return np.isfinite(points @ np.ones(3, dtype=points.dtype))
 
 
-def _cell_column(column: np.ndarray, lo: float, inv: float, top: int) -> np.ndarray:
-    """(N,) int64 cell index ``floor((x - lo) * inv)`` clipped to ``[0, top]``, computed in
+def _cell_column(column: np.ndarray, lo: float, inv: float, top: int,
+                 dtype: type = np.int64) -> np.ndarray:
+    """(N,) integer cell index ``floor((x - lo) * inv)`` clipped to ``[0, top]``, computed in
     the column's float type (cell indices need no more precision than the coordinates)."""
     f = column - column.dtype.type(lo)
     f *= column.dtype.type(inv)
     np.clip(f, 0, top, out=f)
-    return f.astype(np.int64)
+    return f.astype(dtype)
+
+
+#: Rows per block where a whole-cloud step works block by block: its temporaries stay small
+#: enough to be reused from the heap rather than mapped (and faulted in) afresh each time.
+_BLOCK_ROWS = 1 << 16
 
 
 def _bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -105,6 +112,23 @@ def _median(values: np.ndarray) -> float:
     """Upper median of a 1-D array via one partition (np.median costs more on short arrays)."""
     k = values.size // 2
     return float(np.partition(values, k)[k])
+
+
+def _dot_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot product of two (n, 3) arrays, summed as ``(a0 b0 + a2 b2) + a1 b1``.
+
+    That is the order ``einsum("ij,ij->i")`` adds three terms in (numpy 2.x), spelled out so
+    that :func:`clean_lines`, which works on coordinate columns (:func:`_dot_cols`), gets the
+    same bits as the per-line code, whatever einsum does.
+    """
+    x = a * b
+    return (x[:, 0] + x[:, 2]) + x[:, 1]
+
+
+def _dot_cols(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """:func:`_dot_rows` of (3, n) coordinate columns."""
+    x = a * b
+    return (x[0] + x[2]) + x[1]
 
 
 def _running_median(values: np.ndarray, size: int) -> np.ndarray:
@@ -124,8 +148,9 @@ def _running_median(values: np.ndarray, size: int) -> np.ndarray:
     return np.maximum(np.minimum(lo, hi), np.minimum(np.maximum(lo, hi), e))
 
 
-def _voxel_keys(points: np.ndarray, size: float) -> np.ndarray:
-    """(N,) int64 linear voxel key of each point for cubic cells of ``size`` metres."""
+def _voxel_grid(points: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Origin (3,), cells per axis (3,) int64 and inverse size of the voxel grid of ``size``
+    metres over ``points``' bounding box (see :func:`_voxel_keys`)."""
     lo, hi = _bounds(points)
     span = hi - lo
     dims = np.floor(span / size).astype(np.int64) + 1
@@ -133,37 +158,57 @@ def _voxel_keys(points: np.ndarray, size: float) -> np.ndarray:
         raise ValueError(
             f"voxel size {size} m is too small for a cloud spanning {span.max():.3g} m"
         )
-    inv = 1.0 / size
-    key = _cell_column(points[:, 0], lo[0], inv, int(dims[0] - 1))
-    for axis in (1, 2):
-        key *= dims[axis]
-        key += _cell_column(points[:, axis], lo[axis], inv, int(dims[axis] - 1))
+    return lo, dims, 1.0 / size
+
+
+def _voxel_keys(points: np.ndarray, size: float,
+                grid: tuple[np.ndarray, np.ndarray, float] | None = None) -> np.ndarray:
+    """(N,) int64 linear voxel key of each point for cubic cells of ``size`` metres, on the
+    grid over these points (or ``grid``, :func:`_voxel_grid` of a cloud they belong to).
+    Computed block by block: the temporaries are a block's, not the cloud's."""
+    lo, dims, inv = grid if grid is not None else _voxel_grid(points, size)
+    n = points.shape[0]
+    key = np.empty(n, dtype=np.int64)
+    for a in range(0, n, _BLOCK_ROWS):
+        part = points[a:a + _BLOCK_ROWS]
+        k = key[a:a + _BLOCK_ROWS]
+        k[:] = _cell_column(part[:, 0], lo[0], inv, int(dims[0] - 1))
+        for axis in (1, 2):
+            k *= dims[axis]
+            k += _cell_column(part[:, axis], lo[axis], inv, int(dims[axis] - 1))
     return key
 
 
-def _sorted_cells(points: np.ndarray, size: float
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+def _sorted_cells(points: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray, int]:
     """Points ordered by voxel with one plain (SIMD) sort and no argsort.
 
     The voxel key is hashed into the high bits of a uint64 and the point index packed into the
-    low bits, so sorting orders points by hashed cell, lowest index first. Returns ``key``
-    (N,) int64 per point, ``packed`` (N,) sorted uint64, ``repeat`` (R,) positions p in
-    ``packed`` whose point shares its cell with the point at p - 1 (the key is compared
-    exactly, so a hash collision never merges two cells) and the number of index bits.
+    low bits, so sorting orders points by hashed cell, lowest index first. Returns ``packed``
+    (N,) sorted uint64, ``repeat`` (R,) positions p in ``packed`` whose point shares its cell
+    with the point at p - 1 (the keys are compared exactly, so a hash collision never merges
+    two cells) and the number of index bits. One (N,) uint64 array in all: the keys are hashed
+    in place, and computed again for the few points whose hashes collide.
     """
     n = points.shape[0]
-    key = _voxel_keys(points, size)
+    grid = _voxel_grid(points, size)
     index_bits = max(1, int(n - 1).bit_length())
-    packed = (key.view(np.uint64) * _GOLDEN64) >> np.uint64(index_bits)
-    packed <<= np.uint64(index_bits)
-    packed |= np.arange(n, dtype=np.uint64)
+    bits = np.uint64(index_bits)
+    packed = _voxel_keys(points, size, grid).view(np.uint64)
+    packed *= _GOLDEN64
+    packed >>= bits
+    packed <<= bits
+    for a in range(0, n, _BLOCK_ROWS):
+        packed[a:a + _BLOCK_ROWS] |= np.arange(a, min(n, a + _BLOCK_ROWS), dtype=np.uint64)
     packed.sort()
-    hashed = packed >> np.uint64(index_bits)
-    candidate = np.flatnonzero(hashed[1:] == hashed[:-1]) + 1
+    candidate = np.concatenate([np.zeros(0, dtype=np.int64)] + [
+        np.flatnonzero((packed[a:a + _BLOCK_ROWS] >> bits)
+                       == (packed[a - 1:a - 1 + _BLOCK_ROWS][:min(_BLOCK_ROWS, n - a)] >> bits))
+        + a for a in range(1, n, _BLOCK_ROWS)])
     mask = np.uint64((1 << index_bits) - 1)
     this = (packed[candidate] & mask).astype(np.int64)
     prev = (packed[candidate - 1] & mask).astype(np.int64)
-    return key, packed, candidate[key[this] == key[prev]], index_bits
+    same = _voxel_keys(points[this], size, grid) == _voxel_keys(points[prev], size, grid)
+    return packed, candidate[same], index_bits
 
 
 # --------------------------------------------------------------------------------------------
@@ -193,7 +238,7 @@ def _line_noise(p: np.ndarray) -> float:
     c = p[2:-2:stride]
     dd = p[1:-3:stride] - 2.0 * c + p[3:-1:stride]
     dd2 = p[:-4:stride] - 2.0 * c + p[4::stride]
-    small = np.minimum(np.einsum("ij,ij->i", dd, dd), np.einsum("ij,ij->i", dd2, dd2))
+    small = np.minimum(_dot_rows(dd, dd), _dot_rows(dd2, dd2))
     return math.sqrt(_median(small)) / (0.6 * 0.6745 * math.sqrt(6.0))
 
 
@@ -252,10 +297,10 @@ def _ghost_mask(p: np.ndarray, cliff: np.ndarray) -> tuple[np.ndarray, np.ndarra
     if m < 4:
         return ghost, spike
     d = p[1:] - p[:-1]
-    cliffs = np.flatnonzero(np.sqrt(np.einsum("ij,ij->i", d, d)) > cliff[:-1])
+    cliffs = np.flatnonzero(np.sqrt(_dot_rows(d, d)) > cliff[:-1])
     # Every layer or run off the surface leaves it by a cliff and comes back by an opposite
     # one within the longest run; a dropout or the silhouette of a wide part does not.
-    pair = np.einsum("ij,ij->i", d[cliffs[:-1]], d[cliffs[1:]]) < 0.0
+    pair = _dot_rows(d[cliffs[:-1]], d[cliffs[1:]]) < 0.0
     pair &= cliffs[1:] - cliffs[:-1] <= _MAX_GHOST_RUN + 1
     if not pair.any():
         return ghost, spike
@@ -284,7 +329,7 @@ def _ghost_mask(p: np.ndarray, cliff: np.ndarray) -> tuple[np.ndarray, np.ndarra
         if mq <= k:
             break
         d = q[k:] - q[:-k]
-        dk = np.sqrt(np.einsum("ij,ij->i", d, d))
+        dk = np.sqrt(_dot_rows(d, d))
         dk[seg[k:] != seg[:-k]] = np.inf  # no link between windows
         dist[k - 1, :mq - k] = dk
         back[k - 1, k:] = dk
@@ -354,18 +399,18 @@ def _ghost_mask(p: np.ndarray, cliff: np.ndarray) -> tuple[np.ndarray, np.ndarra
         with np.errstate(invalid="ignore", divide="ignore"):
             # Opposite: each cliff is the shift along the ray plus one step along the line,
             # so the two are 120 deg or more apart when the shift is at least two steps.
-            ok = np.einsum("ij,ij->i", j_in, j_out) < -0.5 * n_in * n_out
+            ok = _dot_rows(j_in, j_out) < -0.5 * n_in * n_out
             ok &= (n_in < 2.0 * n_out) & (n_out < 2.0 * n_in)  # similar
             ok &= (n_in > cl[a - 1]) & (n_out > cl[b])  # cliffs
             # The run fills the gap: a copy of the missing surface, about as long.
             step = 0.5 * (cl[a - 1] + cl[b + 1])
             ok &= np.abs(n_chord - n_run - step) <= step + 0.05 * n_run
-            ok &= np.einsum("ij,ij->i", run, chord) > 0.95 * n_run * n_chord
+            ok &= _dot_rows(run, chord) > 0.95 * n_run * n_chord
             u = chord / n_chord[:, None]
 
             def along(q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
                 dq = q1 - q0
-                return np.einsum("ij,ij->i", dq, u) > 0.7 * np.linalg.norm(dq, axis=1)
+                return _dot_rows(dq, u) > 0.7 * np.linalg.norm(dq, axis=1)
 
             # The surface on either side runs along the chord, and so do the run's ends.
             lo = np.maximum(a - 1 - k_max, seg_lo[a])
@@ -460,9 +505,9 @@ def clean_line_mask(
         # Spacing per column: where two layers interleave, a column's next point is two
         # steps on, so the shorter of the one- and two-point steps is taken.
         delta = p[1:] - p[:-1]
-        step1 = np.sqrt(np.einsum("ij,ij->i", delta, delta))
+        step1 = np.sqrt(_dot_rows(delta, delta))
         delta = p[2:] - p[:-2]
-        steps = np.minimum(step1[:-1], np.sqrt(np.einsum("ij,ij->i", delta, delta)))
+        steps = np.minimum(step1[:-1], np.sqrt(_dot_rows(delta, delta)))
         positive = steps[steps > 0.0]
         spacing = _median(positive) if positive.size else 0.0
         # Every cliff is longer than ``jump``, and a layer or run off the surface needs two
@@ -490,7 +535,7 @@ def clean_line_mask(
     if m >= spike_window:
         centred = p - (np.ones(m) @ p) / m  # gemv: numpy's axis-0 mean of (m, 3) is slow
         delta = centred[1:] - centred[:-1]
-        steps = np.sqrt(np.einsum("ij,ij->i", delta, delta))
+        steps = np.sqrt(_dot_rows(delta, delta))
         positive = steps[steps > 0.0]
         spacing = _median(positive) if positive.size else 0.0
         # Coordinates across the line (in the laser plane, and out of it). Along a line each of
@@ -524,7 +569,7 @@ def clean_line_mask(
                 kept_idx = np.flatnonzero(keep_f)
                 q = centred[kept_idx]
                 delta = q[1:] - q[:-1]
-                steps = np.sqrt(np.einsum("ij,ij->i", delta, delta))
+                steps = np.sqrt(_dot_rows(delta, delta))
             else:
                 kept_idx = None
             cand = np.flatnonzero(steps > gap_factor * spacing)
@@ -603,6 +648,601 @@ def clean_line(
 
 
 # --------------------------------------------------------------------------------------------
+# many laser lines at once
+#
+# clean_lines does to each line what clean_line_mask does, with array operations over a batch
+# of lines. Per-line quantities (spacing, noise, thresholds) are (L,) arrays, per-point ones
+# hold the batch's points in line order, line ``l`` at ``off[l]:off[l + 1]``, mostly as (3, M)
+# coordinate columns. The masks are exactly the per-line ones because every step is the same
+# arithmetic: element-wise operations give the same bits wherever an element sits in an array,
+# dot products are summed in one order (_dot_rows / _dot_cols), medians are selections, and
+# the three BLAS products of the spike test (mean, scatter matrix, projection) are still made
+# line by line, on the same (m, 3) arrays as clean_line_mask makes them.
+
+#: Points per batch of :func:`clean_lines`: enough to amortise numpy's per-call cost, few
+#: enough for a batch's temporaries to stay in cache (of 2^15, 2^16 and 2^17, 2^16 was the
+#: fastest on the lines of a simulated 10 M-point scan, 1.2 k points each).
+LINE_BATCH_POINTS = 1 << 16
+
+
+@dataclass
+class LineBatchStats:
+    """Per-line counts of :func:`clean_lines`, one entry per line (see :class:`LineCleanStats`).
+
+    Attributes
+    ----------
+    input_count, non_finite, spikes, fragments, ghosts, kept : (L,) int64
+    spacing, noise : (L,) float64, metres (NaN where the line was too short to tell)
+    """
+
+    input_count: np.ndarray
+    non_finite: np.ndarray
+    spikes: np.ndarray
+    fragments: np.ndarray
+    ghosts: np.ndarray
+    kept: np.ndarray
+    spacing: np.ndarray
+    noise: np.ndarray
+
+    @classmethod
+    def empty(cls, lengths: np.ndarray) -> LineBatchStats:
+        """Stats of lines of ``lengths`` points that nothing has been dropped from yet."""
+        n = lengths.size
+        return cls(np.asarray(lengths, dtype=np.int64).copy(),
+                   *[np.zeros(n, dtype=np.int64) for _ in range(5)],
+                   np.full(n, math.nan), np.full(n, math.nan))
+
+    def __len__(self) -> int:
+        return int(self.input_count.size)
+
+    def line(self, i: int) -> LineCleanStats:
+        """Line ``i`` as :func:`clean_line_mask` counts it."""
+        return LineCleanStats(
+            input_count=int(self.input_count[i]), non_finite=int(self.non_finite[i]),
+            spikes=int(self.spikes[i]), fragments=int(self.fragments[i]),
+            kept=int(self.kept[i]), spacing=float(self.spacing[i]),
+            noise=float(self.noise[i]), ghosts=int(self.ghosts[i]))
+
+    def total(self) -> LineCleanStats:
+        """The lines summed in order, as ``LineCleanStats.__add__`` sums them (spacing and
+        noise are the last line's)."""
+        last = len(self) - 1
+        return LineCleanStats(
+            input_count=int(self.input_count.sum()), non_finite=int(self.non_finite.sum()),
+            spikes=int(self.spikes.sum()), fragments=int(self.fragments.sum()),
+            kept=int(self.kept.sum()),
+            spacing=float(self.spacing[last]) if last >= 0 else math.nan,
+            noise=float(self.noise[last]) if last >= 0 else math.nan,
+            ghosts=int(self.ghosts.sum()))
+
+    @classmethod
+    def concatenate(cls, parts: list[LineBatchStats]) -> LineBatchStats:
+        if not parts:
+            return cls.empty(np.zeros(0, dtype=np.int64))
+        return cls(*[np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)])
+
+
+def _offsets(lengths: np.ndarray) -> np.ndarray:
+    """(L + 1,) int64: where each of L consecutive runs of ``lengths`` starts, then the total."""
+    out = np.zeros(lengths.size + 1, dtype=np.int64)
+    np.cumsum(lengths, out=out[1:])
+    return out
+
+
+def _run_counts(flags: np.ndarray, off: np.ndarray) -> np.ndarray:
+    """(L,) True flags in each run ``off[l]:off[l + 1]``; ``flags`` may stop short of
+    ``off[-1]`` (the missing ones are False)."""
+    c = np.zeros(int(off[-1]) + 1, dtype=np.int32 if off[-1] < 2**31 else np.int64)
+    np.cumsum(flags, out=c[1:flags.size + 1])
+    c[flags.size + 1:] = c[flags.size]
+    return (c[off[1:]] - c[off[:-1]]).astype(np.int64)
+
+
+def _run_medians(values: np.ndarray, off: np.ndarray, empty: float = math.nan) -> np.ndarray:
+    """(L,) upper median (:func:`_median`) of each run of ``values``, ``empty`` for an empty
+    run. Partitions ``values`` in place."""
+    bounds = off.tolist()
+    out = [empty] * (len(bounds) - 1)
+    for i in range(len(out)):
+        a, b = bounds[i], bounds[i + 1]
+        if b > a:
+            x = values[a:b]
+            k = (b - a) // 2
+            x.partition(k)
+            out[i] = x[k]
+    return np.array(out, dtype=np.float64)
+
+
+def _medians_where(values: np.ndarray, flags: np.ndarray, off: np.ndarray,
+                   empty: float = math.nan) -> np.ndarray:
+    """(L,) :func:`_run_medians` of the flagged values of each run."""
+    return _run_medians(values[flags[:values.size]], _offsets(_run_counts(flags, off)), empty)
+
+
+def _median5(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray, e: np.ndarray
+             ) -> np.ndarray:
+    """Element-wise median of five arrays: :func:`_running_median`'s min/max network."""
+    lo = np.maximum(np.minimum(a, b), np.minimum(c, d))
+    hi = np.minimum(np.maximum(a, b), np.maximum(c, d))
+    return np.maximum(np.minimum(lo, hi), np.minimum(np.maximum(lo, hi), e))
+
+
+def _run_running_median(v: np.ndarray, off: np.ndarray, size: int) -> np.ndarray:
+    """:func:`_running_median` of each run ``v[off[l]:off[l + 1]]`` ("nearest" edges), for
+    all runs at once: the median over shifted views of the whole array, then again for the
+    ``size // 2`` values at either end of each run, their windows clipped to the run. Each
+    value is a median of the same values as per run, so the same value."""
+    n = v.size
+    h = size // 2
+    out = np.empty(n)
+    if n > 2 * h:
+        if size == 5:
+            out[2:-2] = _median5(v[:-4], v[1:-3], v[2:-2], v[3:-1], v[4:])
+        else:
+            out[h:-h] = ndimage.median_filter(v, size=size, mode="nearest")[h:-h]
+    lengths = np.diff(off)
+    full = lengths > 0
+    r = np.arange(h)
+    fix = np.unique(np.concatenate([(off[:-1][full][:, None] + r).ravel(),
+                                    (off[1:][full][:, None] - 1 - r).ravel()]))
+    fix = fix[fix < n]
+    run = np.searchsorted(off, fix, side="right") - 1
+    win = np.clip(fix[:, None] + np.arange(-h, h + 1), off[run][:, None],
+                  (off[run + 1] - 1)[:, None])
+    if size == 5:
+        out[fix] = _median5(*(v[win[:, k]] for k in range(5)))
+    else:
+        out[fix] = np.partition(v[win], h, axis=1)[:, h]
+    return out
+
+
+def _sq_steps(x: np.ndarray, k: int) -> np.ndarray:
+    """Squared lengths of the ``k``-point steps of (3, M) columns, as :func:`_dot_rows`."""
+    d = x[:, k:] - x[:, :-k]
+    np.multiply(d, d, out=d)
+    s = d[0] + d[2]
+    s += d[1]
+    return s
+
+
+def _step_lengths(x: np.ndarray, k: int) -> np.ndarray:
+    """Lengths of the ``k``-point steps of (3, M) columns (``sqrt`` of :func:`_sq_steps`)."""
+    s = _sq_steps(x, k)
+    return np.sqrt(s, out=s)
+
+
+def _line_noise_batch(x: np.ndarray, off: np.ndarray, lines: np.ndarray) -> np.ndarray:
+    """:func:`_line_noise` of the given lines of (3, M) columns ``x``."""
+    m = np.diff(off)[lines]
+    noise = np.zeros(lines.size)
+    big = m >= 5
+    if not big.any():
+        return noise
+    mb = m[big]
+    stride = np.clip(mb // 200, 1, 8)
+    count = (mb - 4 + stride - 1) // stride  # len(range(2, m - 2, stride))
+    coff = _offsets(count)
+    k = np.arange(int(coff[-1])) - np.repeat(coff[:-1], count)
+    ci = np.repeat(off[lines[big]] + 2, count) + np.repeat(stride, count) * k
+    c = x[:, ci]
+    dd = x[:, ci - 1] - 2.0 * c + x[:, ci + 1]
+    dd2 = x[:, ci - 2] - 2.0 * c + x[:, ci + 2]
+    small = np.minimum(_dot_cols(dd, dd), _dot_cols(dd2, dd2))
+    noise[big] = np.sqrt(_run_medians(small, coff)) / (0.6 * 0.6745 * math.sqrt(6.0))
+    return noise
+
+
+def _may_have_layers_batch(p: np.ndarray, x: np.ndarray, step1: np.ndarray, off: np.ndarray,
+                           inside1: np.ndarray, jump: np.ndarray) -> np.ndarray:
+    """:func:`_may_have_layers` of every line (its floor ``jump``; inf: False), (L,) bool.
+
+    ``p`` (M, 3) and ``x`` (3, M) are the points, ``step1`` (M - 1,) the lengths of their
+    steps and ``inside1`` which steps stay in their line. The per-line test takes the signs of
+    the steps' dot products from a BLAS product, which may round otherwise than
+    :func:`_dot_cols`: a line with a product too close to zero for its sign to be sure is
+    decided by :func:`_may_have_layers` itself.
+    """
+    n_lines = off.size - 1
+    out = np.zeros(n_lines, dtype=bool)
+    long = np.flatnonzero((step1 > np.repeat(jump, np.diff(off))[:-1]) & inside1)
+    owner = np.searchsorted(off, long, side="right") - 1
+    count = np.bincount(owner, minlength=n_lines)
+    out[count > 256] = True
+    test = (count >= 2) & (count <= 256)
+    keep = test[owner]
+    long, owner = long[keep], owner[keep]
+    dirs = x[:, long + 1] - x[:, long]
+    # Every pair of long steps of one line at most _MAX_GHOST_RUN + 1 apart: step t with the
+    # steps after it up to reach[t] (the key keeps lines apart).
+    key = long + owner * (int(off[-1]) + _MAX_GHOST_RUN + 2)
+    reach = np.searchsorted(key, key + _MAX_GHOST_RUN + 1, side="right")
+    n_after = reach - np.arange(long.size) - 1
+    ta = np.repeat(np.arange(long.size), n_after)
+    tb = ta + 1 + (np.arange(ta.size) - np.repeat(_offsets(n_after)[:-1], n_after))
+    da, db = dirs[:, ta], dirs[:, tb]
+    dot = _dot_cols(da, db)
+    out[owner[ta[dot < 0.0]]] = True
+    unsure = np.zeros(n_lines, dtype=bool)
+    unsure[owner[ta[np.abs(dot) <= 1e-12 * _dot_cols(np.abs(da), np.abs(db))]]] = True
+    for i in np.flatnonzero(unsure).tolist():
+        a, b = int(off[i]), int(off[i + 1])
+        out[i] = _may_have_layers(p[a:b], step1[a:b - 1], float(jump[i]))
+    return out
+
+
+def _ghost_masks(p: np.ndarray, x: np.ndarray, off: np.ndarray, cliff: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_ghost_mask` of every line (``p`` (M, 3), ``x`` (3, M) the same points, line
+    ``l`` at ``off[l]:off[l + 1]``) in one pass: windows and chains end at a line's ends."""
+    n = p.shape[0]
+    ghost = np.zeros(n, dtype=bool)
+    spike = np.zeros(n, dtype=bool)
+    lengths = np.diff(off)
+    if n < 4:
+        return ghost, spike
+    line = np.repeat(np.arange(lengths.size), lengths)
+    d = x[:, 1:] - x[:, :-1]
+    inside = (line[1:] == line[:-1]) & (lengths[line[1:]] >= 4)
+    cliffs = np.flatnonzero((np.sqrt(_dot_cols(d, d)) > cliff[:-1]) & inside)
+    pair = line[cliffs[1:]] == line[cliffs[:-1]]
+    pair &= _dot_cols(d[:, cliffs[:-1]], d[:, cliffs[1:]]) < 0.0
+    pair &= cliffs[1:] - cliffs[:-1] <= _MAX_GHOST_RUN + 1
+    if not pair.any():
+        return ghost, spike
+    steep = np.zeros(n - 1, dtype=bool)
+    steep[cliffs[:-1][pair]] = True
+    steep[cliffs[1:][pair]] = True
+    w = _MAX_GHOST_RUN // 2 + _CHAIN_REACH + 1
+    c = np.zeros(n, dtype=np.int64)
+    np.cumsum(steep, out=c[1:])
+    s0 = off[:-1][line]
+    i = np.arange(n) - s0
+    m_pt = lengths[line]
+    active = (c[s0 + np.minimum(i + w, m_pt - 1)] - c[s0 + np.maximum(i - w - 1, 0)] > 0)
+    active &= m_pt >= 4
+    sub = np.flatnonzero(active)
+    q = x[:, sub]
+    cl = cliff[sub]
+    sub_line = line[sub]
+    mq = sub.size
+    # Windows: runs of consecutive active points of one line.
+    brk = (np.diff(sub) > 1) | (sub_line[1:] != sub_line[:-1])
+    seg = np.zeros(mq, dtype=np.int64)
+    np.cumsum(brk, out=seg[1:])
+    starts = np.flatnonzero(np.concatenate([[True], brk]))
+    ends = np.concatenate([starts[1:] - 1, [mq - 1]])
+    seg_lo, seg_hi = starts[seg], ends[seg]
+    k_max = _CHAIN_REACH
+    j = np.arange(mq)
+    dist = np.full((k_max, mq), np.inf)
+    back = np.full((k_max, mq), np.inf)
+    for k in range(1, k_max + 1):
+        if mq <= k:
+            break
+        dk = _step_lengths(q, k)
+        dk[seg[k:] != seg[:-k]] = np.inf
+        dist[k - 1, :mq - k] = dk
+        back[k - 1, k:] = dk
+    fk = np.argmin(dist, axis=0)
+    fwd = j + fk + 1
+    fd = dist[fk, j]
+    bwd = j - np.argmin(back, axis=0) - 1
+    fwd_c = np.minimum(fwd, mq - 1)
+    link = (fd <= cl) & (fwd < mq) & (bwd[fwd_c] == j)
+    src = np.flatnonzero(link)
+    root = np.arange(mq)
+    root[fwd_c[src]] = src
+    for _ in range(max(1, int(mq).bit_length())):
+        nxt = root[root]
+        if np.array_equal(nxt, root):
+            break
+        root = nxt
+    is_head = root == j
+    lab = (np.cumsum(is_head) - 1)[root]
+    n_lab = int(np.count_nonzero(is_head))
+    size = np.bincount(lab, minlength=n_lab)
+    first = np.flatnonzero(is_head)
+    last = np.zeros(n_lab, dtype=np.int64)
+    tails = np.flatnonzero(~link)
+    last[lab[tails]] = tails
+    has_before = first > seg_lo[first]
+    has_after = last < seg_hi[last]
+    before = lab[np.maximum(first - 1, 0)]
+    after = lab[np.minimum(last + 1, mq - 1)]
+    other = np.full(mq, np.inf)
+    for k in range(1, k_max + 1):
+        jj = np.minimum(j + k, mq - 1)
+        other = np.minimum(other, np.where(lab[jj] != lab, dist[k - 1], np.inf))
+        jj = np.maximum(j - k, 0)
+        other = np.minimum(other, np.where(lab[jj] != lab, back[k - 1], np.inf))
+    near_pt = np.isfinite(other)
+    near = np.bincount(lab, weights=near_pt, minlength=n_lab)
+    far = np.bincount(lab, weights=near_pt & (other > cl), minlength=n_lab)
+    far = (near >= 0.5 * size) & (far >= 0.5 * near)
+    contiguous = size == last - first + 1
+    covered = (has_before & (last[before] > first) & (size[before] >= size)) | (
+        has_after & (first[after] < last) & (size[after] >= size))
+    bad = covered & ~contiguous & far
+    bridged = has_before & has_after & (before == after) & (size[before] >= size) & far
+    short = bridged & contiguous
+    longest = np.minimum(_MAX_GHOST_RUN, lengths[sub_line[first]] // 2)
+    cand = np.flatnonzero(has_before & has_after & ~bridged & ~bad & (before != after)
+                          & contiguous & (size <= longest) & (size >= 2))
+    if cand.size:
+        qr = p[sub]  # rows: the candidate tests are made on (k, 3) rows as in _ghost_mask
+        a, b = first[cand], last[cand]
+        pa, pb, pl, pr = qr[a], qr[b], qr[a - 1], qr[b + 1]
+        j_in, j_out = pa - pl, pr - pb
+        n_in = np.linalg.norm(j_in, axis=1)
+        n_out = np.linalg.norm(j_out, axis=1)
+        chord = pr - pl
+        n_chord = np.linalg.norm(chord, axis=1)
+        run = pb - pa
+        n_run = np.linalg.norm(run, axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ok = _dot_rows(j_in, j_out) < -0.5 * n_in * n_out
+            ok &= (n_in < 2.0 * n_out) & (n_out < 2.0 * n_in)
+            ok &= (n_in > cl[a - 1]) & (n_out > cl[b])
+            step = 0.5 * (cl[a - 1] + cl[b + 1])
+            ok &= np.abs(n_chord - n_run - step) <= step + 0.05 * n_run
+            ok &= _dot_rows(run, chord) > 0.95 * n_run * n_chord
+            u = chord / n_chord[:, None]
+
+            def along(q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
+                dq = q1 - q0
+                return _dot_rows(dq, u) > 0.7 * np.linalg.norm(dq, axis=1)
+
+            lo = np.maximum(a - 1 - k_max, seg_lo[a])
+            hi = np.minimum(b + 1 + k_max, seg_hi[b])
+            ok &= (lo < a - 1) & (hi > b + 1)
+            ok &= along(qr[lo], pl) & along(pr, qr[hi])
+            s = np.minimum(k_max, size[cand] - 1)
+            ok &= along(pa, qr[a + s]) & along(qr[b - s], pb)
+        bad[cand[ok]] = True
+    ghost[sub] = bad[lab]
+    spike[sub] = short[lab]
+    return ghost, spike
+
+
+def _within(off: np.ndarray, k: int, size: int) -> np.ndarray:
+    """(size,) bool: True at ``i`` where points ``i`` and ``i + k`` are in the same run of
+    ``off`` (the steps of ``k`` points that stay in their line)."""
+    inside = np.ones(size, dtype=bool)
+    starts, ends = off[:-1], off[1:]
+    for j in range(1, k + 1):
+        pos = ends - j
+        inside[pos[(pos >= starts) & (pos < size)]] = False
+    return inside
+
+
+def _clean_line_batch(pts: np.ndarray, lengths: np.ndarray, spike_sigma: float,
+                      spike_spacing: float, spike_window: int, gap_factor: float,
+                      min_fragment: int, ghost_spacing: float
+                      ) -> tuple[np.ndarray, LineBatchStats]:
+    """:func:`clean_lines` of one batch: ``pts`` (N, 3) holds lines of ``lengths`` points.
+
+    The blocks and names follow :func:`clean_line_mask`'s.
+    """
+    stats = LineBatchStats.empty(lengths)
+    n = pts.shape[0]
+    in_off = _offsets(lengths)
+    if n == 0:
+        return np.zeros(0, dtype=bool), stats
+    finite = finite_rows(pts)
+    m = _run_counts(finite, in_off)
+    stats.non_finite[:] = lengths - m
+    idx = None if m.sum() == n else np.flatnonzero(finite)
+    p = (pts if idx is None else pts[idx]).astype(np.float64, copy=False)
+    off = _offsets(m)
+
+    # -- second layers, on lines of at least max(spike_window, 4) points
+    in_g = m >= max(spike_window, 4)
+    if in_g.any():
+        x = np.ascontiguousarray(p.T)
+        step1 = _step_lengths(x, 1)
+        steps = _step_lengths(x, 2)
+        np.minimum(step1[:-1], steps, out=steps)
+        spacing = _medians_where(steps, _within(off, 2, steps.size) & (steps > 0.0), off,
+                                 empty=0.0)
+        floor = ghost_spacing * spacing
+        inside1 = _within(off, 1, step1.size)
+        over = _run_counts((step1 > np.repeat(floor, m)[:-1]) & inside1, off)
+        gate = np.flatnonzero(in_g & (spacing > 0.0) & (over >= 2))
+        jump = np.full(m.size, math.inf)
+        jump[gate] = np.maximum(spike_sigma * _line_noise_batch(x, off, gate), floor[gate])
+        may = _may_have_layers_batch(p, x, step1, off, inside1, jump)
+        if may.any():
+            gm = np.flatnonzero(may)
+            mm = m[gm]
+            moff = _offsets(mm)
+            at = np.arange(int(moff[-1])) + np.repeat(off[gm] - moff[:-1], mm)
+            # Local spacing: the running median of [steps[0], steps..., steps[-1]] (m values;
+            # a line has m - 2 steps) with "nearest" edges, as in clean_line_mask.
+            start = np.repeat(off[gm], mm)
+            e = steps[np.clip(at - 1, start, start + np.repeat(mm - 3, mm))]
+            local = _run_running_median(e, moff, _SPACING_WINDOW)
+            cliff = np.maximum(ghost_spacing * local, np.repeat(jump[gm], mm))
+            ghost, spike = _ghost_masks(p[at], x[:, at], moff, cliff)
+            off_pts = ghost | spike
+            if off_pts.any():
+                stats.ghosts[gm] = _run_counts(ghost, moff)
+                stats.spikes[gm] = _run_counts(spike, moff)
+                kept = np.ones(p.shape[0], dtype=bool)
+                kept[at[off_pts]] = False
+                p = select_rows(p, kept)
+                idx = np.flatnonzero(kept) if idx is None else idx[kept]
+                m = m - _run_counts(~kept, off)
+                off = _offsets(m)
+        del x, steps, step1
+
+    keep_f = np.ones(p.shape[0], dtype=bool)
+    sl = np.flatnonzero(m >= spike_window)
+    if sl.size:
+        # -- spikes: the BLAS products line by line (as clean_line_mask), the rest at once
+        centred = np.zeros_like(p)
+        across = np.zeros((2, p.shape[0]))
+        cov = np.empty((sl.size, 3, 3))
+        bounds = off.tolist()
+        ones = np.ones(int(m[sl].max()))
+        for i, ln in enumerate(sl.tolist()):
+            a, b = bounds[ln], bounds[ln + 1]
+            pl = p[a:b]
+            c = centred[a:b]
+            np.subtract(pl, (ones[:b - a] @ pl) / (b - a), out=c)
+            cov[i] = c.T @ c
+        _, vecs = np.linalg.eigh(cov)
+        for i, ln in enumerate(sl.tolist()):
+            a, b = bounds[ln], bounds[ln + 1]
+            across[:, a:b] = vecs[i][:, :2].T @ centred[a:b].T
+        short_line = np.repeat(m < spike_window, m)
+        delta = centred[1:] - centred[:-1]
+        np.multiply(delta, delta, out=delta)
+        steps = delta[:, 0] + delta[:, 2]  # _dot_rows, in place
+        steps += delta[:, 1]
+        np.sqrt(steps, out=steps)
+        del delta
+        inside1 = _within(off, 1, steps.size)
+        spacing = _medians_where(steps, inside1 & (steps > 0.0), off, empty=0.0)
+        dev1 = across[1] - _run_running_median(across[1], off, spike_window)
+        noise = 1.4826 * _run_medians(np.abs(dev1), off)
+        dev0 = across[0] - np.repeat(_run_medians(across[0].copy(), off), m)
+        filt = 1.4826 * _run_medians(np.abs(dev0), off) > 1.5 * noise
+        if filt.any():
+            f_pt = np.repeat(filt, m)
+            rm0 = _run_running_median(across[0], off, spike_window)
+            dev0[f_pt] = across[0][f_pt] - rm0[f_pt]
+            del rm0, f_pt
+        resid = np.hypot(dev0, dev1)
+        del dev0, dev1, across
+        noise = 1.4826 * _run_medians(resid.copy(), off)
+        threshold = np.maximum(spike_sigma * noise, spike_spacing * spacing)
+        spikes = resid > np.repeat(threshold, m)
+        spikes &= np.repeat(threshold > 0.0, m)
+        spikes[short_line] = False
+        del resid
+        stats.spikes[sl] += _run_counts(spikes, off)[sl]
+        stats.spacing[sl], stats.noise[sl] = spacing[sl], noise[sl]
+
+        # -- fragments, on lines with a spacing (a line without one keeps its spikes)
+        fr = (m >= spike_window) & (spacing > 0.0)
+        if fr.any():
+            fr_pt = np.repeat(fr, m)
+            keep_f[spikes & fr_pt] = False
+            fr_pt &= keep_f
+            k_pts = np.flatnonzero(fr_pt)
+            nk = _run_counts(fr_pt, off)
+            del fr_pt
+            k_off = _offsets(nk)
+            # Steps between consecutive kept points: where no spike was dropped between two,
+            # the step is the one already measured (the same subtraction), else it is measured.
+            cur, nxt = k_pts[:-1], k_pts[1:]
+            ks = steps[cur]
+            bridged = np.flatnonzero(nxt != cur + 1)
+            dq = centred[nxt[bridged]] - centred[cur[bridged]]
+            ks[bridged] = np.sqrt(_dot_rows(dq, dq))
+            ns = np.maximum(nk - 1, 0)
+            limit = np.where(ns >= 9, gap_factor * spacing, math.inf)
+            cand = np.flatnonzero((ks > np.repeat(limit, nk)[:-1])
+                                  & _within(k_off, 1, ks.size))
+            if cand.size:
+                c_line = np.searchsorted(k_off, cand, side="right") - 1
+                c_local = cand - k_off[c_line]
+                win = k_off[c_line][:, None] + np.clip(c_local[:, None] + np.arange(-4, 5), 0,
+                                                       (ns[c_line] - 1)[:, None])
+                local_med = np.partition(ks[win], 4, axis=1)[:, 4]
+                is_gap = ks[cand] > gap_factor * np.maximum(local_med, spacing[c_line])
+                has_gap = np.bincount(c_line[is_gap], minlength=m.size) > 0
+                if has_gap.any():
+                    # Runs between gaps, numbered over the batch: a run starts at a line's
+                    # first kept point and after each gap.
+                    new_run = np.zeros(k_pts.size, dtype=bool)
+                    new_run[k_off[:-1][nk > 0]] = True
+                    new_run[cand[is_gap] + 1] = True
+                    run = np.cumsum(new_run) - 1
+                    short = np.bincount(run)[run] < min_fragment
+                    short &= np.repeat(has_gap, nk)
+                    keep_f[k_pts[short]] = False
+                    stats.fragments[:] = _run_counts(short, k_off)
+    if idx is None:
+        keep = keep_f
+    else:
+        keep = np.zeros(n, dtype=bool)
+        keep[idx[keep_f]] = True
+    stats.kept[:] = _run_counts(keep, in_off)
+    return keep, stats
+
+
+def clean_lines(
+    points: np.ndarray,
+    line_starts: np.ndarray,
+    *,
+    spike_sigma: float = 6.0,
+    spike_spacing: float = 3.0,
+    spike_window: int = 5,
+    gap_factor: float = 5.0,
+    min_fragment: int = 5,
+    ghost_spacing: float = 2.0,
+    batch_points: int = LINE_BATCH_POINTS,
+) -> tuple[np.ndarray, LineBatchStats]:
+    """:func:`clean_line_mask` of many laser lines at once: the same masks and counts (for
+    lines of a C-contiguous array, as the lines of a bag are: the per-line BLAS products
+    depend on the memory layout).
+
+    Parameters
+    ----------
+    points : (N, 3) float32 or float64, metres
+        The lines one after another, each in line order.
+    line_starts : (L,) int
+        Index of each line's first point: non-decreasing, the first 0; line ``l`` is
+        ``points[line_starts[l]:line_starts[l + 1]]``, the last one runs to N (empty lines
+        are allowed).
+    spike_sigma, spike_spacing, spike_window, gap_factor, min_fragment, ghost_spacing
+        As for :func:`clean_line`.
+    batch_points : int >= 1
+        Lines are cleaned in batches of about this many points (a longer line alone).
+
+    Returns
+    -------
+    keep : (N,) bool
+    stats : LineBatchStats, one entry per line
+    """
+    pts = _as_points(points)
+    _check_positive("spike_sigma", spike_sigma)
+    _check_positive("spike_spacing", spike_spacing)
+    _check_positive("gap_factor", gap_factor)
+    _check_positive("ghost_spacing", ghost_spacing)
+    if not (isinstance(spike_window, (int, np.integer)) and spike_window >= 3
+            and spike_window % 2 == 1):
+        raise ValueError(f"spike_window must be an odd integer >= 3, got {spike_window}")
+    if not (isinstance(min_fragment, (int, np.integer)) and min_fragment >= 1):
+        raise ValueError(f"min_fragment must be an integer >= 1, got {min_fragment}")
+    if batch_points < 1:
+        raise ValueError(f"batch_points must be >= 1, got {batch_points}")
+    n = pts.shape[0]
+    starts = np.asarray(line_starts, dtype=np.int64).reshape(-1)
+    if (starts.size == 0 and n) or (starts.size and (
+            starts[0] != 0 or starts[-1] > n or np.any(np.diff(starts) < 0))):
+        raise ValueError("line_starts must be non-decreasing indices into points, the first 0")
+    bounds = np.append(starts, n)
+    options = dict(spike_sigma=spike_sigma, spike_spacing=spike_spacing,
+                   spike_window=int(spike_window), gap_factor=gap_factor,
+                   min_fragment=int(min_fragment), ghost_spacing=ghost_spacing)
+    keep = np.zeros(n, dtype=bool)
+    parts = []
+    first = 0
+    while first < starts.size:
+        # Whole lines, up to batch_points points (one line at least).
+        last = int(np.searchsorted(bounds, bounds[first] + batch_points, side="right")) - 1
+        last = min(max(last, first + 1), starts.size)
+        a, b = int(bounds[first]), int(bounds[last])
+        keep[a:b], part = _clean_line_batch(pts[a:b], np.diff(bounds[first:last + 1]),
+                                            **options)
+        parts.append(part)
+        first = last
+    return keep, LineBatchStats.concatenate(parts)
+
+
+# --------------------------------------------------------------------------------------------
 # table plane
 
 
@@ -620,9 +1260,12 @@ class PlaneFit:
     extent: float = 0.0
 
     def height(self, points: np.ndarray) -> np.ndarray:
-        """(N,) float64 signed distance to the plane, positive on the part's side."""
+        """(N,) signed distance to the plane (the points' float type), positive on the part's
+        side."""
         pts = _as_points(points)
-        return pts @ self.normal.astype(pts.dtype) - pts.dtype.type(self.offset)
+        h = pts @ self.normal.astype(pts.dtype)
+        h -= pts.dtype.type(self.offset)
+        return h
 
 
 def _plane_ransac(
@@ -971,14 +1614,17 @@ def remove_outliers(
     lo = lo - 0.5 * ((dims - 2) * size - span)
 
     # Cell of each point; points beyond the box land in the one-cell border, which counts as
-    # outside (so the 27-neighbourhood gathers below never leave the grid).
-    inv = 1.0 / size
-    lin = _cell_column(pts[:, 0], lo[0] - size, inv, int(dims[0] - 1))
-    for axis in (1, 2):
-        lin *= dims[axis]
-        lin += _cell_column(pts[:, axis], lo[axis] - size, inv, int(dims[axis] - 1))
+    # outside (so the 27-neighbourhood gathers below never leave the grid). Cell numbers and
+    # counts are int32 (the grid has at most max_cells cells): half the memory of int64.
     n_cells = int(np.prod(dims))
-    occupancy = np.bincount(lin, minlength=n_cells)
+    index = np.int32 if n_cells < 2**31 and n < 2**31 else np.int64
+    inv = 1.0 / size
+    lin = _cell_column(pts[:, 0], lo[0] - size, inv, int(dims[0] - 1), index)
+    for axis in (1, 2):
+        lin *= index(dims[axis])
+        lin += _cell_column(pts[:, axis], lo[axis] - size, inv, int(dims[axis] - 1), index)
+    occupancy = np.zeros(n_cells, dtype=index)
+    np.add.at(occupancy, lin, index(1))  # as bincount, in int32 and faster on a large grid
     occupied = np.flatnonzero(occupancy)
     ijk = np.stack(np.unravel_index(occupied, tuple(dims)), axis=1)
     interior = ((ijk >= 1) & (ijk <= dims - 2)).all(axis=1)
@@ -993,7 +1639,8 @@ def remove_outliers(
     neighbourhood = np.zeros(occupied.size, dtype=np.int64)
     for off in offsets:
         neighbourhood += occupancy[occupied + off]
-    weights = occupancy[occupied]
+    weights = occupancy[occupied].astype(np.int64)
+    del occupancy  # the grid is not needed past here
     order = np.argsort(neighbourhood, kind="stable")
     cum = np.cumsum(weights[order])
     median = float(neighbourhood[order[np.searchsorted(cum, cum[-1] / 2.0)]]) if cum.size else 0
@@ -1016,8 +1663,10 @@ def remove_outliers(
         grid[clin] = True
         labels, _ = ndimage.label(grid.reshape(tuple(cdims)),
                                   structure=np.ones((3, 3, 3), dtype=bool))
+        del grid
         cell_label = labels.reshape(-1)[clin]
-        sizes = np.bincount(cell_label, weights=occupancy[good_cells])
+        del labels
+        sizes = np.bincount(cell_label, weights=weights[dense])
         big = sizes >= min_cluster_fraction * sizes.max()
         code[good_cells] = np.where(big[cell_label], 1, 3).astype(np.int8)
 
@@ -1056,7 +1705,7 @@ def remove_duplicates(
     n = pts.shape[0]
     if n < 2:
         return np.ones(n, dtype=bool), {"duplicate": 0}
-    _, packed, repeat, index_bits = _sorted_cells(pts, tolerance)
+    packed, repeat, index_bits = _sorted_cells(pts, tolerance)
     keep = np.ones(n, dtype=bool)
     keep[(packed[repeat] & np.uint64((1 << index_bits) - 1)).astype(np.int64)] = False
     return keep, {"duplicate": int(repeat.size)}
@@ -1083,7 +1732,7 @@ def decimate(
     n = pts.shape[0]
     if n < 2:
         return pts.copy(), {"decimated": 0}
-    _, packed, repeat, index_bits = _sorted_cells(pts, voxel)
+    packed, repeat, index_bits = _sorted_cells(pts, voxel)
     order = (packed & np.uint64((1 << index_bits) - 1)).astype(np.int64)
     first = np.ones(n, dtype=bool)
     first[repeat] = False
@@ -1202,6 +1851,40 @@ class CleanResult:
         return int(sum(self.counts.values()))
 
 
+def select_rows(points: np.ndarray, keep: np.ndarray, out: np.ndarray | None = None
+                ) -> np.ndarray:
+    """``points[keep]`` for an (N, 3) array, optionally written into ``out`` (its first rows).
+
+    Rows are selected as single 12- or 24-byte items of a void view, block by block: numpy's
+    boolean indexing of (N, 3) rows is several times slower, and the blocks keep the
+    temporaries small (on 10 M rows: 0.09 s instead of 0.7 s).
+    """
+    if not points.flags.c_contiguous or (out is not None and not out.flags.c_contiguous):
+        kept = points[keep]
+        if out is None:
+            return kept
+        out[:kept.shape[0]] = kept
+        return out[:kept.shape[0]]
+    row = np.dtype((np.void, points.dtype.itemsize * 3))
+    src = points.view(row).reshape(-1)
+    if out is None:
+        out = np.empty((int(np.count_nonzero(keep)), 3), dtype=points.dtype)
+    dst = out.view(row).reshape(-1)
+    w = 0
+    for a in range(0, keep.size, _BLOCK_ROWS):
+        kept = src[a:a + _BLOCK_ROWS][keep[a:a + _BLOCK_ROWS]]
+        dst[w:w + kept.size] = kept  # in place (out is points): w <= a, rows already read
+        w += kept.size
+    return out[:w]
+
+
+def _take_rows(points: np.ndarray, keep: np.ndarray, owned: bool) -> np.ndarray:
+    """``points[keep]``. When ``points`` is ``owned`` (nobody else will read it), the kept rows
+    are moved to its front instead, and the result is a view of that prefix: no second copy
+    of the cloud."""
+    return select_rows(points, keep, points if owned else None)
+
+
 def clipped_band(params: CleanParams, plane: PlaneFit) -> float:
     """Half-width of the band clipped about the table: ``table_band``, widened to 6 times the
     table's RMS flatness when that is larger (metres)."""
@@ -1212,6 +1895,7 @@ def clean_scan(
     points: np.ndarray,
     params: CleanParams | None = None,
     rng: np.random.Generator | int | None = None,
+    overwrite_input: bool = False,
 ) -> CleanResult:
     """Clean a whole scan: non-finite, table, outliers, duplicates, optional decimation.
 
@@ -1220,15 +1904,24 @@ def clean_scan(
     points : (N, 3) float32 or float64, metres
     params : CleanParams or None (defaults)
     rng : numpy Generator, seed or None
+    overwrite_input : bool
+        The caller gives ``points`` away: the steps move the rows they keep to its front rather
+        than copy them (a float32 or float64 array is then overwritten), so the scan is held
+        once rather than twice. Otherwise the first step that drops points copies, and the
+        steps after it work on that copy in place.
 
     Returns
     -------
-    CleanResult; its ``warnings`` say when no table was found or when nothing is left.
+    CleanResult; its ``warnings`` say when no table was found or when nothing is left. Its
+    ``points`` are a new array (or ``points`` itself when nothing was dropped).
     """
     params = params or CleanParams()
     params.validate()
     gen = np.random.default_rng(rng)
     pts = _as_points(points)
+    # Whether pts is ours to overwrite (_as_points converts non-float input: a copy).
+    owned = (overwrite_input and pts.flags.writeable) or pts is not points
+    del points
     result = CleanResult(points=pts, input_count=int(pts.shape[0]))
     clock = time.perf_counter()
 
@@ -1241,7 +1934,8 @@ def clean_scan(
     finite = finite_rows(pts)
     result.counts["non_finite"] = int(pts.shape[0] - np.count_nonzero(finite))
     if result.counts["non_finite"]:
-        pts = pts[finite]
+        pts, owned = _take_rows(pts, finite, owned), True
+    del finite
     lap("non_finite")
 
     if params.find_table and pts.shape[0]:
@@ -1260,7 +1954,8 @@ def clean_scan(
             band = clipped_band(params, plane)
             keep, counts = table_mask(pts, plane, band)
             result.counts.update(counts)
-            pts = pts[keep]
+            pts, owned = _take_rows(pts, keep, owned), True
+            del keep
         lap("table")
 
     if params.outliers and pts.shape[0]:
@@ -1275,14 +1970,16 @@ def clean_scan(
             rng=gen,
         )
         result.counts.update(counts)
-        pts = pts[keep]
+        pts, owned = _take_rows(pts, keep, owned), True
+        del keep
         lap("outliers")
 
     if params.duplicates and pts.shape[0] > 1:
         keep, counts = remove_duplicates(pts, tolerance=params.duplicate_tolerance)
         result.counts.update(counts)
         if counts["duplicate"]:
-            pts = pts[keep]
+            pts, owned = _take_rows(pts, keep, owned), True
+        del keep
         lap("duplicates")
 
     if params.decimate_voxel is not None and pts.shape[0] > 1:
@@ -1290,6 +1987,10 @@ def clean_scan(
         result.counts.update(counts)
         lap("decimate")
 
+    if pts.base is not None and pts.base.size > pts.size:
+        # A prefix of a larger array (rows moved in place): copied to its own, so that the
+        # larger one can be freed.
+        pts = pts.copy()
     if pts.shape[0] == 0:
         result.warnings.append("cleaning left no points")
     result.points = pts

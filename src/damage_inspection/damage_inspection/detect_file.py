@@ -20,7 +20,8 @@ POINT_FILE_SUFFIXES = {".xyz", ".txt", ".csv", ".asc", ".pcd", ".ply"}
 
 
 def _hand_over(holder: Any) -> Any:
-    """``holder.points``, with the holder's reference dropped, so the pipeline can free it."""
+    """``holder.points``, with the holder's reference dropped, so that the pipeline, which
+    gets the only reference (``consume=True``), can clean it in place and free it."""
     points, holder.points = holder.points, None
     return points
 
@@ -39,15 +40,17 @@ def detect_input(
             warnings.append(f"{data.skipped_lines} lines of {path.name} were not points and "
                             "were skipped")
         timing = {"read": time.perf_counter() - t0}
+        data.fields = {}  # per-point extras (intensity...): not used by detection
         return detect_points(_hand_over(data), params, scan_id=path.stem, source=str(path),
-                             warnings=warnings, timing_s=timing)
+                             warnings=warnings, timing_s=timing, consume=True)
     if path.is_dir() or path.suffix.lower() == ".mcap":
         from damage_inspection.scan_bags import feed_bag_to_assembler
 
         scan, _info = feed_bag_to_assembler(path, ScanAssembler(clean_lines=params.clean_lines))
         timing = {"read": time.perf_counter() - t0}
         return detect_points(_hand_over(scan), params, scan_id=scan.scan_id, source=str(path),
-                             complete=scan.complete, warnings=scan.warnings, timing_s=timing)
+                             complete=scan.complete, warnings=scan.warnings, timing_s=timing,
+                             consume=True)
     raise ValueError(f"{path}: unknown input type {path.suffix!r} (a .mcap bag or one of "
                      f"{', '.join(sorted(POINT_FILE_SUFFIXES))})")
 

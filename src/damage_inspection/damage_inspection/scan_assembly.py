@@ -2,9 +2,11 @@
 
 A scan is the stream of laser lines between STARTED and COMPLETED markers with the same
 ``scan_id``; COMPLETED carries how many lines and points the scanner sent. The assembler cleans
-each line as it arrives (:func:`cleaning.clean_line`), keeps the survivors, and at the end says
-exactly what was received, what was malformed, what the per-line cleaning dropped and what never
-arrived, so that a report on an incomplete scan can say so instead of pretending.
+each line as it arrives (:func:`cleaning.clean_line`), or many lines at once when they are all
+there already (:meth:`ScanAssembler.add_lines`, :func:`cleaning.clean_lines`: the same points
+and counts, in a fraction of the time), keeps the survivors, and at the end says exactly what
+was received, what was malformed, what the per-line cleaning dropped and what never arrived, so
+that a report on an incomplete scan can say so instead of pretending.
 
 The cleaner node and the offline ``detect`` on a bag both use this class, so the counting rules
 live in one place.
@@ -17,9 +19,64 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from damage_inspection.cleaning import LineCleanStats, clean_line
+from damage_inspection.cleaning import (
+    LineBatchStats,
+    LineCleanStats,
+    clean_line,
+    clean_lines,
+    select_rows,
+)
 
 _BEFORE_STARTED = "lines arrived before a STARTED marker"
+
+
+class PointStore:
+    """A scan's surviving points, appended a line or a batch at a time, float32 (N, 3).
+
+    Kept in blocks of :attr:`BLOCK` points (36 MB: a block that size is always its own
+    ``mmap``, so freeing it gives its memory back), joined once at the end while the blocks
+    are freed one by one: the scan is held about once, never as a list of per-line arrays
+    plus their concatenation, and the lines' small arrays do not stay scattered over the heap
+    once freed (on a 10 M-point scan that was 120 MB of resident memory no later array could
+    use).
+    """
+
+    BLOCK = 3 << 20
+
+    def __init__(self) -> None:
+        self._blocks: list[np.ndarray] = []
+        self._fill = 0  # points in the last block
+        self.count = 0
+
+    def append(self, points: np.ndarray) -> None:
+        """Copy (k, 3) points in (as float32)."""
+        k = int(points.shape[0])
+        done = 0
+        while done < k:
+            if not self._blocks or self._fill == self.BLOCK:
+                # np.empty: the block's pages become resident only as they are written.
+                self._blocks.append(np.empty((self.BLOCK, 3), dtype=np.float32))
+                self._fill = 0
+            take = min(k - done, self.BLOCK - self._fill)
+            self._blocks[-1][self._fill:self._fill + take] = points[done:done + take]
+            self._fill += take
+            done += take
+        self.count += k
+
+    def take(self) -> np.ndarray:
+        """All the points, (N, 3) float32 C-contiguous; the store is left empty."""
+        out = np.empty((self.count, 3), dtype=np.float32)
+        at = 0
+        blocks, self._blocks = self._blocks, []
+        while blocks:
+            block = blocks.pop(0)
+            k = min(self.BLOCK, self.count - at)
+            out[at:at + k] = block[:k]
+            at += k
+            del block  # freed before the next one is copied
+        self._fill = 0
+        self.count = 0
+        return out
 
 
 @dataclass
@@ -80,7 +137,7 @@ class ScanAssembler:
         self._reset()
 
     def _reset(self) -> None:
-        self._chunks: list[np.ndarray] = []
+        self._store = PointStore()
         self._stats = LineCleanStats()
         self._lines = 0
         self._points = 0
@@ -140,8 +197,43 @@ class ScanAssembler:
             stats = LineCleanStats(input_count=n, non_finite=int(n - kept.shape[0]),
                                    kept=int(kept.shape[0]))
         self._stats = self._stats + stats
-        if kept.shape[0]:
-            self._chunks.append(np.asarray(kept, dtype=np.float32))
+        self._store.append(kept)
+        return stats
+
+    def add_lines(self, points: np.ndarray, line_starts: np.ndarray,
+                  declared_points: np.ndarray | None = None) -> LineBatchStats:
+        """Readable lines that are all there at once (a bag): the account and the points are
+        those of :meth:`add_line` on each line in turn.
+
+        Parameters
+        ----------
+        points : (N, 3) metres, the lines one after another, each in line order
+        line_starts : (L,) int, where each line starts in ``points`` (the first at 0)
+        declared_points : (L,) int, optional, each line message's ``width * height``
+        """
+        starts = np.asarray(line_starts, dtype=np.int64).reshape(-1)
+        if starts.size == 0:
+            if points.shape[0]:
+                raise ValueError("line_starts is empty but points are not")
+            return LineBatchStats.empty(np.zeros(0, dtype=np.int64))
+        if not self.active:
+            self.scan_id = "unnamed-scan"
+            self._implicit = True
+            self._warnings.append(_BEFORE_STARTED)
+        lengths = np.diff(np.append(starts, points.shape[0]))
+        self._lines += int(starts.size)
+        self._points += int(np.sum(declared_points) if declared_points is not None
+                            else points.shape[0])
+        if self.clean_lines:
+            keep, stats = clean_lines(points, starts, **self.line_options)
+        else:
+            keep = np.isfinite(points).all(axis=1)
+            stats = LineBatchStats.empty(lengths)
+            kept = np.concatenate([[0], np.cumsum(keep)])
+            stats.kept[:] = kept[starts + lengths] - kept[starts]
+            stats.non_finite[:] = lengths - stats.kept
+        self._stats = self._stats + stats.total()
+        self._store.append(select_rows(points, keep))
         return stats
 
     def add_malformed(self, reason: str, declared_points: int = 0) -> None:
@@ -209,8 +301,7 @@ class ScanAssembler:
             reasons = ", ".join(f"{n} {r}" for r, n in self._malformed_reasons.most_common())
             warnings.append(f"{self._malformed} malformed line messages skipped ({reasons})")
             complete = False
-        points = (np.concatenate(self._chunks) if self._chunks
-                  else np.empty((0, 3), dtype=np.float32))
+        points = self._store.take()
         scan = AssembledScan(
             scan_id=scan_id,
             points=points,

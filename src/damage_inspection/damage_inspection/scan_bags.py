@@ -15,7 +15,8 @@ Reading (:func:`read_scan_lines`, :func:`feed_bag_to_assembler`) goes through on
 that sees the bag as the cleaner node sees the replayed topics: a bag without ScanStatus markers
 gets STARTED before its first line and COMPLETED after its last (as ``scan_replayer`` does), a
 truncated or corrupt bag ends its open scan with ABORTED, and a line message that cannot be read
-is counted with its reason, not fatal. Messages are deserialised one at a time (streaming).
+is counted with its reason, not fatal. Messages are deserialised one at a time (streaming);
+laser lines straight from their CDR (:func:`_cloud_from_cdr`, rclpy when that declines).
 
 ROS message packages are imported lazily; the module itself imports no rclpy.
 """
@@ -25,16 +26,19 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import struct
 from collections import Counter
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
 from damage_inspection import report
 from damage_inspection.bagio import BagError, BagWriter, read_bag, resolve_type
+from damage_inspection.cleaning import LINE_BATCH_POINTS
 from damage_inspection.damage_shapes import (
     Bump,
     DamageShape,
@@ -511,6 +515,64 @@ def _declared(msg: Any) -> int:
         return 0
 
 
+_U32 = struct.Struct("<I")
+_STAMP_LEN = struct.Struct("<iII")  # stamp.sec, stamp.nanosec, len(frame_id)
+_FIELD = struct.Struct("<IBxxxI")  # PointField offset, datatype, (padding), count
+_SIZES = struct.Struct("<II")
+
+
+def _cloud_from_cdr(data: bytes) -> SimpleNamespace | None:
+    """A ``sensor_msgs/PointCloud2`` from its little-endian CDR, as an object with the message's
+    attributes (``data`` a uint8 view of ``data``, not a copy), or None when anything is not
+    as expected: the caller then deserialises it with rclpy, which says what is wrong.
+
+    Half the time of rclpy's, which builds a message object per field and copies the points.
+    """
+    buf = memoryview(data)
+    end = len(buf)
+    if end < 16 or buf[0] != 0 or buf[1] != 1:  # CDR, little endian
+        return None
+    try:
+        # Offsets from the 4-byte encapsulation header, which CDR alignment is counted from.
+        sec, nanosec, n = _STAMP_LEN.unpack_from(buf, 4)
+        pos = 16 + n
+        if n < 1 or pos > end or buf[pos - 1] != 0:
+            return None
+        frame_id = bytes(buf[16:pos - 1]).decode("utf-8")
+        pos += -pos % 4
+        height, width = _SIZES.unpack_from(buf, pos)
+        (n_fields,) = _U32.unpack_from(buf, pos + 8)
+        pos += 12
+        fields = []
+        for _ in range(n_fields):
+            (n,) = _U32.unpack_from(buf, pos)
+            stop = pos + 4 + n
+            if n < 1 or stop > end or buf[stop - 1] != 0:
+                return None
+            name = bytes(buf[pos + 4:stop - 1]).decode("utf-8")
+            pos = stop + (-stop % 4)
+            offset, datatype, count = _FIELD.unpack_from(buf, pos)
+            pos += 12
+            fields.append(SimpleNamespace(name=name, offset=offset, datatype=datatype,
+                                          count=count))
+        is_bigendian = buf[pos]
+        pos += 1 + (-(pos + 1) % 4)
+        point_step, row_step = _SIZES.unpack_from(buf, pos)
+        (n,) = _U32.unpack_from(buf, pos + 8)
+        pos += 12
+        if pos + n >= end or is_bigendian > 1 or buf[pos + n] > 1:
+            return None  # (Fast-CDR takes only 0 and 1 for a bool)
+        points = np.frombuffer(data, dtype=np.uint8, count=n, offset=pos)
+        is_dense = bool(buf[pos + n])
+    except (IndexError, UnicodeDecodeError, struct.error):
+        return None
+    return SimpleNamespace(
+        header=SimpleNamespace(stamp=SimpleNamespace(sec=sec, nanosec=nanosec),
+                               frame_id=frame_id),
+        height=height, width=width, fields=fields, is_bigendian=bool(is_bigendian),
+        point_step=point_step, row_step=row_step, data=points, is_dense=is_dense)
+
+
 def _events(path: Path, stream: _Stream, scan_id: str | None) -> Iterator[tuple]:
     """The scan events a cleaner would see when this bag is replayed.
 
@@ -541,13 +603,16 @@ def _events(path: Path, stream: _Stream, scan_id: str | None) -> Iterator[tuple]
         cls = classes[topic]
         msg = None
         problem = ""
-        if cls is not None:
-            try:
-                msg = deserialize_message(data, cls)
-            except Exception as exc:  # noqa: BLE001 - rclpy raises its own error types
-                problem = f"undecodable CDR ({type(exc).__name__})"
-        else:
+        if cls is None:
             problem = f"unknown type {type_name or '?'}"
+        else:
+            if topic == TOPIC_SCAN_LINES and type_name == POINTCLOUD2:
+                msg = _cloud_from_cdr(data)
+            if msg is None:
+                try:
+                    msg = deserialize_message(data, cls)
+                except Exception as exc:  # noqa: BLE001 - rclpy raises its own error types
+                    problem = f"undecodable CDR ({type(exc).__name__})"
         if topic == TOPIC_SCAN_LINES:
             stream.line_messages += 1
             if not recorded and open_id is None:
@@ -739,6 +804,39 @@ class BagFeedInfo:
     warnings: list[str] = field(default_factory=list)
 
 
+class _LineBatch:
+    """Consecutive readable lines gathered for :meth:`ScanAssembler.add_lines`, in a reused
+    float32 buffer of about :data:`cleaning.LINE_BATCH_POINTS` points."""
+
+    def __init__(self, assembler: ScanAssembler, capacity: int | None = None) -> None:
+        self.assembler = assembler
+        self._buffer = np.empty((capacity or LINE_BATCH_POINTS, 3), dtype=np.float32)
+        self._n = 0
+        self._starts: list[int] = []
+        self._declared: list[int] = []
+
+    def add(self, points: np.ndarray, declared: int) -> None:
+        k = int(points.shape[0])
+        if self._n + k > self._buffer.shape[0] or points.dtype != np.float32:
+            self.flush()
+            if k > self._buffer.shape[0] or points.dtype != np.float32:
+                self.assembler.add_lines(points, np.zeros(1, dtype=np.int64),
+                                         np.array([declared]))
+                return
+        self._buffer[self._n:self._n + k] = points
+        self._starts.append(self._n)
+        self._declared.append(int(declared))
+        self._n += k
+
+    def flush(self) -> None:
+        if self._starts:
+            self.assembler.add_lines(self._buffer[:self._n], np.array(self._starts),
+                                     np.array(self._declared))
+        self._n = 0
+        self._starts.clear()
+        self._declared.clear()
+
+
 def feed_bag_to_assembler(
     path: str | os.PathLike[str],
     assembler: ScanAssembler | None = None,
@@ -748,8 +846,11 @@ def feed_bag_to_assembler(
 
     The event sequence is the replayed one (module docstring): ``start`` at each STARTED
     (recorded or synthesised), ``add_line`` / ``add_malformed`` per line message, ``end`` at
-    COMPLETED / ABORTED. A scan is finished when its end marker arrives with every announced
-    line in, else at the next STARTED or the end of the bag (lines recorded just after their
+    COMPLETED / ABORTED. Consecutive readable lines go in together
+    (:meth:`ScanAssembler.add_lines`, batches of about :data:`cleaning.LINE_BATCH_POINTS`
+    points), which counts and cleans them exactly as ``add_line`` one by one would. A scan is
+    finished when its end marker arrives with every announced line in, else at the next
+    STARTED or the end of the bag (lines recorded just after their
     end marker still count). A truncated bag ends its open scan ABORTED; a scan already
     COMPLETED before the cut stays complete (the cut is in ``info.warnings``).
 
@@ -777,20 +878,24 @@ def feed_bag_to_assembler(
     stream = _Stream(path)
     scans: list[AssembledScan] = []
     first = last = None
+    pending = _LineBatch(assembler)
     for ev in _events(path, stream, scan_id):
         kind = ev[0]
+        if kind == "line":
+            pending.add(ev[1], ev[2])
+            first = ev[3] if first is None else first
+            last = ev[3]
+            continue
+        pending.flush()  # the lines so far go in before the event that follows them
         if kind == "start":
             previous = assembler.start(ev[1])
             if previous is not None:
                 scans.append(previous)
-        elif kind == "line":
-            assembler.add_line(ev[1], ev[2])
-            first = ev[3] if first is None else first
-            last = ev[3]
         elif kind == "malformed":
             assembler.add_malformed(ev[1], ev[2])
         elif assembler.end(ev[1], ev[2], ev[3], ev[4]):
             scans.append(assembler.finish())
+    pending.flush()
     if assembler.active:
         scans.append(assembler.finish("end of the bag"))
     if not scans:
