@@ -329,3 +329,47 @@ def test_face_points_count_only_on_a_face_normal_to_the_axis():
             assert fit.warnings == []
         else:
             assert "explains only" in fit.reason
+
+
+@pytest.mark.parametrize(("n", "m"), [(10, 50), (1000, 200), (5_000_000, 100_000)])
+def test_subsample_is_the_sorted_distinct_draws(n, m):
+    from damage_inspection.fitting import _subsample
+
+    got = _subsample(n, m, np.random.default_rng(3))
+    draws = np.random.default_rng(3).integers(0, n, m) if n > m else np.arange(n)
+    np.testing.assert_array_equal(got, np.unique(draws))
+
+
+def test_float32_cloud_far_from_the_origin_fits_as_float64():
+    # Real clouds are float32 and lie ~0.4 m from the arm's base: the all-points pass works
+    # in float32 there, and must give the float64 answer to within its round-off.
+    pts, _, _ = make_cylinder(6, n=60_000)
+    pts32 = (pts + [0.39, 0.22, -0.09]).astype(np.float32)
+    f32 = fit_cylinder(pts32, 6)
+    f64 = fit_cylinder(pts32.astype(np.float64), 6)
+    assert f32.radius == pytest.approx(f64.radius, abs=1e-12)  # same refinement (float64)
+    np.testing.assert_allclose(f32.axis, f64.axis, atol=1e-12)
+    np.testing.assert_allclose(f32.origin, f64.origin, atol=5e-8)
+    assert abs(f32.inlier_count - f64.inlier_count) <= 2
+    assert f32.length == pytest.approx(f64.length, abs=5e-8)
+    assert f32.rms_residual == pytest.approx(f64.rms_residual, rel=1e-4)
+    assert f32.form_error == pytest.approx(f64.form_error, abs=5e-8)
+
+
+def test_refinement_jacobian_matches_finite_differences():
+    from damage_inspection.fitting import _CylinderModel
+
+    rng = np.random.default_rng(0)
+    theta, z = rng.uniform(0, 6, 5000), rng.uniform(0, 0.03, 5000)
+    pts = np.stack([0.0125 * np.cos(theta), 0.0125 * np.sin(theta), z], axis=1)
+    pts += rng.normal(0, 1e-5, pts.shape)
+    axis = np.array([0.01, 0.02, 1.0]) / np.linalg.norm([0.01, 0.02, 1.0])
+    model = _CylinderModel(pts, np.array([1e-4, -2e-4, 0.0]), axis, 0.0124)
+    x = np.array([0.003, -0.002, 0.01, 0.005, 1.01])
+    jac = model.jac(x)
+    numeric = np.empty_like(jac)
+    for k in range(5):
+        step = np.zeros(5)
+        step[k] = 1e-7
+        numeric[:, k] = (model.fun(x + step) - model.fun(x - step)) / 2e-7
+    np.testing.assert_allclose(jac, numeric, atol=1e-7)

@@ -76,3 +76,37 @@ def test_rebased_origin_is_at_the_lowest_axial_coordinate() -> None:
     assert z.min() == pytest.approx(0.0)
     with pytest.raises(ValueError, match="no points"):
         frame.rebased(np.empty((0, 3)))
+
+
+def test_float32_coordinates_agree_with_float64_to_nanometres() -> None:
+    # A part 0.4 m from the arm's base, as in a real scan: the cloud itself is float32.
+    rng = np.random.default_rng(5)
+    frame = PartFrame(origin=(0.39, 0.22, -0.09), axis=(0.37, -0.12, 0.92))
+    n = 200_000  # more than one chunk
+    z = rng.uniform(0, 0.035, n)
+    angle = rng.uniform(0, 2 * np.pi, n)
+    rho = 0.0125 + rng.normal(0, 2e-5, n)
+    pts32 = frame.from_cylindrical(z, angle, rho).astype(np.float32)
+    z64, a64, r64 = frame.to_cylindrical(pts32)
+    z32, a32, r32 = frame.to_cylindrical(pts32, dtype=None)
+    assert z32.dtype == a32.dtype == r32.dtype == np.float32
+    assert z64.dtype == np.float64  # the default stays float64
+    np.testing.assert_allclose(z32, z64, rtol=0, atol=2e-8)
+    np.testing.assert_allclose(r32, r64, rtol=0, atol=2e-8)
+    np.testing.assert_allclose(np.angle(np.exp(1j * (a32 - a64))), 0.0, atol=2e-6)
+    assert np.all((a32 >= 0) & (a32 < 2 * np.pi))
+    # No bias: the origin's rounding to float32 is compensated.
+    assert abs(float(np.mean(r32.astype(np.float64) - r64))) < 1e-9
+    z_only, none, rho_only = frame.to_cylindrical(pts32, dtype=None, angle=False)
+    assert none is None
+    np.testing.assert_array_equal(z_only, z32)
+    np.testing.assert_array_equal(rho_only, r32)
+
+
+def test_float64_input_stays_float64_with_dtype_none_and_bad_dtype_is_refused() -> None:
+    frame = PartFrame(origin=(0, 0, 0), axis=(0, 0, 1))
+    z, a, r = frame.to_cylindrical(np.array([[1.0, 0.0, 2.0]]), dtype=None)
+    assert z.dtype == np.float64
+    np.testing.assert_allclose([z[0], a[0], r[0]], [2.0, 0.0, 1.0])
+    with pytest.raises(ValueError, match="dtype"):
+        frame.to_cylindrical(np.zeros((2, 3)), dtype=np.int32)

@@ -263,3 +263,97 @@ def test_precomputed_cylindrical_of_wrong_length_is_refused():
     z, a, rho = frame.to_cylindrical(pts)
     with pytest.raises(ValueError, match="cylindrical"):
         build_deviation_map(pts, frame, R, cylindrical=(z[:-1], a[:-1], rho[:-1]))
+
+
+def _fill_gaps_by_loops(values, observed, pitch, arc, max_gap):
+    """fill_gaps written out bin by bin (the reference for the vectorised one)."""
+    m, n = observed.shape
+    out = np.where(observed, values, np.nan)
+    for i, j in zip(*np.nonzero(~observed), strict=True):
+        vz, gz = np.nan, np.inf
+        up = [k for k in range(i - 1, -1, -1) if observed[k, j]]
+        down = [k for k in range(i + 1, m) if observed[k, j]]
+        if up and down and down[0] - up[0] <= max_gap / pitch + 1.0:
+            p, q = up[0], down[0]
+            vz, gz = values[p, j] + (i - p) / (q - p) * (values[q, j] - values[p, j]), q - p
+        va, ga = np.nan, np.inf
+        if observed[i].any():
+            back = next(k for k in range(1, n + 1) if observed[i, (j - k) % n])
+            fwd = next(k for k in range(1, n + 1) if observed[i, (j + k) % n])
+            if back + fwd <= max_gap / arc + 1.0:
+                vp, vq = values[i, (j - back) % n], values[i, (j + fwd) % n]
+                va, ga = vp + back / (back + fwd) * (vq - vp), back + fwd
+        out[i, j] = vz if gz * pitch <= ga * arc else va
+    steps_z = [s for col in observed.T for s in np.diff(np.flatnonzero(col))]
+    steps_a = []
+    for row in observed:
+        idx = np.flatnonzero(row)
+        if idx.size >= 2:
+            steps_a += list(np.diff(idx)) + [idx[0] + n - idx[-1]]
+    med = [float(np.median(s)) if len(s) else math.nan for s in (steps_z, steps_a)]
+    return out, med[0], med[1]
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_fill_gaps_matches_the_bin_by_bin_definition(seed):
+    rng = np.random.default_rng(seed)
+    m, n = int(rng.integers(1, 25)), int(rng.integers(2, 40))
+    observed = rng.random((m, n)) < rng.uniform(0.1, 0.95)
+    if seed % 3 == 0:
+        observed[int(rng.integers(0, m))] = False  # an unseen slice
+    if seed % 4 == 0:
+        observed[:, :3] = False  # a sector through angle 0 seen nowhere
+    values = np.where(observed, rng.normal(size=(m, n)), np.nan)
+    arc = float(rng.choice([3e-5, 5e-5, 1e-4]))
+    max_gap = float(rng.choice([0.0, 1e-4, 3e-4, 5e-4, 2e-3]))
+    got, sz, sa = fill_gaps(values, observed, 5e-5, arc, max_gap)
+    ref, rz, ra = _fill_gaps_by_loops(values, observed, 5e-5, arc, max_gap)
+    np.testing.assert_allclose(got, ref, atol=1e-12, equal_nan=True)
+    for a, b in ((sz, rz), (sa, ra)):
+        assert a == b or (math.isnan(a) and math.isnan(b))
+
+
+def test_binned_median_of_float32_is_exact():
+    rng = np.random.default_rng(4)
+    n = 5000
+    bins = rng.integers(0, 40, n)
+    vals = rng.normal(0.0, 1e-4, n).astype(np.float32)
+    vals[:7] = [0.0, -0.0, -1e-3, 1e-3, -5.0, 5.0, 1e-30]
+    counts = np.bincount(bins, minlength=41)
+    med = _binned_median(bins, vals, 41, counts)
+    for b in range(41):
+        sel = np.sort(vals[bins == b]).astype(np.float64)
+        if sel.size:
+            assert med[b] == 0.5 * (sel[(sel.size - 1) // 2] + sel[sel.size // 2])
+        else:
+            assert np.isnan(med[b])
+
+
+def test_excluded_points_are_left_out_and_not_reported():
+    pts, frame = make_scan(30_000, seed=9, dent=(0.01, 2.0, 3e-4, 2e-3))
+    face = frame.from_cylindrical(np.full(3000, 0.3 * L), np.linspace(0, 6, 3000),
+                                  np.linspace(0, 0.9 * R, 3000))  # deep inside the rim
+    both = np.vstack([pts, face])
+    exclude = np.zeros(len(both), bool)
+    exclude[len(pts):] = True
+    ref = build_deviation_map(pts, frame, R)
+    got = build_deviation_map(both, frame, R, exclude=exclude)
+    assert np.array_equal(ref.deviation, got.deviation, equal_nan=True)
+    assert np.array_equal(ref.counts, got.counts)
+    assert ref.warnings == got.warnings  # the face points are not "not lateral surface"
+    assert got.n_points == ref.n_points
+    with pytest.raises(ValueError, match="exclude"):
+        build_deviation_map(both, frame, R, exclude=exclude[:-1])
+
+
+def test_float32_coordinates_give_the_float64_map_to_within_round_off():
+    pts, frame = make_scan(100_000, seed=10, dent=(0.01, 1.0, 3e-4, 2e-3))
+    pts = (pts + [0.3, 0.2, 0.0]).astype(np.float32)  # where a real scan lies: 0.4 m out
+    frame = PartFrame(frame.origin + [0.3, 0.2, 0.0], frame.axis)
+    ref = build_deviation_map(pts, frame, R, cylindrical=frame.to_cylindrical(pts))
+    got = build_deviation_map(pts, frame, R, cylindrical=frame.to_cylindrical(pts, None))
+    assert ref.deviation.shape == got.deviation.shape
+    diff = np.abs(ref.deviation - got.deviation)[np.isfinite(ref.deviation)]
+    # Bins agree to a few nm, except where a point within nm of a bin edge changed bins.
+    assert np.mean(diff < 1e-8) > 0.995
+    assert got.noise_sigma == pytest.approx(ref.noise_sigma, rel=1e-3)

@@ -109,29 +109,35 @@ def end_face_mask(
     if z.size == 0:
         return mask, counts, (0.0, 0.0)
     noise = noise if math.isfinite(noise) and noise > 0 else 2e-5
-    inside = rho < radius - max(4.0 * noise, 5e-5)
     tolerance = 4.0 * noise + 2e-5
     z_lo, z_hi = float(np.min(z)), float(np.max(z))
     slab = [z_lo, z_hi]
     reach = max(1e-3, 0.05 * (z_hi - z_lo))
-    for name, near in (("top_face", z > z_hi - reach), ("bottom_face", z < z_lo + reach)):
-        candidates = inside & near
-        if np.count_nonzero(candidates) < min_points:
+    # Interior points (well inside the rim) near either end: everything below works on their
+    # indices, a small share of the scan, instead of on full-length masks.
+    inside = rho < radius - max(4.0 * noise, 5e-5)
+    inside &= (z > z_hi - reach) | (z < z_lo + reach)
+    idx = np.flatnonzero(inside)
+    del inside
+    z_in = z[idx]
+    for name, near in (("top_face", z_in > z_hi - reach), ("bottom_face", z_in < z_lo + reach)):
+        zc = z_in[near]
+        if zc.size < min_points:
             continue
-        face_z = float(np.median(z[candidates]))
+        face_z = float(np.median(zc))
+        dist = np.abs(zc - face_z)
         # A face is flat: most interior candidates lie in a thin slab about its z.
-        on_face = candidates & (np.abs(z - face_z) <= tolerance)
-        if np.count_nonzero(on_face) < 0.5 * np.count_nonzero(candidates):
+        if np.count_nonzero(dist <= tolerance) < 0.5 * zc.size:
             continue
         # Passes registered a few tens of um apart along the axis (or a slightly tilted axis)
         # make the face thicker than the noise: the slab is widened to the face's measured
         # thickness, from the interior points in a band several times the first one.
-        wide = candidates & (np.abs(z - face_z) <= max(5.0 * tolerance, 3e-4))
-        thickness = float(np.quantile(np.abs(z[wide] - face_z), 0.995))
+        wide = dist[dist <= max(5.0 * tolerance, 3e-4)]
+        thickness = float(np.quantile(wide, 0.995))
         half = max(tolerance, thickness + 2.0 * noise)
-        on_face = candidates & (np.abs(z - face_z) <= half)
-        mask |= on_face
-        counts[name] = int(np.count_nonzero(on_face))
+        on_face = idx[near][dist <= half]
+        mask[on_face] = True
+        counts[name] = int(on_face.size)
         # Rim points of the face within the noise of the radius cannot be told from lateral
         # surface: the slab the face occupies is left out of the slices.
         if name == "top_face":

@@ -13,9 +13,13 @@ The thesis (5.2.1) needed a hand-drawn region of interest before MATLAB's ``pcfi
 3. robust least squares (``scipy.optimize.least_squares``, soft-L1 loss) over the axis direction
    (2 parameters), the axis position (2) and the radius (1), on a larger subsample, re-selecting
    the inliers with the refined model a few times, so damage and clutter do not pull the nominal;
-4. residuals of all points, vectorised: the inliers, the part frame (:mod:`frames`), length,
-   RMS residual and form error; the inlier share that must reach ``min_inlier_fraction``
-   counts the flat end faces normal to the axis as part of the part.
+4. residuals of all points, vectorised, in the cloud's own precision (float32 for a scan:
+   :meth:`frames.PartFrame.to_cylindrical`): the inliers, the part frame (:mod:`frames`),
+   length, RMS residual and form error; the inlier share that must reach
+   ``min_inlier_fraction`` counts the flat end faces normal to the axis as part of the part.
+
+Steps 1-3 see at most ``pool_size + refine_size`` points whatever the scan's size; step 4 is
+the only pass over every point.
 
 Units are metres and radians.
 """
@@ -122,16 +126,25 @@ class CylinderFit:
 
 
 def _axial_radial(points: np.ndarray, centre: np.ndarray, axis: np.ndarray,
-                  chunk: int = 1 << 19) -> tuple[np.ndarray, np.ndarray]:
-    """(N,) axial coordinate from ``centre`` and (N,) distance to the line
-    ``centre + t * axis`` (unit axis), in chunks so float32 input is never copied whole."""
-    z = np.empty(points.shape[0])
-    rho = np.empty(points.shape[0])
-    for start in range(0, points.shape[0], chunk):
-        v = points[start:start + chunk].astype(np.float64) - centre
-        t = v @ axis
-        z[start:start + chunk] = t
-        rho[start:start + chunk] = np.sqrt(np.maximum(np.einsum("ij,ij->i", v, v) - t * t, 0.0))
+                  chunk: int = 1 << 16) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) float64 axial coordinate from ``centre`` and (N,) distance to the line
+    ``centre + t * axis`` (unit axis).
+
+    Column arithmetic in chunks (no (N, 3) temporaries, no BLAS call; float32 input is never
+    copied whole); the distance comes from the two components normal to the axis, which
+    does not lose digits as ``sqrt(|v|^2 - t^2)`` does.
+    """
+    n = points.shape[0]
+    e1, e2 = _perpendicular_basis(axis)
+    z = np.empty(n)
+    rho = np.empty(n)
+    for start in range(0, n, chunk):
+        p = points[start:start + chunk]
+        v = [p[:, k].astype(np.float64) - centre[k] for k in range(3)]
+        z[start:start + chunk] = v[0] * axis[0] + v[1] * axis[1] + v[2] * axis[2]
+        x = v[0] * e1[0] + v[1] * e1[1] + v[2] * e1[2]
+        y = v[0] * e2[0] + v[1] * e2[1] + v[2] * e2[2]
+        np.sqrt(x * x + y * y, out=rho[start:start + chunk])  # np.hypot is not vectorised
     return z, rho
 
 
@@ -148,16 +161,24 @@ def _perpendicular_basis(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _subsample(n: int, m: int, rng: np.random.Generator) -> np.ndarray:
+    """Sorted distinct indices of ``m`` draws (with replacement) from ``range(n)``: the same
+    as ``np.unique`` of them, which is 4x slower (its hash-based path)."""
     if n <= m:
         return np.arange(n)
-    return np.unique(rng.integers(0, n, m))
+    idx = np.sort(rng.integers(0, n, m))
+    first = np.empty(idx.size, dtype=bool)
+    first[0] = True
+    np.not_equal(idx[1:], idx[:-1], out=first[1:])
+    return idx[first]
 
 
 def _pca_normals(pool: np.ndarray, seeds: np.ndarray, k: int
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Unit normals (S, 3), out-of-plane spread ``sqrt(l0)`` (S,) and surface variation
     ``l0 / (l0 + l1 + l2)`` (S,) at ``seeds``, from their ``k`` nearest neighbours in ``pool``."""
-    tree = cKDTree(pool)
+    # Sliding-midpoint tree without node compaction: 3-4x faster to build on a scan's pool,
+    # and the k nearest neighbours (an exact search) are the same.
+    tree = cKDTree(pool, balanced_tree=False, compact_nodes=False)
     _, nn = tree.query(seeds, k=k)
     nb = pool[nn]
     nb = nb - nb.mean(axis=1, keepdims=True)
@@ -340,15 +361,18 @@ def _end_face_count(z: np.ndarray, rho: np.ndarray, radius: float, z_lo: float, 
     distance to the axis, ``tolerance`` the inlier threshold (metres). A short wide part (ring,
     flange, disc) shows more face than flank: its face points are part, not clutter.
     """
-    inside = rho < radius - tolerance
     reach = max(1e-3, 0.05 * (z_hi - z_lo))
+    # The interior points near either end, once: the rest is work on that small subset.
+    inside = rho < radius - tolerance
+    inside &= (np.abs(z - z_lo) <= reach) | (np.abs(z - z_hi) <= reach)
+    z_near = z[inside]
     count = 0
     for end in (z_lo, z_hi):
-        near = inside & (np.abs(z - end) <= reach)
+        near = np.abs(z_near - end) <= reach
         n_near = int(np.count_nonzero(near))
         if n_near < min_points:
             continue
-        zn = z[near]
+        zn = z_near[near]
         dev = np.abs(zn - np.median(zn))
         # The face's own thickness (noise, a squareness error, passes registered apart), from
         # the points' spread about its median.
@@ -377,7 +401,10 @@ class _CylinderModel:
                  radius: float) -> None:
         self.axis0, self.centre0, self.scale = axis, centre, radius
         self.e1, self.e2 = _perpendicular_basis(axis)
-        self.local = (points - centre) / radius
+        # Columns, not an (N, 3) array: the residuals and the Jacobian are then plain vector
+        # arithmetic (no BLAS call, no (N, 3) temporaries).
+        self.cols = [(points[:, k].astype(np.float64) - centre[k]) / radius for k in range(3)]
+        self._cache: tuple[bytes, tuple] | None = None
 
     def unpack(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
         raw = self.axis0 + x[0] * self.e1 + x[1] * self.e2
@@ -387,27 +414,40 @@ class _CylinderModel:
         a, c, r = self.unpack(x)
         return self.centre0 + c * self.scale, a, r * self.scale
 
+    def _radial(self, x: np.ndarray) -> tuple:
+        """Axial coordinate t, radial vector w (3 columns) and its length at ``x`` (the last
+        evaluation is kept: scipy asks for the Jacobian at the point it just evaluated)."""
+        key = np.asarray(x, dtype=np.float64).tobytes()
+        if self._cache is not None and self._cache[0] == key:
+            return self._cache[1]
+        a, c, _ = self.unpack(x)
+        v = [self.cols[k] - c[k] for k in range(3)]
+        t = v[0] * a[0] + v[1] * a[1] + v[2] * a[2]
+        w = [v[k] - t * a[k] for k in range(3)]
+        dist = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+        self._cache = (key, (a, t, w, dist))
+        return self._cache[1]
+
     def fun(self, x: np.ndarray) -> np.ndarray:
-        a, c, r = self.unpack(x)
-        v = self.local - c
-        t = v @ a
-        return np.sqrt(np.maximum((v * v).sum(axis=1) - t * t, 0.0)) - r
+        return self._radial(x)[3] - float(x[4])
 
     def jac(self, x: np.ndarray) -> np.ndarray:
-        a, c, _ = self.unpack(x)
-        v = self.local - c
-        t = v @ a
-        w = v - t[:, None] * a  # radial vector
-        u = w / np.maximum(np.linalg.norm(w, axis=1), 1e-12)[:, None]
+        a, t, w, dist = self._radial(x)
+        inv = -1.0 / np.maximum(dist, 1e-12)
         norm = np.linalg.norm(self.axis0 + x[0] * self.e1 + x[1] * self.e2)
-        # d(dist)/d(a) = -t u for a unit a; chain through the normalisation.
-        da1 = (self.e1 - (self.e1 @ a) * a) / norm
-        da2 = (self.e2 - (self.e2 @ a) * a) / norm
-        out = np.empty((v.shape[0], 5))
-        out[:, 0] = -t * (u @ da1)
-        out[:, 1] = -t * (u @ da2)
-        out[:, 2] = -(u @ self.e1)
-        out[:, 3] = -(u @ self.e2)
+        out = np.empty((t.shape[0], 5))
+        # d(dist)/d(centre offset along e_k) = -u . e_k, u = w / |w| the radial unit vector.
+        for j, e in ((2, self.e1), (3, self.e2)):
+            col = np.multiply(w[0], e[0], out=out[:, j])
+            col += w[1] * e[1]
+            col += w[2] * e[2]
+            col *= inv
+        # d(dist)/d(a) = -t u for a unit a, chained through the normalisation
+        # a = normalise(a0 + x0 e1 + x1 e2): u . (e_k - (e_k . a) a) / norm = (u . e_k) / norm
+        # since u is normal to a, so these columns are the two above times t / norm.
+        scale = t / norm
+        np.multiply(out[:, 2], scale, out=out[:, 0])
+        np.multiply(out[:, 3], scale, out=out[:, 1])
         out[:, 4] = -1.0
         return out
 
@@ -432,7 +472,9 @@ def _irls(points: np.ndarray, centre: np.ndarray, axis: np.ndarray, radius: floa
         except np.linalg.LinAlgError:
             break
         x = x + dx
-        if np.abs(dx).max() < 1e-10:
+        # 1e-8 radii (0.1 nm on a 12.5 mm part): the steps shrink ~3x per iteration, and the
+        # winner is polished by _refine anyway.
+        if np.abs(dx).max() < 1e-8:
             break
     return model.to_world(x)
 
@@ -544,7 +586,8 @@ def fit_cylinder(
     pool = take(_subsample(n_finite, pool_size, gen))
     centroid = pool.mean(axis=0)
     pool -= centroid
-    diag = float(np.linalg.norm(np.ptp(pool, axis=0)))
+    # Per column: a reduction over axis 0 of an (N, 3) array is 15x slower in numpy.
+    diag = float(np.linalg.norm([np.ptp(pool[:, k]) for k in range(3)]))
     if diag <= 0.0:
         return FailedFit("all points coincide", n_total)
     r_max = max_radius if max_radius is not None else diag
@@ -643,11 +686,13 @@ def fit_cylinder(
             n_total,
         )
 
-    # Residuals of all points.
+    # Residuals of all points, in the cloud's own precision (float32 for a scan: a few nm of
+    # round-off on coordinates relative to the axis, half the time of float64).
     all_pts = pts if finite_idx is None else pts[finite_idx]
     axis = canonical_axis(axis)
-    z_all, rho_all = _axial_radial(all_pts, centre + centroid, axis)
-    res_all = rho_all - radius
+    z_all, _, rho_all = PartFrame(centre + centroid, axis).to_cylindrical(
+        all_pts, dtype=None, angle=False)
+    res_all = rho_all - rho_all.dtype.type(radius)
     thr = inlier_sigma * sigma
     inl = np.abs(res_all) <= thr
     z_in = z_all[inl]
@@ -703,7 +748,7 @@ def fit_cylinder(
         axis=frame.axis,
         radius=float(radius),
         length=float(z_in.max() - z_in.min()),
-        rms_residual=float(np.sqrt(np.mean(res_in**2))),
+        rms_residual=float(np.sqrt(np.mean(np.square(res_in), dtype=np.float64))),
         form_error=float(res_in.max() - res_in.min()),
         noise=float(sigma),
         inlier_threshold=float(thr),

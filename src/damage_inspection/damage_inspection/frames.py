@@ -22,7 +22,7 @@ _PERPENDICULAR_COS = 1e-9
 #: +x within this angle of the axis is too close to define angle 0; +y is used instead.
 _REFERENCE_MIN_ANGLE_RAD = np.deg2rad(10.0)
 #: Points converted at a time by :meth:`PartFrame.to_cylindrical`.
-_CHUNK = 1 << 20
+_CHUNK = 1 << 16
 
 
 def canonical_axis(direction: np.ndarray) -> np.ndarray:
@@ -97,37 +97,52 @@ class PartFrame:
         e1, e2 = self.basis
         return np.stack([e1, e2, self.axis])
 
-    def to_cylindrical(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def to_cylindrical(
+        self, points: np.ndarray, dtype: type | None = np.float64, *, angle: bool = True,
+    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
         """Cylindrical coordinates of points in this frame.
 
         Parameters
         ----------
         points : (N, 3) array_like, metres, measurement frame
+        dtype : float64, float32 or None
+            Precision of the arithmetic and of the results; None: the points' own (float32
+            stays float32, anything else is float64). A float32 cloud is only good to ~1e-8 m
+            where it lies, and float32 arithmetic on coordinates relative to an origin on the
+            part adds errors of the same order (a few nm for a part of a few cm; measured 5 nm
+            on a 25 mm part) at less than half the time and memory of float64.
+        angle : bool
+            Also compute the angle (the slowest part, ``arctan2``); else ``None`` is returned
+            in its place.
 
         Returns
         -------
-        z : (N,) float64, metres along the axis from the origin
-        angle : (N,) float64, radians in [0, 2*pi)
-        rho : (N,) float64, metres from the axis
+        z : (N,) metres along the axis from the origin
+        angle : (N,) radians in [0, 2*pi), or None
+        rho : (N,) metres from the axis
         """
         pts = np.asarray(points)
+        if dtype is None:
+            dtype = np.float32 if pts.dtype == np.float32 else np.float64
+        dt = np.dtype(dtype)
+        if dt not in (np.dtype(np.float32), np.dtype(np.float64)):
+            raise ValueError(f"dtype must be float32, float64 or None, got {dtype}")
         n = pts.shape[0]
         rot = self.rotation()
-        z_out, angle_out, rho_out = (np.empty(n) for _ in range(3))
-        # In chunks, so the float64 temporaries of a 10 M-point scan stay small; column by
-        # column instead of ``(p - o) @ R.T``, whose multi-threaded BLAS call is 3-6x slower
-        # than this on a loaded 2-core machine.
+        # The origin rounded to the working precision; the rounding (a rigid shift of a few
+        # nm in float32) is put back as a constant per output, so it does not bias z or rho.
+        origin = self.origin.astype(dt)
+        shift = rot @ (origin.astype(np.float64) - self.origin)
+        coef = rot.astype(dt)
+        z_out, rho_out = np.empty(n, dt), np.empty(n, dt)
+        angle_out = np.empty(n, dt) if angle else None
+        # In chunks, so the temporaries stay in cache; column by column instead of
+        # ``(p - o) @ R.T``, whose multi-threaded BLAS call is 3-6x slower than this on a
+        # loaded 2-core machine.
         for lo in range(0, n, _CHUNK):
             hi = min(n, lo + _CHUNK)
-            d = [pts[lo:hi, k].astype(np.float64) - self.origin[k] for k in range(3)]
-            x, y, z = (rot[i, 0] * d[0] + rot[i, 1] * d[1] + rot[i, 2] * d[2]
-                       for i in range(3))
-            z_out[lo:hi] = z
-            np.hypot(x, y, out=rho_out[lo:hi])
-            angle = np.arctan2(y, x, out=angle_out[lo:hi])
-            np.mod(angle, 2.0 * np.pi, out=angle)
-            # arctan2 can return exactly 2*pi after the mod for tiny negative inputs.
-            angle[angle >= 2.0 * np.pi] = 0.0
+            _cylindrical_chunk(pts[lo:hi], origin, coef, shift, z_out[lo:hi], rho_out[lo:hi],
+                               None if angle_out is None else angle_out[lo:hi])
         return z_out, angle_out, rho_out
 
     def from_cylindrical(
@@ -146,6 +161,42 @@ class PartFrame:
         if z.size == 0:
             raise ValueError("cannot place the part-frame origin: no points given")
         return PartFrame(self.origin + float(np.min(z)) * self.axis, self.axis)
+
+
+def _cylindrical_chunk(pts: np.ndarray, origin: np.ndarray, coef: np.ndarray,
+                       shift: np.ndarray, z: np.ndarray, rho: np.ndarray,
+                       angle: np.ndarray | None) -> None:
+    """One chunk of :meth:`PartFrame.to_cylindrical`, into ``z``, ``rho`` (and ``angle``).
+
+    ``origin`` and ``coef`` (the rotation) are in the working precision (the outputs'
+    dtype); ``shift`` (float64) is what rounding the origin to it moved each coordinate.
+    """
+    dt = z.dtype
+    d = [pts[:, k].astype(dt) for k in range(3)]
+    for k in range(3):
+        d[k] -= origin[k]
+
+    def combine(i: int, out: np.ndarray | None = None) -> np.ndarray:
+        r = np.multiply(d[0], coef[i, 0], out=out)
+        r += coef[i, 1] * d[1]
+        r += coef[i, 2] * d[2]
+        if shift[i] != 0.0:
+            r += dt.type(shift[i])
+        return r
+
+    combine(2, z)
+    x, y = combine(0), combine(1)
+    # sqrt(x^2 + y^2), not np.hypot: hypot is not vectorised (half of this function's time)
+    # and its overflow guard is moot at metre scale.
+    np.multiply(x, x, out=rho)
+    rho += y * y
+    np.sqrt(rho, out=rho)
+    if angle is not None:
+        two_pi = dt.type(2.0 * np.pi)
+        np.arctan2(y, x, out=angle)
+        angle[angle < 0] += two_pi
+        # arctan2 of a tiny negative y gives exactly 2*pi after the shift.
+        angle[angle >= two_pi] = 0.0
 
 
 def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:

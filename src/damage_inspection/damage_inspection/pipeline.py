@@ -125,9 +125,13 @@ class DetectResult:
 # -- the stages ---------------------------------------------------------------------------
 
 
-def clean_stage(points: np.ndarray, params: DetectParams) -> CleanResult:
-    """Whole-scan cleaning: non-finite, table, outliers, duplicates, optional decimation."""
-    return clean_scan(points, params.clean, rng=params.seed)
+def clean_stage(points: np.ndarray, params: DetectParams,
+                overwrite_input: bool = False) -> CleanResult:
+    """Whole-scan cleaning: non-finite, table, outliers, duplicates, optional decimation.
+
+    ``overwrite_input``: the caller gives ``points`` away (see :func:`cleaning.clean_scan`).
+    """
+    return clean_scan(points, params.clean, rng=params.seed, overwrite_input=overwrite_input)
 
 
 def fit_stage(
@@ -159,24 +163,20 @@ def part_estimate(fit: CylinderFit | FailedFit | None) -> PartEstimate:
 def slice_stage(points: np.ndarray, part: PartEstimate, params: DetectParams) -> SliceStage:
     """Deviation map at ``slice_pitch`` and the classifier features of every slice."""
     frame = PartFrame(np.asarray(part.axis_origin), np.asarray(part.axis_direction))
-    # The part-frame coordinates are computed once, for the end faces and the map (on 10 M
-    # points each conversion costs ~0.5 s).
+    # The part-frame coordinates are computed once, for the end faces and the map, in the
+    # cloud's precision (float32 for a scan: nm of round-off, half the time and memory).
     with np.errstate(invalid="ignore", over="ignore"):  # non-finite rows: the map drops them
-        z, ang, rho = frame.to_cylindrical(points)
+        z, ang, rho = frame.to_cylindrical(points, dtype=None)
     mask, faces, (z_lo, z_hi) = end_face_mask(z, rho, part.radius, part.rms_residual)
-    if mask.any():
-        keep = ~mask
-        # One at a time, so each full-length array is freed as its copy is made.
-        z = z[keep]
-        ang = ang[keep]
-        rho = rho[keep]
     # Slices start at the part-frame origin; an end face's slab is left out at either end.
     z_lo = max(0.0, z_lo)
     z_hi = min(part.length, z_hi) if z_hi > z_lo else part.length
     dmap = build_deviation_map(
         None, frame, part.radius, slice_pitch=params.slice_pitch,
         angle_bins=params.angle_bins or None, z_range=(0.0, z_hi), cylindrical=(z, ang, rho),
+        exclude=mask if faces["top_face"] or faces["bottom_face"] else None,
     )
+    del z, ang, rho, mask
     features = slice_features(dmap) if dmap else np.zeros((dmap.n_slices, 0), np.float32)
     return SliceStage(dmap=dmap, features=features, warnings=list(dmap.warnings),
                       end_face_points=faces)
@@ -282,6 +282,7 @@ def detect_points(
     complete: bool = True,
     warnings: list[str] | None = None,
     timing_s: dict[str, float] | None = None,
+    consume: bool = False,
 ) -> DetectResult:
     """Run clean -> fit -> slice -> classify -> ranges on one scan's points.
 
@@ -297,6 +298,12 @@ def detect_points(
         Warnings from earlier steps (reading, line accounting) to carry into the report.
     timing_s : dict
         Earlier steps' timings (e.g. ``read``) to carry into the report.
+    consume : bool
+        The caller hands ``points`` over (its only reference: ``detect_file`` does) and wants
+        the report, not the clouds: cleaning may overwrite the points instead of copying them
+        (:func:`cleaning.clean_scan`), and the cleaned cloud is dropped once sliced
+        (``result.clean.points`` is then empty), so that neither is held while the classifier
+        loads.
 
     Returns
     -------
@@ -316,7 +323,7 @@ def detect_points(
         timing[name] = now - clock
         clock = now
 
-    cleaned = clean_stage(np.asarray(points), params)
+    cleaned = clean_stage(np.asarray(points), params, overwrite_input=consume)
     # The raw cloud is not needed past cleaning: if the caller handed over its only reference
     # (``detect_file`` does), a 10 M-point scan frees 120 MB here.
     del points
@@ -334,6 +341,8 @@ def detect_points(
         return DetectResult(report=report, clean=cleaned, fit=fit)
     notes += fit.warnings
     stage = slice_stage(cleaned.points, part, params)
+    if consume:
+        cleaned.points = cleaned.points[:0].copy()
     notes += stage.warnings
     lap("slice")
     labels = classify_stage(stage, params)

@@ -13,12 +13,14 @@ of the nominal can leave behind) is estimated as well; :attr:`DeviationMap.resid
 deviation minus it and is what the detectors threshold.
 
 Everything is whole-scan array work: one ``np.sort`` of packed (bin, value) keys gives every
-bin's median, ``np.bincount`` gives counts and variances, running maxima give the gap filling.
+bin's median, ``np.bincount`` gives counts and variances, the runs of empty bins along each axis
+give the gap filling. float32 part-frame coordinates (a float32 scan) are worked on in float32.
 """
 
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -180,44 +182,78 @@ def _density_limited_bins(counts_fine: np.ndarray, n_fine: int, min_fill: float
     occlusion and empty slices (coarse line spacing, handled along z) do not count against it.
     Returns the chosen bin count and its fill fraction.
     """
-    n_slices = counts_fine.shape[0]
-    per_degree = n_fine // MIN_ANGLE_BINS
-    c = counts_fine.reshape(n_slices, MIN_ANGLE_BINS, per_degree)
-    parents = int(np.count_nonzero(c.sum(axis=2)))
+    n = n_fine
+    c = counts_fine.reshape(-1)
+    levels = [c]
+    while n > MIN_ANGLE_BINS:  # counts at every coarser level (pairs of neighbours merged)
+        c = _merge_pairs(c)
+        levels.append(c)
+        n //= 2
+    parents = int(np.count_nonzero(levels[-1]))  # 1-degree sectors holding points
     if parents == 0:
         return MIN_ANGLE_BINS, 0.0
     n = n_fine
-    fill = 0.0
-    while True:
-        fill = np.count_nonzero(c) / (parents * c.shape[2])
-        if fill >= min_fill or c.shape[2] == 1:
+    for level in levels:
+        fill = np.count_nonzero(level) / (parents * (n // MIN_ANGLE_BINS))
+        if fill >= min_fill or n == MIN_ANGLE_BINS:
             return n, float(fill)
-        c = c.reshape(n_slices, MIN_ANGLE_BINS, -1, 2).sum(axis=3)
         n //= 2
+    raise AssertionError("unreachable")  # the last level is MIN_ANGLE_BINS
+
+
+def _merge_pairs(counts: np.ndarray) -> np.ndarray:
+    """Sums of neighbouring pairs ``counts[0::2] + counts[1::2]`` (a sum over a length-2
+    axis is several times slower in numpy)."""
+    return counts[0::2] + counts[1::2]
 
 
 def _binned_median(bins: np.ndarray, values: np.ndarray, n_cells: int, counts: np.ndarray
                    ) -> np.ndarray:
     """Median of ``values`` per bin, fully vectorised (one sort of packed int64 keys).
 
-    Each value is quantised to 32 bits over its range (steps of ``range / 4e9``: sub-nanometre
-    for any sane deviation range) and packed below the bin index, so a single ``np.sort`` orders
-    by (bin, value); the middle element(s) of every bin are then picked by index.
-    Empty bins are NaN.
+    Each value becomes a 32-bit key that sorts as the value does, packed below the bin index,
+    so a single ``np.sort`` orders by (bin, value); the middle element(s) of every bin are then
+    picked by index and only those are decoded. float32 values are keyed exactly (their bit
+    pattern, sign-adjusted); other values are quantised to 32 bits over their range (steps of
+    ``range / 4e9``: sub-nanometre for any sane deviation range). Empty bins are NaN.
     """
-    lo = float(values.min())
-    span = float(values.max()) - lo
-    step = span / (2.0**32 - 1.0) if span > 0 else 1.0
-    q = np.rint((values - lo) / step).astype(np.int64)
-    keys = (bins.astype(np.int64) << 32) | q
+    if values.dtype == np.float32:
+        # IEEE order as unsigned integers: flip every bit of a negative number, only the sign
+        # bit of the others (values here are finite, so NaN ordering does not matter).
+        u = values.view(np.uint32)
+        flip = (values.view(np.int32) >> 31).view(np.uint32) | np.uint32(0x80000000)
+        q = np.bitwise_xor(u, flip)
+        del flip
+        lo = step = 0.0
+    else:
+        lo = float(values.min())
+        span = float(values.max()) - lo
+        step = span / (2.0**32 - 1.0) if span > 0 else 1.0
+        q = np.rint((values - lo) / step)
+    keys = np.empty(bins.shape[0], np.int64)
+    if sys.byteorder == "little":
+        # The two 32-bit halves written in place: no int64 temporaries of the whole scan.
+        halves = keys.view(np.uint32)
+        halves[0::2] = q
+        halves[1::2] = bins
+    else:
+        keys[:] = bins.astype(np.int64) << 32
+        keys |= q.astype(np.int64)
+    del q
     keys.sort()
-    vals = (keys & 0xFFFFFFFF).astype(np.float64) * step + lo
     starts = np.cumsum(counts, dtype=np.int64) - counts
     occupied = counts > 0
     n = counts[occupied].astype(np.int64)
     s = starts[occupied]
+    picked = keys[np.concatenate([s + (n - 1) // 2, s + n // 2])] & 0xFFFFFFFF
+    if values.dtype == np.float32:
+        k = picked.astype(np.uint32)
+        k ^= np.where(k >> 31 == 1, np.uint32(0x80000000), np.uint32(0xFFFFFFFF))
+        picked_vals = k.view(np.float32).astype(np.float64)
+    else:
+        picked_vals = picked.astype(np.float64) * step + lo
     out = np.full(n_cells, np.nan)
-    out[occupied] = 0.5 * (vals[s + (n - 1) // 2] + vals[s + n // 2])
+    out[occupied] = 0.5 * (picked_vals[:n.size] + picked_vals[n.size:])
     return out
 
 
@@ -227,8 +263,11 @@ def _pooled_sigma(bins: np.ndarray, values: np.ndarray, n_cells: int, counts: np
     multi = counts >= 2
     if not np.any(multi):
         return math.nan
-    s1 = np.bincount(bins, weights=values, minlength=n_cells)[multi]
-    s2 = np.bincount(bins, weights=values * values, minlength=n_cells)[multi]
+    v = values.astype(np.float64)  # bincount sums in float64 anyway; squares too
+    s1 = np.bincount(bins, weights=v, minlength=n_cells)[multi]
+    v *= v
+    s2 = np.bincount(bins, weights=v, minlength=n_cells)[multi]
+    del v
     n = counts[multi].astype(np.float64)
     var = np.maximum(s2 - s1 * s1 / n, 0.0) / (n - 1.0)
     med = float(np.median(var))
@@ -238,82 +277,92 @@ def _pooled_sigma(bins: np.ndarray, values: np.ndarray, n_cells: int, counts: np
     return float(math.sqrt(np.sum(var[keep] * (n[keep] - 1.0)) / np.sum(n[keep] - 1.0)))
 
 
-def _neighbours(observed: np.ndarray, axis: int, periodic: bool
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """Index of the previous and next observed bin along ``axis`` for every bin.
+def _median_step(n_ones: int, steps: np.ndarray) -> float:
+    """Median of ``n_ones`` ones and ``steps`` (all >= 2), without building the multiset."""
+    total = n_ones + steps.size
+    if total == 0:
+        return math.nan
+    srt = np.sort(steps)
 
-    Running maxima/minima of index arrays, no loop. With ``periodic`` the indices are unrolled
-    (may be < 0 or >= n: the neighbour lies through the seam); a missing neighbour is
-    ``-_BIG`` / ``+_BIG``.
-    """
-    obs = np.moveaxis(observed, axis, -1)
-    n = obs.shape[-1]
-    if periodic:
-        # Two periods side by side: looking back from the second (or ahead from the first)
-        # reaches a whole period, so neighbours through angle 0 are found.
-        obs2 = np.concatenate([obs, obs], axis=-1)
-        idx = np.arange(-n, n, dtype=np.int64)
-        prev = np.maximum.accumulate(np.where(obs2, idx, -_BIG), axis=-1)[..., n:]
-        idx = np.arange(0, 2 * n, dtype=np.int64)
-        rev = np.where(obs2, idx, _BIG)[..., ::-1]
-        nxt = np.minimum.accumulate(rev, axis=-1)[..., ::-1][..., :n]
-    else:
-        idx = np.arange(n, dtype=np.int64)
-        prev = np.maximum.accumulate(np.where(obs, idx, -_BIG), axis=-1)
-        rev = np.where(obs, idx, _BIG)[..., ::-1]
-        nxt = np.minimum.accumulate(rev, axis=-1)[..., ::-1]
-    return np.moveaxis(prev, -1, axis), np.moveaxis(nxt, -1, axis)
+    def kth(k: int) -> float:
+        return 1.0 if k < n_ones else float(srt[k - n_ones])
+
+    return 0.5 * (kth((total - 1) // 2) + kth(total // 2))
 
 
-def _interpolate_axis(values: np.ndarray, observed: np.ndarray, holes: np.ndarray, axis: int,
-                      periodic: bool, max_gap_bins: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """Linear interpolation of the ``holes`` between observed bins along one axis.
+def _interpolate_lines(values: np.ndarray, observed: np.ndarray, periodic: bool,
+                       max_gap_bins: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Linear interpolation across the holes of each row, between observed bins.
+
+    Works run by run: a run of unobserved bins ``[s, e]`` in a row lies between the observed
+    bins ``s - 1`` and ``e + 1`` (through the seam when ``periodic``), so two boolean passes
+    over the map find every run and the rest is work per hole (a small part of a real map).
 
     Parameters
     ----------
-    values : (n_slices, n_angles) float64
-    observed : (n_slices, n_angles) bool
-    holes : (H,) int64, flat indices of the unobserved bins
+    values : (m, n) float64, finite where observed
+    observed : (m, n) bool
+    periodic : bool
+        Rows are closed (around the axis): a hole at either end is bridged through the seam.
+    max_gap_bins : float
+        Only holes whose two observed neighbours are at most this many bins apart are
+        interpolated: never extrapolated.
 
     Returns
     -------
-    value : (H,) float64, NaN where not possible
-    gap : (H,) float64, bins between the two observed neighbours (inf where not possible)
+    value : (H,) float64, per unobserved bin in row-major order; NaN where not fillable
+    gap : (H,) float64, bins between its two observed neighbours; inf where not fillable
+    flat : (H,) int64, the unobserved bins' flat indices (``np.flatnonzero(~observed)``)
     spacing : float, median distance in bins from a measured bin to the next measured one
-        (the effective sampling along this axis)
-
-    Only holes with data on both sides within ``max_gap_bins`` are interpolated: never
-    extrapolated.
+        along the rows (the effective sampling; NaN when no row has two measured bins)
     """
-    prev, nxt = _neighbours(observed, axis, periodic)
-    n = values.shape[axis]
-    pos = np.arange(n).reshape([-1 if i == axis else 1 for i in range(values.ndim)])
-    # Next measured bin strictly after each measured bin.
-    after = np.roll(nxt, -1, axis=axis)
-    last = [slice(None)] * values.ndim
-    last[axis] = slice(n - 1, n)
-    after[tuple(last)] += n if periodic else _BIG
-    step = (after - pos)[observed]
-    step = step[step < n][:: max(1, step.size // 100_000)]
-    spacing = float(np.median(step)) if step.size else math.nan
-    p = prev.ravel()[holes]
-    q = nxt.ravel()[holes]
-    gap = q - p
-    ok = (p > -_BIG) & (q < _BIG) & (gap <= max_gap_bins)
-    out = np.full(holes.size, np.nan)
-    gap_out = np.full(holes.size, np.inf)
-    if ok.any():
-        h = holes[ok]
-        p, q, g = p[ok], q[ok], gap[ok]
-        # Flat index of a neighbour = hole index moved along ``axis`` by (neighbour - pos).
-        stride = values.strides[axis] // values.itemsize
-        here = (h // stride) % n
-        flat = values.ravel()
-        vp = flat[h + (np.mod(p, n) - here) * stride]
-        vq = flat[h + (np.mod(q, n) - here) * stride]
-        out[ok] = vp + (here - p) / g * (vq - vp)
-        gap_out[ok] = g
-    return out, gap_out, spacing
+    m, n = observed.shape
+    hole = ~observed
+    first = hole.copy()
+    first[:, 1:] &= observed[:, :-1]
+    hole[:, :-1] &= observed[:, 1:]  # now: last bin of each run
+    row, s = np.divmod(np.flatnonzero(first), n)  # runs in row-major order
+    e = np.flatnonzero(hole) % n
+    del first, hole
+    length = e - s + 1
+    at_lo, at_hi = s == 0, e == n - 1
+    empty = at_lo & at_hi  # a row without any observed bin
+    lo, hi = s - 1, e + 1  # the observed neighbours (columns), unrolled through the seam
+    n_adjacent = int(np.count_nonzero(observed[:, :-1] & observed[:, 1:]))
+    if periodic:
+        if n > 1:  # a step through the seam (from the last bin to the first)
+            n_adjacent += int(np.count_nonzero(observed[:, -1] & observed[:, 0]))
+        wrap = (at_lo | at_hi) & ~empty
+        seen = observed[row[wrap]]
+        first_seen = np.argmax(seen, axis=1)
+        last_seen = n - 1 - np.argmax(seen[:, ::-1], axis=1)
+        lo[wrap & at_lo] = (last_seen - n)[at_lo[wrap]]
+        hi[wrap & at_hi] = (first_seen + n)[at_hi[wrap]]
+        # Distance between the measured bins either side of each run; a run through the seam
+        # is split in two (at the row's start and end) with the same neighbours: count it once.
+        twice = at_hi & ~at_lo & np.isin(row, row[at_lo & ~empty])
+        steps = (hi - lo)[~empty & ~twice]
+    else:
+        lo[at_lo] = -_BIG
+        hi[at_hi] = _BIG
+        steps = (hi - lo)[~at_lo & ~at_hi]
+    lo[empty], hi[empty] = -_BIG, _BIG
+    spacing = _median_step(n_adjacent, steps[steps < n])
+    gap = hi - lo
+    ok = (lo > -_BIG) & (hi < _BIG) & (gap <= max_gap_bins)
+    v_lo = np.where(ok, values[row, np.mod(lo, n)], np.nan)
+    v_hi = np.where(ok, values[row, np.mod(hi, n)], np.nan)
+    # Per hole: its run's data repeated, and its column.
+    starts = np.cumsum(length) - length
+    col = np.arange(int(starts[-1] + length[-1]) if length.size else 0)
+    col -= np.repeat(starts - s, length)
+    lo_h = np.repeat(lo, length)
+    gap_h = np.repeat(np.where(ok, gap, 1), length).astype(np.float64)
+    v0 = np.repeat(v_lo, length)
+    value = v0 + (col - lo_h) / gap_h * (np.repeat(v_hi, length) - v0)
+    gap_h[~np.repeat(ok, length)] = np.inf
+    flat = np.repeat(row * n, length) + col
+    return value, gap_h, flat, spacing
 
 
 def fill_gaps(values: np.ndarray, observed: np.ndarray, slice_pitch: float, arc_step: float,
@@ -341,14 +390,20 @@ def fill_gaps(values: np.ndarray, observed: np.ndarray, slice_pitch: float, arc_
     out = np.ascontiguousarray(np.where(observed, values, np.nan))
     if values.size == 0 or not observed.any():
         return out, math.nan, math.nan
-    holes = np.flatnonzero(~observed)
-    vz, gz, sz = _interpolate_axis(out, observed, holes, 0, False,
-                                   max_gap / slice_pitch + 1.0)
-    va, ga, sa = _interpolate_axis(out, observed, holes, 1, True, max_gap / arc_step + 1.0)
-    gz *= slice_pitch
-    ga *= arc_step
-    flat = out.ravel()
-    flat[holes] = np.where(gz <= ga, vz, va)
+    # Around the slice on the map itself (holes in row-major order), along z on the transposed
+    # map (its columns as rows), whose holes are put back into row-major order.
+    va, ga, holes, sa = _interpolate_lines(out, observed, True, max_gap / arc_step + 1.0)
+    vz_t, gz_t, flat_t, sz = _interpolate_lines(np.ascontiguousarray(out.T),
+                                                np.ascontiguousarray(observed.T), False,
+                                                max_gap / slice_pitch + 1.0)
+    n_slices, n_ang = observed.shape
+    rows_t, cols_t = np.divmod(flat_t, n_slices)  # (angle, slice) in the transposed map
+    order = np.empty(out.size, np.int64)
+    order[cols_t * n_ang + rows_t] = np.arange(flat_t.size)
+    pick = order[holes]
+    vz, gz = vz_t[pick], gz_t[pick]
+    # Each hole from the axis whose measured neighbours are closer (in metres).
+    out.ravel()[holes] = np.where(gz * slice_pitch <= ga * arc_step, vz, va)
     return out, sz, sa
 
 
@@ -386,6 +441,23 @@ def robust_background(deviation: np.ndarray, z_centers: np.ndarray, n_angles: in
     if n_slices < 3:
         zb = zb[:, :n_slices]
     design = (zb[rows][:, :, None] * ab[cols][:, None, :]).reshape(sel.size, -1)
+    # The normal matrix sum_n w_n d_n d_n^T of the product basis d_n = zb_n (x) ab_n is
+    # sum_n w_n (zb_n zb_n^T) (x) (ab_n ab_n^T): from the distinct products of each factor
+    # (6 and 15 of them) it costs 90 multiply-adds per sample instead of 225.
+    nz, na = zb.shape[1], ab.shape[1]
+    zi, zj = np.triu_indices(nz)
+    ai, aj = np.triu_indices(na)
+    # Products per slice and per angle first, then gathered per sample (a row gather is
+    # several times faster than gathering columns of a gathered array).
+    zz = (zb[:, zi] * zb[:, zj])[rows]
+    aa = (ab[:, ai] * ab[:, aj])[cols]
+    zpair = np.zeros((nz, nz), np.int64)
+    zpair[zi, zj] = zpair[zj, zi] = np.arange(zi.size)
+    apair = np.zeros((na, na), np.int64)
+    apair[ai, aj] = apair[aj, ai] = np.arange(ai.size)
+    iz, ia = np.divmod(np.arange(nz * na), na)  # design column -> (z factor, angle factor)
+    pick_z = zpair[iz[:, None], iz[None, :]]
+    pick_a = apair[ia[:, None], ia[None, :]]
     y = deviation.ravel()[sel].astype(np.float64)
     coef = np.zeros(design.shape[1])
     coef[0] = float(np.median(y))
@@ -401,9 +473,9 @@ def robust_background(deviation: np.ndarray, z_centers: np.ndarray, n_angles: in
         u = r / (4.685 * scale)
         w = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
         # einsum, not BLAS: threaded BLAS on small products stalls on a busy 2-core host.
-        dw = design * w[:, None]
-        a = np.einsum("ni,nj->ij", dw, design) + ridge * np.eye(design.shape[1])
-        b = np.einsum("ni,n->i", dw, y)
+        blocks = np.einsum("ni,nj->ij", zz * w[:, None], aa)
+        a = blocks[pick_z, pick_a] + ridge * np.eye(design.shape[1])
+        b = np.einsum("ni,n->i", design, w * y)
         try:
             new = np.linalg.solve(a, b)
         except np.linalg.LinAlgError:
@@ -414,7 +486,14 @@ def robust_background(deviation: np.ndarray, z_centers: np.ndarray, n_angles: in
         if converged:
             break
     c = coef.reshape(zb.shape[1], ab.shape[1])
-    bg[:] = np.einsum("sk,ka->sa", np.einsum("sj,jk->sk", zb, c), ab.T)
+    # bg = (zb c) ab^T as a sum of a few outer products, in the map's float32 (einsum is slow
+    # at this size, BLAS threads stall on a busy host).
+    per_slice = (zb @ c).astype(np.float32)
+    ab32 = ab.astype(np.float32)
+    term = np.empty_like(bg)
+    for k in range(ab.shape[1]):
+        np.multiply(per_slice[:, k:k + 1], ab32[:, k], out=term)
+        bg += term
     return bg, True
 
 
@@ -464,6 +543,7 @@ def build_deviation_map(
     max_deviation: float | None = None,
     detrend: bool = True,
     cylindrical: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    exclude: np.ndarray | None = None,
 ) -> DeviationMap:
     """Unwrap a scan of a cylinder into the deviation map ``D[slice, angle]``.
 
@@ -501,7 +581,11 @@ def build_deviation_map(
     cylindrical : ((N,), (N,), (N,)) float arrays or None
         ``frame.to_cylindrical(points)`` already computed by the caller (z, angle in
         [0, 2*pi), rho; metres, radians), so a caller that needs them too converts once;
-        ``points`` is then only checked for its shape, and may be None.
+        ``points`` is then only checked for its shape, and may be None. float32 arrays are
+        worked on in float32 (a nanometre of round-off, half the memory traffic).
+    exclude : (N,) bool array or None
+        Points left out altogether, and not counted in the warnings (the end faces: see
+        :func:`end_faces.end_face_mask`); saves the caller copying the coordinates without them.
 
     Returns
     -------
@@ -549,26 +633,42 @@ def build_deviation_map(
             if not z.shape == ang.shape == rho.shape == (n_points,):
                 raise ValueError(f"cylindrical must hold three ({n_points},) arrays, got "
                                  f"{[np.shape(c) for c in cylindrical]}")
-        dev = rho - radius
+        # In the coordinates' own precision (float32 from a float32 scan: ~1e-9 m here).
+        dev = rho - rho.dtype.type(radius) if rho.dtype.kind == "f" else rho - radius
+    if exclude is not None:
+        exclude = np.asarray(exclude, dtype=bool)
+        if exclude.shape != (n_points,):
+            raise ValueError(f"exclude must have shape ({n_points},), got {exclude.shape}")
     # Non-finite input rows come out as NaN z or rho; the comparisons below drop them.
-    on_surface = (dev <= max_out) & (dev >= -max_in)
+    on_surface = dev <= max_out
+    on_surface &= dev >= -max_in
     finite = np.isfinite(z)
-    keep = on_surface & finite
-    n_bad = int(z.size - np.count_nonzero(finite & np.isfinite(dev)))
+    finite &= np.isfinite(dev)
+    if exclude is not None:
+        finite |= exclude  # excluded points are neither counted as bad nor as off-surface
+        on_surface |= exclude
+    n_bad = int(z.size - np.count_nonzero(finite))
     if n_bad:
         warnings.append(f"{n_bad} non-finite points ignored")
+    n_off = int(np.count_nonzero(finite) - np.count_nonzero(on_surface & finite))
+    keep = on_surface
+    keep &= finite
+    del finite
+    if exclude is not None:
+        keep &= ~exclude
     if z_range is not None:
         z_lo, z_hi = float(z_range[0]), float(z_range[1])
         if not (math.isfinite(z_lo) and math.isfinite(z_hi) and z_hi > z_lo):
             raise ValueError(f"z_range must be finite with z_max > z_min, got {z_range}")
-        keep = keep & (z >= z_lo) & (z <= z_hi)
-    n_off = int(dev.size - np.count_nonzero(on_surface)) - n_bad
+        keep &= z >= z_lo
+        keep &= z <= z_hi
     if n_off:
         warnings.append(f"{n_off} points more than {max_out * 1e3:.3g} mm outside or "
                         f"{max_in * 1e3:.3g} mm inside the nominal radius ignored (not lateral "
                         "surface)")
     if not keep.all():
         z, ang, dev = z[keep], ang[keep], dev[keep]
+    del keep, on_surface
     if z.size == 0:
         warnings.append("no points on the lateral surface in the z range: no deviation map")
         return _empty_map(MIN_ANGLE_BINS if auto_bins else n_ang, slice_pitch, radius,
@@ -585,27 +685,33 @@ def build_deviation_map(
             f"needs {n_slices * n_ang} cells (> {MAX_CELLS}); increase slice_pitch or set "
             "angle_bins")
     # int32 indices: MAX_CELLS keeps every bin number below 2**31, and halves the memory.
-    si = np.minimum(((z - z_lo) * (1.0 / slice_pitch)).astype(np.int32), n_slices - 1)
-    ai = np.minimum((ang * (n_ang / (2.0 * math.pi))).astype(np.int32), n_ang - 1)
+    si = ((z - z_lo) * (1.0 / slice_pitch)).astype(np.int32)
+    np.minimum(si, n_slices - 1, out=si)
+    ai = (ang * (n_ang / (2.0 * math.pi))).astype(np.int32)
+    np.minimum(ai, n_ang - 1, out=ai)
     del z, ang
+    bins = si
+    bins *= n_ang
+    bins += ai
+    del si, ai
+    counts = np.bincount(bins, minlength=n_slices * n_ang)
 
     if auto_bins:
-        fine_counts = np.bincount(si * n_ang + ai, minlength=n_slices * n_ang)
-        chosen, fill = _density_limited_bins(fine_counts.reshape(n_slices, n_ang), n_ang,
-                                             min_fill)
+        chosen, fill = _density_limited_bins(counts.reshape(n_slices, n_ang), n_ang, min_fill)
         if chosen < n_ang:
             warnings.append(
                 f"point density limits the angular sampling to {chosen} bins "
                 f"({2e3 * math.pi * radius / chosen:.3g} mm of arc) instead of {n_ang}")
-            ai //= n_ang // chosen
-            n_ang = chosen
+            # Runs of n_ang // chosen neighbouring fine bins merged (a power of two): the bin
+            # index divided, the counts summed pairwise.
+            bins //= n_ang // chosen
+            while n_ang > chosen:
+                counts = _merge_pairs(counts)
+                n_ang //= 2
         if fill < min_fill:
             warnings.append(f"sparse scan: only {100 * fill:.0f} % of the {n_ang} angular bins "
                             "of a seen slice hold points; the rest are interpolated")
-    bins = si * n_ang + ai
-    del si, ai
     n_cells = n_slices * n_ang
-    counts = np.bincount(bins, minlength=n_cells)
     if statistic == "median":
         stat = _binned_median(bins, dev, n_cells, counts)
     else:

@@ -1,10 +1,12 @@
 """cleaner: assembles each scan from its laser lines, cleans it, hands it on whole.
 
 Per line as it arrives (points along a laser line are ordered, so spikes and fragments are found
-in one pass): malformed messages counted and skipped, non-finite points, spikes, fragments. At
-COMPLETED (or ABORTED, or when the stream goes quiet): the whole-scan cleaning (table plane
-found and clipped, outliers, duplicates from overlapping passes, optional decimation), then one
-``CleanedScan`` with the account of every line.
+in one pass), handed to the assembler a few lines at a time (``ScanAssembler.add_lines``: the
+same points and account as line by line, at about half the CPU): malformed messages counted and
+skipped, non-finite points, spikes, fragments. At COMPLETED (or ABORTED, or when the stream goes
+quiet): the whole-scan cleaning (table plane found and clipped, outliers, duplicates from
+overlapping passes, optional decimation), then one ``CleanedScan`` with the account of every
+line.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import time
 from collections import Counter
 from typing import Any
 
+import numpy as np
 from rclpy.node import Node
 
 from damage_inspection.cleaning import CleanResult
@@ -38,6 +41,9 @@ _STATE_NAMES = {0: "STARTED", 1: "COMPLETED", 2: "ABORTED"}
 class Cleaner(Node):
     """Line-stream cleaner and scan assembler."""
 
+    #: Lines handed to the assembler at a time while a scan streams in.
+    LINE_BATCH = 64
+
     def __init__(self) -> None:
         super().__init__("cleaner")
         from damage_inspection_msgs.msg import CleanedScan, ScanStatus
@@ -57,6 +63,7 @@ class Cleaner(Node):
             "this soon after start-up are history from before this node, and ignored, s",
             0.0, 60.0)
         self.assembler = ScanAssembler(clean_lines=self.clean_lines)
+        self._pending: list[tuple[np.ndarray, int]] = []  # lines not yet handed over
         self._started_at = time.monotonic()
         self._last_event = time.monotonic()
         self._close_deadline: float | None = None
@@ -75,6 +82,7 @@ class Cleaner(Node):
             points, info = cloud_to_xyz(msg)
         except MalformedCloudError as exc:
             reason = str(exc).split(":")[0][:80]
+            self._flush_lines()  # the account stays in arrival order
             self.assembler.add_malformed(reason, declared)
             if not self._malformed_logged[reason]:
                 self.get_logger().warning(f"malformed PointCloud2 skipped (logged once per "
@@ -82,12 +90,35 @@ class Cleaner(Node):
             self._malformed_logged[reason] += 1
             return
         self._frame_id = msg.header.frame_id or self._frame_id
-        self.assembler.add_line(points, declared)
+        if points.shape[0] == 0:
+            self._flush_lines()
+            self.assembler.add_line(points, declared)
+        else:
+            self._pending.append((points, declared))
+        # Lines are cleaned a batch at a time (half the CPU of one at a time at 10x the RS4's
+        # rate, so the cleaner keeps up with the stream); one at a time once the end marker
+        # is in and the last lines are awaited.
+        if len(self._pending) >= self.LINE_BATCH or self._close_deadline is not None:
+            self._flush_lines()
         if self._close_deadline is not None and self.assembler.all_lines_in():
             self._close()
 
+    def _flush_lines(self) -> None:
+        """Hand the lines that arrived since the last flush to the assembler, in order."""
+        if not self._pending:
+            return
+        pending, self._pending = self._pending, []
+        if len(pending) == 1:
+            self.assembler.add_line(*pending[0])
+            return
+        sizes = np.array([p.shape[0] for p, _ in pending])
+        self.assembler.add_lines(np.concatenate([p for p, _ in pending]),
+                                 np.cumsum(sizes) - sizes,
+                                 np.array([d for _, d in pending]))
+
     def _on_status(self, msg: Any) -> None:
         self._last_event = time.monotonic()
+        self._flush_lines()  # lines before a marker belong to the scan they arrived in
         state = _STATE_NAMES.get(int(msg.state), f"state {msg.state}")
         if state == "STARTED":
             previous = self.assembler.start(msg.scan_id)
@@ -109,6 +140,7 @@ class Cleaner(Node):
             self._close_deadline = time.monotonic() + self.completion_grace_s
 
     def _on_timer(self) -> None:
+        self._flush_lines()  # a slow stream: no line waits longer than a timer period
         now = time.monotonic()
         if self._close_deadline is not None and now >= self._close_deadline:
             self._close()
@@ -119,6 +151,7 @@ class Cleaner(Node):
                 f"no line or marker for {self.quiet_timeout_s:g} s"))
 
     def _close(self) -> None:
+        self._flush_lines()
         self._close_deadline = None
         self._publish(self.assembler.finish())
 

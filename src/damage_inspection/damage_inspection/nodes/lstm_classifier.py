@@ -18,7 +18,12 @@ from damage_inspection.pipeline import SliceStage, classify_stage, preload_class
 from damage_inspection.ros.node_main import HistoryFilter, run_node, stage_failure
 from damage_inspection.ros.params import declare_detect_params
 from damage_inspection.ros.qos import STAGE, TOPIC_LABELS, TOPIC_SLICES
-from damage_inspection.ros.stage_msgs import dmap_from_msg, timing_fields, timing_from
+from damage_inspection.ros.stage_msgs import (
+    dmap_from_msg,
+    msg_array,
+    timing_fields,
+    timing_from,
+)
 
 
 class LstmClassifier(Node):
@@ -62,7 +67,7 @@ class LstmClassifier(Node):
             header=header(msg.header.frame_id, time.time_ns()),
             scan_id=msg.scan_id,
             detector=detector,
-            damage_probability=np.asarray(probability, np.float32),
+            damage_probability=msg_array(probability, np.float32),
             warnings=warnings,
             **timing_fields(timing_from(msg) | {"classify": time.perf_counter() - t0}),
         )

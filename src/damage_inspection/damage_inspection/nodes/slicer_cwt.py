@@ -40,8 +40,15 @@ class SlicerCwt(Node):
         self.create_subscription(InspectedPart, TOPIC_PART, self._on_part, STAGE)
 
     def _on_cleaned(self, msg: Any) -> None:
-        if not self._history.is_history(msg):
-            self._joiner.add_first(msg.scan_id, msg)
+        if self._history.is_history(msg):
+            return
+        # Read the cloud now, while the fitter works on the same scan (its checks cost 0.1 s
+        # on 10 M points), not once the nominal has come; a failure is reported with the scan.
+        try:
+            points: Any = cloud_to_xyz(msg.cloud)[0]
+        except Exception as exc:  # noqa: BLE001 - reported in _on_pair, as any slicing failure
+            points = exc
+        self._joiner.add_first(msg.scan_id, (msg, points))
 
     def _on_part(self, msg: Any) -> None:
         if not self._history.is_history(msg):
@@ -50,7 +57,7 @@ class SlicerCwt(Node):
     def _dropped(self, scan_id: str) -> None:
         self.get_logger().warning(f"scan {scan_id!r}: gave up waiting for its other half")
 
-    def _on_pair(self, cleaned: Any, msg: Any) -> None:
+    def _on_pair(self, cleaned: tuple[Any, Any], msg: Any) -> None:
         from damage_inspection_msgs.msg import SliceProfiles
 
         t0 = time.perf_counter()
@@ -58,7 +65,9 @@ class SlicerCwt(Node):
         fields: dict[str, Any] = {"slice_pitch": self.params.slice_pitch}
         if msg.part_found:
             try:
-                points, _ = cloud_to_xyz(cleaned.cloud)
+                points = cleaned[1]
+                if isinstance(points, Exception):
+                    raise points
                 stage = slice_stage(points, part_from_msg(msg.part), self.params)
                 warnings += stage.warnings
                 fields = dmap_to_fields(stage.dmap, stage.features)

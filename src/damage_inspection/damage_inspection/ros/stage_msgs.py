@@ -1,7 +1,15 @@
-"""Conversions of the internal stage messages (cleaner -> ... -> damage_publisher)."""
+"""Conversions of the internal stage messages (cleaner -> ... -> damage_publisher).
+
+Array fields go into messages as ``array.array`` filled from the numpy buffer in one copy:
+rclpy's generated setters turn anything else (an ndarray included) into ``array.array`` by
+iterating over its elements in Python, which cost 0.3 s for the 1 M cells of a deviation map
+(the serialisation itself takes the ``array.array``'s buffer as it is). Received arrays are
+read back with ``np.frombuffer``, without a copy.
+"""
 
 from __future__ import annotations
 
+import array
 import math
 from typing import Any
 
@@ -30,6 +38,34 @@ def _array(values: Any, dtype: type) -> np.ndarray:
         return np.asarray(values, dtype=dtype)
 
 
+#: numpy dtype -> ``array.array`` typecode of the message field types used here.
+_TYPECODES = {np.dtype(np.float32): "f", np.dtype(np.float64): "d", np.dtype(np.uint32): "I",
+              np.dtype(np.int32): "i", np.dtype(np.uint8): "B"}
+
+
+def msg_array(values: Any, dtype: type) -> array.array:
+    """``values`` as the ``array.array`` a message array field of ``dtype`` stores, one copy.
+
+    Parameters
+    ----------
+    values : array_like
+        Any shape (flattened in C order).
+    dtype : float32, float64, uint32, int32 or uint8
+
+    Returns
+    -------
+    array.array
+        With the typecode rclpy expects for the field (``'f'`` for float32[], ...).
+    """
+    dt = np.dtype(dtype)
+    out = array.array(_TYPECODES[dt])
+    if out.itemsize != dt.itemsize:  # a platform whose C int is not 32 bits
+        raise TypeError(f"array.array({out.typecode!r}) is {out.itemsize} bytes, "
+                        f"{dt} needs {dt.itemsize}")
+    out.frombytes(memoryview(np.ascontiguousarray(values, dtype=dt).reshape(-1)).cast("B"))
+    return out
+
+
 def dmap_to_fields(dmap: DeviationMap, features: np.ndarray) -> dict[str, Any]:
     """SliceProfiles fields describing a deviation map and its features."""
     feats = np.ascontiguousarray(features, dtype=np.float32)
@@ -38,11 +74,11 @@ def dmap_to_fields(dmap: DeviationMap, features: np.ndarray) -> dict[str, Any]:
         "z_start": float(dmap.z_edges[0]) if dmap.z_edges.size else 0.0,
         "slice_count": int(dmap.n_slices),
         "angle_bins": int(dmap.angle_bins),
-        "deviation": np.ascontiguousarray(dmap.deviation, dtype=np.float32).ravel(),
-        "background": np.ascontiguousarray(dmap.background, dtype=np.float32).ravel(),
-        "counts": np.ascontiguousarray(dmap.counts, dtype=np.uint32).ravel(),
+        "deviation": msg_array(dmap.deviation, np.float32),
+        "background": msg_array(dmap.background, np.float32),
+        "counts": msg_array(dmap.counts, np.uint32),
         "feature_count": int(feats.shape[1]) if feats.ndim == 2 else 0,
-        "features": feats.ravel(),
+        "features": msg_array(feats, np.float32),
         "noise_sigma": float(dmap.noise_sigma),
         "map_sigma": float(dmap.map_sigma),
         "coverage": float(dmap.coverage),
