@@ -9,7 +9,7 @@ import pytest
 
 from damage_inspection import report
 from damage_inspection.frames import PartFrame
-from damage_inspection.ranges import extract_ranges
+from damage_inspection.ranges import _rim_offset, extract_ranges
 from damage_inspection.slicing import build_deviation_map
 from damage_inspection.threshold_detector import threshold_detect
 
@@ -72,6 +72,31 @@ class Scratch:
                 report.DENT)
 
 
+class Line:
+    """V-groove along the straight line (z1, a1) -> (z2, a2) on the unrolled surface, of zero
+    depth over the ``gaps`` (fractions of the way along it)."""
+
+    def __init__(self, z1, a1, z2, a2, width, depth, gaps=()):
+        self.p1, self.p2 = np.array([z1, R * a1]), np.array([z2, R * a2])
+        self.width, self.depth, self.gaps = width, depth, gaps
+
+    def __call__(self, z, a):
+        p = np.stack([z, R * a], axis=-1)
+        d = self.p2 - self.p1
+        t = np.clip(((p - self.p1) @ d) / (d @ d), 0, 1)
+        e = np.linalg.norm(p - (self.p1 + t[..., None] * d), axis=-1)
+        out = np.where(e < self.width / 2, -self.depth * (1 - 2 * e / self.width), 0.0)
+        for g0, g1 in self.gaps:
+            out = np.where((t > g0) & (t < g1), 0.0, out)
+        return out
+
+    def z_support(self):
+        # The groove's rounded ends reach width / 2 beyond the line's ends.
+        d = self.p2 - self.p1
+        reach = self.width / 2 * abs(d[0]) / np.linalg.norm(d)
+        return self.p1[0] - reach, self.p2[0] + reach
+
+
 def scan(damages, n=500_000, sigma=1.4e-5, seed=0):
     rng = np.random.default_rng(seed)
     axis = rng.normal(size=3)
@@ -113,8 +138,9 @@ def test_range_boundaries_depth_and_kind_against_exact_support(index):
     assert abs(rng.max_depth - depth) <= 15e-6 + 0.1 * depth
     assert 0 < rng.mean_depth < rng.max_depth
     assert rng.slice_start <= rng.slice_end
-    assert rng.z_start == pytest.approx(m.z_edges[rng.slice_start])
-    assert rng.z_end == pytest.approx(m.z_edges[rng.slice_end + 1])
+    # The slices are those the (refined, sub-slice) z interval overlaps.
+    assert m.z_edges[rng.slice_start] <= rng.z_start + 1e-12 < m.z_edges[rng.slice_start + 1]
+    assert m.z_edges[rng.slice_end] < rng.z_end <= m.z_edges[rng.slice_end + 1] + 1e-12
     assert rng.confidence == pytest.approx(1.0)
 
 
@@ -226,7 +252,7 @@ def test_classifier_slices_just_beyond_a_region_keep_the_maps_boundary():
     dent = Dent(0.010, 1.0, 3e-4, 1.5e-3, 2e-3)
     m = scan([dent], seed=27)
     prob = np.zeros(m.n_slices)
-    prob[(m.z_centers > 0.0084) & (m.z_centers < 0.0116)] = 1.0  # two slices too wide
+    prob[(m.z_centers > 0.0083) & (m.z_centers < 0.0117)] = 1.0  # four slices too wide
     warnings: list[str] = []
     (rng,) = extract_ranges(m, prob, warnings=warnings)
     assert abs(rng.z_start - 0.0085) <= 1e-4 and abs(rng.z_end - 0.0115) <= 1e-4
@@ -246,3 +272,89 @@ def test_degenerate_and_invalid_inputs():
         extract_ranges(m, np.zeros(m.n_slices), damage_mask=np.zeros((2, 2), bool))
     with pytest.raises(ValueError, match="tolerance"):
         extract_ranges(m, np.zeros(m.n_slices), tolerance=-1.0)
+    with pytest.raises(ValueError, match="merge_gap"):
+        extract_ranges(m, np.zeros(m.n_slices), merge_gap=-1e-3)
+
+
+def _damaged(m, z1, z2):
+    prob = np.zeros(m.n_slices)
+    prob[(m.z_centers > z1) & (m.z_centers < z2)] = 1.0
+    return prob
+
+
+def test_refined_z_boundaries_reach_a_sloped_rim():
+    # A paraboloid bump: its rim slopes into the noise, so the hysteresis region stops short
+    # of the support by (grow level / slope). The refined boundary follows the rim to the
+    # surrounding level and lands closer to the support on average.
+    refined, faces = [], []
+    for seed in range(4):
+        bump = Dent(0.010, 2.0, 1.5e-4, 2e-3, 2e-3, sign=1, power=1.0)
+        m = scan([bump], seed=40 + seed, sigma=2e-5)
+        prob = _damaged(m, 0.008, 0.012)
+        (r1,) = extract_ranges(m, prob)
+        (r0,) = extract_ranges(m, prob, refine_boundaries=False)
+        refined += [abs(r1.z_start - 0.008), abs(r1.z_end - 0.012)]
+        faces += [abs(r0.z_start - 0.008), abs(r0.z_end - 0.012)]
+        # The faces stay on slice boundaries; refined ones need not.
+        assert r0.z_start == pytest.approx(m.z_edges[r0.slice_start])
+    assert np.mean(refined) <= 1e-4
+    assert np.mean(refined) < 0.8 * np.mean(faces)
+    assert max(refined) <= 2.5e-4
+
+
+def test_a_scratch_in_pieces_is_one_range():
+    # A diagonal groove whose depth vanishes over two stretches (0.7 and 1.8 mm of its length):
+    # three same-sign pieces along one line in damaged slices are one scratch.
+    line = Line(0.004, 1.0, 0.016, 1.5, 3e-4, 1.2e-4, gaps=((0.3, 0.36), (0.6, 0.75)))
+    z1, z2 = line.z_support()
+    for seed in range(2):
+        m = scan([line], seed=50 + seed)
+        prob = _damaged(m, 0.004, 0.016)
+        (rng,) = extract_ranges(m, prob)
+        assert rng.kind == report.DENT
+        assert abs(rng.z_start - z1) <= 1e-4 and abs(rng.z_end - z2) <= 1e-4
+        assert _angle_err(rng.angle_start, 1.0) <= 3.0 and _angle_err(rng.angle_end, 1.5) <= 3.0
+        # Without joining, the pieces are separate ranges.
+        assert len(extract_ranges(m, prob, merge_gap=0.0)) == 3
+
+
+def test_separate_damages_of_one_sign_are_not_joined():
+    d1, d2 = Dent(0.006, 2.0, 2e-4, 1e-3, 1.5e-3), Dent(0.0095, 2.0, 2e-4, 1e-3, 1.5e-3)
+    m = scan([d1, d2], seed=60)
+    # 1.5 mm apart with intact surface between: more than the merge gap, and round.
+    assert len(extract_ranges(m, _damaged(m, 0.004, 0.0115))) == 2
+    # Two aligned scratches 2 mm apart with undamaged slices between them stay two.
+    a = Line(0.003, 1.0, 0.008, 1.0, 3e-4, 1.5e-4)
+    b = Line(0.010, 1.0, 0.015, 1.0, 3e-4, 1.5e-4)
+    m = scan([a, b], seed=61)
+    prob = _damaged(m, 0.003, 0.008) + _damaged(m, 0.010, 0.015)
+    ranges = extract_ranges(m, prob)
+    assert len(ranges) == 2
+    assert abs(ranges[0].z_end - a.z_support()[1]) <= 1e-4
+    assert abs(ranges[1].z_start - b.z_support()[0]) <= 1e-4
+
+
+def test_rim_offset_of_model_profiles():
+    level = np.array([0.5, -0.5, 0.2, -0.2, 0.0, 0.1, -0.1, 0.0])  # median 0.0
+    # A linear rim rising 2 sigma per bin from 1.5 bins outside the face (the first bin
+    # outside is on it).
+    x_in = np.arange(20) + 0.5
+    outside = np.concatenate([[2.0], level[1:]])
+    assert _rim_offset(outside, 2.0 * (x_in + 1.5), 8) == pytest.approx(1.5)
+    # ... but never more than max_out bins out (nothing measured just outside here).
+    far = np.where(np.arange(8) >= 5, level, np.nan)
+    assert _rim_offset(far, 2.0 * (x_in + 6.0), 3) == pytest.approx(3.0)
+    # A bin measured at the level just outside stops the line there (within 1 sigma).
+    assert _rim_offset(level, 2.0 * (x_in + 6.0), 8) == pytest.approx(0.5 + 1.5 / 2.0)
+    # A step after two unresolved bins: a quarter of the way from the centre of the last bin
+    # at the level (0.5) to the first deep one (3.5), 1.25 bins inside the face.
+    step = np.full(20, 30.0)
+    step[:3] = [0.1, np.nan, np.nan]
+    assert _rim_offset(level, step, 8) == pytest.approx(-1.25)
+    # A steep-walled rim (square root profile) is not extrapolated far past a bin measured at
+    # the surrounding level just outside it.
+    sqrt_rim = np.concatenate([[0.0], 10.0 * np.sqrt(x_in[:19])])
+    assert -1.0 < _rim_offset(level, sqrt_rim, 8) <= 0.5
+    # No surroundings to compare with, or nothing above them: no move.
+    assert _rim_offset(np.full(8, np.nan), step, 8) == 0.0
+    assert _rim_offset(level, np.full(20, 0.5), 8) == 0.0

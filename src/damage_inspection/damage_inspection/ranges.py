@@ -5,10 +5,25 @@ where around the axis and how deep. A range is one connected region of out-of-to
 (8-connected, wrapping through angle 0, one sign: dents and bumps are separate ranges) that
 meets at least one damaged slice, grown by hysteresis to where its deviation leaves the noise
 (:func:`threshold_detector.hysteresis_regions`). Two damages at the same z but different angles
-are two ranges. The z interval of a range is the extent of its region, at bin faces (the map
-locates a boundary better than a per-slice label can); damaged slices with no region under them
-still give a range (the classifier's z interval, the angles of the strongest deviation there)
-and a warning.
+are two ranges; damaged slices with no region under them still give a range (the classifier's z
+interval, the angles of the strongest deviation there) and a warning.
+
+Two steps make a region's extent the damage's extent:
+
+- **Fragments are joined.** A long scratch or gouge whose bins dip into the noise (a shallow
+  stretch, its walls occluded, a sparse scan between two laser lines) comes out as several
+  pieces of one sign along its line. Pieces less than :data:`MERGE_GAP` apart, or elongated
+  pieces aligned along one line less than :data:`LINE_GAP` apart, are one range when the
+  slices between them are damaged (:func:`_merge_fragments`, :func:`_join_lines`).
+- **The z boundaries are refined** (:func:`_refine_z`). Hysteresis stops where the deviation
+  sinks under the grow level, short of the true rim by ``level / slope``: a sloped or shallow
+  rim loses bins there. The deviation profile across the boundary is extrapolated to where it
+  meets the surrounding surface's level, at most :data:`REFINE_MAX_BINS` beyond the region; a
+  step (the first measured bin inside is already deep) is put inside the unmeasured gap before
+  it rather than at the gap's outer end, since interpolated bins there only join the two
+  measured ends. Around the axis the region's faces stand: an angle bin (1 degree, 0.1-1 mm of
+  arc) is already coarse next to a rim, and extrapolating over such bins added more error than
+  it removed on the evaluation scans.
 
 Depths are those of the residual map (deviation minus its robust low-order background), which
 is the deviation from the nominal with what the nominal fit left behind (radius, axis, ovality
@@ -43,6 +58,32 @@ INSIDE_MIN_TOLERANCE = 60e-6
 #: A damaged run with no region under it is reported only if its largest deviation is at least
 #: this many map sigmas (the largest of a few hundred noise bins is about 3.5 sigma).
 FALLBACK_MIN_SIGMA = 5.0
+#: Same-sign regions this close (metres on the surface) with damaged slices between them are
+#: one damage (see :func:`_merge_fragments`).
+MERGE_GAP = 1e-3
+#: Elongated same-sign pieces along one line at most this far apart (metres) with damaged
+#: slices between them are one scratch (see :func:`_join_lines`) ...
+LINE_GAP = 3e-3
+#: ... when the line between them is within this many degrees of both their axes ...
+LINE_ANGLE = 20.0
+#: ... and both are at least this elongated (ratio of principal standard deviations).
+LINE_ASPECT = 2.0
+#: Bins beyond a region's face that a refined z boundary may move (see :func:`_rim_offset`).
+REFINE_MAX_BINS = 8
+#: Bins outside a face whose profile gives the level of the surrounding surface.
+OUTER_BINS = 8
+#: Most bins inside a face that the rim fit looks at (and at most half the region).
+INNER_MAX_BINS = 40
+#: The rim is the part of the profile below this fraction of its rise above the surroundings.
+RAMP_FRACTION = 0.5
+#: Profile values at least this many map sigmas above the surrounding level are on the rim.
+RAMP_MARGIN = 1.0
+#: How far (map sigmas) the fitted rim line may pass above a resolved bin outward of it.
+RIM_TOLERANCE = 1.0
+#: Bins at a region's tip (first rows) whose columns, widened by one, carry the edge profile.
+TIP_BINS = 3
+#: Where in an unresolved gap before a step its boundary is put, from the gap's outer end.
+STEP_FRACTION = 0.25
 
 
 def _runs(flags: np.ndarray) -> list[tuple[int, int]]:
@@ -81,6 +122,8 @@ def extract_ranges(
     grow_sigma: float = 2.5,
     min_tolerance: float = MIN_TOLERANCE,
     inside_min_tolerance: float | None = INSIDE_MIN_TOLERANCE,
+    merge_gap: float = MERGE_GAP,
+    refine_boundaries: bool = True,
     warnings: list[str] | None = None,
 ) -> list[report.DamageRange]:
     """Turn per-slice damage probabilities and a deviation map into damage ranges.
@@ -106,6 +149,13 @@ def extract_ranges(
         only has to stand out of the map's own noise, not the arm-error floor
         (``min_tolerance``) that keeps pass-registration steps out of the rest of the part.
         None: one level everywhere. Ignored when ``tolerance`` is given.
+    merge_gap : float
+        Same-sign regions closer than this on the surface (metres, >= 0) whose gap lies in
+        damaged slices are one range (:func:`_merge_fragments`); elongated pieces along one
+        line are joined over up to :data:`LINE_GAP` (:func:`_join_lines`). 0: neither.
+    refine_boundaries : bool
+        Move each region's z boundaries to where its rim profile meets the surrounding level
+        (:func:`_refine_z`); False: the region's bin faces.
     warnings : list of str or None
         Appended to with what could not be resolved (damaged slices with no region under them).
 
@@ -114,7 +164,8 @@ def extract_ranges(
     list of report.DamageRange
         Sorted by z_start then angle_start, ids 0..n-1. ``angle_end < angle_start`` when a range
         wraps through 0; a range all around the axis has ``angle_start = 0`` and
-        ``angle_end = 2*pi``. Empty when no slice is damaged.
+        ``angle_end = 2*pi``. Empty when no slice is damaged. ``slice_start``/``slice_end``
+        are the slices the z interval overlaps.
     """
     prob = np.asarray(slice_probability, dtype=np.float64).reshape(-1)
     if prob.size != dmap.n_slices:
@@ -126,6 +177,8 @@ def extract_ranges(
         raise ValueError(f"tolerance must be a finite number > 0 m or None, got {tolerance}")
     if min_area is not None and (not math.isfinite(float(min_area)) or min_area < 0):
         raise ValueError(f"min_area must be a finite number >= 0 m^2 or None, got {min_area}")
+    if not math.isfinite(float(merge_gap)) or merge_gap < 0:
+        raise ValueError(f"merge_gap must be a finite number >= 0 m, got {merge_gap}")
     if damage_mask is not None and np.shape(damage_mask) != dmap.deviation.shape:
         raise ValueError(f"damage_mask must have shape {dmap.deviation.shape}, got "
                          f"{np.shape(damage_mask)}")
@@ -159,17 +212,24 @@ def extract_ranges(
         hit_rows = labels[damaged]
         hit[np.unique(hit_rows[hit_rows > 0])] = True
     hit[0] = False
+    if merge_gap > 0 and np.count_nonzero(hit) > 1:
+        labels, hit = _merge_fragments(labels, signs, hit, damaged, dmap, float(merge_gap))
+    if merge_gap > 0 and np.count_nonzero(hit) > 1:
+        labels, hit = _join_lines(labels, signs, hit, damaged, dmap)
     out: list[report.DamageRange] = []
     covered = np.zeros(dmap.n_slices, bool)
     peak = _peak_map(residual)
+    sigma = dmap.map_sigma if math.isfinite(dmap.map_sigma) and dmap.map_sigma > 0 else tol
     boxes = ndimage.find_objects(labels, max_label=n_reg) if n_reg else []
+    norm = residual / np.float32(sigma) if refine_boundaries and hit.any() else None
     for lab in np.flatnonzero(hit):
         box = boxes[lab - 1]
         rng = _region_range(dmap, residual, peak, labels, int(lab), box, int(signs[lab - 1]),
                             prob)
+        if norm is not None:
+            _refine_z(rng, dmap, norm, labels, int(lab), box[0], int(signs[lab - 1]))
         covered[rng.slice_start:rng.slice_end + 1] = True
         out.append(rng)
-    sigma = dmap.map_sigma if math.isfinite(dmap.map_sigma) and dmap.map_sigma > 0 else tol
     significant = FALLBACK_MIN_SIGMA * sigma
     edge_slices = quiet_slices = 0
     for a, b in _runs(damaged & ~covered):
@@ -302,3 +362,293 @@ def _fallback_range(dmap: DeviationMap, residual: np.ndarray, a: int, b: int, pr
         mean_depth=float(vals.mean()),
         area=float(vals.size * dmap.bin_area), volume=float(vals.sum() * dmap.bin_area),
         slice_start=a, slice_end=b, confidence=float(np.mean(prob[a:b + 1])))
+
+
+def _merge_fragments(labels: np.ndarray, signs: np.ndarray, hit: np.ndarray, damaged: np.ndarray,
+                     dmap: DeviationMap, gap: float) -> tuple[np.ndarray, np.ndarray]:
+    """Join the reported same-sign regions that are pieces of one damage.
+
+    Two regions are joined when they come within ``gap`` metres of each other on the surface
+    (along z and along the arc, each) and the slices between them, if any, are damaged (at
+    most :data:`EDGE_SLICES` are not): the classifier saw one damage running through the gap.
+    This is what a scratch or gouge needs when stretches of it sink into the noise, its walls
+    are occluded or a sparse scan leaves interpolated bins between its pieces; two damages of
+    one sign with intact surface between them stay apart unless they are within ``gap``.
+
+    Returns the relabelled ``labels`` (a joined region takes the id of its first piece in z)
+    and the updated ``hit`` flags.
+    """
+    half_r = max(1, math.ceil(0.5 * gap / dmap.slice_pitch))
+    half_c = max(1, math.ceil(0.5 * gap / (dmap.radius * dmap.angle_step)))
+    labels = labels.copy()
+    hit = hit.copy()
+    n_ang = labels.shape[1]
+    half_c = min(half_c, n_ang // 2)
+    for sign in (-1, 1):
+        ids = np.flatnonzero(hit[1:] & (signs == sign)) + 1
+        if ids.size < 2:
+            continue
+        mine = np.isin(labels, ids)
+        # Each piece grown by half the gap: pieces within the gap touch (wrapping in angle).
+        pad = np.concatenate([mine[:, n_ang - half_c:], mine, mine[:, :half_c]], axis=1)
+        near = ndimage.maximum_filter(pad, size=(2 * half_r + 1, 2 * half_c + 1),
+                                      mode="constant", cval=False)[:, half_c:half_c + n_ang]
+        groups, n = label_wrapped(near)
+        for k in range(1, n + 1):
+            members = np.unique(labels[(groups == k) & mine])
+            if members.size < 2:
+                continue
+            spans = sorted((int(rows[0]), int(rows[-1]), int(m)) for m in members
+                           for rows in [np.flatnonzero((labels == m).any(axis=1))])
+            root, reach = spans[0][2], spans[0][1]
+            for first, last, m in spans[1:]:
+                if np.count_nonzero(~damaged[reach + 1:first]) <= EDGE_SLICES:
+                    labels[labels == m] = root
+                    hit[m] = False
+                    reach = max(reach, last)
+                else:
+                    root, reach = m, last
+    return labels, hit
+
+
+def _piece_axes(labels: np.ndarray, ids: np.ndarray, dmap: DeviationMap
+                ) -> dict[int, tuple[np.ndarray, np.ndarray, float, float, int, int]]:
+    """Shape of each piece on the unrolled surface (metres: z, arc).
+
+    Returns ``{id: (centre, unit principal axis, half-length along it, aspect, first row,
+    last row)}``; the aspect is the ratio of the principal standard deviations.
+    """
+    arc = dmap.radius * dmap.angle_step
+    n_ang = labels.shape[1]
+    out = {}
+    boxes = ndimage.find_objects(labels)
+    for m in ids:
+        box = boxes[m - 1] if m - 1 < len(boxes) else None
+        if box is None:
+            continue
+        r, c = np.nonzero(labels[box[0]] == m)
+        if r.size < 2:
+            continue
+        r = r + box[0].start
+        # Columns unwrapped about the piece's circular mean: a piece over angle 0 stays whole.
+        theta = c * (_TWO_PI / n_ang)
+        mid = math.atan2(float(np.sin(theta).mean()), float(np.cos(theta).mean())) % _TWO_PI
+        mid_c = mid / (_TWO_PI / n_ang)
+        cu = mid_c + (c - mid_c + 0.5 * n_ang) % n_ang - 0.5 * n_ang
+        pts = np.stack([(r + 0.5) * dmap.slice_pitch, (cu + 0.5) * arc], axis=1)
+        centre = pts.mean(axis=0)
+        var, vec = np.linalg.eigh(np.cov((pts - centre).T))
+        axis = vec[:, 1]
+        along = (pts - centre) @ axis
+        aspect = math.sqrt(max(float(var[1]), 0.0) / max(float(var[0]), 1e-24))
+        out[int(m)] = (centre, axis, 0.5 * float(along.max() - along.min()), aspect,
+                       int(r.min()), int(r.max()))
+    return out
+
+
+def _join_lines(labels: np.ndarray, signs: np.ndarray, hit: np.ndarray, damaged: np.ndarray,
+                dmap: DeviationMap) -> tuple[np.ndarray, np.ndarray]:
+    """Join elongated same-sign pieces that lie along one line: the pieces of one scratch.
+
+    Two pieces join when both are elongated (principal aspect >= :data:`LINE_ASPECT`), the
+    line between their centres runs within :data:`LINE_ANGLE` degrees of both their axes, the
+    gap between their ends along it is at most :data:`LINE_GAP`, and the slices between them
+    are damaged (at most :data:`EDGE_SLICES` are not). A scratch crossing a sparse scan, or
+    sinking into the noise over a stretch, leaves such pieces further apart than
+    :data:`MERGE_GAP`; two separate damages are rarely both elongated and aligned with each
+    other. Returns the relabelled ``labels`` and updated ``hit``.
+    """
+    labels = labels.copy()
+    hit = hit.copy()
+    circ = dmap.radius * _TWO_PI
+    cos_max = math.cos(math.radians(LINE_ANGLE))
+    for sign in (-1, 1):
+        ids = np.flatnonzero(hit[1:] & (signs == sign)) + 1
+        if ids.size < 2:
+            continue
+        geo = _piece_axes(labels, ids, dmap)
+        keys = sorted((k for k in geo if geo[k][3] >= LINE_ASPECT), key=lambda k: geo[k][4])
+        root = {k: k for k in keys}
+        for i, a in enumerate(keys):
+            ca, xa, la, _, a0, a1 = geo[a]
+            for b in keys[i + 1:]:
+                cb, xb, lb, _, b0, b1 = geo[b]
+                d = cb - ca
+                d[1] = (d[1] + 0.5 * circ) % circ - 0.5 * circ
+                dist = float(np.hypot(d[0], d[1]))
+                if dist <= 0.0 or dist - la - lb > LINE_GAP:
+                    continue
+                if abs(d @ xa) < cos_max * dist or abs(d @ xb) < cos_max * dist:
+                    continue
+                (_, end), (start, _) = sorted(((a0, a1), (b0, b1)))
+                if np.count_nonzero(~damaged[end + 1:start]) > EDGE_SLICES:
+                    continue
+                ra, rb = _root(root, a), _root(root, b)
+                root[rb] = ra
+        for k in keys:
+            top = _root(root, k)
+            if top != k:
+                labels[labels == k] = top
+                hit[k] = False
+    return labels, hit
+
+
+def _root(parent: dict[int, int], k: int) -> int:
+    """Union-find root of ``k`` (path halving)."""
+    while parent[k] != k:
+        parent[k] = parent[parent[k]]
+        k = parent[k]
+    return k
+
+
+def _refine_z(rng: report.DamageRange, dmap: DeviationMap, norm: np.ndarray,
+              labels: np.ndarray, lab: int, rows: slice, sign: int) -> None:
+    """Move ``rng``'s z boundaries to where the region's rim meets the surrounding level.
+
+    ``norm`` is the residual in map sigmas. Each end is refined on its own profile
+    (:func:`_edge_profile`, :func:`_rim_offset`); ``slice_start``/``slice_end`` follow.
+    """
+    r0, r1 = rows.start, rows.stop - 1
+    n = dmap.n_slices
+    lo = max(0, r0 - OUTER_BINS)
+    hi = min(n, r1 + 1 + OUTER_BINS)
+    window = labels[lo:hi]
+    with np.errstate(invalid="ignore"):
+        # Other regions' bins are not this damage's surroundings.
+        v = np.where((window == 0) | (window == lab), sign * norm[lo:hi], np.nan)
+    mine = window == lab
+    obs = dmap.observed[lo:hi]
+    start = _edge_offset(v, obs, mine, r0 - lo, r1 - lo)
+    end = _edge_offset(v[::-1], obs[::-1], mine[::-1], hi - 1 - r1, hi - 1 - r0)
+    pitch = dmap.slice_pitch
+    z_lo, z_hi = float(dmap.z_edges[0]), float(dmap.z_edges[-1])
+    z_start = max(z_lo, float(dmap.z_edges[r0]) - start * pitch)
+    z_end = min(z_hi, float(dmap.z_edges[r1 + 1]) + end * pitch)
+    if not z_start < z_end:
+        return
+    rng.z_start, rng.z_end = z_start, z_end
+    # The slices the interval overlaps (a boundary on a slice face does not reach past it).
+    rng.slice_start = int(np.clip(math.floor((z_start - z_lo) / pitch + 1e-9), 0, n - 1))
+    rng.slice_end = int(np.clip(math.ceil((z_end - z_lo) / pitch - 1e-9) - 1,
+                                rng.slice_start, n - 1))
+
+
+def _edge_offset(v: np.ndarray, obs: np.ndarray, mine: np.ndarray, first: int, last: int
+                 ) -> float:
+    """Bins outward of the face before row ``first`` (region in rows ``first..last``) at which
+    the region's rim meets the surrounding level; see :func:`_rim_offset`.
+
+    The profile runs over the columns where the region reaches furthest in z (its first
+    :data:`TIP_BINS` rows, then as far in as the rim goes, widened by a column): beyond the
+    boundary that is where the damage ends last, and other columns would only add noise.
+    """
+    n_in = max(1, min(INNER_MAX_BINS, (last - first + 2) // 2))
+    tip = mine[first:first + TIP_BINS].any(axis=0)
+    cols = _widen(tip)
+    inner = slice(first, first + n_in)
+    e_in = _edge_profile(v[inner], obs[inner], cols)
+    fin = np.isfinite(e_in)
+    if fin.any():
+        # The columns of the rim as far in as the fit reaches, not only of the tip rows.
+        deep = np.flatnonzero(fin & (e_in >= RAMP_FRACTION * np.nanmax(e_in)))
+        k_rim = int(deep[0]) if deep.size else 0
+        cols = _widen(mine[first:first + max(k_rim + 1, TIP_BINS)].any(axis=0))
+        e_in = _edge_profile(v[inner], obs[inner], cols)
+    lo = max(0, first - OUTER_BINS)
+    e_out = _edge_profile(v[lo:first], obs[lo:first], cols)[::-1]
+    return _rim_offset(e_out, e_in, REFINE_MAX_BINS)
+
+
+def _widen(cols: np.ndarray) -> np.ndarray:
+    """Columns and their neighbours (wrapping through angle 0)."""
+    return cols | np.roll(cols, 1) | np.roll(cols, -1)
+
+
+def _edge_profile(v: np.ndarray, obs: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Per row, the largest measured value of ``v`` over ``cols``; NaN where not resolved.
+
+    A row is resolved when its largest finite value over ``cols`` (interpolated bins
+    included) is a measured bin or lies next to one in the same row. An interpolated bin
+    only joins measured bins along z; where the deepest bin of a row is such a bin with no
+    measurement beside it, the row's measured bins say nothing about the damage there (they
+    may lie beside a narrow tip), and the row is left out. Beside a measured bin the surface
+    is smooth on the scale of a bin, and the measurement overrules the interpolation.
+    """
+    if not cols.any():
+        return np.full(len(v), np.nan)
+    vv = v[:, cols]
+    fin = np.isfinite(vv)
+    near = obs.copy()
+    near[:, 1:] |= obs[:, :-1]
+    near[:, :-1] |= obs[:, 1:]
+    near[:, 0] |= obs[:, -1]
+    near[:, -1] |= obs[:, 0]
+    measured = np.where(fin & obs[:, cols], vv, -np.inf).max(axis=1)
+    k = np.argmax(np.where(fin, vv, -np.inf), axis=1)
+    rows = np.arange(len(v))
+    resolved = fin[rows, k] & near[:, cols][rows, k] & np.isfinite(measured)
+    return np.where(resolved, measured, np.nan)
+
+
+def _rim_offset(e_out: np.ndarray, e_in: np.ndarray, max_out: float) -> float:
+    """Where a rim meets the surrounding level, in bins outward of the region's face.
+
+    Parameters
+    ----------
+    e_out : (k,) float
+        Edge profile (map sigmas, NaN unresolved) of the bins outside the face, nearest first:
+        bin ``j`` is centred at ``-(j + 0.5)``.
+    e_in : (m,) float
+        Of the bins inside, from the face inward: bin ``j`` centred at ``j + 0.5``.
+    max_out : float
+        Farthest the boundary may move outward, bins.
+
+    The surrounding level is the median of ``e_out`` (a maximum over several columns of noise
+    sits above zero, and a registration offset may shift it). The rim is the part of
+    ``e_in`` below :data:`RAMP_FRACTION` of its peak and at least :data:`RAMP_MARGIN` above
+    that level; a straight line fitted to it is followed outward to the level (a cap's
+    profile is close to linear near its rim), but not beyond the first rim bin inward, nor
+    more than ``max_out`` bins out, nor where it would pass more than :data:`RIM_TOLERANCE`
+    above the nearest resolved bin outward of the rim. With fewer than two rim bins the edge
+    is a step: the boundary lies in the gap between the last resolved bin before it and the
+    first deep one, and is put :data:`STEP_FRACTION` of the way in from the outer end. Nothing
+    was measured in the gap: a sloped rim hidden there ends near its outer end (the map's
+    interpolation across it is then right), a true step lies anywhere in it; a quarter of the
+    way did better on the evaluation scans than either end or the middle. The gap may lie
+    inside the region when its edge bins are interpolated. Returns 0 when the profile cannot
+    say (fewer than two resolved bins outside, nothing above the level).
+    """
+    fin_out = np.isfinite(e_out)
+    fin_in = np.isfinite(e_in)
+    if np.count_nonzero(fin_out) < 2 or not fin_in.any():
+        return 0.0
+    level = float(np.median(e_out[fin_out]))
+    peak = float(np.nanmax(e_in))
+    if peak <= level + RAMP_MARGIN:
+        return 0.0  # nothing inside stands above the surroundings
+    k_deep = int(np.flatnonzero(fin_in & (e_in - level >= RAMP_FRACTION * (peak - level)))[0])
+    x = np.arange(k_deep + 1) + 0.5
+    e = e_in[:k_deep + 1]
+    rim = np.isfinite(e) & (e >= level + RAMP_MARGIN)
+    k_rim = int(np.flatnonzero(rim)[0]) if rim.any() else k_deep
+    # The nearest resolved bin outward of the rim: the surface there is at its level.
+    before = np.flatnonzero(np.isfinite(e[:k_rim]))
+    if before.size:
+        x_lo, e_lo = before[-1] + 0.5, float(e[before[-1]])
+    else:
+        j = int(np.flatnonzero(fin_out)[0])
+        x_lo, e_lo = -(j + 0.5), float(e_out[j])
+    if np.count_nonzero(rim) < 2:
+        return float(min(-(x_lo + STEP_FRACTION * (x[k_deep] - x_lo)), max_out))
+    x, e = x[rim], e[rim]
+    xm, em = float(x.mean()), float(e.mean())
+    slope = float(((x - xm) * (e - em)).sum() / ((x - xm) ** 2).sum())
+    if slope <= 0.0:
+        return 0.0
+    # The line may not run more than RIM_TOLERANCE above the resolved bin outward of the rim:
+    # a rim steeper at its foot than further in (a steep-walled dent) is not extrapolated
+    # past surface measured at its level.
+    x0 = max(xm - (em - level) / slope, x_lo - (e_lo - level + RIM_TOLERANCE) / slope)
+    x0 = min(max(x0, -max_out), float(x[0]))
+    return float(-x0)
+
