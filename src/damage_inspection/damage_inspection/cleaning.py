@@ -256,6 +256,113 @@ def _may_have_layers(p: np.ndarray, step: np.ndarray, floor: float) -> bool:
     return bool(np.any(close & (d @ d.T < 0.0)))
 
 
+def _chains(dist: np.ndarray, back: np.ndarray, cl: np.ndarray, seg_lo: np.ndarray,
+            seg_hi: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Chains of mutual nearest links along a line's points, and how each sits among the rest.
+
+    ``dist[k-1, j]`` / ``back[k-1, j]`` are the lengths of the steps from point ``j`` to the
+    ``k``-th point after / before it (inf across windows), ``cl`` each point's cliff level,
+    ``seg_lo``/``seg_hi`` the first and last point of its window. Shared by the per-line and
+    the batched ghost test. Returns ``lab, size, first, last, bad, short, has_before,
+    has_after, before, after, bridged, contiguous`` (per point: ``lab``; per chain: the rest).
+    """
+    k_max, mq = dist.shape
+    j = np.arange(mq)
+    fk = np.argmin(dist, axis=0)
+    fwd = j + fk + 1
+    fd = dist[fk, j]
+    bwd = j - np.argmin(back, axis=0) - 1
+    fwd_c = np.minimum(fwd, mq - 1)
+    link = (fd <= cl) & (fwd < mq) & (bwd[fwd_c] == j)
+    # A chain is a path (one link out, one in, at most): its head is found by pointer
+    # doubling along the links back, and numbers it.
+    src = np.flatnonzero(link)
+    root = np.arange(mq)
+    root[fwd_c[src]] = src
+    for _ in range(max(1, int(mq).bit_length())):
+        nxt = root[root]
+        if np.array_equal(nxt, root):
+            break
+        root = nxt
+    is_head = root == j
+    lab = (np.cumsum(is_head) - 1)[root]
+    n_lab = int(np.count_nonzero(is_head))
+    size = np.bincount(lab, minlength=n_lab)
+    first = np.flatnonzero(is_head)
+    last = np.zeros(n_lab, dtype=np.int64)
+    tails = np.flatnonzero(~link)
+    last[lab[tails]] = tails
+    has_before = first > seg_lo[first]
+    has_after = last < seg_hi[last]
+    before = lab[np.maximum(first - 1, 0)]
+    after = lab[np.minimum(last + 1, mq - 1)]
+
+    # Distance of each point to the nearest point of another chain within the reach.
+    other = np.full(mq, np.inf)
+    for k in range(1, k_max + 1):
+        jj = np.minimum(j + k, mq - 1)
+        other = np.minimum(other, np.where(lab[jj] != lab, dist[k - 1], np.inf))
+        jj = np.maximum(j - k, 0)
+        other = np.minimum(other, np.where(lab[jj] != lab, back[k - 1], np.inf))
+    # Interleaved: most points have another chain's point within the reach; far: most of
+    # those are beyond the cliff level from it.
+    near_pt = np.isfinite(other)
+    near = np.bincount(lab, weights=near_pt, minlength=n_lab)
+    far = np.bincount(lab, weights=near_pt & (other > cl), minlength=n_lab)
+    far = (near >= 0.5 * size) & (far >= 0.5 * near)
+    contiguous = size == last - first + 1
+    # Interleaved with a larger chain that runs on beyond it: that one is the surface.
+    covered = (has_before & (last[before] > first) & (size[before] >= size)) | (
+        has_after & (first[after] < last) & (size[after] >= size))
+    bad = covered & ~contiguous & far
+    bridged = has_before & has_after & (before == after) & (size[before] >= size) & far
+    short = bridged & contiguous
+    return (lab, size, first, last, bad, short, has_before, has_after, before, after, bridged,
+            contiguous)
+
+
+def _ghost_runs(q: np.ndarray, a: np.ndarray, b: np.ndarray, cl: np.ndarray,
+                seg_lo: np.ndarray, seg_hi: np.ndarray, run_size: np.ndarray) -> np.ndarray:
+    """Which candidate runs ``q[a..b]`` (rows of one window) are ghost copies of the surface.
+
+    ``cl`` is the cliff level per point, ``seg_lo``/``seg_hi`` each point's window bounds,
+    ``run_size`` the points of each run. Shared by the per-line and the batched ghost test.
+    """
+    k_max = _CHAIN_REACH
+    pa, pb, pl, pr = q[a], q[b], q[a - 1], q[b + 1]
+    j_in, j_out = pa - pl, pr - pb
+    n_in = np.linalg.norm(j_in, axis=1)
+    n_out = np.linalg.norm(j_out, axis=1)
+    chord = pr - pl
+    n_chord = np.linalg.norm(chord, axis=1)
+    run = pb - pa
+    n_run = np.linalg.norm(run, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        # Opposite: each cliff is the shift along the ray plus one step along the line,
+        # so the two are 120 deg or more apart when the shift is at least two steps.
+        ok = _dot_rows(j_in, j_out) < -0.5 * n_in * n_out
+        ok &= (n_in < 2.0 * n_out) & (n_out < 2.0 * n_in)  # similar
+        ok &= (n_in > cl[a - 1]) & (n_out > cl[b])  # cliffs
+        # The run fills the gap: a copy of the missing surface, about as long.
+        step = 0.5 * (cl[a - 1] + cl[b + 1])
+        ok &= np.abs(n_chord - n_run - step) <= step + 0.05 * n_run
+        ok &= _dot_rows(run, chord) > 0.95 * n_run * n_chord
+        u = chord / n_chord[:, None]
+
+        def along(q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
+            dq = q1 - q0
+            return _dot_rows(dq, u) > 0.7 * np.linalg.norm(dq, axis=1)
+
+        # The surface on either side runs along the chord, and so do the run's ends.
+        lo = np.maximum(a - 1 - k_max, seg_lo[a])
+        hi = np.minimum(b + 1 + k_max, seg_hi[b])
+        ok &= (lo < a - 1) & (hi > b + 1)
+        ok &= along(q[lo], pl) & along(pr, q[hi])
+        s = np.minimum(k_max, run_size - 1)
+        ok &= along(pa, q[a + s]) & along(q[b - s], pb)
+    return ok
+
+
 def _ghost_mask(p: np.ndarray, cliff: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Points of an ordered line that lie off the line's surface: a second layer, or spikes.
 
@@ -322,7 +429,6 @@ def _ghost_mask(p: np.ndarray, cliff: np.ndarray) -> tuple[np.ndarray, np.ndarra
     ends = np.concatenate([starts[1:] - 1, [mq - 1]])
     seg_lo, seg_hi = starts[seg], ends[seg]
     k_max = _CHAIN_REACH
-    j = np.arange(mq)
     dist = np.full((k_max, mq), np.inf)
     back = np.full((k_max, mq), np.inf)
     for k in range(1, k_max + 1):
@@ -333,92 +439,15 @@ def _ghost_mask(p: np.ndarray, cliff: np.ndarray) -> tuple[np.ndarray, np.ndarra
         dk[seg[k:] != seg[:-k]] = np.inf  # no link between windows
         dist[k - 1, :mq - k] = dk
         back[k - 1, k:] = dk
-    fk = np.argmin(dist, axis=0)
-    fwd = j + fk + 1
-    fd = dist[fk, j]
-    bwd = j - np.argmin(back, axis=0) - 1
-    fwd_c = np.minimum(fwd, mq - 1)
-    link = (fd <= cl) & (fwd < mq) & (bwd[fwd_c] == j)
-    # A chain is a path (one link out, one in, at most): its head is found by pointer
-    # doubling along the links back, and numbers it.
-    src = np.flatnonzero(link)
-    root = np.arange(mq)
-    root[fwd_c[src]] = src
-    for _ in range(max(1, int(mq).bit_length())):
-        nxt = root[root]
-        if np.array_equal(nxt, root):
-            break
-        root = nxt
-    is_head = root == j
-    lab = (np.cumsum(is_head) - 1)[root]
-    n_lab = int(np.count_nonzero(is_head))
-    size = np.bincount(lab, minlength=n_lab)
-    first = np.flatnonzero(is_head)
-    last = np.zeros(n_lab, dtype=np.int64)
-    tails = np.flatnonzero(~link)
-    last[lab[tails]] = tails
-    has_before = first > seg_lo[first]
-    has_after = last < seg_hi[last]
-    before = lab[np.maximum(first - 1, 0)]
-    after = lab[np.minimum(last + 1, mq - 1)]
-
-    # Distance of each point to the nearest point of another chain within the reach.
-    other = np.full(mq, np.inf)
-    for k in range(1, k_max + 1):
-        jj = np.minimum(j + k, mq - 1)
-        other = np.minimum(other, np.where(lab[jj] != lab, dist[k - 1], np.inf))
-        jj = np.maximum(j - k, 0)
-        other = np.minimum(other, np.where(lab[jj] != lab, back[k - 1], np.inf))
-    # Interleaved: most points have another chain's point within the reach; far: most of
-    # those are beyond the cliff level from it.
-    near_pt = np.isfinite(other)
-    near = np.bincount(lab, weights=near_pt, minlength=n_lab)
-    far = np.bincount(lab, weights=near_pt & (other > cl), minlength=n_lab)
-    far = (near >= 0.5 * size) & (far >= 0.5 * near)
-    contiguous = size == last - first + 1
-    # Interleaved with a larger chain that runs on beyond it: that one is the surface.
-    covered = (has_before & (last[before] > first) & (size[before] >= size)) | (
-        has_after & (first[after] < last) & (size[after] >= size))
-    bad = covered & ~contiguous & far
-    bridged = has_before & has_after & (before == after) & (size[before] >= size) & far
-    short = bridged & contiguous
+    (lab, size, first, last, bad, short, has_before, has_after, before, after, bridged,
+     contiguous) = _chains(dist, back, cl, seg_lo, seg_hi)
 
     # Contiguous runs between opposite cliffs whose outer neighbours agree.
     cand = np.flatnonzero(has_before & has_after & ~bridged & ~bad & (before != after)
                           & contiguous & (size <= min(_MAX_GHOST_RUN, m // 2)) & (size >= 2))
     if cand.size:
         a, b = first[cand], last[cand]
-        pa, pb, pl, pr = q[a], q[b], q[a - 1], q[b + 1]
-        j_in, j_out = pa - pl, pr - pb
-        n_in = np.linalg.norm(j_in, axis=1)
-        n_out = np.linalg.norm(j_out, axis=1)
-        chord = pr - pl
-        n_chord = np.linalg.norm(chord, axis=1)
-        run = pb - pa
-        n_run = np.linalg.norm(run, axis=1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            # Opposite: each cliff is the shift along the ray plus one step along the line,
-            # so the two are 120 deg or more apart when the shift is at least two steps.
-            ok = _dot_rows(j_in, j_out) < -0.5 * n_in * n_out
-            ok &= (n_in < 2.0 * n_out) & (n_out < 2.0 * n_in)  # similar
-            ok &= (n_in > cl[a - 1]) & (n_out > cl[b])  # cliffs
-            # The run fills the gap: a copy of the missing surface, about as long.
-            step = 0.5 * (cl[a - 1] + cl[b + 1])
-            ok &= np.abs(n_chord - n_run - step) <= step + 0.05 * n_run
-            ok &= _dot_rows(run, chord) > 0.95 * n_run * n_chord
-            u = chord / n_chord[:, None]
-
-            def along(q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
-                dq = q1 - q0
-                return _dot_rows(dq, u) > 0.7 * np.linalg.norm(dq, axis=1)
-
-            # The surface on either side runs along the chord, and so do the run's ends.
-            lo = np.maximum(a - 1 - k_max, seg_lo[a])
-            hi = np.minimum(b + 1 + k_max, seg_hi[b])
-            ok &= (lo < a - 1) & (hi > b + 1)
-            ok &= along(q[lo], pl) & along(pr, q[hi])
-            s = np.minimum(k_max, size[cand] - 1)
-            ok &= along(pa, q[a + s]) & along(q[b - s], pb)
+        ok = _ghost_runs(q, a, b, cl, seg_lo, seg_hi, size[cand])
         bad[cand[ok]] = True
     ghost[sub] = bad[lab]
     spike[sub] = short[lab]
@@ -913,7 +942,6 @@ def _ghost_masks(p: np.ndarray, x: np.ndarray, off: np.ndarray, cliff: np.ndarra
     ends = np.concatenate([starts[1:] - 1, [mq - 1]])
     seg_lo, seg_hi = starts[seg], ends[seg]
     k_max = _CHAIN_REACH
-    j = np.arange(mq)
     dist = np.full((k_max, mq), np.inf)
     back = np.full((k_max, mq), np.inf)
     for k in range(1, k_max + 1):
@@ -923,81 +951,15 @@ def _ghost_masks(p: np.ndarray, x: np.ndarray, off: np.ndarray, cliff: np.ndarra
         dk[seg[k:] != seg[:-k]] = np.inf
         dist[k - 1, :mq - k] = dk
         back[k - 1, k:] = dk
-    fk = np.argmin(dist, axis=0)
-    fwd = j + fk + 1
-    fd = dist[fk, j]
-    bwd = j - np.argmin(back, axis=0) - 1
-    fwd_c = np.minimum(fwd, mq - 1)
-    link = (fd <= cl) & (fwd < mq) & (bwd[fwd_c] == j)
-    src = np.flatnonzero(link)
-    root = np.arange(mq)
-    root[fwd_c[src]] = src
-    for _ in range(max(1, int(mq).bit_length())):
-        nxt = root[root]
-        if np.array_equal(nxt, root):
-            break
-        root = nxt
-    is_head = root == j
-    lab = (np.cumsum(is_head) - 1)[root]
-    n_lab = int(np.count_nonzero(is_head))
-    size = np.bincount(lab, minlength=n_lab)
-    first = np.flatnonzero(is_head)
-    last = np.zeros(n_lab, dtype=np.int64)
-    tails = np.flatnonzero(~link)
-    last[lab[tails]] = tails
-    has_before = first > seg_lo[first]
-    has_after = last < seg_hi[last]
-    before = lab[np.maximum(first - 1, 0)]
-    after = lab[np.minimum(last + 1, mq - 1)]
-    other = np.full(mq, np.inf)
-    for k in range(1, k_max + 1):
-        jj = np.minimum(j + k, mq - 1)
-        other = np.minimum(other, np.where(lab[jj] != lab, dist[k - 1], np.inf))
-        jj = np.maximum(j - k, 0)
-        other = np.minimum(other, np.where(lab[jj] != lab, back[k - 1], np.inf))
-    near_pt = np.isfinite(other)
-    near = np.bincount(lab, weights=near_pt, minlength=n_lab)
-    far = np.bincount(lab, weights=near_pt & (other > cl), minlength=n_lab)
-    far = (near >= 0.5 * size) & (far >= 0.5 * near)
-    contiguous = size == last - first + 1
-    covered = (has_before & (last[before] > first) & (size[before] >= size)) | (
-        has_after & (first[after] < last) & (size[after] >= size))
-    bad = covered & ~contiguous & far
-    bridged = has_before & has_after & (before == after) & (size[before] >= size) & far
-    short = bridged & contiguous
+    (lab, size, first, last, bad, short, has_before, has_after, before, after, bridged,
+     contiguous) = _chains(dist, back, cl, seg_lo, seg_hi)
     longest = np.minimum(_MAX_GHOST_RUN, lengths[sub_line[first]] // 2)
     cand = np.flatnonzero(has_before & has_after & ~bridged & ~bad & (before != after)
                           & contiguous & (size <= longest) & (size >= 2))
     if cand.size:
         qr = p[sub]  # rows: the candidate tests are made on (k, 3) rows as in _ghost_mask
         a, b = first[cand], last[cand]
-        pa, pb, pl, pr = qr[a], qr[b], qr[a - 1], qr[b + 1]
-        j_in, j_out = pa - pl, pr - pb
-        n_in = np.linalg.norm(j_in, axis=1)
-        n_out = np.linalg.norm(j_out, axis=1)
-        chord = pr - pl
-        n_chord = np.linalg.norm(chord, axis=1)
-        run = pb - pa
-        n_run = np.linalg.norm(run, axis=1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            ok = _dot_rows(j_in, j_out) < -0.5 * n_in * n_out
-            ok &= (n_in < 2.0 * n_out) & (n_out < 2.0 * n_in)
-            ok &= (n_in > cl[a - 1]) & (n_out > cl[b])
-            step = 0.5 * (cl[a - 1] + cl[b + 1])
-            ok &= np.abs(n_chord - n_run - step) <= step + 0.05 * n_run
-            ok &= _dot_rows(run, chord) > 0.95 * n_run * n_chord
-            u = chord / n_chord[:, None]
-
-            def along(q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
-                dq = q1 - q0
-                return _dot_rows(dq, u) > 0.7 * np.linalg.norm(dq, axis=1)
-
-            lo = np.maximum(a - 1 - k_max, seg_lo[a])
-            hi = np.minimum(b + 1 + k_max, seg_hi[b])
-            ok &= (lo < a - 1) & (hi > b + 1)
-            ok &= along(qr[lo], pl) & along(pr, qr[hi])
-            s = np.minimum(k_max, size[cand] - 1)
-            ok &= along(pa, qr[a + s]) & along(qr[b - s], pb)
+        ok = _ghost_runs(qr, a, b, cl, seg_lo, seg_hi, size[cand])
         bad[cand[ok]] = True
     ghost[sub] = bad[lab]
     spike[sub] = short[lab]
