@@ -494,6 +494,20 @@ class LineCleanStats:
                 "ghost": self.ghosts}
 
 
+def _check_line_options(spike_sigma: float, spike_spacing: float, spike_window: int,
+                        gap_factor: float, min_fragment: int, ghost_spacing: float) -> None:
+    """Raise ValueError naming the first per-line cleaning option out of its range."""
+    _check_positive("spike_sigma", spike_sigma)
+    _check_positive("spike_spacing", spike_spacing)
+    _check_positive("gap_factor", gap_factor)
+    _check_positive("ghost_spacing", ghost_spacing)
+    if not (isinstance(spike_window, (int, np.integer)) and spike_window >= 3
+            and spike_window % 2 == 1):
+        raise ValueError(f"spike_window must be an odd integer >= 3, got {spike_window}")
+    if not (isinstance(min_fragment, (int, np.integer)) and min_fragment >= 1):
+        raise ValueError(f"min_fragment must be an integer >= 1, got {min_fragment}")
+
+
 def clean_line_mask(
     points: np.ndarray,
     *,
@@ -512,15 +526,8 @@ def clean_line_mask(
     stats : LineCleanStats
     """
     pts = _as_points(points)
-    _check_positive("spike_sigma", spike_sigma)
-    _check_positive("spike_spacing", spike_spacing)
-    _check_positive("gap_factor", gap_factor)
-    _check_positive("ghost_spacing", ghost_spacing)
-    if not (isinstance(spike_window, (int, np.integer)) and spike_window >= 3
-            and spike_window % 2 == 1):
-        raise ValueError(f"spike_window must be an odd integer >= 3, got {spike_window}")
-    if not (isinstance(min_fragment, (int, np.integer)) and min_fragment >= 1):
-        raise ValueError(f"min_fragment must be an integer >= 1, got {min_fragment}")
+    _check_line_options(spike_sigma, spike_spacing, spike_window, gap_factor, min_fragment,
+                        ghost_spacing)
 
     n = pts.shape[0]
     finite = finite_rows(pts) if n else np.zeros(0, dtype=bool)
@@ -1169,15 +1176,8 @@ def clean_lines(
     stats : LineBatchStats, one entry per line
     """
     pts = _as_points(points)
-    _check_positive("spike_sigma", spike_sigma)
-    _check_positive("spike_spacing", spike_spacing)
-    _check_positive("gap_factor", gap_factor)
-    _check_positive("ghost_spacing", ghost_spacing)
-    if not (isinstance(spike_window, (int, np.integer)) and spike_window >= 3
-            and spike_window % 2 == 1):
-        raise ValueError(f"spike_window must be an odd integer >= 3, got {spike_window}")
-    if not (isinstance(min_fragment, (int, np.integer)) and min_fragment >= 1):
-        raise ValueError(f"min_fragment must be an integer >= 1, got {min_fragment}")
+    _check_line_options(spike_sigma, spike_spacing, spike_window, gap_factor, min_fragment,
+                        ghost_spacing)
     if batch_points < 1:
         raise ValueError(f"batch_points must be >= 1, got {batch_points}")
     n = pts.shape[0]
