@@ -442,3 +442,12 @@ def test_running_median_of_five_matches_ndimage(n, ties):
         assert np.array_equal(_running_median(x, 5),
                               ndimage.median_filter(x, size=5, mode="nearest"))
     assert _running_median(np.zeros(0), 5).size == 0
+
+
+def test_sorted_unique_is_numpys_unique():
+    from damage_inspection.cleaning import _sorted_unique
+
+    rng = np.random.default_rng(3)
+    for values in (rng.integers(0, 1000, 5000), rng.integers(-5, 5, 7), np.zeros(0, np.int64),
+                   np.array([4]), np.array([2, 2, 2])):
+        assert np.array_equal(_sorted_unique(values), np.unique(values))

@@ -71,7 +71,19 @@ def _subsample_indices(n: int, m: int, rng: np.random.Generator) -> np.ndarray:
     ``Generator.choice`` without replacement is far slower on 10 M points)."""
     if n <= m:
         return np.arange(n)
-    return np.unique(rng.integers(0, n, m))
+    return _sorted_unique(rng.integers(0, n, m))
+
+
+def _sorted_unique(values: np.ndarray) -> np.ndarray:
+    """``np.unique`` of a 1-D integer array by a sort (NumPy 2's hashed unique is ~50 times
+    slower on the 20 k-200 k samples drawn here)."""
+    v = np.sort(values)
+    if v.size < 2:
+        return v
+    keep = np.empty(v.size, dtype=bool)
+    keep[0] = True
+    np.not_equal(v[1:], v[:-1], out=keep[1:])
+    return v[keep]
 
 
 def finite_rows(points: np.ndarray) -> np.ndarray:
@@ -1335,7 +1347,7 @@ def _fill_fraction(inliers: np.ndarray, normal: np.ndarray) -> float:
     lo, hi = np.percentile(uv, [2.0, 98.0], axis=0)
     cells = np.floor((uv - lo) / np.maximum(hi - lo, 1e-12) * side).astype(np.int64)
     ok = ((cells >= 0) & (cells < side)).all(axis=1)
-    occupied = np.unique(cells[ok, 0] * side + cells[ok, 1]).size
+    occupied = _sorted_unique(cells[ok, 0] * side + cells[ok, 1]).size
     return occupied / float(side * side)
 
 
@@ -1490,8 +1502,8 @@ def _auto_voxel(sample: np.ndarray, n_total: int, target: float) -> float:
     if diag <= 0.0:
         return 1e-3
     trial = diag / 64.0
-    cells = np.unique(np.floor((sample - sample.min(axis=0)) / trial).astype(np.int64)
-                      @ np.array([1 << 42, 1 << 21, 1], dtype=np.int64)).size
+    cells = _sorted_unique(np.floor((sample - sample.min(axis=0)) / trial).astype(np.int64)
+                           @ np.array([1 << 42, 1 << 21, 1], dtype=np.int64)).size
     # A surface crosses about 1.5 cells per cell-area on average (oblique crossings).
     area = cells * trial * trial / 1.5
     return float(math.sqrt(target * area / max(n_total, 1)))
