@@ -215,13 +215,24 @@ def test_damaged_slices_over_plain_noise_give_no_range_but_a_warning():
     assert len(warnings) == 1 and "20 slices labelled damaged show no deviation" in warnings[0]
 
 
-def test_a_shallow_damage_below_tolerance_is_found_inside_the_damaged_slices():
-    # 80 um: under the 120 um tolerance floor, but far above the map noise. Inside the slices
-    # the classifier marks the core level drops to the inside floor: the map's region stands.
-    shallow = Dent(0.012, 2.0, 8e-5, 1.5e-3, 2e-3)
-    m = scan([shallow], seed=26, n=600_000)
+#: 80 um deep: under the 120 um tolerance floor, but far above the map noise.
+SHALLOW = Dent(0.012, 2.0, 8e-5, 1.5e-3, 2e-3)
+
+
+@pytest.fixture(scope="module")
+def shallow_map():
+    """The shallow dent's map and the classifier's slices over it (z 10.5-13.5 mm)."""
+    m = scan([SHALLOW], seed=26, n=600_000)
     prob = np.zeros(m.n_slices)
     prob[(m.z_centers > 0.0105) & (m.z_centers < 0.0135)] = 1.0
+    return m, prob
+
+
+def test_a_shallow_damage_below_tolerance_is_found_inside_the_damaged_slices(shallow_map):
+    # Inside the slices the classifier marks, the core level drops to the inside floor: the
+    # map's region stands.
+    m, prob = shallow_map
+    shallow = SHALLOW
     warnings: list[str] = []
     (rng,) = extract_ranges(m, prob, warnings=warnings)
     assert rng.kind == report.DENT
@@ -236,11 +247,8 @@ def test_a_shallow_damage_below_tolerance_is_found_inside_the_damaged_slices():
     assert extract_ranges(m, np.zeros(m.n_slices)) == []
 
 
-def test_one_level_everywhere_falls_back_to_the_classifiers_slices():
-    shallow = Dent(0.012, 2.0, 8e-5, 1.5e-3, 2e-3)
-    m = scan([shallow], seed=26, n=600_000)
-    prob = np.zeros(m.n_slices)
-    prob[(m.z_centers > 0.0105) & (m.z_centers < 0.0135)] = 1.0
+def test_one_level_everywhere_falls_back_to_the_classifiers_slices(shallow_map):
+    m, prob = shallow_map
     warnings: list[str] = []
     (rng,) = extract_ranges(m, prob, inside_min_tolerance=None, warnings=warnings)
     assert abs(rng.z_start - 0.0105) <= 1e-4 and abs(rng.z_end - 0.0135) <= 1e-4
