@@ -36,6 +36,7 @@ import math
 
 import numpy as np
 from scipy import ndimage
+from scipy.cluster.hierarchy import DisjointSet
 
 from . import report
 from .slicing import DeviationMap
@@ -468,7 +469,7 @@ def _join_lines(labels: np.ndarray, signs: np.ndarray, hit: np.ndarray, damaged:
             continue
         geo = _piece_axes(labels, ids, dmap)
         keys = sorted((k for k in geo if geo[k][3] >= LINE_ASPECT), key=lambda k: geo[k][4])
-        root = {k: k for k in keys}
+        pieces = DisjointSet(keys)
         for i, a in enumerate(keys):
             ca, xa, la, _, a0, a1 = geo[a]
             for b in keys[i + 1:]:
@@ -483,22 +484,13 @@ def _join_lines(labels: np.ndarray, signs: np.ndarray, hit: np.ndarray, damaged:
                 (_, end), (start, _) = sorted(((a0, a1), (b0, b1)))
                 if np.count_nonzero(~damaged[end + 1:start]) > EDGE_SLICES:
                     continue
-                ra, rb = _root(root, a), _root(root, b)
-                root[rb] = ra
+                pieces.merge(a, b)
         for k in keys:
-            top = _root(root, k)
+            top = pieces[k]
             if top != k:
                 labels[labels == k] = top
                 hit[k] = False
     return labels, hit
-
-
-def _root(parent: dict[int, int], k: int) -> int:
-    """Union-find root of ``k`` (path halving)."""
-    while parent[k] != k:
-        parent[k] = parent[parent[k]]
-        k = parent[k]
-    return k
 
 
 def _refine_z(rng: report.DamageRange, dmap: DeviationMap, norm: np.ndarray,
