@@ -76,6 +76,21 @@ def test_nonfinite_counted_and_dropped_on_request() -> None:
     assert not info.zero_copy
 
 
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_one_nonfinite_among_many_and_huge_finite_values(bad: float) -> None:
+    # One bad coordinate is found by the fast whole-cloud check; a finite cloud whose sum
+    # overflows (values near float32's max) is counted exactly, row by row, and has none.
+    pts = np.random.default_rng(1).random((10_000, 3), dtype=np.float32)
+    pts[7777, 2] = bad
+    _, info = cloud_to_xyz(xyz_to_cloud(pts, "f", 0))
+    assert info.n_nonfinite == 1
+    huge = np.full((100, 3), np.finfo(np.float32).max, dtype=np.float32)
+    huge[::2] *= -1
+    huge[:50] = np.finfo(np.float32).max
+    _, info = cloud_to_xyz(xyz_to_cloud(huge, "f", 0))
+    assert info.n_nonfinite == 0
+
+
 def test_empty_cloud_is_not_an_error() -> None:
     out, info = cloud_to_xyz(PointCloud2())  # no fields at all
     assert out.shape == (0, 3) and info.n_points == 0 and info.warnings

@@ -164,6 +164,11 @@ def cloud_to_xyz(msg: Any, *, drop_nonfinite: bool = False) -> tuple[np.ndarray,
                 offset=off, strides=(row_step, point_step),
             )  # fmt: skip
             points[:, i] = col.reshape(n)
+    # A NaN or Inf anywhere makes the sum non-finite: one fast pass settles the usual case (an
+    # overflowing sum only sends a finite cloud down the exact row-wise count).
+    if np.isfinite(np.add.reduce(points.reshape(-1), dtype=np.float64)):
+        info.n_nonfinite = 0
+        return points, info
     finite = np.isfinite(points).all(axis=1)
     info.n_nonfinite = int(n - np.count_nonzero(finite))
     if info.n_nonfinite and drop_nonfinite:
