@@ -1257,6 +1257,9 @@ def _plane_ransac(
     t2 = (0.25 * threshold) ** 2
     # Hypotheses are scored on a few thousand points; the winner is polished on all of them.
     score = sample[rng.integers(0, m, 3000)] if m > 3000 else sample
+    # Scored in float32 (about the centroid: nm of round-off against a threshold of 0.2 mm),
+    # half the memory traffic of the (points x hypotheses) distance block.
+    score = score.astype(np.float32)
     chunk = max(1, min(iterations, 2_000_000 // score.shape[0]))
     for start in range(0, iterations, chunk):
         k = min(chunk, iterations - start)
@@ -1273,8 +1276,10 @@ def _plane_ransac(
             continue
         normals = normals[ok] / norm[ok, None]
         offsets = (normals * a[ok]).sum(axis=1)
-        dist = score @ normals.T - offsets
-        cost = np.minimum(dist * dist, t2).sum(axis=0)
+        dist = score @ normals.T.astype(np.float32)
+        dist -= offsets.astype(np.float32)
+        np.multiply(dist, dist, out=dist)
+        cost = np.minimum(dist, np.float32(t2), out=dist).sum(axis=0, dtype=np.float64)
         j = int(np.argmin(cost))
         if cost[j] < best_cost:
             best_cost, best = float(cost[j]), (normals[j], float(offsets[j]))
