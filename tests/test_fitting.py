@@ -7,7 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from damage_inspection.fitting import CylinderFit, FailedFit, fit_cylinder
+from damage_inspection.fitting import (
+    CylinderFit,
+    FailedFit,
+    estimate_cylinder,
+    finish_cylinder,
+    fit_cylinder,
+    fit_sample,
+)
 from damage_inspection.frames import PartFrame, canonical_axis
 from damage_inspection.report import PartEstimate
 
@@ -373,3 +380,52 @@ def test_refinement_jacobian_matches_finite_differences():
         step[k] = 1e-7
         numeric[:, k] = (model.fun(x + step) - model.fun(x - step)) / 2e-7
     np.testing.assert_allclose(jac, numeric, atol=1e-7)
+
+
+@pytest.mark.parametrize(("n", "max_points", "step"), [(10, 200, 1), (1000, 200, 5),
+                                                       (1001, 200, 6), (7, 1, 7)])
+def test_fit_sample_is_an_even_stride_view(n, max_points, step):
+    pts = np.arange(3 * n, dtype=np.float32).reshape(n, 3)
+    sample = fit_sample(pts, max_points)
+    assert sample.shape[0] <= max_points
+    np.testing.assert_array_equal(sample, pts[::step])
+    assert np.shares_memory(sample, pts)
+    with pytest.raises(ValueError, match="max_points"):
+        fit_sample(pts, 0)
+
+
+def test_axis_from_a_stride_and_completion_on_all_points():
+    pts, axis, bottom = make_cylinder(3, n=200_000, arc_deg=200.0)
+    full = fit_cylinder(pts, 1)
+    estimate = estimate_cylinder(fit_sample(pts, 20_000), 1)
+    assert estimate
+    fit = finish_cylinder(estimate, pts)
+    # A tenth of the points finds the same axis and radius to well inside the noise ...
+    assert abs(fit.radius - full.radius) < 1e-6
+    assert axis_error_deg(fit, canonical_axis(full.axis)) < 0.01
+    # ... and the completion over every point gives the whole scan's extent and counts.
+    assert abs(fit.length - full.length) < 2e-6
+    assert abs(fit.inlier_count - full.inlier_count) < 0.002 * full.point_count
+    assert fit.point_count == pts.shape[0] and fit.inlier_mask.shape == (pts.shape[0],)
+    z, _, _ = fit.frame.to_cylindrical(pts[fit.inlier_mask])
+    assert abs(z.min()) < 1e-9 and abs(z.max() - fit.length) < 1e-9
+    # fit_cylinder is exactly the two steps on the same points.
+    again = finish_cylinder(estimate_cylinder(pts, 1), pts)
+    assert again.radius == full.radius and again.length == full.length
+    np.testing.assert_array_equal(again.origin, full.origin)
+
+
+def test_completion_checks_every_point_not_only_the_stride():
+    # The axis estimate of a part, completed on a cloud where the part is a small share (a
+    # scan dominated by clutter): the share check over every point refuses it.
+    pts, _, _ = make_cylinder(4, n=20_000, dent_depth=0.0, outlier_fraction=0.0)
+    estimate = estimate_cylinder(pts, 0)
+    assert estimate
+    clutter = np.random.default_rng(4).uniform(-0.3, 0.3, (200_000, 3))
+    fit = finish_cylinder(estimate, np.concatenate([pts, clutter]))
+    assert not fit and "explains only" in fit.reason
+    assert not finish_cylinder(estimate, np.full((5, 3), np.nan))
+    with pytest.raises(ValueError, match="min_arc"):
+        finish_cylinder(estimate, pts, min_arc=0.0)
+    with pytest.raises(ValueError, match="shape"):
+        finish_cylinder(estimate, pts[:, :2])

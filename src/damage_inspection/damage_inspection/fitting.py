@@ -18,8 +18,10 @@ The thesis (5.2.1) needed a hand-drawn region of interest before MATLAB's ``pcfi
    length, RMS residual and form error; the inlier share that must reach
    ``min_inlier_fraction`` counts the flat end faces normal to the axis as part of the part.
 
-Steps 1-3 see at most ``pool_size + refine_size`` points whatever the scan's size; step 4 is
-the only pass over every point.
+Steps 1-3 (:func:`estimate_cylinder`) see at most ``pool_size + refine_size`` points whatever
+the scan's size, drawn from an even stride of the scan (:func:`fit_sample`) in the pipeline;
+step 4 (:func:`finish_cylinder`) is the only pass over every point. The two run apart in the
+node suite: the fitter starts on the stride the cleaner sends ahead of the whole cloud.
 
 Units are metres and radians.
 """
@@ -38,6 +40,8 @@ from .frames import PartFrame, canonical_axis
 from .report import PartEstimate
 
 _MAD_TO_SIGMA = 1.4826
+#: Points the axis is found on at most (:func:`fit_sample`); steps 1-3 subsample it further.
+FIT_SAMPLE_POINTS = 200_000
 
 
 @dataclass(frozen=True)
@@ -50,6 +54,23 @@ class FailedFit:
 
     def __bool__(self) -> bool:
         return False
+
+
+@dataclass(frozen=True)
+class CylinderEstimate:
+    """Axis, radius and noise of the dominant cylinder, from steps 1-3 (truthy).
+
+    Found on a sample of the scan (:func:`estimate_cylinder`); :func:`finish_cylinder` completes
+    it over every point. Measurement frame, metres.
+    """
+
+    centre: np.ndarray
+    axis: np.ndarray
+    radius: float
+    noise: float
+
+    def __bool__(self) -> bool:
+        return True
 
 
 @dataclass
@@ -513,6 +534,10 @@ def fit_cylinder(
 ) -> CylinderFit | FailedFit:
     """Find the dominant cylinder in a point cloud and fit it robustly.
 
+    :func:`estimate_cylinder` (steps 1-3), then :func:`finish_cylinder` (step 4). A caller
+    that has a sample of the scan before the whole of it (a node) may run the two apart, the
+    first on :func:`fit_sample`.
+
     Parameters
     ----------
     points : (N, 3) float, metres; non-finite rows are ignored
@@ -546,6 +571,56 @@ def fit_cylinder(
     -------
     CylinderFit, or FailedFit (falsy) with the reason when no cylinder is found.
     """
+    estimate = estimate_cylinder(
+        points, rng, threshold=threshold, min_points=min_points,
+        max_radius=max_radius, inlier_sigma=inlier_sigma, max_noise_ratio=max_noise_ratio,
+        pool_size=pool_size,
+        seed_count=seed_count, neighbours=neighbours, hypotheses=hypotheses,
+        eval_size=eval_size, refine_size=refine_size)
+    if not estimate:
+        return estimate
+    return finish_cylinder(estimate, points, min_inlier_fraction=min_inlier_fraction,
+                           min_arc=min_arc, inlier_sigma=inlier_sigma,
+                           return_mask=return_mask)
+
+
+def fit_sample(points: np.ndarray, max_points: int = FIT_SAMPLE_POINTS) -> np.ndarray:
+    """The rows of a scan that the axis is found on: an even stride of at most ``max_points``.
+
+    A view (no copy). Scan order is line by line, so a stride keeps every line. The cleaner
+    sends it to the fitter ahead of the whole cloud; ``detect`` takes the same rows.
+    """
+    if max_points < 1:
+        raise ValueError(f"max_points must be >= 1, got {max_points}")
+    n = np.asarray(points).shape[0]
+    return points[:: max(1, -(-n // max_points))]
+
+
+def estimate_cylinder(
+    points: np.ndarray,
+    rng: np.random.Generator | int | None = None,
+    *,
+    threshold: float | None = None,
+    min_points: int = 30,
+    max_radius: float | None = None,
+    inlier_sigma: float = 3.0,
+    max_noise_ratio: float = 5.0,
+    pool_size: int = 100_000,
+    seed_count: int = 2_000,
+    neighbours: int = 16,
+    hypotheses: int = 1_500,
+    eval_size: int = 4_000,
+    refine_size: int = 60_000,
+) -> CylinderEstimate | FailedFit:
+    """Steps 1-3 of the module docstring: the axis, radius and noise of the dominant cylinder.
+
+    Parameters as :func:`fit_cylinder`; every step works on subsamples of ``points``, so a
+    sample of the scan (:func:`fit_sample`) gives the axis as well as the whole scan does.
+
+    Returns
+    -------
+    CylinderEstimate, or FailedFit (falsy) with the reason.
+    """
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3), got {pts.shape}")
@@ -553,10 +628,6 @@ def fit_cylinder(
         raise ValueError(f"threshold must be > 0 m or None, got {threshold}")
     if min_points < 10:
         raise ValueError(f"min_points must be >= 10, got {min_points}")
-    if not 0.0 < min_inlier_fraction <= 1.0:
-        raise ValueError(f"min_inlier_fraction must be in (0, 1], got {min_inlier_fraction}")
-    if not 0.0 < min_arc <= 2 * np.pi:
-        raise ValueError(f"min_arc must be in (0, 2*pi] rad, got {min_arc}")
     if max_radius is not None and not (np.isfinite(max_radius) and max_radius > 0):
         raise ValueError(f"max_radius must be > 0 m or None, got {max_radius}")
     if not inlier_sigma > 0:
@@ -686,11 +757,46 @@ def fit_cylinder(
             n_total,
         )
 
+    return CylinderEstimate(centre=centre + centroid, axis=canonical_axis(axis),
+                            radius=float(radius), noise=float(sigma))
+
+
+def finish_cylinder(
+    estimate: CylinderEstimate,
+    points: np.ndarray,
+    *,
+    min_inlier_fraction: float = 0.25,
+    min_arc: float = math.radians(30.0),
+    inlier_sigma: float = 3.0,
+    return_mask: bool = True,
+) -> CylinderFit | FailedFit:
+    """Step 4 of the module docstring over every point of the scan: the fit, or why not.
+
+    Parameters as :func:`fit_cylinder`; ``estimate`` from :func:`estimate_cylinder`.
+    """
+    if not 0.0 < min_inlier_fraction <= 1.0:
+        raise ValueError(f"min_inlier_fraction must be in (0, 1], got {min_inlier_fraction}")
+    if not 0.0 < min_arc <= 2 * np.pi:
+        raise ValueError(f"min_arc must be in (0, 2*pi] rad, got {min_arc}")
+    if not inlier_sigma > 0:
+        raise ValueError(f"inlier_sigma must be > 0, got {inlier_sigma}")
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {pts.shape}")
+    if not np.issubdtype(pts.dtype, np.floating):
+        pts = pts.astype(np.float64)
+    n_total = pts.shape[0]
+    finite = finite_rows(pts)
+    n_finite = int(np.count_nonzero(finite))
+    if n_finite == 0:
+        return FailedFit("too few points: 0 finite", n_total)
+    finite_idx = np.flatnonzero(finite) if n_finite < n_total else None
+    centre, axis, radius = estimate.centre, estimate.axis, estimate.radius
+    sigma = estimate.noise
     # Residuals of all points, in the cloud's own precision (float32 for a scan: a few nm of
     # round-off on coordinates relative to the axis, half the time of float64).
     all_pts = pts if finite_idx is None else pts[finite_idx]
-    axis = canonical_axis(axis)
-    z_all, _, rho_all = PartFrame(centre + centroid, axis).to_cylindrical(
+    z_all, _, rho_all = PartFrame(centre, axis).to_cylindrical(
         all_pts, dtype=None, angle=False)
     res_all = rho_all - rho_all.dtype.type(radius)
     thr = inlier_sigma * sigma
@@ -701,7 +807,7 @@ def fit_cylinder(
     inl[np.flatnonzero(inl)[~in_run]] = False
     z_in = z_in[in_run]
     # Part frame per frames.py: the origin moves to the lowest axial coordinate of the inliers.
-    frame = PartFrame(centre + centroid, axis)
+    frame = PartFrame(centre, axis)
     if z_in.size:
         frame = PartFrame(frame.origin + float(z_in.min()) * axis, axis)
     inl_pts = all_pts[np.flatnonzero(inl)[:: max(1, z_in.size // 50_000)]]

@@ -24,7 +24,14 @@ from damage_inspection.cleaning import (
     clipped_band,
 )
 from damage_inspection.end_faces import end_face_mask, seated_fit
-from damage_inspection.fitting import CylinderFit, FailedFit, fit_cylinder
+from damage_inspection.fitting import (
+    CylinderEstimate,
+    CylinderFit,
+    FailedFit,
+    estimate_cylinder,
+    finish_cylinder,
+    fit_sample,
+)
 from damage_inspection.frames import PartFrame
 from damage_inspection.ranges import extract_ranges
 from damage_inspection.report import DamageRange, DamageReportData, PartEstimate
@@ -139,10 +146,29 @@ def fit_stage(
 ) -> CylinderFit | FailedFit:
     """The nominal cylinder, found without a region of interest (falsy when there is none).
 
+    :func:`axis_stage` on :func:`fitting.fit_sample` of the points, then :func:`seat_stage`
+    on all of them: the node suite runs the same two apart (the stride travels ahead).
+    """
+    return seat_stage(axis_stage(fit_sample(points), params), points, params, table)
+
+
+def axis_stage(sample: np.ndarray, params: DetectParams) -> CylinderEstimate | FailedFit:
+    """Axis, radius and noise from the scan's stride (:func:`fitting.fit_sample`)."""
+    return estimate_cylinder(sample, rng=params.seed + 1)
+
+
+def seat_stage(
+    estimate: CylinderEstimate | FailedFit, points: np.ndarray, params: DetectParams,
+    table: PlaneFit | None = None,
+) -> CylinderFit | FailedFit:
+    """The fit completed over every point: inliers, part frame, length, the checks.
+
     With the table plane the cleaner found, the part-frame origin is seated on it (the band
     the cleaner clipped about the table also took the part's lowest fraction of a millimetre).
     """
-    fit = fit_cylinder(points, rng=params.seed + 1, return_mask=False)
+    if not estimate:
+        return FailedFit(estimate.reason, int(points.shape[0]), estimate.warnings)
+    fit = finish_cylinder(estimate, points, return_mask=False)
     if fit and table is not None:
         fit = seated_fit(fit, table, table_band(params, table))
     return fit

@@ -6,7 +6,8 @@ same points and account as line by line, at about half the CPU): malformed messa
 skipped, non-finite points, spikes, fragments. At COMPLETED (or ABORTED, or when the stream goes
 quiet): the whole-scan cleaning (table plane found and clipped, outliers, duplicates from
 overlapping passes, optional decimation), then one ``CleanedScan`` with the account of every
-line.
+line, preceded by the same with only an even stride of the points (``fitting.fit_sample``) on
+``/inspection/fit_sample``, which the fitter finds the axis on while the whole cloud travels.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import numpy as np
 from rclpy.node import Node
 
 from damage_inspection.cleaning import CleanResult
+from damage_inspection.fitting import fit_sample
 from damage_inspection.messages import header
 from damage_inspection.pipeline import clean_stage, table_band
 from damage_inspection.pointcloud import MalformedCloudError, cloud_to_xyz, xyz_to_cloud
@@ -29,6 +31,7 @@ from damage_inspection.ros.qos import (
     SCAN_STATUS,
     STAGE,
     TOPIC_CLEANED,
+    TOPIC_FIT_SAMPLE,
     TOPIC_SCAN_LINES,
     TOPIC_SCAN_STATUS,
 )
@@ -70,6 +73,7 @@ class Cleaner(Node):
         self._malformed_logged: Counter[str] = Counter()
         self._frame_id = "aacmm_base"
         self._publisher = self.create_publisher(CleanedScan, TOPIC_CLEANED, STAGE)
+        self._sample_publisher = self.create_publisher(CleanedScan, TOPIC_FIT_SAMPLE, STAGE)
         self.create_subscription(PointCloud2, TOPIC_SCAN_LINES, self._on_line, SCAN_LINES)
         self.create_subscription(ScanStatus, TOPIC_SCAN_STATUS, self._on_status, SCAN_STATUS)
         self.create_timer(0.1, self._on_timer)
@@ -172,10 +176,9 @@ class Cleaner(Node):
         stamp_ns = time.time_ns()
         table = cleaned.table
         normal = table.normal if table is not None else (0.0, 0.0, 0.0)
-        msg = CleanedScan(
+        fields = dict(
             header=header(self._frame_id, stamp_ns),
             scan_id=scan.scan_id,
-            cloud=xyz_to_cloud(cleaned.points, self._frame_id, stamp_ns),
             complete=scan.complete,
             lines_expected=scan.lines_expected if scan.lines_expected is not None else 0,
             lines_received=scan.lines_received,
@@ -192,7 +195,11 @@ class Cleaner(Node):
             source="",
             **timing_fields({"clean": time.perf_counter() - t0}),
         )
-        self._publisher.publish(msg)
+        # The stride first: the fitter finds the axis on it while the whole cloud travels.
+        self._sample_publisher.publish(CleanedScan(
+            cloud=xyz_to_cloud(fit_sample(cleaned.points), self._frame_id, stamp_ns), **fields))
+        self._publisher.publish(CleanedScan(
+            cloud=xyz_to_cloud(cleaned.points, self._frame_id, stamp_ns), **fields))
         self.get_logger().info(
             f"scan {scan.scan_id!r}: {scan.lines_received} lines, {scan.points_received} "
             f"points in, {cleaned.kept_count} kept, complete={scan.complete}"

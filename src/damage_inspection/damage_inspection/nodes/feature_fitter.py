@@ -1,13 +1,19 @@
 """feature_fitter: estimates the nominal cylinder of each cleaned scan (no region of interest).
 
 Robust sample consensus for the axis and radius, then a least-squares refinement with a robust
-loss so damage does not pull the nominal (``fitting.fit_cylinder``). A scan with no cylinder in
-it is handed on with ``part_found = false`` and the reason in its warnings.
+loss so damage does not pull the nominal (``fitting``). A scan with no cylinder in it is handed
+on with ``part_found = false`` and the reason in its warnings.
+
+The axis is found on an even stride of the scan (``pipeline.axis_stage``) that the cleaner sends
+ahead on ``/inspection/fit_sample``; the whole cloud arrives meanwhile and the fit is completed
+over every point (``pipeline.seat_stage``). Should the whole cloud come first, or the stride
+never, the fitter takes the same stride from the whole cloud: the result is the same.
 """
 
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from dataclasses import replace
 from typing import Any
 
@@ -15,17 +21,22 @@ import numpy as np
 from rclpy.node import Node
 
 from damage_inspection.cleaning import PlaneFit
+from damage_inspection.fitting import fit_sample
 from damage_inspection.messages import header, part_to_msg
-from damage_inspection.pipeline import fit_stage, part_estimate
+from damage_inspection.pipeline import axis_stage, part_estimate, seat_stage
 from damage_inspection.pointcloud import cloud_to_xyz
 from damage_inspection.ros.node_main import HistoryFilter, run_node, stage_failure
 from damage_inspection.ros.params import declare_detect_params
-from damage_inspection.ros.qos import STAGE, TOPIC_CLEANED, TOPIC_PART
+from damage_inspection.ros.qos import STAGE, TOPIC_CLEANED, TOPIC_FIT_SAMPLE, TOPIC_PART
 from damage_inspection.ros.stage_msgs import timing_fields, timing_from
+
+#: Scans whose axis estimate waits for the whole cloud, and scans remembered as done (a stride
+#: arriving after its scan was fitted is ignored).
+_KEPT_SCANS = 8
 
 
 class FeatureFitter(Node):
-    """CleanedScan -> InspectedPart."""
+    """CleanedScan (the stride, then the whole scan) -> InspectedPart."""
 
     def __init__(self) -> None:
         super().__init__("feature_fitter")
@@ -33,8 +44,28 @@ class FeatureFitter(Node):
 
         self.params = declare_detect_params(self)
         self._history = HistoryFilter(self)
+        self._estimates: OrderedDict[str, tuple[Any, float]] = OrderedDict()
+        self._done: OrderedDict[str, None] = OrderedDict()
         self._publisher = self.create_publisher(InspectedPart, TOPIC_PART, STAGE)
+        self.create_subscription(CleanedScan, TOPIC_FIT_SAMPLE, self._on_sample, STAGE)
         self.create_subscription(CleanedScan, TOPIC_CLEANED, self._on_scan, STAGE)
+
+    def _axis(self, sample: np.ndarray) -> tuple[Any, float]:
+        """The axis estimate (or the failure, as an exception) and the seconds it took."""
+        t0 = time.perf_counter()
+        try:
+            estimate: Any = axis_stage(sample, self.params)
+        except Exception as exc:  # noqa: BLE001 - reported with the scan in _on_scan
+            estimate = exc
+        return estimate, time.perf_counter() - t0
+
+    def _on_sample(self, msg: Any) -> None:
+        if self._history.is_history(msg) or msg.scan_id in self._done:
+            return
+        sample, _ = cloud_to_xyz(msg.cloud)
+        self._estimates[msg.scan_id] = self._axis(sample)
+        while len(self._estimates) > _KEPT_SCANS:
+            self._estimates.popitem(last=False)
 
     def _on_scan(self, msg: Any) -> None:
         from damage_inspection_msgs.msg import InspectedPart
@@ -43,6 +74,12 @@ class FeatureFitter(Node):
             return
         t0 = time.perf_counter()
         points, _ = cloud_to_xyz(msg.cloud)
+        self._done[msg.scan_id] = None
+        while len(self._done) > _KEPT_SCANS:
+            self._done.popitem(last=False)
+        estimate, axis_s = self._estimates.pop(msg.scan_id, (None, 0.0))
+        if estimate is None and points.shape[0]:
+            estimate, axis_s = self._axis(fit_sample(points))
         warnings = list(msg.warnings)
         table = params = None
         if msg.table_found:
@@ -53,7 +90,10 @@ class FeatureFitter(Node):
             params = self.params.with_(clean=replace(self.params.clean,
                                                      table_band=msg.table_band))
         try:
-            fit = fit_stage(points, params or self.params, table) if points.shape[0] else None
+            if isinstance(estimate, Exception):
+                raise estimate
+            fit = (seat_stage(estimate, points, params or self.params, table)
+                   if points.shape[0] else None)
         except Exception as exc:  # noqa: BLE001 - one bad scan must not stop the node
             warnings.append(stage_failure(self, "cylinder fit", exc))
             fit = None
@@ -65,6 +105,7 @@ class FeatureFitter(Node):
         part = part_estimate(fit)
         stamp_ns = time.time_ns()
         frame_id = msg.header.frame_id or "aacmm_base"
+        fit_s = axis_s + time.perf_counter() - t0
         out = InspectedPart(
             header=header(frame_id, stamp_ns),
             scan_id=msg.scan_id,
@@ -73,7 +114,7 @@ class FeatureFitter(Node):
             complete=msg.complete,
             warnings=warnings,
             source=msg.source,
-            **timing_fields(timing_from(msg) | {"fit": time.perf_counter() - t0}),
+            **timing_fields(timing_from(msg) | {"fit": fit_s}),
         )
         self._publisher.publish(out)
         if fit:
