@@ -11,6 +11,7 @@ from damage_inspection.fitting import (
     CylinderFit,
     FailedFit,
     estimate_cylinder,
+    extend_fit,
     finish_cylinder,
     fit_cylinder,
     fit_sample,
@@ -429,3 +430,30 @@ def test_completion_checks_every_point_not_only_the_stride():
         finish_cylinder(estimate, pts, min_arc=0.0)
     with pytest.raises(ValueError, match="shape"):
         finish_cylinder(estimate, pts[:, :2])
+
+
+def test_stride_fit_extended_over_every_point_matches_the_whole_scan_fit():
+    pts, _, _ = make_cylinder(5, n=200_000, arc_deg=200.0)
+    full = fit_cylinder(pts, 1)
+    stride = fit_cylinder(fit_sample(pts, 20_000), 1)
+    z, _, rho = stride.frame.to_cylindrical(pts)
+    ext, shift = extend_fit(stride, z, rho)
+    assert abs(ext.length - full.length) < 2e-6
+    assert abs(ext.inlier_count - full.inlier_count) < 0.002 * full.point_count
+    assert ext.point_count == pts.shape[0] and ext.inlier_mask is None
+    assert abs(ext.rms_residual - full.rms_residual) < 0.2e-6
+    # The origin moved along the axis only, by ``shift``, to the lowest inlier of them all.
+    np.testing.assert_allclose(ext.origin, stride.origin + shift * stride.axis, atol=1e-12)
+    z_new, _, rho_new = ext.frame.to_cylindrical(pts)
+    np.testing.assert_allclose(z_new, z - shift, atol=1e-9)
+    inl = np.abs(rho_new - ext.radius) <= ext.inlier_threshold
+    # z = 0 is the main run's lowest inlier (the few outliers within the threshold below the
+    # part's end, 1 % clutter in a box about it, are no part of its extent).
+    below = z_new[inl] < -1e-9
+    assert below.mean() < 0.002 and z_new[inl][~below].min() < 1e-9
+    # Axis, radius, noise, threshold and coverage are the stride's.
+    assert (ext.radius, ext.noise, ext.inlier_threshold, ext.arc_coverage) == (
+        stride.radius, stride.noise, stride.inlier_threshold, stride.arc_coverage)
+    # No inlier at all (the coordinates of another part): the fit is kept as it is.
+    same, none = extend_fit(stride, z, rho + 1.0)
+    assert none == 0.0 and same.length == stride.length

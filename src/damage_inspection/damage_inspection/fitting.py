@@ -29,7 +29,7 @@ Units are metres and radians.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -798,14 +798,8 @@ def finish_cylinder(
     all_pts = pts if finite_idx is None else pts[finite_idx]
     z_all, _, rho_all = PartFrame(centre, axis).to_cylindrical(
         all_pts, dtype=None, angle=False)
-    res_all = rho_all - rho_all.dtype.type(radius)
     thr = inlier_sigma * sigma
-    inl = np.abs(res_all) <= thr
-    z_in = z_all[inl]
-    z_lo, z_hi = _main_run(z_in) if z_in.size else (0.0, 0.0)
-    in_run = (z_in >= z_lo) & (z_in <= z_hi)
-    inl[np.flatnonzero(inl)[~in_run]] = False
-    z_in = z_in[in_run]
+    res_all, inl, z_in, (z_lo, z_hi) = _inlier_run(z_all, rho_all, radius, thr)
     # Part frame per frames.py: the origin moves to the lowest axial coordinate of the inliers.
     frame = PartFrame(centre, axis)
     if z_in.size:
@@ -864,3 +858,54 @@ def finish_cylinder(
         inlier_mask=mask,
         warnings=warnings,
     )
+
+
+def _inlier_run(z: np.ndarray, rho: np.ndarray, radius: float, threshold: float
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[float, float]]:
+    """Radial residuals, the inlier mask (within ``threshold`` and in the main axial run), the
+    inliers' z and the run's ends, from cylindrical coordinates about the fitted axis."""
+    res = rho - rho.dtype.type(radius)
+    inl = np.abs(res) <= threshold
+    z_in = z[inl]
+    z_lo, z_hi = _main_run(z_in) if z_in.size else (0.0, 0.0)
+    in_run = (z_in >= z_lo) & (z_in <= z_hi)
+    inl[np.flatnonzero(inl)[~in_run]] = False
+    return res, inl, z_in[in_run], (z_lo, z_hi)
+
+
+def extend_fit(fit: CylinderFit, z: np.ndarray, rho: np.ndarray) -> tuple[CylinderFit, float]:
+    """A fit found on a stride of the scan (:func:`fit_sample`), completed over every point.
+
+    Parameters
+    ----------
+    fit : CylinderFit
+        From :func:`fit_cylinder` on the stride.
+    z, rho : (N,) float
+        Cylindrical coordinates of every point of the scan in ``fit.frame``, metres (NaN rows
+        are no inliers).
+
+    Returns
+    -------
+    fit : CylinderFit
+        The origin moved to the lowest inlier of the whole scan, and its length, inlier and
+        point counts, RMS residual and form error over all points; axis, radius, noise, the
+        threshold, arc coverage and warnings stay those of the stride. No inlier mask.
+    shift : float, metres
+        How far the origin moved along the axis: the points' z in the new frame is ``z - shift``.
+    """
+    res, inl, z_in, _ = _inlier_run(np.asarray(z), np.asarray(rho), fit.radius,
+                                    fit.inlier_threshold)
+    if z_in.size == 0:
+        return replace(fit, inlier_mask=None), 0.0
+    shift = float(z_in.min())
+    res_in = res[inl]
+    return replace(
+        fit,
+        origin=fit.origin + shift * fit.axis,
+        length=float(z_in.max()) - shift,
+        rms_residual=float(np.sqrt(np.mean(np.square(res_in), dtype=np.float64))),
+        form_error=float(res_in.max() - res_in.min()),
+        inlier_count=int(z_in.size),
+        point_count=int(np.asarray(z).size),
+        inlier_mask=None,
+    ), shift

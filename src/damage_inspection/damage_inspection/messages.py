@@ -11,6 +11,8 @@ from typing import Any
 
 import numpy as np
 
+from damage_inspection.cleaning import PlaneFit
+from damage_inspection.fitting import CylinderFit, FailedFit
 from damage_inspection.report import DamageRange, DamageReportData, PartEstimate
 
 
@@ -68,6 +70,47 @@ def part_from_msg(msg: Any) -> PartEstimate:
         inlier_count=msg.inlier_count,
         point_count=msg.point_count,
     )
+
+
+def fit_to_fields(fit: CylinderFit | FailedFit | None, frame_id: str, stamp_ns: int
+                  ) -> dict[str, Any]:
+    """The ``part`` and fit-quality fields of ``InspectedPart`` (empty ones when no fit)."""
+    part = fit.to_part_estimate() if fit else PartEstimate(shape="", radius=0.0, length=0.0)
+    return {
+        "part": part_to_msg(part, frame_id, stamp_ns),
+        "part_found": bool(fit),
+        "noise": float(fit.noise) if fit else 0.0,
+        "inlier_threshold": float(fit.inlier_threshold) if fit else 0.0,
+        "arc_coverage": float(fit.arc_coverage) if fit else 0.0,
+    }
+
+
+def fit_from_msg(msg: Any) -> CylinderFit:
+    """The :class:`fitting.CylinderFit` an ``InspectedPart`` with ``part_found`` carries
+    (no inlier mask; its warnings travel in the message's own)."""
+    part = part_from_msg(msg.part)
+    return CylinderFit(
+        origin=np.asarray(part.axis_origin, np.float64),
+        axis=np.asarray(part.axis_direction, np.float64),
+        radius=float(part.radius),
+        length=float(part.length),
+        rms_residual=float(part.rms_residual),
+        form_error=float(part.form_error),
+        noise=float(msg.noise),
+        inlier_threshold=float(msg.inlier_threshold),
+        arc_coverage=float(msg.arc_coverage),
+        inlier_count=int(part.inlier_count),
+        point_count=int(part.point_count),
+    )
+
+
+def table_from_msg(msg: Any) -> PlaneFit | None:
+    """The table plane a ``CleanedScan`` carries (None when the cleaner found none)."""
+    if not msg.table_found:
+        return None
+    n = msg.table_normal
+    return PlaneFit(normal=np.array([n.x, n.y, n.z]), offset=float(msg.table_offset),
+                    inlier_count=0, rms=float(msg.table_rms))
 
 
 def range_to_msg(rng: DamageRange) -> Any:

@@ -4,7 +4,8 @@ Each stage is a function the matching node calls on its own message, and :func:`
 chains them in one process for ``damage-inspect detect``, the tests and the benchmarks, so the
 nodes and the offline path cannot drift apart.
 
-    clean_stage -> fit_stage -> slice_stage -> classify_stage -> ranges_stage -> build_report
+    clean_stage -> fit_stage (on a stride) -> seat_stage + slice_stage -> classify_stage
+        -> ranges_stage -> build_report
 """
 
 from __future__ import annotations
@@ -24,14 +25,7 @@ from damage_inspection.cleaning import (
     clipped_band,
 )
 from damage_inspection.end_faces import end_face_mask, seated_fit
-from damage_inspection.fitting import (
-    CylinderEstimate,
-    CylinderFit,
-    FailedFit,
-    estimate_cylinder,
-    finish_cylinder,
-    fit_sample,
-)
+from damage_inspection.fitting import CylinderFit, FailedFit, extend_fit, fit_cylinder, fit_sample
 from damage_inspection.frames import PartFrame
 from damage_inspection.ranges import extract_ranges
 from damage_inspection.report import DamageRange, DamageReportData, PartEstimate
@@ -141,37 +135,42 @@ def clean_stage(points: np.ndarray, params: DetectParams,
     return clean_scan(points, params.clean, rng=params.seed, overwrite_input=overwrite_input)
 
 
-def fit_stage(
-    points: np.ndarray, params: DetectParams, table: PlaneFit | None = None
-) -> CylinderFit | FailedFit:
+def fit_stage(sample: np.ndarray, params: DetectParams) -> CylinderFit | FailedFit:
     """The nominal cylinder, found without a region of interest (falsy when there is none).
 
-    :func:`axis_stage` on :func:`fitting.fit_sample` of the points, then :func:`seat_stage`
-    on all of them: the node suite runs the same two apart (the stride travels ahead).
+    Found on ``sample``, the scan's stride (:func:`fitting.fit_sample`): the axis, radius,
+    noise and the checks that it is a cylinder at all. Its extent along the axis is completed
+    over every point by :func:`seat_stage`. The cleaner sends the stride on its own topic, so
+    the fitter never waits for, nor reads, the whole cloud.
     """
-    return seat_stage(axis_stage(fit_sample(points), params), points, params, table)
+    return fit_cylinder(sample, rng=params.seed + 1, return_mask=False)
 
 
-def axis_stage(sample: np.ndarray, params: DetectParams) -> CylinderEstimate | FailedFit:
-    """Axis, radius and noise from the scan's stride (:func:`fitting.fit_sample`)."""
-    return estimate_cylinder(sample, rng=params.seed + 1)
+Cylindrical = tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
 def seat_stage(
-    estimate: CylinderEstimate | FailedFit, points: np.ndarray, params: DetectParams,
-    table: PlaneFit | None = None,
-) -> CylinderFit | FailedFit:
-    """The fit completed over every point: inliers, part frame, length, the checks.
+    fit: CylinderFit, points: np.ndarray, params: DetectParams, table: PlaneFit | None = None,
+) -> tuple[CylinderFit, Cylindrical]:
+    """The fit's extent over every point, its origin seated on the table, and every point's
+    part-frame cylindrical coordinates ``(z, angle, rho)`` for the slicer.
 
-    With the table plane the cleaner found, the part-frame origin is seated on it (the band
-    the cleaner clipped about the table also took the part's lowest fraction of a millimetre).
+    The coordinates are computed once, in the cloud's precision (float32 for a scan: nm of
+    round-off, half the time and memory), about the stride's fit, then shifted along the axis
+    to the final origin (a shift along the axis changes neither angle nor rho). With the
+    table plane the cleaner found, the origin is seated on it (the band the cleaner clipped
+    about the table also took the part's lowest fraction of a millimetre).
     """
-    if not estimate:
-        return FailedFit(estimate.reason, int(points.shape[0]), estimate.warnings)
-    fit = finish_cylinder(estimate, points, return_mask=False)
-    if fit and table is not None:
-        fit = seated_fit(fit, table, table_band(params, table))
-    return fit
+    with np.errstate(invalid="ignore", over="ignore"):  # non-finite rows: the map drops them
+        z, ang, rho = fit.frame.to_cylindrical(points, dtype=None)
+    fit, shift = extend_fit(fit, z, rho)
+    if table is not None:
+        seated = seated_fit(fit, table, table_band(params, table))
+        shift += float((seated.origin - fit.origin) @ fit.axis)
+        fit = seated
+    if shift:
+        z -= z.dtype.type(shift)
+    return fit, (z, ang, rho)
 
 
 def table_band(params: DetectParams, table: PlaneFit) -> float:
@@ -186,13 +185,19 @@ def part_estimate(fit: CylinderFit | FailedFit | None) -> PartEstimate:
     return fit.to_part_estimate()
 
 
-def slice_stage(points: np.ndarray, part: PartEstimate, params: DetectParams) -> SliceStage:
-    """Deviation map at ``slice_pitch`` and the classifier features of every slice."""
+def slice_stage(points: np.ndarray, part: PartEstimate, params: DetectParams,
+                cylindrical: Cylindrical | None = None) -> SliceStage:
+    """Deviation map at ``slice_pitch`` and the classifier features of every slice.
+
+    ``cylindrical``: the points' ``(z, angle, rho)`` in ``part``'s frame when the caller has
+    them (:func:`seat_stage`); they may be overwritten.
+    """
     frame = PartFrame(np.asarray(part.axis_origin), np.asarray(part.axis_direction))
-    # The part-frame coordinates are computed once, for the end faces and the map, in the
-    # cloud's precision (float32 for a scan: nm of round-off, half the time and memory).
-    with np.errstate(invalid="ignore", over="ignore"):  # non-finite rows: the map drops them
-        z, ang, rho = frame.to_cylindrical(points, dtype=None)
+    if cylindrical is None:
+        with np.errstate(invalid="ignore", over="ignore"):  # non-finite rows: map drops them
+            cylindrical = frame.to_cylindrical(points, dtype=None)
+    z, ang, rho = cylindrical
+    del cylindrical
     mask, faces, (z_lo, z_hi) = end_face_mask(z, rho, part.radius, part.rms_residual)
     # Slices start at the part-frame origin; an end face's slab is left out at either end.
     z_lo = max(0.0, z_lo)
@@ -355,10 +360,11 @@ def detect_points(
     del points
     notes += cleaned.warnings
     lap("clean")
-    fit = fit_stage(cleaned.points, params, cleaned.table) if cleaned.points.shape[0] else None
+    fit = (fit_stage(fit_sample(cleaned.points), params) if cleaned.points.shape[0]
+           else None)
     lap("fit")
-    part = part_estimate(fit)
     if not fit:
+        part = part_estimate(fit)
         reason = getattr(fit, "reason", "no points left after cleaning")
         notes.append(f"no cylinder found: {reason}")
         timing["total"] = sum(timing.values())
@@ -366,7 +372,10 @@ def detect_points(
                               source=source, timing_s=timing)
         return DetectResult(report=report, clean=cleaned, fit=fit)
     notes += fit.warnings
-    stage = slice_stage(cleaned.points, part, params)
+    fit, cylindrical = seat_stage(fit, cleaned.points, params, cleaned.table)
+    part = part_estimate(fit)
+    stage = slice_stage(cleaned.points, part, params, cylindrical)
+    del cylindrical
     if consume:
         cleaned.points = cleaned.points[:0].copy()
     notes += stage.warnings

@@ -6,8 +6,8 @@ same points and account as line by line, at about half the CPU): malformed messa
 skipped, non-finite points, spikes, fragments. At COMPLETED (or ABORTED, or when the stream goes
 quiet): the whole-scan cleaning (table plane found and clipped, outliers, duplicates from
 overlapping passes, optional decimation), then one ``CleanedScan`` with the account of every
-line, preceded by the same with only an even stride of the points (``fitting.fit_sample``) on
-``/inspection/fit_sample``, which the fitter finds the axis on while the whole cloud travels.
+line to the slicer, preceded by the same with only an even stride of the points
+(``fitting.fit_sample``) on ``/inspection/fit_sample`` for the fitter, which needs no more.
 """
 
 from __future__ import annotations
@@ -195,7 +195,7 @@ class Cleaner(Node):
             source="",
             **timing_fields({"clean": time.perf_counter() - t0}),
         )
-        # The stride first: the fitter finds the axis on it while the whole cloud travels.
+        # The stride first: the fitter fits it while the whole cloud travels to the slicer.
         self._sample_publisher.publish(CleanedScan(
             cloud=xyz_to_cloud(fit_sample(cleaned.points), self._frame_id, stamp_ns), **fields))
         self._publisher.publish(CleanedScan(

@@ -1,6 +1,8 @@
 """slicer_cwt: cuts each part into slices and unwraps them into the deviation map.
 
-Transforms into the part frame, slices along z at ``slice_pitch``, unwraps each slice at
+Completes the fitter's nominal (found on a stride of the scan) over every point: the part's
+extent, its origin seated on the table (``pipeline.seat_stage``). Then transforms into the
+part frame, slices along z at ``slice_pitch``, unwraps each slice at
 ``angle_bins`` samples (chosen from the arc length when 0), regularises it, subtracts the
 nominal radius, and computes the wavelet-energy features of every slice (``slicing`` and
 ``wavelets``), all as array operations over the whole scan.
@@ -9,12 +11,13 @@ nominal radius, and computes the wavelet-energy features of every slice (``slici
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from typing import Any
 
 from rclpy.node import Node
 
-from damage_inspection.messages import header, part_from_msg
-from damage_inspection.pipeline import slice_stage
+from damage_inspection.messages import fit_from_msg, header, part_to_msg, table_from_msg
+from damage_inspection.pipeline import part_estimate, seat_stage, slice_stage
 from damage_inspection.pointcloud import cloud_to_xyz
 from damage_inspection.ros.node_main import HistoryFilter, run_node, stage_failure
 from damage_inspection.ros.params import declare, declare_detect_params
@@ -42,8 +45,8 @@ class SlicerCwt(Node):
     def _on_cleaned(self, msg: Any) -> None:
         if self._history.is_history(msg):
             return
-        # Read the cloud now, while the fitter works on the same scan (its checks cost 0.1 s
-        # on 10 M points), not once the nominal has come; a failure is reported with the scan.
+        # Read the cloud now, while the fitter works on the scan's stride, not once the nominal
+        # has come; a failure is reported with the scan.
         try:
             points: Any = cloud_to_xyz(msg.cloud)[0]
         except Exception as exc:  # noqa: BLE001 - reported in _on_pair, as any slicing failure
@@ -63,12 +66,21 @@ class SlicerCwt(Node):
         t0 = time.perf_counter()
         warnings = list(msg.warnings)
         fields: dict[str, Any] = {"slice_pitch": self.params.slice_pitch}
+        part_msg = msg.part
         if msg.part_found:
             try:
                 points = cleaned[1]
                 if isinstance(points, Exception):
                     raise points
-                stage = slice_stage(points, part_from_msg(msg.part), self.params)
+                table = table_from_msg(cleaned[0])
+                # Seat the part with the band the cleaner really clipped.
+                params = self.params if table is None else self.params.with_(
+                    clean=replace(self.params.clean, table_band=cleaned[0].table_band))
+                fit, cylindrical = seat_stage(fit_from_msg(msg), points, params, table)
+                part = part_estimate(fit)
+                part_msg = part_to_msg(part, msg.header.frame_id, time.time_ns())
+                stage = slice_stage(points, part, params, cylindrical)
+                del cylindrical
                 warnings += stage.warnings
                 fields = dmap_to_fields(stage.dmap, stage.features)
             except Exception as exc:  # noqa: BLE001 - one bad scan must not stop the node
@@ -76,7 +88,7 @@ class SlicerCwt(Node):
         out = SliceProfiles(
             header=header(msg.header.frame_id, time.time_ns()),
             scan_id=msg.scan_id,
-            part=msg.part,
+            part=part_msg,
             part_found=msg.part_found,
             complete=msg.complete,
             warnings=warnings,

@@ -55,8 +55,8 @@ DAMAGE_MARKERS = QoSProfile(
 TOPIC_SCAN_LINES = "/aacmm/scan_lines"
 TOPIC_SCAN_STATUS = "/aacmm/scan_status"
 TOPIC_CLEANED = "/inspection/cleaned_cloud"
-#: An even stride of each cleaned scan (CleanedScan, at most 200 k points), sent ahead of the
-#: whole cloud so the fitter finds the axis while the whole cloud is still travelling.
+#: An even stride of each cleaned scan (CleanedScan, at most 200 k points) for the fitter, sent
+#: ahead of the whole cloud, which only the slicer needs.
 TOPIC_FIT_SAMPLE = "/inspection/fit_sample"
 TOPIC_PART = "/inspection/part"
 TOPIC_SLICES = "/inspection/slices"
