@@ -47,6 +47,7 @@ def generate_launch_description() -> LaunchDescription:
             executable=row["executable"],
             name=row["name"],
             parameters=parameters,
+            arguments=[str(a) for a in row.get("args", [])],
             respawn=bool(row.get("respawn", True)),
             respawn_delay=0.5,
             output="screen",
