@@ -262,14 +262,19 @@ def bench_replay_table(work: Path, args: argparse.Namespace, env: dict[str, str]
 def bench_latency_table(bags: dict[int, Path], args: argparse.Namespace,
                         env: dict[str, str]) -> None:
     print("\n== last line -> DamageReport (six nodes, replay at 10x)")
-    print(f"{'points':>10} {'latency s':>10}  stages (s, median)")
+    print(f"{'points':>10} {'latency s':>10} {'min':>6} {'max':>6}  stages (s, median; 'hops': "
+          "latency minus the stages, i.e. delivery, waiting and publishing)")
     for size in bags:
         runs = [bench_latency(bags[size], env, 10.0) for _ in range(args.repeats)]
-        lat = statistics.median(r["latency_s"] for r in runs)
+        lats = [r["latency_s"] for r in runs]
+        for r in runs:
+            r["stage_hops"] = r["latency_s"] - sum(v for k, v in r.items()
+                                                   if k.startswith("stage_"))
         keys = [k for k in runs[0] if k.startswith("stage_")]
         stages = "  ".join(f"{k[6:]} {statistics.median(r.get(k, np.nan) for r in runs):.3f}"
                            for k in keys)
-        print(f"{size:>10} {lat:>10.3f}  {stages}")
+        print(f"{size:>10} {statistics.median(lats):>10.3f} {min(lats):>6.3f} {max(lats):>6.3f}"
+              f"  {stages}")
 
 
 def bench_detect_table(bags: dict[int, Path], work: Path, args: argparse.Namespace) -> None:
