@@ -12,6 +12,7 @@ from damage_inspection.frames import PartFrame
 from damage_inspection.ranges import _rim_offset, extract_ranges
 from damage_inspection.slicing import build_deviation_map
 from damage_inspection.threshold_detector import threshold_detect
+from tests.synthetic_maps import map_from_residual
 
 R = 0.0125
 L = 0.02
@@ -282,6 +283,8 @@ def test_degenerate_and_invalid_inputs():
         extract_ranges(m, np.zeros(m.n_slices), tolerance=-1.0)
     with pytest.raises(ValueError, match="merge_gap"):
         extract_ranges(m, np.zeros(m.n_slices), merge_gap=-1e-3)
+    with pytest.raises(ValueError, match="chain_gap"):
+        extract_ranges(m, np.zeros(m.n_slices), chain_gap=-1e-3)
 
 
 def _damaged(m, z1, z2):
@@ -366,3 +369,138 @@ def test_rim_offset_of_model_profiles():
     # No surroundings to compare with, or nothing above them: no move.
     assert _rim_offset(np.full(8, np.nan), step, 8) == 0.0
     assert _rim_offset(level, np.full(20, 0.5), 8) == 0.0
+
+
+def _sparse_map(n_rows=400, n_ang=360, sigma=2e-5, seed=0, crossings=()):
+    """A sparse scan's map: measured bins only along every 4th row (laser lines) at 30 % of the
+    columns, the rest filled by noise as interpolation would; ``crossings`` are (row, col,
+    deviation) measured bins."""
+
+    rng = np.random.default_rng(seed)
+    res = rng.normal(0, sigma, (n_rows, n_ang))
+    observed = np.zeros((n_rows, n_ang), bool)
+    observed[::4] = rng.random((len(range(0, n_rows, 4)), n_ang)) < 0.3
+    # Interpolated bins are smoother than measured ones.
+    res[~observed] *= 0.3
+    for r, c, v in crossings:
+        res[r, c] = v
+        observed[r, c] = True
+    m = map_from_residual(res, sigma)
+    m.observed = observed
+    m.counts = observed.astype(np.int32)
+    return m
+
+
+def _scratch_crossings(r0=100, r1=300, step=8, c0=100, depth=-1.2e-4):
+    # A diagonal scratch measured only where lines cross it: two measured bins per crossing.
+    out = []
+    for k, r in enumerate(range(r0, r1 + 1, step)):
+        out += [(r, c0 + k // 2, depth), (r, c0 + k // 2 + 1, depth)]
+    return out
+
+
+def test_a_sparse_scratch_of_isolated_crossings_is_one_chain():
+    m = _sparse_map(crossings=_scratch_crossings())
+    prob = _damaged(m, 90 * 5e-5, 310 * 5e-5)
+    warnings = []
+    (rng,) = extract_ranges(m, prob, warnings=warnings)
+    assert rng.kind == report.DENT
+    # The chain's own z extent (crossings at rows 100..300), not the classifier's 90..310.
+    assert abs(rng.z_start - 100 * 5e-5) <= 2e-4 and abs(rng.z_end - 301 * 5e-5) <= 2e-4
+    assert 99 <= rng.angle_start / m.angle_step <= 101
+    assert 112 <= rng.angle_end / m.angle_step <= 115
+    assert not any("no out-of-tolerance region" in w for w in warnings)
+    # Without chains no piece has 5 measured core bins: at most the classifier's fallback.
+    assert all(r.slice_start == 90 for r in extract_ranges(m, prob, chain_gap=0.0))
+
+
+def test_crossings_too_far_apart_or_too_few_make_no_chain():
+    # Crossings 1.5 mm apart (beyond CHAIN_GAP) and two crossings (4 core bins) are not chains.
+    for crossings in (_scratch_crossings(step=30), _scratch_crossings(r1=108)):
+        m = _sparse_map(crossings=crossings, seed=1)
+        prob = _damaged(m, 90 * 5e-5, 310 * 5e-5)
+        warnings = []
+        ranges = extract_ranges(m, prob, warnings=warnings)
+        assert all("no out-of-tolerance region" in w or "no deviation above" in w
+                   or "just beyond" in w for w in warnings)
+        assert all(r.slice_start == 90 for r in ranges)  # the fallback, if any
+
+
+def test_sparse_noise_in_damaged_slices_gives_no_chain():
+    # 4-sigma core level inside the damaged slices: chains of chance core bins do not occur.
+    for seed in range(3):
+        m = _sparse_map(seed=10 + seed, sigma=2e-5)
+        prob = np.ones(m.n_slices)
+        assert extract_ranges(m, prob) == []
+
+
+def _cap_map(depth, half, sigma, seed, n=300, n_ang=360):
+
+    rng = np.random.default_rng(seed)
+    rows, cols = np.mgrid[0:n, 0:n_ang]
+    u = 1 - ((rows - 150) / half) ** 2 - ((cols - 180) / half) ** 2
+    res = -depth * np.clip(u, 0, None) + rng.normal(0, sigma, (n, n_ang))
+    return map_from_residual(res, sigma)
+
+
+def test_depth_of_a_wide_dent_is_averaged_not_its_deepest_noise(monkeypatch):
+    import damage_inspection.ranges as ranges_mod
+
+    depth, sigma = 2.5e-4, 3e-5
+    averaged, peak = [], []
+    for seed in range(4):
+        m = _cap_map(depth, 60, sigma, seed)
+        prob = _damaged(m, 80 * 5e-5, 220 * 5e-5)
+        (rng,) = extract_ranges(m, prob)
+        averaged.append(rng.max_depth - depth)
+        with monkeypatch.context() as mp:
+            mp.setattr(ranges_mod, "DEPTH_NOISE_SIGMA", -math.inf)  # the 3-bin peak stands
+            (rng0,) = extract_ranges(m, prob)
+        peak.append(rng0.max_depth - depth)
+    averaged, peak = np.array(averaged), np.array(peak)
+    # The largest 3-bin mean of ~10000 noisy bins reads ~2 sigma deep; the averaged one not.
+    assert peak.mean() > 1.5 * sigma
+    assert np.all(np.abs(averaged) <= 15e-6 + 0.1 * depth)
+    assert np.abs(averaged).mean() < 0.5 * np.abs(peak).mean()
+
+
+def test_depth_of_a_narrow_deep_pit_keeps_its_peak():
+    # Far deeper at its centre than any window's mean: the 3-bin peak stands.
+
+    rng = np.random.default_rng(3)
+    res = rng.normal(0, 1e-5, (200, 360))
+    rows, cols = np.mgrid[0:200, 0:360]
+    res -= 4e-4 * np.exp(-((rows - 100) ** 2 + (cols - 180) ** 2) / (2 * 1.5 ** 2))
+    m = map_from_residual(res, 1e-5)
+    (rng_,) = extract_ranges(m, _damaged(m, 90 * 5e-5, 110 * 5e-5))
+    assert rng_.max_depth == pytest.approx(4e-4, rel=0.15)
+
+
+def test_work_on_the_band_of_damaged_rows_gives_the_whole_maps_result(monkeypatch):
+    import damage_inspection.ranges as ranges_mod
+
+    n = 1200
+    # A dent in the middle of a long map, and a long bump that starts far below the damaged
+    # rows and reaches into them (it must come out whole: the band is then given up).
+    long_bump = Dent(0.032, 4.0, 2e-4, 0.014, 1.5e-3, sign=1, power=1.0)
+    dent = Dent(0.045, 1.0, 2e-4, 1e-3, 1.5e-3)
+    for damages in ([dent], [dent, long_bump]):
+        rng = np.random.default_rng(7)
+
+        z = (np.arange(n) + 0.5) * 5e-5
+        a = (np.arange(360) + 0.5) * TWO_PI / 360
+        zz, aa = np.meshgrid(z, a, indexing="ij")
+        res = sum(d(zz, aa) for d in damages) + rng.normal(0, 1e-5, (n, 360))
+        m = map_from_residual(res, 1e-5)
+        prob = _damaged(m, 0.0435, 0.0465)
+        w_band, w_full = [], []
+        band = extract_ranges(m, prob, warnings=w_band)
+        with monkeypatch.context() as mp:
+            mp.setattr(ranges_mod, "BAND_MARGIN", 1.0)  # the whole map
+            full = extract_ranges(m, prob, warnings=w_full)
+        assert band == full and w_band == w_full
+        assert len(band) == len(damages)
+        # Slice indices are the whole map's.
+        for r in band:
+            assert m.z_edges[r.slice_start] <= r.z_start + 1e-12 < m.z_edges[r.slice_start + 1]
+    assert min(r.z_start for r in band) < 0.02  # the long bump, whole

@@ -27,11 +27,14 @@ Two steps make a region's extent the damage's extent:
 
 Depths are those of the residual map (deviation minus its robust low-order background), which
 is the deviation from the nominal with what the nominal fit left behind (radius, axis, ovality
-errors) taken out; ``max_depth`` is the largest per-bin robust statistic, not a single point.
+errors) taken out. ``max_depth`` is the largest 3-bin mean, or on a wide region the largest mean
+over a window of measured bins when the two differ by no more than noise
+(:func:`_averaged_depth`): not a single point.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -69,6 +72,21 @@ LINE_GAP = 3e-3
 LINE_ANGLE = 20.0
 #: ... and both are at least this elongated (ratio of principal standard deviations).
 LINE_ASPECT = 2.0
+#: Rows (metres along z) kept on either side of the damaged slices (see ``extract_ranges``):
+#: more than a join (LINE_GAP) and a refined boundary (OUTER_BINS) reach ...
+BAND_MARGIN = 5e-3
+#: ... and rows at a cut edge of that band that no piece of a region may reach.
+BAND_GUARD = 12
+#: Pieces of a sparse scan's damage this close (metres) form one chain (:func:`_add_chains`).
+CHAIN_GAP = 0.5e-3
+#: Largest radius (metres) of the window a wide region's depth is averaged over, and at most
+#: this fraction of the region's width (see :func:`_averaged_depth`) ...
+DEPTH_WINDOW = 0.5e-3
+DEPTH_WINDOW_FRACTION = 0.25
+#: ... over at least this many measured bins ...
+DEPTH_MIN_BINS = 3
+#: ... when the largest 3-bin mean is at most this many map sigmas deeper.
+DEPTH_NOISE_SIGMA = 4.0
 #: Bins beyond a region's face that a refined z boundary may move (see :func:`_rim_offset`).
 REFINE_MAX_BINS = 8
 #: Bins outside a face whose profile gives the level of the surrounding surface.
@@ -125,6 +143,7 @@ def extract_ranges(
     inside_min_tolerance: float | None = INSIDE_MIN_TOLERANCE,
     merge_gap: float = MERGE_GAP,
     refine_boundaries: bool = True,
+    chain_gap: float = CHAIN_GAP,
     warnings: list[str] | None = None,
 ) -> list[report.DamageRange]:
     """Turn per-slice damage probabilities and a deviation map into damage ranges.
@@ -157,6 +176,10 @@ def extract_ranges(
     refine_boundaries : bool
         Move each region's z boundaries to where its rim profile meets the surrounding level
         (:func:`_refine_z`); False: the region's bin faces.
+    chain_gap : float
+        On a sparse scan, pieces with too few measured core bins on their own that lie within
+        this (metres, >= 0) of each other are one region when together they have enough
+        (:func:`_add_chains`); 0: off. Not used with ``damage_mask``.
     warnings : list of str or None
         Appended to with what could not be resolved (damaged slices with no region under them).
 
@@ -180,6 +203,8 @@ def extract_ranges(
         raise ValueError(f"min_area must be a finite number >= 0 m^2 or None, got {min_area}")
     if not math.isfinite(float(merge_gap)) or merge_gap < 0:
         raise ValueError(f"merge_gap must be a finite number >= 0 m, got {merge_gap}")
+    if not math.isfinite(float(chain_gap)) or chain_gap < 0:
+        raise ValueError(f"chain_gap must be a finite number >= 0 m, got {chain_gap}")
     if damage_mask is not None and np.shape(damage_mask) != dmap.deviation.shape:
         raise ValueError(f"damage_mask must have shape {dmap.deviation.shape}, got "
                          f"{np.shape(damage_mask)}")
@@ -187,7 +212,70 @@ def extract_ranges(
     damaged = np.nan_to_num(prob, nan=0.0) >= threshold
     if dmap.n_slices == 0 or not damaged.any():
         return []
+    opts = dict(tolerance=tolerance, k_sigma=k_sigma, min_area=min_area, grow_sigma=grow_sigma,
+                min_tolerance=min_tolerance, inside_min_tolerance=inside_min_tolerance,
+                merge_gap=merge_gap, refine_boundaries=refine_boundaries, chain_gap=chain_gap)
+    # Only regions that meet a damaged slice are reported: the work is done on the band of
+    # rows around the damaged ones. If anything found there comes near a cut edge of the band
+    # (it may reach beyond it), the whole map is worked on instead, so the result is the same.
+    rows = np.flatnonzero(damaged)
+    margin = math.ceil(BAND_MARGIN / dmap.slice_pitch)
+    lo, hi = max(0, int(rows[0]) - margin), min(dmap.n_slices, int(rows[-1]) + 1 + margin)
+    if hi - lo < dmap.n_slices:
+        band = _rows_of(dmap, lo, hi)
+        mask = None if damage_mask is None else np.asarray(damage_mask, bool)[lo:hi]
+        found = _extract(band, prob[lo:hi], damaged[lo:hi], mask, warn, lo,
+                         (lo > 0, hi < dmap.n_slices), **opts)
+        if found is not None:
+            return found
+    return _extract(dmap, prob, damaged, damage_mask, warn, 0, (False, False), **opts)
 
+
+def _rows(level: float | np.ndarray, rows: slice) -> float | np.ndarray:
+    """``level[rows]`` for a per-bin level, the level itself for a scalar."""
+    return level[rows] if np.ndim(level) == 2 else level
+
+
+def _crosses(residual: np.ndarray, high: float | np.ndarray, low: float | np.ndarray,
+             pieces: np.ndarray) -> bool:
+    """Whether a region may run through these rows at a cut edge of the band.
+
+    A hysteresis region grows only through core bins, areas at least 3 x 3 bins above the
+    grow level, and a fringe of a few bins beyond them; rows holding none of these (nor a
+    piece found in the band) cannot carry a region from beyond the cut into the band.
+    """
+    if pieces.any():
+        return True
+    with np.errstate(invalid="ignore"):
+        for sign in (-1, 1):
+            r = sign * residual
+            if np.any(r > high):
+                return True
+            block = ndimage.minimum_filter(r > low, size=3, mode=("nearest", "wrap"))
+            if block[1:-1].any():
+                return True
+    return False
+
+
+def _rows_of(dmap: DeviationMap, lo: int, hi: int) -> DeviationMap:
+    """The map's slices ``lo..hi-1`` (views; the scalar noise figures of the whole map)."""
+    return dataclasses.replace(
+        dmap, deviation=dmap.deviation[lo:hi], counts=dmap.counts[lo:hi],
+        observed=dmap.observed[lo:hi], background=dmap.background[lo:hi],
+        z_edges=dmap.z_edges[lo:hi + 1], warnings=[])
+
+
+def _extract(dmap: DeviationMap, prob: np.ndarray, damaged: np.ndarray,
+             damage_mask: np.ndarray | None, warn: list[str], row0: int,
+             cut: tuple[bool, bool], *, tolerance: float | None, k_sigma: float,
+             min_area: float | None, grow_sigma: float, min_tolerance: float,
+             inside_min_tolerance: float | None, merge_gap: float, refine_boundaries: bool,
+             chain_gap: float) -> list[report.DamageRange] | None:
+    """:func:`extract_ranges` on ``dmap`` (slices ``row0..`` of the caller's map).
+
+    ``cut`` says whether the first / last row is a cut through the caller's map; None when a
+    piece of a region comes within :data:`BAND_GUARD` rows of such a cut.
+    """
     residual = dmap.residual
     tol = auto_tolerance(dmap, k_sigma, min_tolerance) if tolerance is None else float(tolerance)
     low = grow_level(dmap, tol, grow_sigma)
@@ -202,10 +290,15 @@ def extract_ranges(
     if damage_mask is None:
         min_bins = MIN_CORE_BINS if min_area is None else max(1, math.ceil(
             min_area / dmap.bin_area - 1e-9))
-        labels, signs = hysteresis_regions(residual, high, low, min_bins,
-                                           observed=dmap.observed)
+        labels, signs, pieces = _regions(residual, high, low, dmap, min_bins,
+                                         float(chain_gap))
     else:
         labels, signs = _split_by_sign(np.asarray(damage_mask, bool), residual)
+        pieces = labels
+    for at_cut, rows in ((cut[0], slice(0, BAND_GUARD)), (cut[1], slice(-BAND_GUARD, None))):
+        if at_cut and _crosses(residual[rows], _rows(high, rows), _rows(low, rows),
+                               pieces[rows]):
+            return None
 
     n_reg = signs.size
     hit = np.zeros(n_reg + 1, bool)
@@ -245,7 +338,8 @@ def extract_ranges(
             quiet_slices += b - a + 1
             continue
         warn.append(
-            f"slices {a}-{b} (z {dmap.z_edges[a] * 1e3:.3f}-{dmap.z_edges[b + 1] * 1e3:.3f} mm) "
+            f"slices {a + row0}-{b + row0} (z {dmap.z_edges[a] * 1e3:.3f}-"
+            f"{dmap.z_edges[b + 1] * 1e3:.3f} mm) "
             "are labelled damaged but no out-of-tolerance region lies there; reported with the "
             "classifier's z interval and the angles of the largest deviation")
         out.append(rng)
@@ -259,7 +353,110 @@ def extract_ranges(
     out.sort(key=lambda r: (r.z_start, r.angle_start))
     for i, r in enumerate(out):
         r.id = i
+        r.slice_start += row0
+        r.slice_end += row0
     return out
+
+
+def _near(mask: np.ndarray, gap: float, dmap: DeviationMap) -> np.ndarray:
+    """``mask`` grown by half of ``gap`` (metres on the surface) along z and along the arc,
+    wrapping in angle: two parts of it within ``gap`` of each other touch."""
+    n_ang = mask.shape[1]
+    half_r = max(1, math.ceil(0.5 * gap / dmap.slice_pitch))
+    half_c = min(max(1, math.ceil(0.5 * gap / (dmap.radius * dmap.angle_step))), n_ang // 2)
+    pad = np.concatenate([mask[:, n_ang - half_c:], mask, mask[:, :half_c]], axis=1)
+    return ndimage.maximum_filter(pad, size=(2 * half_r + 1, 2 * half_c + 1), mode="constant",
+                                  cval=False)[:, half_c:half_c + n_ang]
+
+
+def _regions(residual: np.ndarray, high: float | np.ndarray, low: float | np.ndarray,
+             dmap: DeviationMap, min_bins: int, chain_gap: float
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Hysteresis regions with ``min_bins`` measured core bins, then the chains of smaller
+    pieces (:func:`_add_chains`; none when ``chain_gap`` is 0).
+
+    One hysteresis pass with a single core bin as the least: its pieces with ``min_bins``
+    measured core bins are exactly the regions of ``hysteresis_regions(..., min_bins)`` (the
+    least only filters whole pieces after growth and bridging), numbered the same way, and
+    the rest are what chains are made of. Returns ``(labels, signs, pieces)``, ``pieces``
+    the labels of every piece with a core bin.
+    """
+    pieces, piece_signs = hysteresis_regions(residual, high, low, 1, observed=dmap.observed)
+    n = piece_signs.size
+    with np.errstate(invalid="ignore"):
+        core = np.abs(residual) > high
+    core &= dmap.observed
+    n_core = np.bincount(pieces[core], minlength=n + 1)
+    keep = n_core >= max(1, min_bins)
+    keep[0] = False
+    new_id = np.zeros(n + 1, np.int32)
+    new_id[keep] = np.arange(1, int(keep.sum()) + 1)
+    labels = new_id[pieces]
+    signs = piece_signs[keep[1:]]
+    if chain_gap <= 0 or keep[1:].all():
+        return labels, signs, pieces
+    small = np.where(keep[pieces], 0, pieces)
+    return (*_add_chains(labels, signs, small, piece_signs, core, dmap, min_bins, chain_gap),
+            pieces)
+
+
+def _add_chains(labels: np.ndarray, signs: np.ndarray, small: np.ndarray,
+                small_signs: np.ndarray, core: np.ndarray, dmap: DeviationMap, min_bins: int,
+                gap: float) -> tuple[np.ndarray, np.ndarray]:
+    """Add the regions of a sparse scan whose core bins lie apart: chains of small pieces.
+
+    On a sparse scan (laser lines further apart than the bins) a scratch is measured only
+    where a line crosses it: one or two measured core bins per crossing, the bins between
+    interpolated, and no piece reaches ``min_bins`` measured core bins on its own. The
+    pieces with fewer (``small``: labels, 0 elsewhere; ``small_signs`` by label; ``core``
+    the measured core bins) that lie within ``gap`` of each other and of no accepted region
+    of their sign form a chain; a chain with ``min_bins`` measured core bins in all is a
+    region (the evidence the hysteresis asks of one piece). Each new chain then takes in the
+    other small pieces within :data:`LINE_GAP` of it (a scratch's further crossings), unless
+    they are as near another new chain. Accepted regions are left as they are.
+
+    Returns ``labels`` with the chains added (ids after the existing ones) and their signs.
+    """
+    labels = labels.copy()
+    new_signs = [signs]
+    total = signs.size
+    for sign in (-1, 1):
+        ids = np.flatnonzero(small_signs == sign) + 1
+        if ids.size == 0:
+            continue
+        mine = np.isin(small, ids)
+        if not mine.any():
+            continue
+        accepted = np.isin(labels, np.flatnonzero(signs == sign) + 1)
+        groups, n = label_wrapped(_near(mine, gap, dmap))
+        chain = np.where(mine, groups, 0)
+        keep = np.bincount(chain[core & mine], minlength=n + 1) >= min_bins
+        keep[0] = False
+        keep[np.unique(groups[accepted])] = False  # beside an accepted region: its fringe
+        k = int(keep.sum())
+        if k == 0:
+            continue
+        new_id = np.zeros(n + 1, np.int32)
+        new_id[keep] = np.arange(total + 1, total + k + 1)
+        chains = new_id[chain]
+        labels = np.where(chains > 0, chains, labels)
+        new_signs.append(np.full(k, sign, np.int8))
+        # Further crossings: free pieces within LINE_GAP of exactly one new chain join it.
+        free = mine & (chains == 0)
+        if free.any():
+            reach, m = label_wrapped(_near((chains > 0) | free, LINE_GAP, dmap))
+            owner = np.zeros(m + 1, np.int32)
+            owners = np.zeros(m + 1, np.int64)
+            for lab in range(total + 1, total + k + 1):
+                at = np.unique(reach[labels == lab])
+                owner[at] = lab
+                owners[at] += 1
+            owner[owners != 1] = 0
+            owner[0] = 0
+            join = free & (owner[reach] > 0)
+            labels = np.where(join, owner[reach], labels).astype(np.int32)
+        total += k
+    return labels, np.concatenate(new_signs)
 
 
 def _split_by_sign(mask: np.ndarray, residual: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -296,6 +493,48 @@ def _peak_map(residual: np.ndarray) -> np.ndarray:
     return out
 
 
+def _averaged_depth(dmap: DeviationMap, residual: np.ndarray, rows: slice, sub: np.ndarray,
+                    sign: int, peak_depth: float) -> float:
+    """Depth of a wide region from a mean over a window of measured bins, where that is sound.
+
+    The largest 3-bin mean (``peak_depth``) over a region of hundreds of bins is its deepest
+    noise as much as its deepest point: on the evaluation scans it read dents, bumps and flats
+    ~2 map sigmas too deep. Here the residual is averaged over the measured bins within
+    :data:`DEPTH_WINDOW` (at most :data:`DEPTH_WINDOW_FRACTION` of the region's median width
+    along z and around the axis, so a narrow scratch is not averaged with its surroundings)
+    and the largest such mean in the region, over at least :data:`DEPTH_MIN_BINS` measured
+    bins, is the depth, provided the 3-bin peak lies within :data:`DEPTH_NOISE_SIGMA` map
+    sigmas of it: then the difference is noise. A larger difference is a real peak the window
+    is too wide for (a deep pit, a steep-walled gouge) and ``peak_depth`` stands, as it does
+    for a region too narrow for any window.
+    """
+    sigma = dmap.map_sigma
+    if not (math.isfinite(sigma) and sigma > 0 and math.isfinite(peak_depth)):
+        return peak_depth
+    arc = dmap.radius * dmap.angle_step
+    width_arc = float(np.median(sub.sum(axis=1)[sub.any(axis=1)])) * arc
+    width_z = float(np.median(sub.sum(axis=0)[sub.any(axis=0)])) * dmap.slice_pitch
+    reach = min(DEPTH_WINDOW, DEPTH_WINDOW_FRACTION * min(width_arc, width_z))
+    hz, hc = int(reach / dmap.slice_pitch), int(reach / arc)
+    if hz == 0 and hc == 0:
+        return peak_depth
+    lo, hi = max(0, rows.start - hz), min(dmap.n_slices, rows.stop + hz)
+    block = residual[lo:hi]
+    measured = dmap.observed[lo:hi] & np.isfinite(block)
+    v = np.where(measured, sign * block, 0.0).astype(np.float64)
+    size = (2 * hz + 1, 2 * min(hc, dmap.angle_bins // 2) + 1)
+    num = ndimage.uniform_filter(v, size, mode=("nearest", "wrap"))
+    den = ndimage.uniform_filter(measured.astype(np.float64), size, mode=("nearest", "wrap"))
+    n = den * (size[0] * size[1])
+    inside = np.zeros(block.shape, bool)
+    inside[rows.start - lo:rows.stop - lo] = sub
+    inside &= n >= DEPTH_MIN_BINS - 1e-6
+    if not inside.any():
+        return peak_depth
+    mean = float((num[inside] / den[inside]).max())
+    return mean if peak_depth - mean <= DEPTH_NOISE_SIGMA * sigma else peak_depth
+
+
 def _region_range(dmap: DeviationMap, residual: np.ndarray, peak: np.ndarray,
                   labels: np.ndarray, lab: int, box: tuple[slice, slice], sign: int,
                   prob: np.ndarray) -> report.DamageRange:
@@ -304,6 +543,7 @@ def _region_range(dmap: DeviationMap, residual: np.ndarray, peak: np.ndarray,
     sub = labels[rows] == lab  # full width: a wrapped region spans the seam
     vals = np.abs(residual[rows][sub]).astype(np.float64)
     deepest = float(np.nanmax(sign * peak[:, rows][:, sub]))
+    deepest = _averaged_depth(dmap, residual, rows, sub, sign, deepest)
     r0, r1 = rows.start, rows.stop - 1
     cols_occ = sub.any(axis=0)
     c0, c1 = _circular_interval(cols_occ)
