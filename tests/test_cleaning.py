@@ -451,3 +451,28 @@ def test_sorted_unique_is_numpys_unique():
     for values in (rng.integers(0, 1000, 5000), rng.integers(-5, 5, 7), np.zeros(0, np.int64),
                    np.array([4]), np.array([2, 2, 2])):
         assert np.array_equal(_sorted_unique(values), np.unique(values))
+
+
+@pytest.mark.parametrize("overwrite", [False, True])
+def test_clean_scan_lends_the_table_clipped_points_once(overwrite):
+    # The hook sees the scan with non-finite rows and the table gone, outliers and duplicates
+    # still in; what it copies stays as it was after the later steps (which may overwrite).
+    pts, label, *_ = make_scene(3)
+    pts[::501] = np.nan
+    pts = np.concatenate([pts, pts[:2000]])
+    label = np.concatenate([label, label[:2000]])
+    seen: list[np.ndarray] = []
+    result = clean_scan(pts.copy(), rng=3, overwrite_input=overwrite,
+                        on_table_clipped=lambda p: seen.append(p.copy()))
+    assert len(seen) == 1
+    lent = seen[0]
+    finite = np.isfinite(pts).all(axis=1)
+    assert np.isfinite(lent).all()
+    c = result.counts
+    assert lent.shape[0] == finite.sum() - c["table_band"] - c["below_table"]
+    assert lent.shape[0] == (result.kept_count + c["outlier_sparse"]
+                             + c["outlier_disconnected"] + c["duplicate"])
+    assert c["duplicate"] > 0 and c["outlier_sparse"] + c["outlier_disconnected"] > 0
+    assert result.table is not None
+    dist = lent @ result.table.normal - result.table.offset
+    assert dist.min() > 0.0  # nothing left on or below the table

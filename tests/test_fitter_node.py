@@ -1,6 +1,6 @@
-"""The feature_fitter node over real DDS: from the stride of a scan alone it gives the nominal
-that ``detect``'s fit stage gives, and the slicer's completion of it over every point (from
-the message) is ``detect``'s too."""
+"""The feature_fitter node over real DDS: from the stride of a scan that the cleaner sends once
+the table is clipped it gives the estimate ``detect``'s fit stage gives, and the slicer's
+completion of it over every cleaned point (from the message) is ``detect``'s too."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from damage_inspection.fitting import FIT_SAMPLE_POINTS, fit_sample
+from damage_inspection.fitting import FIT_SAMPLE_POINTS, fit_cylinder
 from damage_inspection.pipeline import DetectParams, clean_stage, fit_stage, seat_stage
 from damage_inspection.simulator import PartSpec, ScanSpec, simulate_scan
 
@@ -19,13 +19,19 @@ pytestmark = pytest.mark.dds
 
 
 @pytest.fixture(scope="module")
-def cleaned():
-    """A cleaned scan (with its table) larger than the stride, so the stride is a real one."""
-    scan = simulate_scan(PartSpec(radius=0.011, length=0.03),
-                         scan=ScanSpec(target_points=int(1.6 * FIT_SAMPLE_POINTS)), rng=21)
-    result = clean_stage(np.asarray(scan.points(), np.float32), DetectParams())
-    assert result.points.shape[0] > FIT_SAMPLE_POINTS and result.table is not None
-    return result
+def scan():
+    """A scan (its table in view) larger than the stride, so the stride is a real one, and
+    the scan cleaned."""
+    sim = simulate_scan(PartSpec(radius=0.011, length=0.03),
+                        scan=ScanSpec(target_points=int(1.6 * FIT_SAMPLE_POINTS)), rng=21)
+    samples: list[np.ndarray] = []
+    result = clean_stage(np.asarray(sim.points(), np.float32), DetectParams(),
+                         on_sample=samples.append)
+    assert result.table is not None and len(samples) == 1
+    stride = samples[0]
+    # A real stride of the scan with its table clipped (outliers and duplicates still in).
+    assert FIT_SAMPLE_POINTS // 2 < stride.shape[0] <= FIT_SAMPLE_POINTS < result.input_count
+    return stride, result
 
 
 def _stride_msg(points: np.ndarray, scan_id: str) -> Any:
@@ -40,16 +46,16 @@ def _stride_msg(points: np.ndarray, scan_id: str) -> Any:
                        warnings=["carried"])
 
 
-def test_fitter_fits_the_stride_as_detect_does(start_process, cleaned) -> None:
+def test_fitter_fits_the_stride_as_detect_does(start_process, scan) -> None:
     import rclpy
     from damage_inspection_msgs.msg import CleanedScan, InspectedPart
     from rclpy.node import Node
 
-    from damage_inspection.messages import fit_from_msg
+    from damage_inspection.messages import estimate_from_msg
     from damage_inspection.ros.qos import STAGE, TOPIC_FIT_SAMPLE, TOPIC_PART
 
+    stride, cleaned = scan
     params = DetectParams()
-    stride = fit_sample(cleaned.points)
     want = fit_stage(stride, params)
     start_process([sys.executable, "-m", "damage_inspection.nodes.feature_fitter"], "fitter")
     rclpy.init()
@@ -74,22 +80,22 @@ def test_fitter_fits_the_stride_as_detect_does(start_process, cleaned) -> None:
 
     msg = got["part"]
     assert msg.part_found and msg.complete
-    assert msg.warnings[0] == "carried"
-    assert dict(zip(msg.stage_names, msg.stage_seconds, strict=True))["fit"] > 0.0
-    fit = fit_from_msg(msg)
-    for name in ("radius", "length", "rms_residual", "form_error", "noise",
-                 "inlier_threshold", "arc_coverage"):
-        assert getattr(fit, name) == pytest.approx(getattr(want, name), abs=1e-12), name
-    np.testing.assert_allclose(fit.origin, want.origin, atol=1e-12)
-    np.testing.assert_allclose(fit.axis, want.axis, atol=1e-12)
-    assert (fit.inlier_count, fit.point_count) == (want.inlier_count, stride.shape[0])
-    # The slicer completes the message's fit over every point exactly as detect does.
-    seated, (z, _, _) = seat_stage(fit, cleaned.points, params, cleaned.table)
+    assert list(msg.warnings) == []  # its own only: the slicer joins the cleaner's
+    assert list(msg.stage_names) == ["fit"] and msg.stage_seconds[0] > 0.0
+    estimate = estimate_from_msg(msg)
+    assert (estimate.radius, estimate.noise) == (want.radius, want.noise)
+    np.testing.assert_array_equal(estimate.centre, want.centre)
+    np.testing.assert_array_equal(estimate.axis, want.axis)
+    # The slicer completes the message's estimate over the cleaned points as detect does.
+    fit, (z, _, _) = seat_stage(estimate, cleaned.points, params, cleaned.table)
     expected, (z_want, _, _) = seat_stage(want, cleaned.points, params, cleaned.table)
-    assert seated.length == pytest.approx(expected.length, abs=1e-12)
-    np.testing.assert_allclose(seated.origin, expected.origin, atol=1e-12)
-    assert seated.point_count == cleaned.points.shape[0]
-    np.testing.assert_allclose(z, z_want, atol=1e-9)
+    assert fit and fit.radius == expected.radius and fit.length == expected.length
+    np.testing.assert_array_equal(fit.origin, expected.origin)
+    assert fit.point_count == cleaned.points.shape[0]
+    np.testing.assert_array_equal(z, z_want)
+    # The table and clutter in the stride do not pull it: as good as a fit of the cleaned scan.
+    assert abs(fit.radius - fit_cylinder(cleaned.points, 1).radius) < 1e-6
+    assert abs(fit.radius - 0.011) < 10e-6
     # An empty stride is no crash: a report-able "no cylinder" with the reason.
     empty = got["empty"]
     assert not empty.part_found and empty.part.radius == 0.0

@@ -11,7 +11,6 @@ from damage_inspection.fitting import (
     CylinderFit,
     FailedFit,
     estimate_cylinder,
-    extend_fit,
     finish_cylinder,
     fit_cylinder,
     fit_sample,
@@ -432,28 +431,40 @@ def test_completion_checks_every_point_not_only_the_stride():
         finish_cylinder(estimate, pts[:, :2])
 
 
-def test_stride_fit_extended_over_every_point_matches_the_whole_scan_fit():
-    pts, _, _ = make_cylinder(5, n=200_000, arc_deg=200.0)
-    full = fit_cylinder(pts, 1)
-    stride = fit_cylinder(fit_sample(pts, 20_000), 1)
-    z, _, rho = stride.frame.to_cylindrical(pts)
-    ext, shift = extend_fit(stride, z, rho)
-    assert abs(ext.length - full.length) < 2e-6
-    assert abs(ext.inlier_count - full.inlier_count) < 0.002 * full.point_count
-    assert ext.point_count == pts.shape[0] and ext.inlier_mask is None
-    assert abs(ext.rms_residual - full.rms_residual) < 0.2e-6
-    # The origin moved along the axis only, by ``shift``, to the lowest inlier of them all.
-    np.testing.assert_allclose(ext.origin, stride.origin + shift * stride.axis, atol=1e-12)
-    z_new, _, rho_new = ext.frame.to_cylindrical(pts)
-    np.testing.assert_allclose(z_new, z - shift, atol=1e-9)
-    inl = np.abs(rho_new - ext.radius) <= ext.inlier_threshold
-    # z = 0 is the main run's lowest inlier (the few outliers within the threshold below the
-    # part's end, 1 % clutter in a box about it, are no part of its extent).
-    below = z_new[inl] < -1e-9
-    assert below.mean() < 0.002 and z_new[inl][~below].min() < 1e-9
-    # Axis, radius, noise, threshold and coverage are the stride's.
-    assert (ext.radius, ext.noise, ext.inlier_threshold, ext.arc_coverage) == (
-        stride.radius, stride.noise, stride.inlier_threshold, stride.arc_coverage)
-    # No inlier at all (the coordinates of another part): the fit is kept as it is.
-    same, none = extend_fit(stride, z, rho + 1.0)
-    assert none == 0.0 and same.length == stride.length
+
+def test_completion_from_the_callers_cylindrical_coordinates_is_the_same():
+    pts, _, _ = make_cylinder(5, n=100_000, arc_deg=200.0)
+    pts = pts.astype(np.float32)
+    pts[::997] = np.nan  # NaN rows: no inliers either way
+    estimate = estimate_cylinder(fit_sample(pts, 20_000), 1)
+    own = finish_cylinder(estimate, pts)
+    z, ang, rho = PartFrame(estimate.centre, estimate.axis).to_cylindrical(pts, dtype=None)
+    given = finish_cylinder(estimate, pts, cylindrical=(z, ang, rho))
+    for name in ("radius", "length", "rms_residual", "form_error", "inlier_count",
+                 "point_count", "arc_coverage"):
+        assert getattr(given, name) == pytest.approx(getattr(own, name), rel=1e-9), name
+    np.testing.assert_allclose(given.origin, own.origin, atol=1e-12)
+    np.testing.assert_array_equal(given.inlier_mask, own.inlier_mask)
+    with pytest.raises(ValueError, match="cylindrical"):
+        finish_cylinder(estimate, pts, cylindrical=(z[1:], ang[1:], rho[1:]))
+
+
+def test_axis_from_the_uncleaned_stride_completed_on_the_cleaned_points():
+    # The fitter sees the scan before its whole-scan cleaning: table and clutter included.
+    rng = np.random.default_rng(6)
+    part, axis, bottom = make_cylinder(6, n=150_000, arc_deg=200.0, outlier_fraction=0.0)
+    normal = axis
+    u = np.cross(normal, [1.0, 0.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(normal, u)
+    st = rng.uniform(-0.04, 0.04, (120_000, 2))
+    table = bottom + st[:, :1] * u + st[:, 1:] * v - 3e-4 * normal
+    clutter = bottom + rng.uniform(-0.03, 0.03, (3_000, 3))
+    raw = np.concatenate([part, table, clutter])[rng.permutation(273_000)]
+    estimate = estimate_cylinder(fit_sample(raw, 60_000), 2)
+    assert estimate
+    fit = finish_cylinder(estimate, part)
+    clean = fit_cylinder(part, 2)
+    assert abs(fit.radius - 12.5e-3) < 5e-6 and abs(fit.radius - clean.radius) < 2e-6
+    assert axis_error_deg(fit, axis) < 0.02
+    assert abs(fit.length - clean.length) < 5e-6

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -1875,6 +1876,7 @@ def clean_scan(
     params: CleanParams | None = None,
     rng: np.random.Generator | int | None = None,
     overwrite_input: bool = False,
+    on_table_clipped: Callable[[np.ndarray], None] | None = None,
 ) -> CleanResult:
     """Clean a whole scan: non-finite, table, outliers, duplicates, optional decimation.
 
@@ -1888,6 +1890,10 @@ def clean_scan(
         than copy them (a float32 or float64 array is then overwritten), so the scan is held
         once rather than twice. Otherwise the first step that drops points copies, and the
         steps after it work on that copy in place.
+    on_table_clipped : callable or None
+        Called with the points once the non-finite rows and the table are gone, before the
+        outlier and duplicate steps (the node suite starts the cylinder fit on them then). The
+        array is only lent: the steps after overwrite it; copy what is kept.
 
     Returns
     -------
@@ -1936,6 +1942,8 @@ def clean_scan(
             pts, owned = _take_rows(pts, keep, owned), True
             del keep
         lap("table")
+    if on_table_clipped is not None:
+        on_table_clipped(pts)
 
     if params.outliers and pts.shape[0]:
         keep, counts = remove_outliers(

@@ -29,7 +29,7 @@ Units are metres and radians.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -769,10 +769,15 @@ def finish_cylinder(
     min_arc: float = math.radians(30.0),
     inlier_sigma: float = 3.0,
     return_mask: bool = True,
+    cylindrical: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> CylinderFit | FailedFit:
     """Step 4 of the module docstring over every point of the scan: the fit, or why not.
 
-    Parameters as :func:`fit_cylinder`; ``estimate`` from :func:`estimate_cylinder`.
+    Parameters as :func:`fit_cylinder`; ``estimate`` from :func:`estimate_cylinder`, on a
+    stride of these points or of the same scan before its whole-scan cleaning.
+    ``cylindrical``: ``(z, angle, rho)`` of every row of ``points`` in
+    ``PartFrame(estimate.centre, estimate.axis)`` when the caller has them (the slicer needs
+    them anyway): then ``points`` is not read again. NaN rows are no inliers.
     """
     if not 0.0 < min_inlier_fraction <= 1.0:
         raise ValueError(f"min_inlier_fraction must be in (0, 1], got {min_inlier_fraction}")
@@ -786,26 +791,38 @@ def finish_cylinder(
     if not np.issubdtype(pts.dtype, np.floating):
         pts = pts.astype(np.float64)
     n_total = pts.shape[0]
-    finite = finite_rows(pts)
-    n_finite = int(np.count_nonzero(finite))
-    if n_finite == 0:
-        return FailedFit("too few points: 0 finite", n_total)
-    finite_idx = np.flatnonzero(finite) if n_finite < n_total else None
     centre, axis, radius = estimate.centre, estimate.axis, estimate.radius
     sigma = estimate.noise
-    # Residuals of all points, in the cloud's own precision (float32 for a scan: a few nm of
-    # round-off on coordinates relative to the axis, half the time of float64).
-    all_pts = pts if finite_idx is None else pts[finite_idx]
-    z_all, _, rho_all = PartFrame(centre, axis).to_cylindrical(
-        all_pts, dtype=None, angle=False)
+    if cylindrical is None:
+        finite = finite_rows(pts)
+        n_finite = int(np.count_nonzero(finite))
+        finite_idx = np.flatnonzero(finite) if n_finite < n_total else None
+        all_pts = pts if finite_idx is None else pts[finite_idx]
+        # Residuals of all points, in the cloud's own precision (float32 for a scan: a few nm
+        # of round-off on coordinates relative to the axis, half the time of float64).
+        z_all, ang_all, rho_all = PartFrame(centre, axis).to_cylindrical(
+            all_pts, dtype=None, angle=False)
+    else:
+        z_all, ang_all, rho_all = cylindrical
+        if not z_all.shape == ang_all.shape == rho_all.shape == (n_total,):
+            raise ValueError(f"cylindrical must be three arrays of shape ({n_total},)")
+        finite_idx = None
+        n_finite = int(np.count_nonzero(np.isfinite(rho_all)))
+    if n_finite == 0:
+        return FailedFit("too few points: 0 finite", n_total)
     thr = inlier_sigma * sigma
     res_all, inl, z_in, (z_lo, z_hi) = _inlier_run(z_all, rho_all, radius, thr)
     # Part frame per frames.py: the origin moves to the lowest axial coordinate of the inliers.
     frame = PartFrame(centre, axis)
     if z_in.size:
         frame = PartFrame(frame.origin + float(z_in.min()) * axis, axis)
-    inl_pts = all_pts[np.flatnonzero(inl)[:: max(1, z_in.size // 50_000)]]
-    angles = frame.to_cylindrical(inl_pts)[1] if inl_pts.size else np.zeros(0)
+    # The inliers' spread around the axis, on a stride of them (the angle does not depend on
+    # where along the axis the origin is).
+    inl_rows = np.flatnonzero(inl)[:: max(1, z_in.size // 50_000)]
+    if ang_all is not None:
+        angles = ang_all[inl_rows]
+    else:
+        angles = frame.to_cylindrical(all_pts[inl_rows])[1] if inl_rows.size else np.zeros(0)
     n_inl = int(np.count_nonzero(inl))
     warnings: list[str] = []
     # The end faces are part of the part: a ring or a disc shows more face than flank.
@@ -872,40 +889,3 @@ def _inlier_run(z: np.ndarray, rho: np.ndarray, radius: float, threshold: float
     inl[np.flatnonzero(inl)[~in_run]] = False
     return res, inl, z_in[in_run], (z_lo, z_hi)
 
-
-def extend_fit(fit: CylinderFit, z: np.ndarray, rho: np.ndarray) -> tuple[CylinderFit, float]:
-    """A fit found on a stride of the scan (:func:`fit_sample`), completed over every point.
-
-    Parameters
-    ----------
-    fit : CylinderFit
-        From :func:`fit_cylinder` on the stride.
-    z, rho : (N,) float
-        Cylindrical coordinates of every point of the scan in ``fit.frame``, metres (NaN rows
-        are no inliers).
-
-    Returns
-    -------
-    fit : CylinderFit
-        The origin moved to the lowest inlier of the whole scan, and its length, inlier and
-        point counts, RMS residual and form error over all points; axis, radius, noise, the
-        threshold, arc coverage and warnings stay those of the stride. No inlier mask.
-    shift : float, metres
-        How far the origin moved along the axis: the points' z in the new frame is ``z - shift``.
-    """
-    res, inl, z_in, _ = _inlier_run(np.asarray(z), np.asarray(rho), fit.radius,
-                                    fit.inlier_threshold)
-    if z_in.size == 0:
-        return replace(fit, inlier_mask=None), 0.0
-    shift = float(z_in.min())
-    res_in = res[inl]
-    return replace(
-        fit,
-        origin=fit.origin + shift * fit.axis,
-        length=float(z_in.max()) - shift,
-        rms_residual=float(np.sqrt(np.mean(np.square(res_in), dtype=np.float64))),
-        form_error=float(res_in.max() - res_in.min()),
-        inlier_count=int(z_in.size),
-        point_count=int(np.asarray(z).size),
-        inlier_mask=None,
-    ), shift

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from damage_inspection.cleaning import PlaneFit
-from damage_inspection.fitting import CylinderFit, FailedFit
+from damage_inspection.fitting import CylinderEstimate, FailedFit
 from damage_inspection.report import DamageRange, DamageReportData, PartEstimate
 
 
@@ -72,36 +72,23 @@ def part_from_msg(msg: Any) -> PartEstimate:
     )
 
 
-def fit_to_fields(fit: CylinderFit | FailedFit | None, frame_id: str, stamp_ns: int
-                  ) -> dict[str, Any]:
-    """The ``part`` and fit-quality fields of ``InspectedPart`` (empty ones when no fit)."""
-    part = fit.to_part_estimate() if fit else PartEstimate(shape="", radius=0.0, length=0.0)
-    return {
-        "part": part_to_msg(part, frame_id, stamp_ns),
-        "part_found": bool(fit),
-        "noise": float(fit.noise) if fit else 0.0,
-        "inlier_threshold": float(fit.inlier_threshold) if fit else 0.0,
-        "arc_coverage": float(fit.arc_coverage) if fit else 0.0,
-    }
+def estimate_to_fields(estimate: CylinderEstimate | FailedFit | None, frame_id: str,
+                       stamp_ns: int) -> dict[str, Any]:
+    """The ``part``, ``part_found`` and ``noise`` fields of ``InspectedPart``."""
+    part = PartEstimate(shape="", radius=0.0, length=0.0)
+    if estimate:
+        part = PartEstimate(axis_origin=tuple(float(v) for v in estimate.centre),
+                            axis_direction=tuple(float(v) for v in estimate.axis),
+                            radius=float(estimate.radius), length=0.0)
+    return {"part": part_to_msg(part, frame_id, stamp_ns), "part_found": bool(estimate),
+            "noise": float(estimate.noise) if estimate else 0.0}
 
 
-def fit_from_msg(msg: Any) -> CylinderFit:
-    """The :class:`fitting.CylinderFit` an ``InspectedPart`` with ``part_found`` carries
-    (no inlier mask; its warnings travel in the message's own)."""
-    part = part_from_msg(msg.part)
-    return CylinderFit(
-        origin=np.asarray(part.axis_origin, np.float64),
-        axis=np.asarray(part.axis_direction, np.float64),
-        radius=float(part.radius),
-        length=float(part.length),
-        rms_residual=float(part.rms_residual),
-        form_error=float(part.form_error),
-        noise=float(msg.noise),
-        inlier_threshold=float(msg.inlier_threshold),
-        arc_coverage=float(msg.arc_coverage),
-        inlier_count=int(part.inlier_count),
-        point_count=int(part.point_count),
-    )
+def estimate_from_msg(msg: Any) -> CylinderEstimate:
+    """The :class:`fitting.CylinderEstimate` of an ``InspectedPart`` with ``part_found``."""
+    o, d = msg.part.axis_origin, msg.part.axis_direction
+    return CylinderEstimate(centre=np.array([o.x, o.y, o.z]), axis=np.array([d.x, d.y, d.z]),
+                            radius=float(msg.part.radius), noise=float(msg.noise))
 
 
 def table_from_msg(msg: Any) -> PlaneFit | None:

@@ -4,7 +4,7 @@ Each stage is a function the matching node calls on its own message, and :func:`
 chains them in one process for ``damage-inspect detect``, the tests and the benchmarks, so the
 nodes and the offline path cannot drift apart.
 
-    clean_stage -> fit_stage (on a stride) -> seat_stage + slice_stage -> classify_stage
+    clean_stage (its stride -> fit_stage) -> seat_stage + slice_stage -> classify_stage
         -> ranges_stage -> build_report
 """
 
@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -25,7 +26,14 @@ from damage_inspection.cleaning import (
     clipped_band,
 )
 from damage_inspection.end_faces import end_face_mask, seated_fit
-from damage_inspection.fitting import CylinderFit, FailedFit, extend_fit, fit_cylinder, fit_sample
+from damage_inspection.fitting import (
+    CylinderEstimate,
+    CylinderFit,
+    FailedFit,
+    estimate_cylinder,
+    finish_cylinder,
+    fit_sample,
+)
 from damage_inspection.frames import PartFrame
 from damage_inspection.ranges import extract_ranges
 from damage_inspection.report import DamageRange, DamageReportData, PartEstimate
@@ -126,50 +134,60 @@ class DetectResult:
 # -- the stages ---------------------------------------------------------------------------
 
 
-def clean_stage(points: np.ndarray, params: DetectParams,
-                overwrite_input: bool = False) -> CleanResult:
+def clean_stage(points: np.ndarray, params: DetectParams, overwrite_input: bool = False,
+                on_sample: Callable[[np.ndarray], None] | None = None) -> CleanResult:
     """Whole-scan cleaning: non-finite, table, outliers, duplicates, optional decimation.
 
     ``overwrite_input``: the caller gives ``points`` away (see :func:`cleaning.clean_scan`).
+    ``on_sample``: called with the scan's stride for :func:`fit_stage` (a copy, at most
+    :data:`fitting.FIT_SAMPLE_POINTS`) as soon as the table is clipped, before the outlier and
+    duplicate steps: the node suite fits it while the cleaner goes on.
     """
-    return clean_scan(points, params.clean, rng=params.seed, overwrite_input=overwrite_input)
+    hook = None if on_sample is None else (lambda pts: on_sample(fit_sample(pts).copy()))
+    return clean_scan(points, params.clean, rng=params.seed, overwrite_input=overwrite_input,
+                      on_table_clipped=hook)
 
 
-def fit_stage(sample: np.ndarray, params: DetectParams) -> CylinderFit | FailedFit:
-    """The nominal cylinder, found without a region of interest (falsy when there is none).
+def fit_stage(sample: np.ndarray, params: DetectParams) -> CylinderEstimate | FailedFit:
+    """The nominal cylinder's axis, radius and noise, found without a region of interest.
 
-    Found on ``sample``, the scan's stride (:func:`fitting.fit_sample`): the axis, radius,
-    noise and the checks that it is a cylinder at all. Its extent along the axis is completed
-    over every point by :func:`seat_stage`. The cleaner sends the stride on its own topic, so
-    the fitter never waits for, nor reads, the whole cloud.
+    Found on ``sample``, a stride of the scan (:func:`fitting.fit_sample`) taken once its table
+    is clipped, before the outlier and duplicate steps of the cleaning (:func:`clean_stage`'s
+    ``on_sample``): the fit is robust to what those remove, so the node suite fits while the
+    cleaner goes on. (A table left in is not always harmless: on a noise-free scan its points
+    set the noise scale.) Completed over every cleaned point by :func:`seat_stage`. Falsy (a
+    FailedFit) when there is no cylinder.
     """
-    return fit_cylinder(sample, rng=params.seed + 1, return_mask=False)
+    return estimate_cylinder(sample, rng=params.seed + 1)
 
 
 Cylindrical = tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
 def seat_stage(
-    fit: CylinderFit, points: np.ndarray, params: DetectParams, table: PlaneFit | None = None,
-) -> tuple[CylinderFit, Cylindrical]:
-    """The fit's extent over every point, its origin seated on the table, and every point's
-    part-frame cylindrical coordinates ``(z, angle, rho)`` for the slicer.
+    estimate: CylinderEstimate, points: np.ndarray, params: DetectParams,
+    table: PlaneFit | None = None,
+) -> tuple[CylinderFit | FailedFit, Cylindrical | None]:
+    """The fit completed over every cleaned point, its origin seated on the table, and every
+    point's part-frame cylindrical coordinates ``(z, angle, rho)`` for the slicer.
 
-    The coordinates are computed once, in the cloud's precision (float32 for a scan: nm of
-    round-off, half the time and memory), about the stride's fit, then shifted along the axis
-    to the final origin (a shift along the axis changes neither angle nor rho). With the
-    table plane the cleaner found, the origin is seated on it (the band the cleaner clipped
-    about the table also took the part's lowest fraction of a millimetre).
+    :func:`fitting.finish_cylinder`: the inliers, the part's extent, the checks that it is a
+    cylinder at all (falsy, with no coordinates, when not). The coordinates are computed
+    once, in the cloud's precision (float32 for a scan: nm of round-off, half the time and
+    memory), about the estimate's axis point, then shifted along the axis to the final origin
+    (which changes neither angle nor rho). With the table plane the cleaner found, the origin
+    is seated on it (the band the cleaner clipped about the table also took the part's lowest
+    fraction of a millimetre).
     """
+    frame = PartFrame(estimate.centre, estimate.axis)
     with np.errstate(invalid="ignore", over="ignore"):  # non-finite rows: the map drops them
-        z, ang, rho = fit.frame.to_cylindrical(points, dtype=None)
-    fit, shift = extend_fit(fit, z, rho)
+        z, ang, rho = frame.to_cylindrical(points, dtype=None)
+    fit = finish_cylinder(estimate, points, return_mask=False, cylindrical=(z, ang, rho))
+    if not fit:
+        return fit, None
     if table is not None:
-        seated = seated_fit(fit, table, table_band(params, table))
-        shift += float((seated.origin - fit.origin) @ fit.axis)
-        fit = seated
-    if shift:
-        z -= z.dtype.type(shift)
+        fit = seated_fit(fit, table, table_band(params, table))
+    z -= z.dtype.type((fit.origin - estimate.centre) @ estimate.axis)
     return fit, (z, ang, rho)
 
 
@@ -354,14 +372,22 @@ def detect_points(
         timing[name] = now - clock
         clock = now
 
-    cleaned = clean_stage(np.asarray(points), params, overwrite_input=consume)
+    # The axis is found on a stride of the scan once its table is clipped, as the fitter node
+    # does while the cleaner goes on.
+    samples: list[np.ndarray] = []
+    cleaned = clean_stage(np.asarray(points), params, overwrite_input=consume,
+                          on_sample=samples.append)
     # The raw cloud is not needed past cleaning: if the caller handed over its only reference
     # (``detect_file`` does), a 10 M-point scan frees 120 MB here.
     del points
     notes += cleaned.warnings
     lap("clean")
-    fit = (fit_stage(fit_sample(cleaned.points), params) if cleaned.points.shape[0]
-           else None)
+    fit: CylinderEstimate | CylinderFit | FailedFit | None = None
+    cylindrical = None
+    if cleaned.points.shape[0]:
+        fit = fit_stage(samples.pop() if samples else fit_sample(cleaned.points), params)
+        if fit:
+            fit, cylindrical = seat_stage(fit, cleaned.points, params, cleaned.table)
     lap("fit")
     if not fit:
         part = part_estimate(fit)
@@ -372,7 +398,6 @@ def detect_points(
                               source=source, timing_s=timing)
         return DetectResult(report=report, clean=cleaned, fit=fit)
     notes += fit.warnings
-    fit, cylindrical = seat_stage(fit, cleaned.points, params, cleaned.table)
     part = part_estimate(fit)
     stage = slice_stage(cleaned.points, part, params, cylindrical)
     del cylindrical

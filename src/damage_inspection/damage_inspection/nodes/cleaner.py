@@ -6,8 +6,9 @@ same points and account as line by line, at about half the CPU): malformed messa
 skipped, non-finite points, spikes, fragments. At COMPLETED (or ABORTED, or when the stream goes
 quiet): the whole-scan cleaning (table plane found and clipped, outliers, duplicates from
 overlapping passes, optional decimation), then one ``CleanedScan`` with the account of every
-line to the slicer, preceded by the same with only an even stride of the points
-(``fitting.fit_sample``) on ``/inspection/fit_sample`` for the fitter, which needs no more.
+line to the slicer. As soon as the table is clipped, an even stride of the scan
+(``fitting.fit_sample``) goes to the fitter on ``/inspection/fit_sample``, so that the fit and
+the rest of the cleaning run at once.
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ import numpy as np
 from rclpy.node import Node
 
 from damage_inspection.cleaning import CleanResult
-from damage_inspection.fitting import fit_sample
 from damage_inspection.messages import header
 from damage_inspection.pipeline import clean_stage, table_band
 from damage_inspection.pointcloud import MalformedCloudError, cloud_to_xyz, xyz_to_cloud
@@ -165,9 +165,18 @@ class Cleaner(Node):
         from geometry_msgs.msg import Vector3
 
         t0 = time.perf_counter()
+
+        def send_sample(sample: np.ndarray) -> None:
+            # The stride, once the table is clipped: the fitter fits it while this goes on.
+            stamp_ns = time.time_ns()
+            self._sample_publisher.publish(CleanedScan(
+                header=header(self._frame_id, stamp_ns), scan_id=scan.scan_id,
+                cloud=xyz_to_cloud(sample, self._frame_id, stamp_ns), complete=scan.complete,
+                lines_received=scan.lines_received, points_received=scan.points_received))
+
         warnings = list(scan.warnings)
         try:
-            cleaned = clean_stage(scan.points, self.params)
+            cleaned = clean_stage(scan.points, self.params, on_sample=send_sample)
         except Exception as exc:  # noqa: BLE001 - one bad scan must not stop the node
             warnings.append(stage_failure(self, "cleaning", exc))
             cleaned = CleanResult(points=scan.points[:0], input_count=int(scan.points.shape[0]))
@@ -176,9 +185,10 @@ class Cleaner(Node):
         stamp_ns = time.time_ns()
         table = cleaned.table
         normal = table.normal if table is not None else (0.0, 0.0, 0.0)
-        fields = dict(
+        msg = CleanedScan(
             header=header(self._frame_id, stamp_ns),
             scan_id=scan.scan_id,
+            cloud=xyz_to_cloud(cleaned.points, self._frame_id, stamp_ns),
             complete=scan.complete,
             lines_expected=scan.lines_expected if scan.lines_expected is not None else 0,
             lines_received=scan.lines_received,
@@ -195,11 +205,7 @@ class Cleaner(Node):
             source="",
             **timing_fields({"clean": time.perf_counter() - t0}),
         )
-        # The stride first: the fitter fits it while the whole cloud travels to the slicer.
-        self._sample_publisher.publish(CleanedScan(
-            cloud=xyz_to_cloud(fit_sample(cleaned.points), self._frame_id, stamp_ns), **fields))
-        self._publisher.publish(CleanedScan(
-            cloud=xyz_to_cloud(cleaned.points, self._frame_id, stamp_ns), **fields))
+        self._publisher.publish(msg)
         self.get_logger().info(
             f"scan {scan.scan_id!r}: {scan.lines_received} lines, {scan.points_received} "
             f"points in, {cleaned.kept_count} kept, complete={scan.complete}"

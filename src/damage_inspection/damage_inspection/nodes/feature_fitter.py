@@ -1,12 +1,13 @@
 """feature_fitter: estimates the nominal cylinder of each cleaned scan (no region of interest).
 
 Robust sample consensus for the axis and radius, then a least-squares refinement with a robust
-loss so damage does not pull the nominal (``fitting.fit_cylinder``). A scan with no cylinder in
-it is handed on with ``part_found = false`` and the reason in its warnings.
+loss so damage does not pull the nominal (``fitting.estimate_cylinder``). A scan with no
+cylinder in it is handed on with ``part_found = false`` and the reason in its warnings.
 
 It works on the even stride of the scan (at most 200 k points, ``fitting.fit_sample``) that the
-cleaner sends on ``/inspection/fit_sample``: the whole cloud goes to the slicer only, which
-completes the part's extent over every point (``pipeline.seat_stage``).
+cleaner sends on ``/inspection/fit_sample`` as soon as the table is clipped, so the fit and the
+rest of the cleaning (outliers, duplicates) run at once. The cleaned cloud goes to the slicer
+only, which completes the fit over every cleaned point (``pipeline.seat_stage``).
 """
 
 from __future__ import annotations
@@ -16,13 +17,13 @@ from typing import Any
 
 from rclpy.node import Node
 
-from damage_inspection.messages import fit_to_fields, header
+from damage_inspection.messages import estimate_to_fields, header
 from damage_inspection.pipeline import fit_stage
 from damage_inspection.pointcloud import cloud_to_xyz
 from damage_inspection.ros.node_main import HistoryFilter, run_node, stage_failure
 from damage_inspection.ros.params import declare_detect_params
 from damage_inspection.ros.qos import STAGE, TOPIC_FIT_SAMPLE, TOPIC_PART
-from damage_inspection.ros.stage_msgs import timing_fields, timing_from
+from damage_inspection.ros.stage_msgs import timing_fields
 
 
 class FeatureFitter(Node):
@@ -44,15 +45,13 @@ class FeatureFitter(Node):
             return
         t0 = time.perf_counter()
         sample, _ = cloud_to_xyz(msg.cloud)
-        warnings = list(msg.warnings)
+        warnings: list[str] = []  # the fitter's own; the slicer joins the cleaner's
         try:
             fit = fit_stage(sample, self.params) if sample.shape[0] else None
         except Exception as exc:  # noqa: BLE001 - one bad scan must not stop the node
             warnings.append(stage_failure(self, "cylinder fit", exc))
             fit = None
-        if fit:
-            warnings += fit.warnings
-        else:
+        if not fit:
             reason = getattr(fit, "reason", "no points left after cleaning")
             warnings.append(f"no cylinder found: {reason}")
         stamp_ns = time.time_ns()
@@ -63,15 +62,14 @@ class FeatureFitter(Node):
             complete=msg.complete,
             warnings=warnings,
             source=msg.source,
-            **fit_to_fields(fit, frame_id, stamp_ns),
-            **timing_fields(timing_from(msg) | {"fit": time.perf_counter() - t0}),
+            **estimate_to_fields(fit, frame_id, stamp_ns),
+            **timing_fields({"fit": time.perf_counter() - t0}),
         )
         self._publisher.publish(out)
         if fit:
             self.get_logger().info(
-                f"scan {msg.scan_id!r}: R = {fit.radius * 1e3:.4f} mm, rms "
-                f"{fit.rms_residual * 1e6:.1f} um, {fit.inlier_count}/{fit.point_count} "
-                "inliers of the stride")
+                f"scan {msg.scan_id!r}: R = {fit.radius * 1e3:.4f} mm, noise "
+                f"{fit.noise * 1e6:.1f} um (on {sample.shape[0]} points of the stride)")
         else:
             self.get_logger().warning(f"scan {msg.scan_id!r}: {warnings[-1]}")
 

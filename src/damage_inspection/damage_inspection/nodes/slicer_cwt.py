@@ -1,11 +1,11 @@
 """slicer_cwt: cuts each part into slices and unwraps them into the deviation map.
 
-Completes the fitter's nominal (found on a stride of the scan) over every point: the part's
-extent, its origin seated on the table (``pipeline.seat_stage``). Then transforms into the
-part frame, slices along z at ``slice_pitch``, unwraps each slice at
-``angle_bins`` samples (chosen from the arc length when 0), regularises it, subtracts the
-nominal radius, and computes the wavelet-energy features of every slice (``slicing`` and
-``wavelets``), all as array operations over the whole scan.
+Completes the fitter's estimate (found on a stride of the scan mid-cleaning) over every
+cleaned point: inliers, the part's extent, the checks that it is a cylinder, the origin seated
+on the table (``pipeline.seat_stage``). Then transforms into the part frame, slices along z at
+``slice_pitch``, unwraps each slice at ``angle_bins`` samples (chosen from the arc length when
+0), regularises it, subtracts the nominal radius, and computes the wavelet-energy features of
+every slice (``slicing`` and ``wavelets``), all as array operations over the whole scan.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from typing import Any
 
 from rclpy.node import Node
 
-from damage_inspection.messages import fit_from_msg, header, part_to_msg, table_from_msg
+from damage_inspection.messages import estimate_from_msg, header, part_to_msg, table_from_msg
 from damage_inspection.pipeline import part_estimate, seat_stage, slice_stage
 from damage_inspection.pointcloud import cloud_to_xyz
 from damage_inspection.ros.node_main import HistoryFilter, run_node, stage_failure
@@ -45,8 +45,8 @@ class SlicerCwt(Node):
     def _on_cleaned(self, msg: Any) -> None:
         if self._history.is_history(msg):
             return
-        # Read the cloud now, while the fitter works on the scan's stride, not once the nominal
-        # has come; a failure is reported with the scan.
+        # Read the cloud now, not once the nominal has come; a failure is reported with the
+        # scan.
         try:
             points: Any = cloud_to_xyz(msg.cloud)[0]
         except Exception as exc:  # noqa: BLE001 - reported in _on_pair, as any slicing failure
@@ -63,38 +63,48 @@ class SlicerCwt(Node):
     def _on_pair(self, cleaned: tuple[Any, Any], msg: Any) -> None:
         from damage_inspection_msgs.msg import SliceProfiles
 
+        cleaned_msg, points = cleaned
         t0 = time.perf_counter()
-        warnings = list(msg.warnings)
+        # The cleaner's account and warnings, then the fitter's own.
+        warnings = list(cleaned_msg.warnings) + list(msg.warnings)
+        timing = timing_from(cleaned_msg) | timing_from(msg)
         fields: dict[str, Any] = {"slice_pitch": self.params.slice_pitch}
-        part_msg = msg.part
-        if msg.part_found:
+        part_msg, part_found = msg.part, msg.part_found
+        if part_found:
             try:
-                points = cleaned[1]
                 if isinstance(points, Exception):
                     raise points
-                table = table_from_msg(cleaned[0])
+                table = table_from_msg(cleaned_msg)
                 # Seat the part with the band the cleaner really clipped.
                 params = self.params if table is None else self.params.with_(
-                    clean=replace(self.params.clean, table_band=cleaned[0].table_band))
-                fit, cylindrical = seat_stage(fit_from_msg(msg), points, params, table)
+                    clean=replace(self.params.clean, table_band=cleaned_msg.table_band))
+                fit, cylindrical = seat_stage(estimate_from_msg(msg), points, params, table)
                 part = part_estimate(fit)
                 part_msg = part_to_msg(part, msg.header.frame_id, time.time_ns())
-                stage = slice_stage(points, part, params, cylindrical)
-                del cylindrical
-                warnings += stage.warnings
-                fields = dmap_to_fields(stage.dmap, stage.features)
+                part_found = bool(fit)
+                # Completing the fit is the fitter's stage, done here over the cleaned points.
+                timing["fit"] = timing.get("fit", 0.0) + time.perf_counter() - t0
+                t0 = time.perf_counter()
+                if fit:
+                    warnings += fit.warnings
+                    stage = slice_stage(points, part, params, cylindrical)
+                    del cylindrical
+                    warnings += stage.warnings
+                    fields = dmap_to_fields(stage.dmap, stage.features)
+                else:
+                    warnings.append(f"no cylinder found: {fit.reason}")
             except Exception as exc:  # noqa: BLE001 - one bad scan must not stop the node
                 warnings.append(stage_failure(self, "slicing", exc))
         out = SliceProfiles(
             header=header(msg.header.frame_id, time.time_ns()),
             scan_id=msg.scan_id,
             part=part_msg,
-            part_found=msg.part_found,
-            complete=msg.complete,
+            part_found=part_found,
+            complete=cleaned_msg.complete,
             warnings=warnings,
-            source=msg.source,
+            source=cleaned_msg.source,
             **fields,
-            **timing_fields(timing_from(msg) | {"slice": time.perf_counter() - t0}),
+            **timing_fields(timing | {"slice": time.perf_counter() - t0}),
         )
         self._publisher.publish(out)
         self.get_logger().info(f"scan {msg.scan_id!r}: {out.slice_count} slices x "
