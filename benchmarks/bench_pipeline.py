@@ -17,7 +17,8 @@ detect's fixed overhead: imports, model); ``--bag-dir DIR`` keeps the simulated 
 reuses them on the next run (a 10 M bag takes a minute to simulate); ``--src DIR`` (repeatable)
 runs detect with the package imported from ``DIR`` instead of the installed one (e.g. a copy
 of an older ``src/damage_inspection``; ``--src installed`` is the installed one), alternating
-between them in each repeat so that old and new are compared in the same run.
+between them in each repeat so that old and new are compared in the same run; the latency
+benchmark runs the nodes from each (the older code must speak the same messages).
 """
 
 from __future__ import annotations
@@ -179,10 +180,7 @@ def bench_detect(bag: Path, work: Path, src: str = "installed") -> dict[str, flo
             "print('WALL', time.perf_counter() - t); print('CPU', time.process_time() - c); "
             "print('HWM', [ln.split()[1] for ln in open('/proc/self/status') "
             "if ln.startswith('VmHWM')][0]); sys.exit(rc)")
-    env = dict(os.environ)
-    if src != "installed":
-        # A path entry comes before the editable install's finder (appended to meta_path).
-        env["PYTHONPATH"] = os.pathsep.join(filter(None, [src, env.get("PYTHONPATH")]))
+    env = _src_env(dict(os.environ), src)
     start = time.perf_counter()
     result = subprocess.run([sys.executable, "-c", code, str(bag), str(out)],
                             capture_output=True, text=True, env=env)
@@ -264,17 +262,32 @@ def bench_latency_table(bags: dict[int, Path], args: argparse.Namespace,
     print("\n== last line -> DamageReport (six nodes, replay at 10x)")
     print(f"{'points':>10} {'latency s':>10} {'min':>6} {'max':>6}  stages (s, median; 'hops': "
           "latency minus the stages, i.e. delivery, waiting and publishing)")
+    srcs = args.src or ["installed"]
     for size in bags:
-        runs = [bench_latency(bags[size], env, 10.0) for _ in range(args.repeats)]
-        lats = [r["latency_s"] for r in runs]
-        for r in runs:
-            r["stage_hops"] = r["latency_s"] - sum(v for k, v in r.items()
-                                                   if k.startswith("stage_"))
-        keys = [k for k in runs[0] if k.startswith("stage_")]
-        stages = "  ".join(f"{k[6:]} {statistics.median(r.get(k, np.nan) for r in runs):.3f}"
-                           for k in keys)
-        print(f"{size:>10} {statistics.median(lats):>10.3f} {min(lats):>6.3f} {max(lats):>6.3f}"
-              f"  {stages}")
+        by_src: dict[str, list[dict[str, float]]] = {src: [] for src in srcs}
+        for _ in range(args.repeats):
+            for src in srcs:  # alternate, so load changes hit every source alike
+                by_src[src].append(bench_latency(bags[size], _src_env(env, src), 10.0))
+        for src, runs in by_src.items():
+            lats = [r["latency_s"] for r in runs]
+            for r in runs:
+                r["stage_hops"] = r["latency_s"] - sum(v for k, v in r.items()
+                                                       if k.startswith("stage_"))
+            keys = [k for k in runs[0] if k.startswith("stage_")]
+            stages = "  ".join(
+                f"{k[6:]} {statistics.median(r.get(k, np.nan) for r in runs):.3f}" for k in keys)
+            print(f"{size:>10} {statistics.median(lats):>10.3f} {min(lats):>6.3f} "
+                  f"{max(lats):>6.3f}  {stages}" + (f"  [{src}]" if len(srcs) > 1 else ""))
+
+
+def _src_env(env: dict[str, str], src: str) -> dict[str, str]:
+    """The environment whose Python imports the package from ``src`` ('installed': as is).
+
+    A path entry comes before the editable install's finder (appended to ``sys.meta_path``).
+    """
+    if src == "installed":
+        return env
+    return env | {"PYTHONPATH": os.pathsep.join(filter(None, [src, env.get("PYTHONPATH")]))}
 
 
 def bench_detect_table(bags: dict[int, Path], work: Path, args: argparse.Namespace) -> None:
