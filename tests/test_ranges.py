@@ -504,3 +504,35 @@ def test_work_on_the_band_of_damaged_rows_gives_the_whole_maps_result(monkeypatc
         for r in band:
             assert m.z_edges[r.slice_start] <= r.z_start + 1e-12 < m.z_edges[r.slice_start + 1]
     assert min(r.z_start for r in band) < 0.02  # the long bump, whole
+
+
+def _tip_map(seed, gap_rows):
+    # A dense dent (rows 200-260) and, gap_rows before it, the one laser line that crossed its
+    # tapering tip: two measured core bins, the rows between unmeasured.
+    crossings = [(r, c, -1.5e-4) for r in range(200, 261) for c in range(100, 111)]
+    crossings += [(200 - gap_rows, 105, -1.2e-4), (200 - gap_rows, 106, -1.2e-4)]
+    return _sparse_map(crossings=crossings, seed=seed)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_tip_crossing_beside_a_region_joins_it(seed, monkeypatch):
+    from damage_inspection import ranges
+
+    m = _tip_map(seed, gap_rows=8)  # 0.4 mm: within CHAIN_GAP
+    prob = _damaged(m, 180 * 5e-5, 270 * 5e-5)
+    (rng,) = extract_ranges(m, prob)
+    assert rng.kind == report.DENT
+    assert rng.z_start == pytest.approx(192 * 5e-5, abs=1e-9)  # the crossing's row
+    assert rng.z_end == pytest.approx(263.5 * 5e-5, abs=5e-5)
+    # The crossing in slices the classifier did not mark stays out: the face, refined.
+    (rng,) = extract_ranges(m, _damaged(m, 196 * 5e-5, 270 * 5e-5))
+    assert 197 * 5e-5 <= rng.z_start <= 200 * 5e-5
+    monkeypatch.setattr(ranges, "ATTACH_FRINGE", False)
+    (rng,) = extract_ranges(m, prob)
+    assert 197 * 5e-5 <= rng.z_start <= 200 * 5e-5
+
+
+def test_a_crossing_beyond_the_chain_gap_does_not_join():
+    m = _tip_map(0, gap_rows=12)  # 0.6 mm: beyond CHAIN_GAP
+    (rng,) = extract_ranges(m, _damaged(m, 180 * 5e-5, 270 * 5e-5))
+    assert 197 * 5e-5 <= rng.z_start <= 200 * 5e-5

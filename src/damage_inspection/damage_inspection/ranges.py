@@ -14,7 +14,10 @@ Two steps make a region's extent the damage's extent:
   stretch, its walls occluded, a sparse scan between two laser lines) comes out as several
   pieces of one sign along its line. Pieces less than :data:`MERGE_GAP` apart, or elongated
   pieces aligned along one line less than :data:`LINE_GAP` apart, are one range when the
-  slices between them are damaged (:func:`_merge_fragments`, :func:`_join_lines`).
+  slices between them are damaged (:func:`_merge_fragments`, :func:`_join_lines`). On a
+  sparse scan the laser line that crossed a damage's tip leaves a piece too small to be a
+  region; within :data:`CHAIN_GAP` of one region, in damaged slices, it is part of that
+  region (:func:`_attach_fringe`).
 - **The z boundaries are refined** (:func:`_refine_z`). Hysteresis stops where the deviation
   sinks under the grow level, short of the true rim by ``level / slope``: a sloped or shallow
   rim loses bins there. The deviation profile across the boundary is extrapolated to where it
@@ -79,6 +82,8 @@ BAND_MARGIN = 5e-3
 BAND_GUARD = 12
 #: Pieces of a sparse scan's damage this close (metres) form one chain (:func:`_add_chains`).
 CHAIN_GAP = 0.5e-3
+#: Whether small pieces that close to one accepted region join it (:func:`_attach_fringe`).
+ATTACH_FRINGE = True
 #: Largest radius (metres) of the window a wide region's depth is averaged over, and at most
 #: this fraction of the region's width (see :func:`_averaged_depth`) ...
 DEPTH_WINDOW = 0.5e-3
@@ -291,7 +296,7 @@ def _extract(dmap: DeviationMap, prob: np.ndarray, damaged: np.ndarray,
         min_bins = MIN_CORE_BINS if min_area is None else max(1, math.ceil(
             min_area / dmap.bin_area - 1e-9))
         labels, signs, pieces = _regions(residual, high, low, dmap, min_bins,
-                                         float(chain_gap))
+                                         float(chain_gap), damaged)
     else:
         labels, signs = _split_by_sign(np.asarray(damage_mask, bool), residual)
         pieces = labels
@@ -370,8 +375,8 @@ def _near(mask: np.ndarray, gap: float, dmap: DeviationMap) -> np.ndarray:
 
 
 def _regions(residual: np.ndarray, high: float | np.ndarray, low: float | np.ndarray,
-             dmap: DeviationMap, min_bins: int, chain_gap: float
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+             dmap: DeviationMap, min_bins: int, chain_gap: float,
+             damaged: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Hysteresis regions with ``min_bins`` measured core bins, then the chains of smaller
     pieces (:func:`_add_chains`; none when ``chain_gap`` is 0).
 
@@ -396,13 +401,14 @@ def _regions(residual: np.ndarray, high: float | np.ndarray, low: float | np.nda
     if chain_gap <= 0 or keep[1:].all():
         return labels, signs, pieces
     small = np.where(keep[pieces], 0, pieces)
-    return (*_add_chains(labels, signs, small, piece_signs, core, dmap, min_bins, chain_gap),
-            pieces)
+    return (*_add_chains(labels, signs, small, piece_signs, core, dmap, min_bins, chain_gap,
+                         damaged), pieces)
 
 
 def _add_chains(labels: np.ndarray, signs: np.ndarray, small: np.ndarray,
                 small_signs: np.ndarray, core: np.ndarray, dmap: DeviationMap, min_bins: int,
-                gap: float) -> tuple[np.ndarray, np.ndarray]:
+                gap: float, damaged: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
     """Add the regions of a sparse scan whose core bins lie apart: chains of small pieces.
 
     On a sparse scan (laser lines further apart than the bins) a scratch is measured only
@@ -413,7 +419,8 @@ def _add_chains(labels: np.ndarray, signs: np.ndarray, small: np.ndarray,
     of their sign form a chain; a chain with ``min_bins`` measured core bins in all is a
     region (the evidence the hysteresis asks of one piece). Each new chain then takes in the
     other small pieces within :data:`LINE_GAP` of it (a scratch's further crossings), unless
-    they are as near another new chain. Accepted regions are left as they are.
+    they are as near another new chain. Small pieces too few for a chain but within ``gap``
+    of one accepted region join it (:func:`_attach_fringe`, with ``damaged``: slice flags).
 
     Returns ``labels`` with the chains added (ids after the existing ones) and their signs.
     """
@@ -433,6 +440,8 @@ def _add_chains(labels: np.ndarray, signs: np.ndarray, small: np.ndarray,
         keep = np.bincount(chain[core & mine], minlength=n + 1) >= min_bins
         keep[0] = False
         keep[np.unique(groups[accepted])] = False  # beside an accepted region: its fringe
+        if ATTACH_FRINGE and damaged is not None and accepted.any():
+            labels = _attach_fringe(labels, chain, groups, ~keep, accepted, damaged, dmap, gap)
         k = int(keep.sum())
         if k == 0:
             continue
@@ -442,7 +451,7 @@ def _add_chains(labels: np.ndarray, signs: np.ndarray, small: np.ndarray,
         labels = np.where(chains > 0, chains, labels)
         new_signs.append(np.full(k, sign, np.int8))
         # Further crossings: free pieces within LINE_GAP of exactly one new chain join it.
-        free = mine & (chains == 0)
+        free = mine & (chains == 0) & (labels == 0)  # not given to an accepted region
         if free.any():
             reach, m = label_wrapped(_near((chains > 0) | free, LINE_GAP, dmap))
             owner = np.zeros(m + 1, np.int32)
@@ -457,6 +466,45 @@ def _add_chains(labels: np.ndarray, signs: np.ndarray, small: np.ndarray,
             labels = np.where(join, owner[reach], labels).astype(np.int32)
         total += k
     return labels, np.concatenate(new_signs)
+
+
+def _attach_fringe(labels: np.ndarray, chain: np.ndarray, groups: np.ndarray,
+                   dropped: np.ndarray, accepted: np.ndarray, damaged: np.ndarray,
+                   dmap: DeviationMap, gap: float) -> np.ndarray:
+    """Give the small pieces within ``gap`` of one accepted region to that region.
+
+    ``chain`` labels the small pieces of one sign by their group (``groups``: the pieces
+    grown by half of ``gap``, :func:`_near`); ``accepted`` marks the bins of the accepted
+    regions of that sign. A group within ``gap`` of exactly one accepted region, in at least
+    one damaged slice (``damaged``, by row), becomes part of it: on a sparse scan the laser
+    line that crossed a damage's tapering tip measured a core bin or two there, apart from
+    the region by the unmeasured rows before the next line, and the damage reaches that line.
+    Groups that form chains of their own (not ``dropped``, by group id) are left to
+    :func:`_add_chains`. Returns the relabelled ``labels``.
+    """
+    half_r = max(1, math.ceil(0.5 * gap / dmap.slice_pitch))
+    # Only the rows within half a gap of the accepted regions can hold a group that reaches them.
+    rows = np.flatnonzero(accepted.any(axis=1))
+    r0, r1 = max(0, int(rows[0]) - half_r), min(len(labels), int(rows[-1]) + 1 + half_r)
+    cand = np.unique(groups[r0:r1][_near(accepted[r0:r1], gap, dmap)])
+    cand = cand[(cand > 0) & dropped[cand]]
+    if cand.size == 0:
+        return labels
+    boxes = ndimage.find_objects(chain)
+    out = labels.copy()
+    for g in cand.tolist():
+        box = boxes[g - 1]
+        # The group reaches half a gap beyond its pieces, the owner's bins another half.
+        lo, hi = max(0, box[0].start - 2 * half_r), min(len(labels), box[0].stop + 2 * half_r)
+        piece = chain[lo:hi] == g
+        if not damaged[lo:hi][piece.any(axis=1)].any():
+            continue
+        owners = np.unique(labels[lo:hi][_near(groups[lo:hi] == g, gap, dmap)
+                                          & accepted[lo:hi]])
+        if owners.size != 1:
+            continue
+        out[lo:hi][piece] = owners[0]
+    return out
 
 
 def _split_by_sign(mask: np.ndarray, residual: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
