@@ -15,7 +15,7 @@ scan_replayer:
 cleaner:
   ros__parameters:
     clean_lines: true          # spikes and fragments along each laser line
-    completion_grace_s: 2.0    # wait after COMPLETED for lines still in flight
+    completion_grace_s: 2.0    # after COMPLETED, wait this long since the last line for more
     quiet_timeout_s: 10.0      # close an open scan when the stream goes quiet
     history_window_s: 1.0
     find_table: true           # find and clip the table plane (never given by hand)

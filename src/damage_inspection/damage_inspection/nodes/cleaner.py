@@ -56,8 +56,9 @@ class Cleaner(Node):
         self.clean_lines = declare(self, "clean_lines", True, "clean each line as it arrives "
                                    "(spikes, fragments along the line)")
         self.completion_grace_s = declare(
-            self, "completion_grace_s", 2.0, "after COMPLETED, how long to wait for lines "
-            "still in flight before closing the scan as incomplete, s", 0.0, 60.0)
+            self, "completion_grace_s", 2.0, "after COMPLETED, how long to wait since the "
+            "last line for lines still in flight before closing the scan as incomplete, s",
+            0.0, 60.0)
         self.quiet_timeout_s = declare(
             self, "quiet_timeout_s", 10.0, "close an open scan as incomplete when no line or "
             "marker arrived for this long, s (0: never)", 0.0, 3600.0)
@@ -104,8 +105,13 @@ class Cleaner(Node):
         # is in and the last lines are awaited.
         if len(self._pending) >= self.LINE_BATCH or self._close_deadline is not None:
             self._flush_lines()
-        if self._close_deadline is not None and self.assembler.all_lines_in():
-            self._close()
+        if self._close_deadline is not None:
+            if self.assembler.all_lines_in():
+                self._close()
+            else:
+                # Lines still coming (a fast replay on a loaded machine queues hundreds behind
+                # the marker): the grace runs from the last of them, not from the marker.
+                self._close_deadline = time.monotonic() + self.completion_grace_s
 
     def _flush_lines(self) -> None:
         """Hand the lines that arrived since the last flush to the assembler, in order."""

@@ -1,0 +1,104 @@
+"""The cleaner node over real DDS: after COMPLETED it waits for lines still in flight as long as
+they keep coming, and closes the scan as incomplete once they stop for ``completion_grace_s``."""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import Any
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.dds
+
+GRACE_S = 0.6
+
+
+def _line(i: int) -> np.ndarray:
+    """One 200-point laser line across a 12.5 mm cylinder, 0.1 mm above the last."""
+    theta = np.linspace(-1.2, 1.2, 200)
+    return np.column_stack([0.0125 * np.sin(theta), np.full(200, 1e-4 * i),
+                            0.2 - 0.0125 * np.cos(theta)]).astype(np.float32)
+
+
+def _run_scan(start_process, scan_id: str, n_lines: int, before_marker: int,
+              gap_s: float, stop_after: int | None = None) -> Any:
+    """Send ``before_marker`` lines, COMPLETED announcing ``n_lines``, then the rest one every
+    ``gap_s`` (only up to ``stop_after`` lines in all); return the CleanedScan."""
+    import rclpy
+    from damage_inspection_msgs.msg import CleanedScan, ScanStatus
+    from rclpy.node import Node
+    from sensor_msgs.msg import PointCloud2
+
+    from damage_inspection.messages import header
+    from damage_inspection.pointcloud import xyz_to_cloud
+    from damage_inspection.ros.qos import (
+        SCAN_LINES,
+        SCAN_STATUS,
+        STAGE,
+        TOPIC_CLEANED,
+        TOPIC_SCAN_LINES,
+        TOPIC_SCAN_STATUS,
+    )
+
+    start_process([sys.executable, "-m", "damage_inspection.nodes.cleaner", "--ros-args",
+                   "-p", f"completion_grace_s:={GRACE_S}"], "cleaner")
+    rclpy.init()
+    node = Node("test_cleaner_feeder")
+    got: list[Any] = []
+    try:
+        lines = node.create_publisher(PointCloud2, TOPIC_SCAN_LINES, SCAN_LINES)
+        status = node.create_publisher(ScanStatus, TOPIC_SCAN_STATUS, SCAN_STATUS)
+        node.create_subscription(CleanedScan, TOPIC_CLEANED, got.append, STAGE)
+        deadline = time.monotonic() + 60
+        while not (lines.get_subscription_count() and status.get_subscription_count()
+                   and node.count_publishers(TOPIC_CLEANED)):
+            assert time.monotonic() < deadline, "the cleaner node did not come up"
+            rclpy.spin_once(node, timeout_sec=0.05)
+        time.sleep(1.2)  # past the cleaner's start-up history window
+
+        def marker(state: int, n: int) -> None:
+            status.publish(ScanStatus(header=header("aacmm_base", time.time_ns()),
+                                      scan_id=scan_id, state=state, lines_sent=n,
+                                      points_sent=200 * n))
+
+        def send(i: int) -> None:
+            lines.publish(xyz_to_cloud(_line(i), "aacmm_base", time.time_ns()))
+
+        marker(ScanStatus.STARTED, 0)
+        time.sleep(0.2)
+        for i in range(before_marker):
+            send(i)
+        time.sleep(0.2)
+        marker(ScanStatus.COMPLETED, n_lines)
+        last = n_lines if stop_after is None else stop_after
+        for i in range(before_marker, last):
+            t_next = time.monotonic() + gap_s
+            while time.monotonic() < t_next:
+                rclpy.spin_once(node, timeout_sec=0.02)
+            send(i)
+        deadline = time.monotonic() + 30
+        while not got:
+            assert time.monotonic() < deadline, "no CleanedScan"
+            rclpy.spin_once(node, timeout_sec=0.05)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return got[0]
+
+
+def test_lines_trickling_in_after_completed_keep_the_scan_open(start_process) -> None:
+    # Six lines arrive after the marker, 0.4 s apart: 2.4 s in all, four graces' worth, but
+    # never one grace without a line.
+    msg = _run_scan(start_process, "trickle", n_lines=30, before_marker=24, gap_s=0.4)
+    assert msg.complete, list(msg.warnings)
+    assert (msg.lines_expected, msg.lines_received) == (30, 30)
+
+
+def test_lines_that_stop_coming_leave_the_scan_incomplete(start_process) -> None:
+    msg = _run_scan(start_process, "stalled", n_lines=30, before_marker=24, gap_s=0.3,
+                    stop_after=27)
+    assert not msg.complete
+    assert (msg.lines_expected, msg.lines_received) == (30, 27)
+    assert any("lost 3 of 30 lines" in w for w in msg.warnings), list(msg.warnings)
