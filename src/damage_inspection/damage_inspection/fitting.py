@@ -21,7 +21,8 @@ The thesis (5.2.1) needed a hand-drawn region of interest before MATLAB's ``pcfi
 Steps 1-3 (:func:`estimate_cylinder`) see at most ``pool_size + refine_size`` points whatever
 the scan's size, drawn from an even stride of the scan (:func:`fit_sample`) in the pipeline;
 step 4 (:func:`finish_cylinder`) is the only pass over every point. The two run apart in the
-node suite: the fitter starts on the stride the cleaner sends ahead of the whole cloud.
+node suite: the fitter runs steps 1-3 on the stride the cleaner sends once the table is clipped,
+the slicer step 4 on the cleaned cloud (``pipeline.fit_stage``, ``pipeline.seat_stage``).
 
 Units are metres and radians.
 """
@@ -572,9 +573,8 @@ def fit_cylinder(
     CylinderFit, or FailedFit (falsy) with the reason when no cylinder is found.
     """
     estimate = estimate_cylinder(
-        points, rng, threshold=threshold, min_points=min_points,
-        max_radius=max_radius, inlier_sigma=inlier_sigma, max_noise_ratio=max_noise_ratio,
-        pool_size=pool_size,
+        points, rng, threshold=threshold, min_points=min_points, max_radius=max_radius,
+        inlier_sigma=inlier_sigma, max_noise_ratio=max_noise_ratio, pool_size=pool_size,
         seed_count=seed_count, neighbours=neighbours, hypotheses=hypotheses,
         eval_size=eval_size, refine_size=refine_size)
     if not estimate:
@@ -588,7 +588,7 @@ def fit_sample(points: np.ndarray, max_points: int = FIT_SAMPLE_POINTS) -> np.nd
     """The rows of a scan that the axis is found on: an even stride of at most ``max_points``.
 
     A view (no copy). Scan order is line by line, so a stride keeps every line. The cleaner
-    sends it to the fitter ahead of the whole cloud; ``detect`` takes the same rows.
+    sends it to the fitter mid-cleaning; ``detect`` takes the same rows.
     """
     if max_points < 1:
         raise ValueError(f"max_points must be >= 1, got {max_points}")

@@ -172,8 +172,11 @@ class Cleaner(Node):
 
         t0 = time.perf_counter()
 
+        sent: list[bool] = []
+
         def send_sample(sample: np.ndarray) -> None:
             # The stride, once the table is clipped: the fitter fits it while this goes on.
+            sent.append(True)
             stamp_ns = time.time_ns()
             self._sample_publisher.publish(CleanedScan(
                 header=header(self._frame_id, stamp_ns), scan_id=scan.scan_id,
@@ -186,6 +189,8 @@ class Cleaner(Node):
         except Exception as exc:  # noqa: BLE001 - one bad scan must not stop the node
             warnings.append(stage_failure(self, "cleaning", exc))
             cleaned = CleanResult(points=scan.points[:0], input_count=int(scan.points.shape[0]))
+        if not sent:  # the cleaning failed before the table step: the fitter still answers
+            send_sample(cleaned.points[:0])
         removed = scan.removed_counts() | {k: v for k, v in cleaned.counts.items()}
         warnings += cleaned.warnings
         stamp_ns = time.time_ns()
