@@ -23,9 +23,11 @@ def _line(i: int) -> np.ndarray:
 
 
 def _run_scan(start_process, scan_id: str, n_lines: int, before_marker: int,
-              gap_s: float, stop_after: int | None = None) -> Any:
+              gap_s: float, stop_after: int | None = None, history_window_s: float = 1.0,
+              settle_s: float = 1.2) -> Any:
     """Send ``before_marker`` lines, COMPLETED announcing ``n_lines``, then the rest one every
-    ``gap_s`` (only up to ``stop_after`` lines in all); return the CleanedScan."""
+    ``gap_s`` (only up to ``stop_after`` lines in all), ``settle_s`` after the cleaner is up;
+    return the CleanedScan (None if none came)."""
     import rclpy
     from damage_inspection_msgs.msg import CleanedScan, ScanStatus
     from rclpy.node import Node
@@ -43,7 +45,8 @@ def _run_scan(start_process, scan_id: str, n_lines: int, before_marker: int,
     )
 
     start_process([sys.executable, "-m", "damage_inspection.nodes.cleaner", "--ros-args",
-                   "-p", f"completion_grace_s:={GRACE_S}"], "cleaner")
+                   "-p", f"completion_grace_s:={GRACE_S}",
+                   "-p", f"history_window_s:={history_window_s}"], "cleaner")
     rclpy.init()
     node = Node("test_cleaner_feeder")
     got: list[Any] = []
@@ -56,7 +59,7 @@ def _run_scan(start_process, scan_id: str, n_lines: int, before_marker: int,
                    and node.count_publishers(TOPIC_CLEANED)):
             assert time.monotonic() < deadline, "the cleaner node did not come up"
             rclpy.spin_once(node, timeout_sec=0.05)
-        time.sleep(1.2)  # past the cleaner's start-up history window
+        time.sleep(settle_s)  # past the cleaner's start-up history window, unless asked
 
         def marker(state: int, n: int) -> None:
             status.publish(ScanStatus(header=header("aacmm_base", time.time_ns()),
@@ -78,27 +81,43 @@ def _run_scan(start_process, scan_id: str, n_lines: int, before_marker: int,
             while time.monotonic() < t_next:
                 rclpy.spin_once(node, timeout_sec=0.02)
             send(i)
-        deadline = time.monotonic() + 30
-        while not got:
-            assert time.monotonic() < deadline, "no CleanedScan"
+        deadline = time.monotonic() + 4 * GRACE_S + 3
+        while not got and time.monotonic() < deadline:
             rclpy.spin_once(node, timeout_sec=0.05)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
-    return got[0]
+    return got[0] if got else None
 
 
 def test_lines_trickling_in_after_completed_keep_the_scan_open(start_process) -> None:
     # Six lines arrive after the marker, 0.4 s apart: 2.4 s in all, four graces' worth, but
     # never one grace without a line.
     msg = _run_scan(start_process, "trickle", n_lines=30, before_marker=24, gap_s=0.4)
-    assert msg.complete, list(msg.warnings)
+    assert msg is not None and msg.complete, msg and list(msg.warnings)
     assert (msg.lines_expected, msg.lines_received) == (30, 30)
 
 
 def test_lines_that_stop_coming_leave_the_scan_incomplete(start_process) -> None:
     msg = _run_scan(start_process, "stalled", n_lines=30, before_marker=24, gap_s=0.3,
                     stop_after=27)
-    assert not msg.complete
+    assert msg is not None and not msg.complete
     assert (msg.lines_expected, msg.lines_received) == (30, 27)
     assert any("lost 3 of 30 lines" in w for w in msg.warnings), list(msg.warnings)
+
+
+def test_a_scan_replayed_at_start_up_with_its_lines_behind_the_marker_is_kept(
+    start_process,
+) -> None:
+    # Within the start-up window an end marker with no line before it may be history from
+    # before the node started, or a replay whose lines are queued behind it: the lines decide.
+    msg = _run_scan(start_process, "at start-up", n_lines=12, before_marker=0, gap_s=0.05,
+                    history_window_s=60.0, settle_s=0.0)
+    assert msg is not None and msg.complete, msg and list(msg.warnings)
+    assert (msg.scan_id, msg.lines_received) == ("at start-up", 12)
+
+
+def test_an_end_marker_with_no_line_at_start_up_is_history(start_process) -> None:
+    msg = _run_scan(start_process, "history", n_lines=12, before_marker=0, gap_s=0.05,
+                    stop_after=0, history_window_s=60.0, settle_s=0.0)
+    assert msg is None  # ignored as history, not reported as a scan that lost every line

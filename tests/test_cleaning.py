@@ -476,3 +476,16 @@ def test_clean_scan_lends_the_table_clipped_points_once(overwrite):
     assert result.table is not None
     dist = lent @ result.table.normal - result.table.offset
     assert dist.min() > 0.0  # nothing left on or below the table
+
+
+def test_clean_scan_on_a_cloud_too_wide_for_the_duplicate_grid_warns_and_goes_on():
+    # A plate 40 m across (millimetres written as metres): no micrometre grid spans it. The
+    # duplicate step is left out with a warning; the other steps run, nothing is raised.
+    rng = np.random.default_rng(8)
+    x, y = np.meshgrid(np.linspace(0, 40, 300), np.linspace(0, 30, 200))
+    plate = np.column_stack([x.ravel(), y.ravel(), rng.normal(0, 0.01, x.size)])
+    result = clean_scan(plate, rng=8)
+    assert any(w.startswith("duplicates not removed: voxel size") for w in result.warnings)
+    assert result.counts.get("duplicate", 0) == 0
+    assert result.kept_count + result.dropped_count == plate.shape[0]
+    assert "duplicates" in result.timing_s

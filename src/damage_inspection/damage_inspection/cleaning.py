@@ -1962,11 +1962,17 @@ def clean_scan(
         lap("outliers")
 
     if params.duplicates and pts.shape[0] > 1:
-        keep, counts = remove_duplicates(pts, tolerance=params.duplicate_tolerance)
-        result.counts.update(counts)
-        if counts["duplicate"]:
-            pts, owned = _take_rows(pts, keep, owned), True
-        del keep
+        try:
+            keep, counts = remove_duplicates(pts, tolerance=params.duplicate_tolerance)
+        except ValueError as exc:
+            # A cloud kilometres wide on a micrometre grid (metres taken for millimetres,
+            # a stray far point): say so and go on without this step.
+            result.warnings.append(f"duplicates not removed: {exc}")
+        else:
+            result.counts.update(counts)
+            if counts["duplicate"]:
+                pts, owned = _take_rows(pts, keep, owned), True
+            del keep
         lap("duplicates")
 
     if params.decimate_voxel is not None and pts.shape[0] > 1:

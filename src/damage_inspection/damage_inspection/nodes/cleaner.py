@@ -64,11 +64,14 @@ class Cleaner(Node):
             "marker arrived for this long, s (0: never)", 0.0, 3600.0)
         self.history_window_s = declare(
             self, "history_window_s", 1.0, "end markers of scans with no lines that arrive "
-            "this soon after start-up are history from before this node, and ignored, s",
+            "this soon after start-up are history from before this node, and ignored, unless "
+            "the scan's lines follow within completion_grace_s, s",
             0.0, 60.0)
         self.assembler = ScanAssembler(clean_lines=self.clean_lines)
         self._pending: list[tuple[np.ndarray, int]] = []  # lines not yet handed over
         self._started_at = time.monotonic()
+        # The state of an end marker that may be history (see _on_status), else None.
+        self._maybe_history: str | None = None
         self._last_event = time.monotonic()
         self._close_deadline: float | None = None
         self._malformed_logged: Counter[str] = Counter()
@@ -133,27 +136,40 @@ class Cleaner(Node):
         if state == "STARTED":
             previous = self.assembler.start(msg.scan_id)
             self._close_deadline = None
+            self._maybe_history = None
             if previous is not None:
                 self._publish(previous)
             self.get_logger().info(f"scan {msg.scan_id!r} started")
             return
         fresh = time.monotonic() - self._started_at < self.history_window_s
         if fresh and self.assembler.lines_received == 0:
-            # Transient-local history: this scan ended before the node (re)started.
-            self.assembler.discard()
-            self.get_logger().info(f"ignoring {state} of scan {msg.scan_id!r}: it ended "
-                                   "before this node started")
-            return
+            if int(msg.lines_sent) == 0:
+                self._ignore_history(state, msg.scan_id)
+                return
+            # Transient-local history of a scan that ended before this node (re)started, or a
+            # scan replayed right at start-up whose lines are still queued behind its marker:
+            # which one, the next completion_grace_s tells (no line at all: history).
+            self._maybe_history = state
         if self.assembler.end(msg.scan_id, state, int(msg.lines_sent), int(msg.points_sent)):
             self._close()
         else:
             self._close_deadline = time.monotonic() + self.completion_grace_s
 
+    def _ignore_history(self, state: str, scan_id: str) -> None:
+        self.assembler.discard()
+        self._close_deadline = None
+        self._maybe_history = None
+        self.get_logger().info(f"ignoring {state} of scan {scan_id!r}: it ended before this "
+                               "node started")
+
     def _on_timer(self) -> None:
         self._flush_lines()  # a slow stream: no line waits longer than a timer period
         now = time.monotonic()
         if self._close_deadline is not None and now >= self._close_deadline:
-            self._close()
+            if self._maybe_history and self.assembler.lines_received == 0:
+                self._ignore_history(self._maybe_history, self.assembler.scan_id or "")
+            else:
+                self._close()
         elif (self.assembler.active and self.quiet_timeout_s > 0
               and self.assembler.lines_received
               and now - self._last_event > self.quiet_timeout_s):
@@ -163,6 +179,7 @@ class Cleaner(Node):
     def _close(self) -> None:
         self._flush_lines()
         self._close_deadline = None
+        self._maybe_history = None
         self._publish(self.assembler.finish())
 
     # -- output ---------------------------------------------------------------------------
