@@ -228,9 +228,32 @@ def scan_bag(size: int, work: Path, bag_dir: Path | None) -> Path:
     return bag
 
 
+_PROBE = ("import time, numpy as np; a = np.random.default_rng(0).random(2_000_000); ts = []\n"
+          "for _ in range(15):\n"
+          "    t = time.perf_counter(); np.sort(a); ts.append(time.perf_counter() - t)\n"
+          "print(sorted(ts)[len(ts) // 2])")
+
+
+def host_probe() -> tuple[float, float]:
+    """Median time of a fixed sort alone and with a second copy running at once, seconds.
+
+    This host is shared: its speed, and whether the second core is there at all, changes over
+    the day (up to 2.5x on the suite's latency). The ratio tells how many cores the run had.
+    """
+    def run(n: int) -> float:
+        procs = [subprocess.Popen([sys.executable, "-c", _PROBE], stdout=subprocess.PIPE,
+                                  text=True) for _ in range(n)]
+        return max(float(p.communicate()[0]) for p in procs)
+
+    return run(1), run(2)
+
+
 def run_all(work: Path, args: argparse.Namespace, env: dict[str, str]) -> None:
     """The benchmarks, with the bags simulated into ``work`` (deleted afterwards) or
     ``--bag-dir``."""
+    alone, paired = host_probe()
+    print(f"host: sort of 2 M doubles {alone * 1e3:.1f} ms alone, {paired * 1e3:.1f} ms with a "
+          f"second copy at once: {2 * alone / paired:.2f} cores of 2")
     sizes = args.sizes or [1_000_000] + ([10_000_000] if args.big else [])
     only = set(args.only or BENCHES)
     bags = {size: scan_bag(size, work, args.bag_dir) for size in sizes}
