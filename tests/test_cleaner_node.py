@@ -121,3 +121,70 @@ def test_an_end_marker_with_no_line_at_start_up_is_history(start_process) -> Non
     msg = _run_scan(start_process, "history", n_lines=12, before_marker=0, gap_s=0.05,
                     stop_after=0, history_window_s=60.0, settle_s=0.0)
     assert msg is None  # ignored as history, not reported as a scan that lost every line
+
+
+def test_a_scan_whose_cleaning_fails_still_reaches_the_fitter(monkeypatch) -> None:
+    # The cleaner node in this process, its cleaning made to fail: the fitter still gets a
+    # (empty) stride, so it answers and the scan's report says why, instead of never coming.
+    import rclpy
+    from damage_inspection_msgs.msg import CleanedScan, ScanStatus
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from sensor_msgs.msg import PointCloud2
+
+    import damage_inspection.nodes.cleaner as cleaner_node
+    from damage_inspection.messages import header
+    from damage_inspection.pointcloud import xyz_to_cloud
+    from damage_inspection.ros.qos import (
+        SCAN_LINES,
+        SCAN_STATUS,
+        STAGE,
+        TOPIC_CLEANED,
+        TOPIC_FIT_SAMPLE,
+        TOPIC_SCAN_LINES,
+        TOPIC_SCAN_STATUS,
+    )
+
+    def failing_clean(*_args, **_kwargs):
+        raise RuntimeError("cleaning exploded")
+
+    monkeypatch.setattr(cleaner_node, "clean_stage", failing_clean)
+    rclpy.init()
+    executor = SingleThreadedExecutor()
+    got: dict[str, Any] = {}
+    try:
+        cleaner = cleaner_node.Cleaner()
+        feeder = Node("test_cleaner_failure_feeder")
+        for n in (cleaner, feeder):
+            executor.add_node(n)
+        lines = feeder.create_publisher(PointCloud2, TOPIC_SCAN_LINES, SCAN_LINES)
+        status = feeder.create_publisher(ScanStatus, TOPIC_SCAN_STATUS, SCAN_STATUS)
+        for topic in (TOPIC_FIT_SAMPLE, TOPIC_CLEANED):
+            feeder.create_subscription(CleanedScan, topic,
+                                       lambda m, t=topic: got.__setitem__(t, m), STAGE)
+
+        def spin(seconds: float, done=lambda: False) -> None:
+            end = time.monotonic() + seconds
+            while time.monotonic() < end and not done():
+                executor.spin_once(timeout_sec=0.02)
+
+        spin(1.5)  # discovery, and past the start-up history window
+        status.publish(ScanStatus(header=header("aacmm_base", time.time_ns()), scan_id="boom",
+                                  state=ScanStatus.STARTED))
+        spin(0.2)
+        for i in range(5):
+            lines.publish(xyz_to_cloud(_line(i), "aacmm_base", time.time_ns()))
+        spin(0.2)
+        status.publish(ScanStatus(header=header("aacmm_base", time.time_ns()), scan_id="boom",
+                                  state=ScanStatus.COMPLETED, lines_sent=5, points_sent=1000))
+        spin(10, lambda: len(got) == 2)
+    finally:
+        executor.shutdown()
+        rclpy.try_shutdown()
+    assert set(got) == {TOPIC_FIT_SAMPLE, TOPIC_CLEANED}
+    sample, cleaned = got[TOPIC_FIT_SAMPLE], got[TOPIC_CLEANED]
+    assert sample.scan_id == cleaned.scan_id == "boom"
+    assert sample.cloud.width * sample.cloud.height == 0
+    assert cleaned.cloud.width * cleaned.cloud.height == 0 and cleaned.lines_received == 5
+    assert any("cleaning failed on this scan (RuntimeError: cleaning exploded)" in w
+               for w in cleaned.warnings), list(cleaned.warnings)
