@@ -435,10 +435,32 @@ def _ghost_mask(p: np.ndarray, cliff: np.ndarray) -> tuple[np.ndarray, np.ndarra
     active = c[np.minimum(i + w, m - 1)] - c[np.maximum(i - w - 1, 0)] > 0
     sub = np.flatnonzero(active)
     q = p[sub]
-    cl = cliff[sub]
-    mq = sub.size
-    seg = np.concatenate([[0], np.cumsum(np.diff(sub) > 1)])
-    starts = np.flatnonzero(np.concatenate([[True], seg[1:] != seg[:-1]]))
+
+    def steps(k: int) -> np.ndarray:
+        d = q[k:] - q[:-k]
+        return np.sqrt(_dot_rows(d, d))
+
+    bad, short = _window_verdicts(q, steps, cliff[sub], np.diff(sub) > 1,
+                                  np.full(sub.size, m // 2))
+    ghost[sub] = bad
+    spike[sub] = short
+    return ghost, spike
+
+
+def _window_verdicts(rows: np.ndarray, steps: Callable[[int], np.ndarray], cliff: np.ndarray,
+                     brk: np.ndarray, half_line: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ghost and spike verdicts of the active points (windows about cliffs) of one or many
+    lines, as :func:`_ghost_mask` describes them.
+
+    ``rows`` (q, 3) the points; ``steps(k)`` the lengths of their ``k``-point steps (each
+    caller in its own layout); ``cliff`` (q,); ``brk`` (q - 1,) True where a window ends
+    (a gap between active points, or a new line); ``half_line`` (q,) half the length of each
+    point's line. Returns (q,) bool ghost and spike.
+    """
+    mq = rows.shape[0]
+    seg = np.zeros(mq, dtype=np.int64)
+    np.cumsum(brk, out=seg[1:])
+    starts = np.flatnonzero(np.concatenate([[True], brk]))
     ends = np.concatenate([starts[1:] - 1, [mq - 1]])
     seg_lo, seg_hi = starts[seg], ends[seg]
     k_max = _CHAIN_REACH
@@ -447,24 +469,21 @@ def _ghost_mask(p: np.ndarray, cliff: np.ndarray) -> tuple[np.ndarray, np.ndarra
     for k in range(1, k_max + 1):
         if mq <= k:
             break
-        d = q[k:] - q[:-k]
-        dk = np.sqrt(_dot_rows(d, d))
+        dk = steps(k)
         dk[seg[k:] != seg[:-k]] = np.inf  # no link between windows
         dist[k - 1, :mq - k] = dk
         back[k - 1, k:] = dk
     (lab, size, first, last, bad, short, has_before, has_after, before, after, bridged,
-     contiguous) = _chains(dist, back, cl, seg_lo, seg_hi)
-
+     contiguous) = _chains(dist, back, cliff, seg_lo, seg_hi)
     # Contiguous runs between opposite cliffs whose outer neighbours agree.
+    longest = np.minimum(_MAX_GHOST_RUN, half_line[first])
     cand = np.flatnonzero(has_before & has_after & ~bridged & ~bad & (before != after)
-                          & contiguous & (size <= min(_MAX_GHOST_RUN, m // 2)) & (size >= 2))
+                          & contiguous & (size <= longest) & (size >= 2))
     if cand.size:
         a, b = first[cand], last[cand]
-        ok = _ghost_runs(q, a, b, cl, seg_lo, seg_hi, size[cand])
+        ok = _ghost_runs(rows, a, b, cliff, seg_lo, seg_hi, size[cand])
         bad[cand[ok]] = True
-    ghost[sub] = bad[lab]
-    spike[sub] = short[lab]
-    return ghost, spike
+    return bad[lab], short[lab]
 
 
 @dataclass
@@ -951,38 +970,12 @@ def _ghost_masks(p: np.ndarray, x: np.ndarray, off: np.ndarray, cliff: np.ndarra
     active &= m_pt >= 4
     sub = np.flatnonzero(active)
     q = x[:, sub]
-    cl = cliff[sub]
     sub_line = line[sub]
-    mq = sub.size
-    # Windows: runs of consecutive active points of one line.
-    brk = (np.diff(sub) > 1) | (sub_line[1:] != sub_line[:-1])
-    seg = np.zeros(mq, dtype=np.int64)
-    np.cumsum(brk, out=seg[1:])
-    starts = np.flatnonzero(np.concatenate([[True], brk]))
-    ends = np.concatenate([starts[1:] - 1, [mq - 1]])
-    seg_lo, seg_hi = starts[seg], ends[seg]
-    k_max = _CHAIN_REACH
-    dist = np.full((k_max, mq), np.inf)
-    back = np.full((k_max, mq), np.inf)
-    for k in range(1, k_max + 1):
-        if mq <= k:
-            break
-        dk = _step_lengths(q, k)
-        dk[seg[k:] != seg[:-k]] = np.inf
-        dist[k - 1, :mq - k] = dk
-        back[k - 1, k:] = dk
-    (lab, size, first, last, bad, short, has_before, has_after, before, after, bridged,
-     contiguous) = _chains(dist, back, cl, seg_lo, seg_hi)
-    longest = np.minimum(_MAX_GHOST_RUN, lengths[sub_line[first]] // 2)
-    cand = np.flatnonzero(has_before & has_after & ~bridged & ~bad & (before != after)
-                          & contiguous & (size <= longest) & (size >= 2))
-    if cand.size:
-        qr = p[sub]  # rows: the candidate tests are made on (k, 3) rows as in _ghost_mask
-        a, b = first[cand], last[cand]
-        ok = _ghost_runs(qr, a, b, cl, seg_lo, seg_hi, size[cand])
-        bad[cand[ok]] = True
-    ghost[sub] = bad[lab]
-    spike[sub] = short[lab]
+    # Windows end at a gap between active points and at a line's end; the candidate tests
+    # are made on (k, 3) rows as in _ghost_mask.
+    ghost[sub], spike[sub] = _window_verdicts(
+        p[sub], lambda k: _step_lengths(q, k), cliff[sub],
+        (np.diff(sub) > 1) | (sub_line[1:] != sub_line[:-1]), lengths[sub_line] // 2)
     return ghost, spike
 
 
