@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import pickle
-import time
 
 import numpy as np
 import pytest
@@ -145,14 +144,61 @@ def test_shipped_model_loads_and_is_small():
     model, meta = load_model(DEFAULT_MODEL)
     assert DEFAULT_MODEL.stat().st_size < 2_000_000
     assert meta["card"]["validation"]["f1"] > 0.75
+    # A whole 100 mm part (2000 slices) is one sequence; its speed is the card's
+    # inference_2000_slices_s and benchmarks/bench_pipeline.py's classify stage.
     prof = np.zeros((2000, 2, model.config.profile_len), np.float32)
     sca = np.zeros((2000, classifier.N_SCALARS), np.float32)
-    best = math.inf
-    for _ in range(3):
-        t = time.perf_counter()
-        classifier.predict(model, prof, sca)
-        best = min(best, time.perf_counter() - t)
-    assert best < 0.3  # 2000 slices (a 100 mm part): 0.015 s on an idle core, 2 threads
+    p = classifier.predict(model, prof, sca)
+    assert p.shape == (2000,) and np.all(np.isfinite(p))
+
+
+def _encoder_model(z_kernel):
+    torch.manual_seed(0)
+    return SliceLSTM(ModelConfig(hidden=4, conv_channels=3, z_kernel=z_kernel)).eval()
+
+
+def test_slice_sector_encoder_is_rotation_invariant_and_local_in_z():
+    model = _encoder_model(5)
+    prof, sca = _inputs(40)
+    x = torch.from_numpy(prof)[None]
+    with torch.inference_mode():
+        enc = model.conv(x)[0].numpy()
+        rolled = model.conv(torch.roll(x, 17, dims=3))[0].numpy()
+        bumped = x.clone()
+        bumped[0, 20, 0, 5] += 10.0
+        changed = np.abs(model.conv(bumped)[0].numpy() - enc).max(axis=1) > 1e-6
+    assert enc.shape == (40, 2 * 3)
+    # Where the damage sits around the axis does not matter...
+    np.testing.assert_allclose(rolled, enc, atol=1e-5)
+    # ...and a slice's encoding sees 3 (z_kernel - 1) + 1 = 13 slices, centred on it.
+    assert np.flatnonzero(changed).tolist() == list(range(14, 27))
+    np.testing.assert_allclose(classifier.predict(model, np.roll(prof, 9, axis=2), sca),
+                               classifier.predict(model, prof, sca), atol=1e-5)
+
+
+def test_z_kernel_config_round_trips_and_old_files_still_load(tmp_path):
+    with pytest.raises(ValueError, match="z_kernel"):
+        ModelConfig(z_kernel=4).validate()
+    with pytest.raises(ValueError, match="z_kernel"):
+        ModelConfig(z_kernel=0).validate()
+    model = _encoder_model(5)
+    loaded, _ = load_model(save_model(model, tmp_path / "zk5.pt"))
+    assert loaded.config.z_kernel == 5
+    prof, sca = _inputs()
+    np.testing.assert_array_equal(classifier.predict(loaded, prof, sca),
+                                  classifier.predict(model, prof, sca))
+    # A file written before the option existed has no z_kernel: it is a per-slice encoder.
+    old = _tiny()
+    blob = _blob(old)
+    del blob["config"]["z_kernel"]
+    torch.save(blob, tmp_path / "old.pt")
+    assert load_model(tmp_path / "old.pt")[0].config.z_kernel == 1
+    # 2-D weights under a config of another kernel are refused, not half-loaded.
+    blob = _blob(model)
+    blob["config"]["z_kernel"] = 3
+    torch.save(blob, tmp_path / "zk_mismatch.pt")
+    with pytest.raises(ModelError, match="do not fit"):
+        load_model(tmp_path / "zk_mismatch.pt")
 
 
 def test_shipped_model_finds_a_dent_in_the_pipeline():

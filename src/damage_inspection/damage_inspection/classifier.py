@@ -169,6 +169,11 @@ class ModelConfig:
     bidirectional: bool = True
     encoder: bool = True
     dropout: float = 0.2
+    #: Slices the encoder's convolutions span along z (odd; 1: each slice encoded alone).
+    #: Above 1 the encoder is 2-D over (slice, sector): a faint damage's signal lines up
+    #: around the circle from one slice to the next, which the per-slice pooling around the
+    #: circle would otherwise hide from the LSTMs.
+    z_kernel: int = 1
 
     def validate(self) -> None:
         """Raise ValueError naming the first parameter out of its range."""
@@ -177,6 +182,9 @@ class ModelConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or not lo <= value <= hi:
                 raise ValueError(f"{name} must be an int in [{lo}, {hi}], got {value!r}")
+        if not isinstance(self.z_kernel, int) or self.z_kernel < 1 or self.z_kernel % 2 == 0 \
+                or self.z_kernel > 63:
+            raise ValueError(f"z_kernel must be an odd int in [1, 63], got {self.z_kernel!r}")
         if not 0.0 <= float(self.dropout) < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
 
@@ -193,7 +201,10 @@ class SliceLSTM(nn.Module):
         self.config = config or ModelConfig()
         self.config.validate()
         c = self.config
-        if c.encoder:
+        if c.encoder and c.z_kernel > 1:
+            self.conv = _SliceSectorEncoder(c.conv_channels, c.z_kernel)
+            enc = 2 * c.conv_channels + c.n_scalars
+        elif c.encoder:
             self.conv = nn.Sequential(
                 nn.Conv1d(2, c.conv_channels, 5, padding=2, padding_mode="circular"),
                 nn.ReLU(),
@@ -214,7 +225,9 @@ class SliceLSTM(nn.Module):
 
     def forward(self, profile: torch.Tensor, scalars: torch.Tensor) -> torch.Tensor:
         b, t = profile.shape[:2]
-        if self.config.encoder:
+        if self.config.encoder and self.config.z_kernel > 1:
+            enc = self.conv(profile)
+        elif self.config.encoder:
             h = self.conv(profile.reshape(b * t, 2, -1))
             enc = torch.cat([h.amax(dim=2), h.mean(dim=2)], dim=1).reshape(b, t, -1)
         else:
@@ -223,6 +236,28 @@ class SliceLSTM(nn.Module):
         x = self.drop1(self.lstm1(x)[0])
         x = self.drop2(self.lstm2(x)[0])
         return self.fc(x)
+
+
+class _SliceSectorEncoder(nn.Module):
+    """Two 2-D convolutions over (slice, sector), then max and mean pool around the circle.
+
+    ``(B, T, 2, P) -> (B, T, 2 C)``. Circular in angle, zero-padded along z (beyond the part's
+    ends there is no surface); the second layer is dilated 2x along z, so the encoding of a
+    slice sees ``3 (z_kernel - 1) + 1`` slices.
+    """
+
+    def __init__(self, channels: int, z_kernel: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(2, channels, (z_kernel, 5), padding=(z_kernel // 2, 0))
+        self.conv2 = nn.Conv2d(channels, channels, (z_kernel, 5),
+                               padding=(z_kernel // 2 * 2, 0), dilation=(2, 1))
+
+    def forward(self, profile: torch.Tensor) -> torch.Tensor:
+        x = profile.permute(0, 2, 1, 3)  # (B, 2, T, P)
+        x = torch.relu(self.conv1(nn.functional.pad(x, (2, 2, 0, 0), mode="circular")))
+        x = torch.relu(self.conv2(nn.functional.pad(x, (2, 2, 0, 0), mode="circular")))
+        pooled = torch.cat([x.amax(dim=3), x.mean(dim=3)], dim=1)  # (B, 2C, T)
+        return pooled.permute(0, 2, 1)
 
 
 # -- save / load ---------------------------------------------------------------------------
