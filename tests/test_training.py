@@ -99,6 +99,8 @@ def test_cli_refuses_bad_arguments(capsys):
     assert "--scans must be >= 1" in capsys.readouterr().err
     assert main(["train", "--scans", "10", "--seed", "90"]) == 2
     assert "--seed must be in [0, 80)" in capsys.readouterr().err
+    assert main(["train", "--scans", "10", "--data-seeds", "0", "85"]) == 2
+    assert "--data-seeds must be in [0, 80)" in capsys.readouterr().err
 
 
 def _one_dent_scan(angle_deg, seed=3, target_points=120_000):
@@ -207,13 +209,19 @@ def test_train_command_end_to_end(tmp_path):
     from damage_inspection.cli import main
 
     out = tmp_path / "m.pt"
-    assert main(["train", "--scans", "3", "--low-noise-scans", "1", "--epochs", "1",
+    assert main(["train", "--scans", "2", "--low-noise-scans", "1", "--epochs", "1",
                  "--steps", "2", "--batch", "2", "--window", "64", "--hidden", "8",
-                 "--channels", "4", "--threads", "1",
+                 "--channels", "4", "--z-kernel", "3", "--threads", "1",
+                 "--data-seeds", "0", "1", "0",
                  "--cache", str(tmp_path / "cache"), "--out", str(out)]) == 0
     card = json.loads(out.with_suffix(".json").read_text())
     assert card["architecture"]["hidden"] == 8
-    assert len(card["data"]["train_seeds"]) + len(card["data"]["val_seeds"]) <= 4
+    assert card["architecture"]["z_kernel"] == 3
+    # Two blocks of 2 + 1 scans each (block 0 once, though named twice).
+    seeds = card["data"]["train_seeds"] + card["data"]["val_seeds"]
+    assert len(seeds) <= 6 and len(set(seeds)) == len(seeds)
+    assert {s // 100_000 for s in seeds} == {10, 11}
+    assert card["data"]["data_seed_blocks"] == [0, 1]
     assert card["data"]["low_noise_scans"] == 1
     assert "shift" in card["training"]["calibration"]
     assert "seen_truth" in card["data"]["labels"]

@@ -47,13 +47,19 @@ def train_command(args: argparse.Namespace) -> int:
     log = training.stderr_progress
     t0 = time.perf_counter()
     spec = training.DataSpec()
-    seeds = [TRAIN_SEED_BASE + 100_000 * args.seed + i for i in range(n)]
-    files = training.generate_dataset(seeds, args.cache, spec, progress=log)
-    if args.low_noise_scans:
-        base = TRAIN_SEED_BASE + 100_000 * args.seed + training.LOW_NOISE_SEED_OFFSET
-        files += training.generate_dataset(
-            [base + i for i in range(args.low_noise_scans)], args.cache,
-            training.LOW_NOISE_SPEC, progress=log)
+    data_seeds = list(args.data_seeds) if args.data_seeds else [args.seed]
+    for s in data_seeds:
+        if not 0 <= s < 80:
+            raise ValueError(f"--data-seeds must be in [0, 80), got {s}")
+    files = []
+    for block in dict.fromkeys(data_seeds):  # each block of seeds once, in the order given
+        seeds = [TRAIN_SEED_BASE + 100_000 * block + i for i in range(n)]
+        files += training.generate_dataset(seeds, args.cache, spec, progress=log)
+        if args.low_noise_scans:
+            base = TRAIN_SEED_BASE + 100_000 * block + training.LOW_NOISE_SEED_OFFSET
+            files += training.generate_dataset(
+                [base + i for i in range(args.low_noise_scans)], args.cache,
+                training.LOW_NOISE_SPEC, progress=log)
     t_data = time.perf_counter() - t0
     scans = training.load_dataset(files)
     # A fit whose origin is far off the truth (it happens on short, wide parts) would teach
@@ -71,7 +77,7 @@ def train_command(args: argparse.Namespace) -> int:
         raise ValueError("--scans too small: nothing left to train on after the validation split")
     config = classifier.ModelConfig(hidden=args.hidden, conv_channels=args.channels,
                                     bidirectional=not args.unidirectional,
-                                    encoder=not args.no_encoder)
+                                    encoder=not args.no_encoder, z_kernel=args.z_kernel)
     params = training.TrainParams(epochs=args.epochs, batch_size=args.batch,
                                   window=args.window, lr=args.lr, seed=args.seed,
                                   steps_per_epoch=args.steps)
@@ -112,6 +118,8 @@ def train_command(args: argparse.Namespace) -> int:
             "labels": "training.seen_truth: the scanned part of each damage",
             "spec": {k: list(v) if isinstance(v, tuple) else v
                      for k, v in asdict(spec).items()},
+            "scans_per_block": n,
+            "data_seed_blocks": list(dict.fromkeys(data_seeds)),
             "low_noise_scans": args.low_noise_scans,
             "low_noise_spec": {k: list(v) if isinstance(v, tuple) else v
                                for k, v in asdict(training.LOW_NOISE_SPEC).items()},
@@ -153,6 +161,9 @@ def add_train(sub: argparse._SubParsersAction) -> None:
                    help="extra scans with noise 0.5-5 um (below the main 5-50 um range)")
     p.add_argument("--epochs", type=int, default=12, help="training epochs")
     p.add_argument("--seed", type=int, default=0, help="data and initialisation seed, 0-79")
+    p.add_argument("--data-seeds", type=int, nargs="+", default=None,
+                   help="blocks of training scans to use, 0-79 each (default: --seed); each "
+                        "block holds --scans and --low-noise-scans scans of its own seeds")
     p.add_argument("--out", type=Path, default=DEFAULT_MODEL, help="weights file (.pt)")
     p.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help="generated-scan cache")
     p.add_argument("--val-fraction", type=float, default=0.1, help="held-out scans")
@@ -164,6 +175,8 @@ def add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--channels", type=int, default=16, help="encoder conv channels")
     p.add_argument("--unidirectional", action="store_true", help="thesis-style one-way LSTMs")
     p.add_argument("--no-encoder", action="store_true", help="no conv encoder (ablation)")
+    p.add_argument("--z-kernel", type=int, default=1,
+                   help="slices the encoder spans along z (odd; 1: per-slice encoder)")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--no-calibrate", action="store_true",
                    help="keep the 0.5 decision boundary (no validation calibration)")
