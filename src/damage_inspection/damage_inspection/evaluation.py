@@ -41,6 +41,9 @@ DEPTH_BINS = (0.0, 50e-6, 200e-6, 1e-3, 1.0)
 DETECTORS = ("lstm", "threshold")
 #: Damages no deeper than this many noise sigmas are "faint": their slices get a score apart.
 FAINT_SIGMA = 4.0
+#: A damage's *visible* z extent: where its true deviation is deeper than this many map
+#: sigmas (a diagnostic of the boundary errors: see :func:`visible_z_intervals`).
+VISIBLE_SIGMA = 3.0
 
 #: The thesis's figures (DESIGN.md section 4; thesis Tables 6.1-6.5, 6.2.5, 8.1).
 THESIS = {
@@ -61,6 +64,55 @@ class CaseResult:
     truth: list[DamageRange]
     seconds: dict[str, float] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    #: Per true damage, its visible z interval (:func:`visible_z_intervals`), or None.
+    visible: list[tuple[float, float] | None] = field(default_factory=list)
+
+
+def visible_z_intervals(sim: Any, seen: Any, sigma: float, pitch: float = 5e-5,
+                        k_sigma: float = VISIBLE_SIGMA) -> list[tuple[float, float] | None]:
+    """The z interval of each seen damage where its true deviation exceeds ``k_sigma * sigma``.
+
+    The truth a boundary is scored against is the damage's exact support, where its deviation
+    is not zero; a dent's or a V-groove's rim tapers to zero there, so the last stretch of it
+    lies inside the map's noise and no detector can place that boundary from the data. This
+    is the part of the support that stands out of the noise: with it beside the exact truth,
+    an evaluation says which boundary errors are the detector's and which the data's.
+
+    Parameters
+    ----------
+    sim : simulator.SimulatedScan
+    seen : training.SeenTruth
+        What the scan saw of each damage (its ``ranges`` and their ``index`` into
+        ``sim.part.damages``).
+    sigma : float
+        The map's noise (``DeviationMap.map_sigma``), metres.
+    pitch : float
+        z step of the sampling, metres (the slice pitch).
+    k_sigma : float
+
+    Returns
+    -------
+    list, one per ``seen.ranges``: ``(z_start, z_end)`` metres, or None where no sample of the
+    damage is deeper than ``k_sigma * sigma``.
+    """
+    radius = float(sim.part.radius)
+    level = k_sigma * max(float(sigma), 0.0)
+    out: list[tuple[float, float] | None] = []
+    for idx, true in zip(seen.index, seen.ranges, strict=True):
+        shape = sim.part.damages[idx]
+        n_z = max(2, int(math.ceil((true.z_end - true.z_start) / (0.5 * pitch))) + 1)
+        z = np.linspace(true.z_start, true.z_end, n_z)
+        width = math.fmod(true.angle_end - true.angle_start + 4.0 * math.pi, 2.0 * math.pi)
+        width = width or 2.0 * math.pi
+        # Around the axis: 20 um of arc, at most 2000 samples (a scratch is ~0.1 mm wide).
+        n_a = int(min(2000, max(8, math.ceil(width * radius / 20e-6))))
+        a = true.angle_start + np.linspace(0.0, width, n_a)
+        dev = np.concatenate([  # in blocks of z: a long scratch has thousands of rows
+            np.abs(shape.deviation(z[i:i + 256, None], a[None, :], radius)).max(axis=1)
+            for i in range(0, n_z, 256)])
+        above = np.flatnonzero(dev > level)
+        out.append((float(z[above[0]]), float(z[above[-1]])) if above.size else None)
+    return out
 
 
 def score_simulation(sim: Any, name: str, noise_sigma: float, model_path: str = "",
@@ -89,6 +141,7 @@ def score_simulation(sim: Any, name: str, noise_sigma: float, model_path: str = 
                           {d: [] for d in DETECTORS}, truth, {"pipeline": t_pipe},
                           list(res.report.warnings))
     dmap = res.slices.dmap
+    visible = visible_z_intervals(sim, seen, dmap.map_sigma)
     labels = slice_labels(dmap.z_edges, truth).astype(bool)
     # Slices where only damages no deeper than FAINT_SIGMA noise sigmas lie: scored apart.
     strong = slice_labels(dmap.z_edges, [t for t in truth
@@ -107,7 +160,7 @@ def score_simulation(sim: Any, name: str, noise_sigma: float, model_path: str = 
     }
     return CaseResult(name, noise_sigma, out,
                       {"lstm": lstm_ranges, "threshold": list(res.report.ranges)}, truth,
-                      {"pipeline": t_pipe, "lstm": t_lstm}, list(res.report.warnings))
+                      {"pipeline": t_pipe, "lstm": t_lstm}, list(res.report.warnings), visible)
 
 
 def random_suite(n_scans: int, seed: int = 0, model_path: str = "",
@@ -205,7 +258,35 @@ def summary_table(cases: Sequence[CaseResult]) -> str:
     deep = {d: _recall_where(cases, d, lambda depth, noise: depth > 4 * noise) for d in DETECTORS}
     lines.append(f"| recall, damage deeper than 4 noise sigma | {_fmt(deep['lstm'], True)} | "
                  f"{_fmt(deep['threshold'], True)} | 100 % |")
+    vis = {d: visible_z_errors(cases, d) for d in DETECTORS}
+    for q, name in ((50, "median"), (95, "95th pct")):
+        cells = [_fmt(float(np.percentile(vis[d], q)) * 1e3) if vis[d].size else "-"
+                 for d in DETECTORS]
+        lines.append(f"| z boundary error {name} against the visible extent (true deviation > "
+                     f"{VISIBLE_SIGMA:g} map sigma), mm: diagnostic | {cells[0]} | {cells[1]} | |")
     return "\n".join(lines)
+
+
+def visible_z_errors(cases: Sequence[CaseResult], det: str) -> np.ndarray:
+    """|z_start - visible start| and |z_end - visible end| of the matched ranges, metres.
+
+    The same one-to-one matches as the boundary errors, scored against
+    :func:`visible_z_intervals` instead of the exact support (damages with no visible extent
+    left out).
+    """
+    from damage_inspection.metrics import match_ranges
+
+    errs: list[float] = []
+    for c in cases:
+        if not c.visible:
+            continue
+        matches, _ = match_ranges(c.detected[det], c.truth)
+        for i, j in matches:
+            v = c.visible[j]
+            if v is not None:
+                errs += [abs(c.detected[det][i].z_start - v[0]),
+                         abs(c.detected[det][i].z_end - v[1])]
+    return np.asarray(errs, dtype=np.float64)
 
 
 def _depth_rel_ok(cases: Sequence[CaseResult], det: str) -> float:

@@ -1,0 +1,82 @@
+"""Tests for evaluation: the visible extent of a damage, its boundary errors, the report."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from damage_inspection import evaluation
+from damage_inspection.damage_shapes import make_damage
+from damage_inspection.metrics import scan_metrics
+from damage_inspection.simulator import PartSpec
+
+RADIUS = 10e-3
+
+
+def _sim_and_seen(*shapes):
+    part = PartSpec(RADIUS, 40e-3, list(shapes))
+    ranges = [s.truth(RADIUS, damage_id=i) for i, s in enumerate(shapes)]
+    return (SimpleNamespace(part=part),
+            SimpleNamespace(index=list(range(len(shapes))), ranges=ranges))
+
+
+def test_visible_extent_of_a_dent_is_where_its_rim_leaves_the_noise():
+    depth, half = 2e-4, 2e-3
+    dent = make_damage("dent", z_center=20e-3, angle_center=1.0, width=3e-3, height=2 * half,
+                       depth=depth)
+    sim, seen = _sim_and_seen(dent)
+    sigma = 10e-6
+    (vis,) = evaluation.visible_z_intervals(sim, seen, sigma)
+    # The deepest point of a slice at dz from the centre is the cap at q = |dz| / half, with
+    # a = width / 2 and rs = (a^2 + depth^2) / (2 depth): solve cap(q) = 3 sigma for q.
+    a = 1.5e-3
+    rs = (a * a + depth * depth) / (2 * depth)
+    level = 3 * sigma
+    q = math.sqrt(rs * rs - (level + rs - depth) ** 2) / a
+    assert vis[0] == pytest.approx(20e-3 - q * half, abs=3e-5)
+    assert vis[1] == pytest.approx(20e-3 + q * half, abs=3e-5)
+    # Inside the exact support, which runs from rim to rim.
+    assert 18e-3 < vis[0] < vis[1] < 22e-3
+    # A damage shallower than the level has no visible extent; a flat's faces stand.
+    (none,) = evaluation.visible_z_intervals(sim, seen, depth / 2.5)
+    assert none is None
+    flat = make_damage("flat", z_center=10e-3, angle_center=3.0, height=4e-3,
+                       distance=RADIUS - 1e-4)
+    sim, seen = _sim_and_seen(flat)
+    (vis_flat,) = evaluation.visible_z_intervals(sim, seen, sigma)
+    assert vis_flat[0] == pytest.approx(seen.ranges[0].z_start, abs=3e-5)
+    assert vis_flat[1] == pytest.approx(seen.ranges[0].z_end, abs=3e-5)
+
+
+def test_visible_errors_score_the_matched_ranges_against_the_visible_extent():
+    dent = make_damage("dent", z_center=20e-3, angle_center=1.0, width=3e-3, height=4e-3,
+                       depth=2e-4)
+    truth = [dent.truth(RADIUS)]
+    found = dataclasses.replace(truth[0], z_start=18.5e-3, z_end=21.2e-3)
+    elsewhere = dataclasses.replace(truth[0], z_start=30e-3, z_end=31e-3)
+    metrics = scan_metrics(np.zeros(4, bool), np.zeros(4, bool), [found, elsewhere], truth)
+    case = evaluation.CaseResult("c", 1e-5, {d: metrics for d in evaluation.DETECTORS},
+                                 {d: [found, elsewhere] for d in evaluation.DETECTORS}, truth,
+                                 visible=[(18.4e-3, 21.6e-3)])
+    errs = evaluation.visible_z_errors([case], "lstm")
+    np.testing.assert_allclose(np.sort(errs), [0.1e-3, 0.4e-3], atol=1e-9)
+    # A damage with no visible extent, or a case scored before the diagnostic, adds nothing.
+    assert evaluation.visible_z_errors([dataclasses.replace(case, visible=[None])],
+                                       "lstm").size == 0
+    assert evaluation.visible_z_errors([dataclasses.replace(case, visible=[])],
+                                       "lstm").size == 0
+
+
+def test_evaluate_prints_both_detectors_and_the_diagnostic():
+    text, raw = evaluation.evaluate(2, seed=0, thesis=False)
+    assert "| slice F1 |" in text and "against the visible extent" in text
+    assert set(raw["random"]) == set(evaluation.DETECTORS)
+    (undamaged, damaged) = raw["cases"]
+    assert not undamaged.truth and undamaged.visible == []
+    assert len(damaged.visible) == len(damaged.truth) > 0
+    for v, t in zip(damaged.visible, damaged.truth, strict=True):
+        assert v is None or t.z_start <= v[0] <= v[1] <= t.z_end
