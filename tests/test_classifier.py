@@ -218,7 +218,9 @@ def test_shipped_model_finds_a_dent_in_the_pipeline():
     assert prob[inside].mean() > 0.9
     assert prob[far].max() < 0.5
     z_damaged = z[prob >= 0.5]
-    assert abs(z_damaged[0] - 7e-3) < 1e-4 and abs(z_damaged[-1] - 9e-3) < 1e-4
+    # Three slices: the rim's last ~0.07 mm lies within 3 map sigmas of the surface (the
+    # dent's visible extent, evaluation.visible_z_intervals, is 7.07-8.93 mm).
+    assert abs(z_damaged[0] - 7e-3) < 1.5e-4 and abs(z_damaged[-1] - 9e-3) < 1.5e-4
     # The main range is the dent; ranges.py adds one-slice pieces for the rim slices where
     # no bin stands out (at the largest |deviation| of the slice: not always on the dent).
     (truth,) = scan.truth.ranges
