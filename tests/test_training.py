@@ -101,6 +101,8 @@ def test_cli_refuses_bad_arguments(capsys):
     assert "--seed must be in [0, 80)" in capsys.readouterr().err
     assert main(["train", "--scans", "10", "--data-seeds", "0", "85"]) == 2
     assert "--data-seeds must be in [0, 80)" in capsys.readouterr().err
+    assert main(["train", "--scans", "10", "--z-kernel", "4", "--cache", "/nonexistent"]) == 2
+    assert "z_kernel must be an odd int" in capsys.readouterr().err
 
 
 def _one_dent_scan(angle_deg, seed=3, target_points=120_000):

@@ -43,6 +43,11 @@ def train_command(args: argparse.Namespace) -> int:
                          f"apart), got {args.seed}")
     if not 0.0 < args.val_fraction < 1.0:
         raise ValueError(f"--val-fraction must be in (0, 1), got {args.val_fraction}")
+    # The architecture is checked before minutes of data generation, not after.
+    config = classifier.ModelConfig(hidden=args.hidden, conv_channels=args.channels,
+                                    bidirectional=not args.unidirectional,
+                                    encoder=not args.no_encoder, z_kernel=args.z_kernel)
+    config.validate()
     torch.set_num_threads(max(1, args.threads))
     log = training.stderr_progress
     t0 = time.perf_counter()
@@ -75,9 +80,6 @@ def train_command(args: argparse.Namespace) -> int:
     train = [scans[i] for i in order[n_val:]]
     if not train:
         raise ValueError("--scans too small: nothing left to train on after the validation split")
-    config = classifier.ModelConfig(hidden=args.hidden, conv_channels=args.channels,
-                                    bidirectional=not args.unidirectional,
-                                    encoder=not args.no_encoder, z_kernel=args.z_kernel)
     params = training.TrainParams(epochs=args.epochs, batch_size=args.batch,
                                   window=args.window, lr=args.lr, seed=args.seed,
                                   steps_per_epoch=args.steps)
@@ -175,8 +177,9 @@ def add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--channels", type=int, default=16, help="encoder conv channels")
     p.add_argument("--unidirectional", action="store_true", help="thesis-style one-way LSTMs")
     p.add_argument("--no-encoder", action="store_true", help="no conv encoder (ablation)")
-    p.add_argument("--z-kernel", type=int, default=1,
-                   help="slices the encoder spans along z (odd; 1: per-slice encoder)")
+    p.add_argument("--z-kernel", type=int, default=9,
+                   help="slices the encoder's convolutions span along z (odd; 9: the shipped "
+                        "2-D encoder; 1: the per-slice encoder of models before it)")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--no-calibrate", action="store_true",
                    help="keep the 0.5 decision boundary (no validation calibration)")
