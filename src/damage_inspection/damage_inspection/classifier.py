@@ -3,10 +3,13 @@
 Thesis 6.2.4 classified slices with a sequence-to-sequence LSTM (two LSTM layers, each followed
 by dropout 0.2, a fully connected layer, softmax over {good, damaged}). This module keeps that
 shape and adds two things that measurably help (docs/MODEL.md has the numbers): the LSTMs are
-bidirectional (a slice's label depends on the slices on both sides of it), and every slice first
-goes through a small encoder, a circular 1-D convolution over its deviation profile followed by a
-max and mean pool around the circle (so the encoding does not depend on where around the axis the
-damage sits).
+bidirectional (a slice's label depends on the slices on both sides of it), and the profiles
+first go through a small convolutional encoder followed by a max and mean pool around the circle
+(so the encoding does not depend on where around the axis the damage sits). The shipped model's
+encoder is 2-D over (slice, sector), 25 slices deep (``ModelConfig.z_kernel = 9``): a faint
+damage is a weak signal at the same angle in slice after slice, which an encoder of one slice
+at a time pools away before the LSTMs could add it up. ``z_kernel = 1`` is that per-slice
+encoder (a circular 1-D convolution around each slice), the one of models before it.
 
 Inputs per slice (all noise-normalised, so that a model trained on one radius, noise or density
 applies to another):
@@ -190,7 +193,7 @@ class ModelConfig:
 
 
 class SliceLSTM(nn.Module):
-    """Per-slice encoder, two (bi)LSTM layers each followed by dropout, a linear layer.
+    """Profile encoder, two (bi)LSTM layers each followed by dropout, a linear layer.
 
     ``forward(profile (B, T, 2, P), scalars (B, T, S)) -> logits (B, T, 2)``; softmax of the
     logits gives P(good), P(damaged) per slice.

@@ -46,7 +46,8 @@ def train_command(args: argparse.Namespace) -> int:
     # The architecture is checked before minutes of data generation, not after.
     config = classifier.ModelConfig(hidden=args.hidden, conv_channels=args.channels,
                                     bidirectional=not args.unidirectional,
-                                    encoder=not args.no_encoder, z_kernel=args.z_kernel)
+                                    encoder=not args.no_encoder,
+                                    z_kernel=1 if args.no_encoder else args.z_kernel)
     config.validate()
     torch.set_num_threads(max(1, args.threads))
     log = training.stderr_progress
