@@ -108,6 +108,14 @@ def test_unseen_damage_is_neither_missed_nor_a_false_alarm():
     assert s["range_precision"] == 1.0
     # Without the unseen list the second detection is a false range.
     assert scan_metrics(np.zeros(3, bool), np.zeros(3, bool), det, seen).n_false == 1
+    # A part whose only damage went unseen is not an undamaged part: a range on that damage
+    # is no alarm on an undamaged scan, and the scan is not counted as undamaged at all.
+    only_unseen = scan_metrics(np.zeros(3, bool), np.zeros(3, bool), det[1:], [], unseen)
+    clean = scan_metrics(np.zeros(3, bool), np.zeros(3, bool), [], [])
+    s = summarise([only_unseen, clean])
+    assert (s["undamaged_scans"], s["undamaged_with_alarm"], s["false_ranges"]) == (1, 0, 0)
+    alarm = scan_metrics(np.zeros(3, bool), np.zeros(3, bool), det[:1], [])
+    assert summarise([only_unseen, alarm])["undamaged_with_alarm"] == 1
 
 
 def test_ignored_slices_get_a_score_apart():

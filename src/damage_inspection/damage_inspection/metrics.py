@@ -196,7 +196,9 @@ def summarise(scans: Sequence[ScanMetrics], undamaged: Sequence[bool] | None = N
               ) -> dict[str, float]:
     """Suite summary: slice accuracy/F1, range recall/precision, errors (mm, deg, um).
 
-    ``undamaged[k]`` says scan k has no true damage (false alarms there are counted apart).
+    ``undamaged[k]`` says scan k has no true damage (false alarms there are counted apart);
+    by default a scan with neither a seen nor an unseen true damage: a part whose only damage
+    the scanner did not see is still a damaged part, not a place for a false alarm.
     """
     c = {"tp": 0, "fp": 0, "fn": 0, "tn": 0}
     for s in scans:
@@ -216,7 +218,7 @@ def summarise(scans: Sequence[ScanMetrics], undamaged: Sequence[bool] | None = N
     a = [e for s in scans for e in s.angle_errors]
     dep = [e for s in scans for e in s.depth_errors]
     if undamaged is None:
-        undamaged = [s.n_true == 0 for s in scans]
+        undamaged = [s.n_true == 0 and s.n_unseen == 0 for s in scans]
     clean = [s for s, u in zip(scans, undamaged, strict=True) if u]
     return {
         "scans": len(scans),
