@@ -53,6 +53,7 @@ from .threshold_detector import (
     grow_level,
     hysteresis_regions,
     label_wrapped,
+    renumber_kept,
 )
 
 _TWO_PI = 2.0 * math.pi
@@ -394,9 +395,7 @@ def _regions(residual: np.ndarray, high: float | np.ndarray, low: float | np.nda
     n_core = np.bincount(pieces[core], minlength=n + 1)
     keep = n_core >= max(1, min_bins)
     keep[0] = False
-    new_id = np.zeros(n + 1, np.int32)
-    new_id[keep] = np.arange(1, int(keep.sum()) + 1)
-    labels = new_id[pieces]
+    labels = renumber_kept(pieces, keep)
     signs = piece_signs[keep[1:]]
     if chain_gap <= 0 or keep[1:].all():
         return labels, signs, pieces
@@ -445,9 +444,7 @@ def _add_chains(labels: np.ndarray, signs: np.ndarray, small: np.ndarray,
         k = int(keep.sum())
         if k == 0:
             continue
-        new_id = np.zeros(n + 1, np.int32)
-        new_id[keep] = np.arange(total + 1, total + k + 1)
-        chains = new_id[chain]
+        chains = renumber_kept(chain, keep, total)
         labels = np.where(chains > 0, chains, labels)
         new_signs.append(np.full(k, sign, np.int8))
         # Further crossings: free pieces within LINE_GAP of exactly one new chain join it.

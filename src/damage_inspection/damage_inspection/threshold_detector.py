@@ -153,6 +153,19 @@ def label_wrapped(mask: np.ndarray) -> tuple[np.ndarray, int]:
     return relabel[labels], int(first_idx.size)
 
 
+def renumber_kept(pieces: np.ndarray, keep: np.ndarray, first: int = 0) -> np.ndarray:
+    """The kept pieces of a label image, numbered ``first + 1 ...`` in order; the rest 0.
+
+    ``pieces`` labels pieces ``1..n`` (0 = none); ``keep`` is ``(n + 1,)`` bool (``keep[0]``
+    is ignored). New regions take ids after the ``first`` existing ones.
+    """
+    keep = np.asarray(keep, dtype=bool).copy()
+    keep[0] = False
+    new_id = np.zeros(keep.size, np.int32)
+    new_id[keep] = np.arange(first + 1, first + int(keep.sum()) + 1)
+    return new_id[pieces]
+
+
 def _dilate_wrapped(mask: np.ndarray, radius: int) -> np.ndarray:
     """Binary dilation by a (2r+1)^2 square, wrapping in angle, not in z."""
     if radius <= 0:
@@ -236,9 +249,7 @@ def hysteresis_regions(residual: np.ndarray, high: float | np.ndarray,
             k = int(keep.sum())
             if k == 0:
                 continue
-            new_id = np.zeros(n + 1, np.int32)
-            new_id[keep] = np.arange(n_total + 1, n_total + k + 1)
-            sel = new_id[grown]
+            sel = renumber_kept(grown, keep, n_total)
             labels = np.where(sel > 0, sel, labels)
             signs.append(np.full(k, sign, np.int8))
             n_total += k
