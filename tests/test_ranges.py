@@ -515,9 +515,7 @@ def _tip_map(seed, gap_rows):
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_a_tip_crossing_beside_a_region_joins_it(seed, monkeypatch):
-    from damage_inspection import ranges
-
+def test_a_tip_crossing_beside_a_region_joins_it(seed):
     m = _tip_map(seed, gap_rows=8)  # 0.4 mm: within CHAIN_GAP
     prob = _damaged(m, 180 * 5e-5, 270 * 5e-5)
     (rng,) = extract_ranges(m, prob)
@@ -527,8 +525,7 @@ def test_a_tip_crossing_beside_a_region_joins_it(seed, monkeypatch):
     # The crossing in slices the classifier did not mark stays out: the face, refined.
     (rng,) = extract_ranges(m, _damaged(m, 196 * 5e-5, 270 * 5e-5))
     assert 197 * 5e-5 <= rng.z_start <= 200 * 5e-5
-    monkeypatch.setattr(ranges, "ATTACH_FRINGE", False)
-    (rng,) = extract_ranges(m, prob)
+    (rng,) = extract_ranges(m, prob, attach_fringe=False)
     assert 197 * 5e-5 <= rng.z_start <= 200 * 5e-5
 
 

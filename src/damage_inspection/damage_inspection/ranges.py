@@ -83,8 +83,6 @@ BAND_MARGIN = 5e-3
 BAND_GUARD = 12
 #: Pieces of a sparse scan's damage this close (metres) form one chain (:func:`_add_chains`).
 CHAIN_GAP = 0.5e-3
-#: Whether small pieces that close to one accepted region join it (:func:`_attach_fringe`).
-ATTACH_FRINGE = True
 #: Largest radius (metres) of the window a wide region's depth is averaged over, and at most
 #: this fraction of the region's width (see :func:`_averaged_depth`) ...
 DEPTH_WINDOW = 0.5e-3
@@ -150,6 +148,7 @@ def extract_ranges(
     merge_gap: float = MERGE_GAP,
     refine_boundaries: bool = True,
     chain_gap: float = CHAIN_GAP,
+    attach_fringe: bool = True,
     warnings: list[str] | None = None,
 ) -> list[report.DamageRange]:
     """Turn per-slice damage probabilities and a deviation map into damage ranges.
@@ -186,6 +185,10 @@ def extract_ranges(
         On a sparse scan, pieces with too few measured core bins on their own that lie within
         this (metres, >= 0) of each other are one region when together they have enough
         (:func:`_add_chains`); 0: off. Not used with ``damage_mask``.
+    attach_fringe : bool
+        Small pieces within ``chain_gap`` of one region, in damaged slices (a laser line's
+        crossing of a damage's tapering tip), join that region (:func:`_attach_fringe`);
+        False: they are dropped as its fringe.
     warnings : list of str or None
         Appended to with what could not be resolved (damaged slices with no region under them).
 
@@ -220,7 +223,8 @@ def extract_ranges(
         return []
     opts = dict(tolerance=tolerance, k_sigma=k_sigma, min_area=min_area, grow_sigma=grow_sigma,
                 min_tolerance=min_tolerance, inside_min_tolerance=inside_min_tolerance,
-                merge_gap=merge_gap, refine_boundaries=refine_boundaries, chain_gap=chain_gap)
+                merge_gap=merge_gap, refine_boundaries=refine_boundaries, chain_gap=chain_gap,
+                attach_fringe=attach_fringe)
     # Only regions that meet a damaged slice are reported: the work is done on the band of
     # rows around the damaged ones. If anything found there comes near a cut edge of the band
     # (it may reach beyond it), the whole map is worked on instead, so the result is the same.
@@ -276,7 +280,7 @@ def _extract(dmap: DeviationMap, prob: np.ndarray, damaged: np.ndarray,
              cut: tuple[bool, bool], *, tolerance: float | None, k_sigma: float,
              min_area: float | None, grow_sigma: float, min_tolerance: float,
              inside_min_tolerance: float | None, merge_gap: float, refine_boundaries: bool,
-             chain_gap: float) -> list[report.DamageRange] | None:
+             chain_gap: float, attach_fringe: bool) -> list[report.DamageRange] | None:
     """:func:`extract_ranges` on ``dmap`` (slices ``row0..`` of the caller's map).
 
     ``cut`` says whether the first / last row is a cut through the caller's map; None when a
@@ -297,7 +301,7 @@ def _extract(dmap: DeviationMap, prob: np.ndarray, damaged: np.ndarray,
         min_bins = MIN_CORE_BINS if min_area is None else max(1, math.ceil(
             min_area / dmap.bin_area - 1e-9))
         labels, signs, pieces = _regions(residual, high, low, dmap, min_bins,
-                                         float(chain_gap), damaged)
+                                         float(chain_gap), damaged if attach_fringe else None)
     else:
         labels, signs = _split_by_sign(np.asarray(damage_mask, bool), residual)
         pieces = labels
@@ -439,7 +443,7 @@ def _add_chains(labels: np.ndarray, signs: np.ndarray, small: np.ndarray,
         keep = np.bincount(chain[core & mine], minlength=n + 1) >= min_bins
         keep[0] = False
         keep[np.unique(groups[accepted])] = False  # beside an accepted region: its fringe
-        if ATTACH_FRINGE and damaged is not None and accepted.any():
+        if damaged is not None and accepted.any():
             labels = _attach_fringe(labels, chain, groups, ~keep, accepted, damaged, dmap, gap)
         k = int(keep.sum())
         if k == 0:
