@@ -90,6 +90,17 @@ def test_training_lowers_the_loss():
     assert hist["history"][-1]["val_f1"] > 0.8
     with pytest.raises(ValueError, match="train"):
         training.train_model([], val, params, config)
+    # Fine-tuning starts where the parent ended, not from a fresh initialisation.
+    short = training.TrainParams(epochs=1, batch_size=4, window=64, steps_per_epoch=4,
+                                 lr=1e-3, seed=1)
+    _, tuned = training.train_model(train, val, short, config,
+                                    init_state=model.state_dict())
+    _, fresh = training.train_model(train, val, short, config)
+    assert tuned["history"][0]["loss"] < 0.5 * fresh["history"][0]["loss"]
+    with pytest.raises(RuntimeError):  # another architecture's weights do not fit
+        training.train_model(train, val, short, classifier.ModelConfig(hidden=4,
+                                                                        conv_channels=4),
+                             init_state=model.state_dict())
 
 
 def test_cli_refuses_bad_arguments(capsys):
@@ -205,7 +216,7 @@ def test_calibration_moves_the_boundary_into_the_weights():
         assert np.allclose(m1 - m0, info["shift"], atol=1e-4)
 
 
-def test_train_command_end_to_end(tmp_path):
+def test_train_command_end_to_end(tmp_path, capsys):
     import json
 
     from damage_inspection.cli import main
@@ -229,6 +240,26 @@ def test_train_command_end_to_end(tmp_path):
     assert "seen_truth" in card["data"]["labels"]
     model, _meta = classifier.load_model(out)
     assert model.config.hidden == 8
+
+    # Fine-tuning: the parent's architecture (the flags are ignored) and held-out scans.
+    tuned = tmp_path / "tuned.pt"
+    assert main(["train", "--scans", "2", "--low-noise-scans", "1", "--epochs", "1",
+                 "--steps", "2", "--batch", "2", "--window", "64", "--hidden", "16",
+                 "--threads", "1", "--data-seeds", "0", "1", "--seed", "3",
+                 "--init", str(out), "--cache", str(tmp_path / "cache"),
+                 "--out", str(tuned)]) == 0
+    card2 = json.loads(tuned.with_suffix(".json").read_text())
+    assert card2["architecture"] == card["architecture"]
+    assert card2["data"]["val_seeds"] == card["data"]["val_seeds"]
+    assert card2["training"]["init"]["val_seeds"] == card["data"]["val_seeds"]
+    assert len(card2["training"]["init"]["sha256"]) == 64
+    assert card["training"]["init"] is None
+    # A parent without its card could hand validation scans it trained on: refused.
+    bare = tmp_path / "bare.pt"
+    bare.write_bytes(out.read_bytes())
+    assert main(["train", "--scans", "2", "--epochs", "1", "--init", str(bare),
+                 "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "x.pt")]) == 2
+    assert "no model card with its validation seeds" in capsys.readouterr().err
 
 
 def test_points_that_measure_the_rim_do_not_sample_the_damage():

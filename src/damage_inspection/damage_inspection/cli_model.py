@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import platform
@@ -49,6 +50,24 @@ def train_command(args: argparse.Namespace) -> int:
                                     encoder=not args.no_encoder,
                                     z_kernel=1 if args.no_encoder else args.z_kernel)
     config.validate()
+    parent: dict[str, Any] | None = None
+    init_state = None
+    if args.init is not None:
+        # Fine-tuning: the parent's architecture, weights and held-out scans (so validation
+        # stays on scans neither model trained on); the architecture flags do not apply.
+        parent_model, _ = classifier.load_model(args.init)
+        config = parent_model.config
+        init_state = parent_model.state_dict()
+        parent_card_path = Path(args.init).with_suffix(".json")
+        parent_card = (json.loads(parent_card_path.read_text())
+                       if parent_card_path.is_file() else {})
+        parent = {"path": str(args.init),
+                  "sha256": hashlib.sha256(Path(args.init).read_bytes()).hexdigest(),
+                  "val_seeds": list(parent_card.get("data", {}).get("val_seeds", []))}
+        if not parent["val_seeds"]:
+            raise ValueError(f"--init {args.init}: no model card with its validation seeds "
+                             f"beside it ({parent_card_path}); without them the validation "
+                             "split could hold scans the parent trained on")
     torch.set_num_threads(max(1, args.threads))
     log = training.stderr_progress
     t0 = time.perf_counter()
@@ -77,6 +96,15 @@ def train_command(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(args.seed)
     order = rng.permutation(len(scans))
     n_val = max(1, int(round(args.val_fraction * len(scans))))
+    if parent is not None:
+        seeds_here = [int(f.stem.rsplit("_", 1)[1]) for f in files]
+        held = set(parent["val_seeds"])
+        order = np.array([i for i, s in enumerate(seeds_here) if s in held]
+                         + [i for i, s in enumerate(seeds_here) if s not in held])
+        n_val = sum(s in held for s in seeds_here)
+        if n_val == 0:
+            raise ValueError(f"--init {args.init}: none of its validation scans is in this "
+                             "data; give the --scans/--data-seeds it was trained with")
     val = [scans[i] for i in order[:n_val]]
     train = [scans[i] for i in order[n_val:]]
     if not train:
@@ -85,7 +113,8 @@ def train_command(args: argparse.Namespace) -> int:
                                   window=args.window, lr=args.lr, seed=args.seed,
                                   steps_per_epoch=args.steps)
     t1 = time.perf_counter()
-    model, hist = training.train_model(train, val, params, config, progress=log)
+    model, hist = training.train_model(train, val, params, config, progress=log,
+                                       init_state=init_state)
     t_train = time.perf_counter() - t1
     calibration = (training.calibrate_threshold(model, val) if not args.no_calibrate
                    else {"shift": 0.0})
@@ -134,7 +163,8 @@ def train_command(args: argparse.Namespace) -> int:
             "dropped_seeds_frame_offset": dropped,
             "frame_dz_mm_abs_max": float(max(abs(float(s["frame_dz"])) for s in scans) * 1e3),
         },
-        "training": {"params": hist["params"], "steps_per_epoch": hist["steps_per_epoch"],
+        "training": {"init": parent, "params": hist["params"],
+                     "steps_per_epoch": hist["steps_per_epoch"],
                      "history": hist["history"], "data_seconds": round(t_data, 1),
                      "train_seconds": round(t_train, 1), "threads": args.threads,
                      "calibration": calibration},
@@ -182,6 +212,9 @@ def add_train(sub: argparse._SubParsersAction) -> None:
                    help="slices the encoder's convolutions span along z (odd; 9: the shipped "
                         "2-D encoder; 1: the per-slice encoder of models before it)")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--init", type=Path, default=None,
+                   help="fine-tune this model (its architecture and validation scans; the "
+                        "architecture flags are ignored)")
     p.add_argument("--no-calibrate", action="store_true",
                    help="keep the 0.5 decision boundary (no validation calibration)")
     p.set_defaults(handler=train_command)

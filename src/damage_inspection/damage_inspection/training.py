@@ -454,11 +454,14 @@ def train_model(
     params: TrainParams | None = None,
     config: Any = None,
     progress: Callable[[str], None] | None = None,
+    init_state: dict[str, Any] | None = None,
 ) -> tuple[Any, dict[str, Any]]:
     """Train a :class:`classifier.SliceLSTM`; returns the best-on-validation model and history.
 
     Loss: cross-entropy over the slices of random windows (padding masked out); Adam with a
     cosine learning-rate decay; the model kept is the one of best validation F1.
+    ``init_state``: a state_dict of a model of the same ``config`` to start from (fine-tuning);
+    None starts from a random initialisation.
     """
     import torch
 
@@ -471,6 +474,8 @@ def train_model(
     torch.manual_seed(params.seed)
     rng = np.random.default_rng(params.seed)
     model = SliceLSTM(config or ModelConfig())
+    if init_state is not None:
+        model.load_state_dict(init_state, strict=True)
     opt = torch.optim.AdamW(model.parameters(), lr=params.lr, weight_decay=params.weight_decay)
     n_slices = sum(s["labels"].shape[0] for s in train)
     steps = params.steps_per_epoch or max(1, n_slices // (params.batch_size * params.window))
