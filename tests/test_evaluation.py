@@ -80,3 +80,21 @@ def test_evaluate_prints_both_detectors_and_the_diagnostic():
     assert len(damaged.visible) == len(damaged.truth) > 0
     for v, t in zip(damaged.visible, damaged.truth, strict=True):
         assert v is None or t.z_start <= v[0] <= v[1] <= t.z_end
+
+
+def test_recall_beside_the_arm_error_counts_what_stands_out_of_both_errors():
+    shallow = make_damage("dent", z_center=10e-3, angle_center=1.0, width=3e-3, height=3e-3,
+                          depth=50e-6)
+    deep = make_damage("dent", z_center=25e-3, angle_center=1.0, width=3e-3, height=3e-3,
+                       depth=300e-6)
+    truth = [shallow.truth(RADIUS, damage_id=0), deep.truth(RADIUS, damage_id=1)]
+    # Only the deep one found: 50 um is 10 noise sigmas but under 4 x hypot(5, 20) = 82 um.
+    metrics = scan_metrics(np.zeros(4, bool), np.zeros(4, bool), [truth[1]], truth)
+    case = evaluation.CaseResult("c", 5e-6, {d: metrics for d in evaluation.DETECTORS},
+                                 {d: [truth[1]] for d in evaluation.DETECTORS}, truth,
+                                 registration_sigma=20e-6)
+    text = evaluation.summary_table([case])
+    noise_row = next(r for r in text.splitlines() if "deeper than 4 noise sigma" in r)
+    both_row = next(r for r in text.splitlines() if "arm-registration sigma" in r)
+    assert "| 50.0 % | 50.0 % | 100 % |" in noise_row
+    assert "| 100.0 % | 100.0 % |" in both_row

@@ -66,6 +66,8 @@ class CaseResult:
     warnings: list[str] = field(default_factory=list)
     #: Per true damage, its visible z interval (:func:`visible_z_intervals`), or None.
     visible: list[tuple[float, float] | None] = field(default_factory=list)
+    #: The simulated arm's per-pass registration error (1 sigma per axis), metres.
+    registration_sigma: float = 0.0
 
 
 def visible_z_intervals(sim: Any, seen: Any, sigma: float, pitch: float = 5e-5,
@@ -160,7 +162,8 @@ def score_simulation(sim: Any, name: str, noise_sigma: float, model_path: str = 
     }
     return CaseResult(name, noise_sigma, out,
                       {"lstm": lstm_ranges, "threshold": list(res.report.ranges)}, truth,
-                      {"pipeline": t_pipe, "lstm": t_lstm}, list(res.report.warnings), visible)
+                      {"pipeline": t_pipe, "lstm": t_lstm}, list(res.report.warnings), visible,
+                      float(sim.info.get("registration_sigma", 0.0)))
 
 
 def random_suite(n_scans: int, seed: int = 0, model_path: str = "",
@@ -255,9 +258,17 @@ def summary_table(cases: Sequence[CaseResult]) -> str:
     rel = {d: _depth_rel_ok(cases, d) for d in DETECTORS}
     lines.append(f"| depth within 15 um + 10 % | {_fmt(rel['lstm'], True)} | "
                  f"{_fmt(rel['threshold'], True)} | 100 % |")
-    deep = {d: _recall_where(cases, d, lambda depth, noise: depth > 4 * noise) for d in DETECTORS}
+    deep = {d: _recall_where(cases, d, lambda depth, noise, _reg: depth > 4 * noise)
+            for d in DETECTORS}
     lines.append(f"| recall, damage deeper than 4 noise sigma | {_fmt(deep['lstm'], True)} | "
                  f"{_fmt(deep['threshold'], True)} | 100 % |")
+    # The arm's pass-to-pass registration error is a second, systematic error source that the
+    # scanner's noise sigma leaves out: at 5-10 um noise it dominates the map.
+    deep_all = {d: _recall_where(cases, d, lambda depth, noise, reg: depth > 4 * math.hypot(
+        noise, reg)) for d in DETECTORS}
+    lines.append("| recall, damage deeper than 4 x the combined scanner-noise and "
+                 f"arm-registration sigma: diagnostic | {_fmt(deep_all['lstm'], True)} | "
+                 f"{_fmt(deep_all['threshold'], True)} | |")
     vis = {d: visible_z_errors(cases, d) for d in DETECTORS}
     for q, name in ((50, "median"), (95, "95th pct")):
         cells = [_fmt(float(np.percentile(vis[d], q)) * 1e3) if vis[d].size else "-"
@@ -303,12 +314,14 @@ def _depth_rel_ok(cases: Sequence[CaseResult], det: str) -> float:
 
 
 def _recall_where(cases: Sequence[CaseResult], det: str,
-                  keep: Callable[[float, float], bool]) -> float:
+                  keep: Callable[[float, float, float], bool]) -> float:
+    """Recall over the true damages for which ``keep(depth, noise_sigma, registration_sigma)``
+    holds (metres)."""
     found = n = 0
     for c in cases:
         m = c.metrics[det]
         for depth, f in zip(m.true_depths, m.found, strict=True):
-            if keep(depth, c.noise_sigma):
+            if keep(depth, c.noise_sigma, c.registration_sigma):
                 n += 1
                 found += f
     return found / n if n else math.nan
@@ -338,7 +351,7 @@ def breakdown_tables(cases: Sequence[CaseResult]) -> str:
         n = sum(1 for c in cases for d in c.metrics["lstm"].true_depths if lo <= d < hi)
         if not n:
             continue
-        r = {d: _recall_where(cases, d, lambda depth, _n, lo=lo, hi=hi: lo <= depth < hi)
+        r = {d: _recall_where(cases, d, lambda depth, _n, _r, lo=lo, hi=hi: lo <= depth < hi)
              for d in DETECTORS}
         label = f"{lo * 1e3:g}-{hi * 1e3:g} mm" if hi < 1 else f">= {lo * 1e3:g} mm"
         lines.append(f"| {label} | {n} | {_fmt(r['lstm'], True)} | "
@@ -348,7 +361,7 @@ def breakdown_tables(cases: Sequence[CaseResult]) -> str:
                 if k_lo * c.noise_sigma <= d < k_hi * c.noise_sigma)
         if not n:
             continue
-        r = {d: _recall_where(cases, d, lambda depth, noise, a=k_lo, b=k_hi:
+        r = {d: _recall_where(cases, d, lambda depth, noise, _r, a=k_lo, b=k_hi:
                               a * noise <= depth < b * noise) for d in DETECTORS}
         lines.append(f"| {k_lo}-{k_hi} noise sigma | {n} | {_fmt(r['lstm'], True)} | "
                      f"{_fmt(r['threshold'], True)} |")
