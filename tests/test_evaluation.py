@@ -74,6 +74,7 @@ def test_visible_errors_score_the_matched_ranges_against_the_visible_extent():
 def test_evaluate_prints_both_detectors_and_the_diagnostic():
     text, raw = evaluation.evaluate(2, seed=0, thesis=False)
     assert "| slice F1 |" in text and "against the visible extent" in text
+    assert "marking exactly the visible extents" in text
     assert set(raw["random"]) == set(evaluation.DETECTORS)
     (undamaged, damaged) = raw["cases"]
     assert not undamaged.truth and undamaged.visible == []
@@ -98,3 +99,10 @@ def test_recall_beside_the_arm_error_counts_what_stands_out_of_both_errors():
     both_row = next(r for r in text.splitlines() if "arm-registration sigma" in r)
     assert "| 50.0 % | 50.0 % | 100 % |" in noise_row
     assert "| 100.0 % | 100.0 % |" in both_row
+
+
+def test_visible_slices_mark_what_the_visible_intervals_overlap():
+    edges = np.arange(11) * 1e-3
+    marked = evaluation.visible_slices(edges, [(2.5e-3, 4e-3), None, (8.9e-3, 9.1e-3)])
+    assert np.flatnonzero(marked).tolist() == [2, 3, 8, 9]
+    assert not evaluation.visible_slices(edges, []).any()

@@ -68,6 +68,8 @@ class CaseResult:
     visible: list[tuple[float, float] | None] = field(default_factory=list)
     #: The simulated arm's per-pass registration error (1 sigma per axis), metres.
     registration_sigma: float = 0.0
+    #: Slice scores of marking exactly the visible extents (:func:`visible_slices`).
+    visible_oracle: ScanMetrics | None = None
 
 
 def visible_z_intervals(sim: Any, seen: Any, sigma: float, pitch: float = 5e-5,
@@ -117,6 +119,22 @@ def visible_z_intervals(sim: Any, seen: Any, sigma: float, pitch: float = 5e-5,
     return out
 
 
+def visible_slices(z_edges: np.ndarray, visible: Sequence[tuple[float, float] | None]
+                   ) -> np.ndarray:
+    """(n_slices,) bool: the slices a visible z interval (:func:`visible_z_intervals`) overlaps.
+
+    Marking these and nothing else is what a detector that sees exactly where each damage
+    stands :data:`VISIBLE_SIGMA` map sigmas out of the map would do: its slice F1 against the
+    exact support says how much of that support the data shows at all.
+    """
+    z_edges = np.asarray(z_edges, dtype=np.float64)
+    out = np.zeros(max(z_edges.size - 1, 0), bool)
+    for v in visible:
+        if v is not None:
+            out |= (z_edges[:-1] < v[1]) & (z_edges[1:] > v[0])
+    return out
+
+
 def score_simulation(sim: Any, name: str, noise_sigma: float, model_path: str = "",
                      seed: int = 0) -> CaseResult:
     """Run the pipeline once on a simulated scan and score both detectors against its truth.
@@ -145,6 +163,7 @@ def score_simulation(sim: Any, name: str, noise_sigma: float, model_path: str = 
     dmap = res.slices.dmap
     visible = visible_z_intervals(sim, seen, dmap.map_sigma)
     labels = slice_labels(dmap.z_edges, truth).astype(bool)
+    oracle = scan_metrics(visible_slices(dmap.z_edges, visible), labels, [], truth, unseen)
     # Slices where only damages no deeper than FAINT_SIGMA noise sigmas lie: scored apart.
     strong = slice_labels(dmap.z_edges, [t for t in truth
                                          if t.max_depth > FAINT_SIGMA * noise_sigma])
@@ -163,7 +182,7 @@ def score_simulation(sim: Any, name: str, noise_sigma: float, model_path: str = 
     return CaseResult(name, noise_sigma, out,
                       {"lstm": lstm_ranges, "threshold": list(res.report.ranges)}, truth,
                       {"pipeline": t_pipe, "lstm": t_lstm}, list(res.report.warnings), visible,
-                      float(sim.info.get("registration_sigma", 0.0)))
+                      float(sim.info.get("registration_sigma", 0.0)), oracle)
 
 
 def random_suite(n_scans: int, seed: int = 0, model_path: str = "",
@@ -269,6 +288,12 @@ def summary_table(cases: Sequence[CaseResult]) -> str:
     lines.append("| recall, damage deeper than 4 x the combined scanner-noise and "
                  f"arm-registration sigma: diagnostic | {_fmt(deep_all['lstm'], True)} | "
                  f"{_fmt(deep_all['threshold'], True)} | |")
+    oracles = [c.visible_oracle for c in cases if c.visible_oracle is not None]
+    if oracles:
+        f1 = _fmt(summarise(oracles)["slice_f1"], True)
+        lines.append("| slice F1 of marking exactly the visible extents (true deviation > "
+                     f"{VISIBLE_SIGMA:g} map sigma; the same for both): diagnostic | {f1} | "
+                     f"{f1} | |")
     vis = {d: visible_z_errors(cases, d) for d in DETECTORS}
     for q, name in ((50, "median"), (95, "95th pct")):
         cells = [_fmt(float(np.percentile(vis[d], q)) * 1e3) if vis[d].size else "-"
