@@ -106,3 +106,19 @@ def test_visible_slices_mark_what_the_visible_intervals_overlap():
     marked = evaluation.visible_slices(edges, [(2.5e-3, 4e-3), None, (8.9e-3, 9.1e-3)])
     assert np.flatnonzero(marked).tolist() == [2, 3, 8, 9]
     assert not evaluation.visible_slices(edges, []).any()
+
+
+def test_paired_depth_scores_only_the_damages_both_detectors_found():
+    dents = [make_damage("dent", z_center=z, angle_center=1.0, width=3e-3, height=3e-3,
+                         depth=3e-4) for z in (10e-3, 25e-3)]
+    truth = [d.truth(RADIUS, damage_id=i) for i, d in enumerate(dents)]
+    shallow = dataclasses.replace(truth[1], max_depth=1e-4)  # 200 um off: outside tolerance
+    found = {"lstm": [truth[0], shallow], "threshold": [truth[0]]}
+    metrics = {d: scan_metrics(np.zeros(4, bool), np.zeros(4, bool), r, truth)
+               for d, r in found.items()}
+    case = evaluation.CaseResult("c", 1e-5, metrics, found, truth)
+    assert evaluation._depth_rel_ok([case], "lstm") == 0.5
+    assert evaluation._depth_rel_ok([case], "lstm", common=True) == 1.0
+    assert evaluation._depth_rel_ok([case], "threshold", common=True) == 1.0
+    assert "on the damages both detectors found: diagnostic | 100.0 % | 100.0 %" in (
+        evaluation.summary_table([case]))

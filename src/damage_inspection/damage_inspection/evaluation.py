@@ -277,6 +277,9 @@ def summary_table(cases: Sequence[CaseResult]) -> str:
     rel = {d: _depth_rel_ok(cases, d) for d in DETECTORS}
     lines.append(f"| depth within 15 um + 10 % | {_fmt(rel['lstm'], True)} | "
                  f"{_fmt(rel['threshold'], True)} | 100 % |")
+    paired = {d: _depth_rel_ok(cases, d, common=True) for d in DETECTORS}
+    lines.append("| depth within 15 um + 10 %, on the damages both detectors found: diagnostic "
+                 f"| {_fmt(paired['lstm'], True)} | {_fmt(paired['threshold'], True)} | |")
     deep = {d: _recall_where(cases, d, lambda depth, noise, _reg: depth > 4 * noise)
             for d in DETECTORS}
     lines.append(f"| recall, damage deeper than 4 noise sigma | {_fmt(deep['lstm'], True)} | "
@@ -325,13 +328,21 @@ def visible_z_errors(cases: Sequence[CaseResult], det: str) -> np.ndarray:
     return np.asarray(errs, dtype=np.float64)
 
 
-def _depth_rel_ok(cases: Sequence[CaseResult], det: str) -> float:
+def _depth_rel_ok(cases: Sequence[CaseResult], det: str, common: bool = False) -> float:
+    """Fraction of the matched ranges whose depth is within 15 um + 10 % of the truth.
+
+    ``common``: only the true damages that every detector matched (a paired comparison:
+    a detector that finds more shallow damages is otherwise scored on harder ones).
+    """
     from damage_inspection.metrics import match_ranges
 
     ok = n = 0
     for c in cases:
-        matches, _ = match_ranges(c.detected[det], c.truth)
-        for i, j in matches:
+        matched = {d: dict((j, i) for i, j in match_ranges(c.detected[d], c.truth)[0])
+                   for d in DETECTORS}
+        for j, i in matched[det].items():
+            if common and not all(j in matched[d] for d in DETECTORS):
+                continue
             err = abs(c.detected[det][i].max_depth - c.truth[j].max_depth)
             ok += err <= 15e-6 + 0.1 * c.truth[j].max_depth
             n += 1
