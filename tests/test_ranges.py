@@ -98,7 +98,7 @@ class Line:
         return self.p1[0] - reach, self.p2[0] + reach
 
 
-def scan(damages, n=500_000, sigma=1.4e-5, seed=0):
+def scan(damages, n=500_000, sigma=1.4e-5, seed=0, angle_bins=None):
     rng = np.random.default_rng(seed)
     axis = rng.normal(size=3)
     frame = PartFrame(rng.uniform(-0.2, 0.2, 3), axis / np.linalg.norm(axis))
@@ -110,7 +110,7 @@ def scan(damages, n=500_000, sigma=1.4e-5, seed=0):
         dd = dmg(z, a)
         d = np.where(np.abs(dd) > np.abs(d), dd, d)
     pts = frame.from_cylindrical(z, a, R + d + rng.normal(0, sigma, n))
-    return build_deviation_map(pts, frame, R)
+    return build_deviation_map(pts, frame, R, angle_bins=angle_bins)
 
 
 def _angle_err(a, b):
@@ -131,7 +131,9 @@ def test_range_boundaries_depth_and_kind_against_exact_support(index):
     dmg = SHAPES[index]
     m = scan([dmg], seed=index)
     th = threshold_detect(m)
-    (rng,) = extract_ranges(m, th.slice_probability)
+    warnings: list[str] = []
+    (rng,) = extract_ranges(m, th.slice_probability, warnings=warnings)
+    assert not any("lower bound" in w for w in warnings)  # all wider than the bins
     z1, z2, a1, a2, depth, kind = dmg.truth()
     assert rng.kind == kind
     assert abs(rng.z_start - z1) <= 2e-4 and abs(rng.z_end - z2) <= 2e-4
@@ -533,3 +535,22 @@ def test_a_crossing_beyond_the_chain_gap_does_not_join():
     m = _tip_map(0, gap_rows=12)  # 0.6 mm: beyond CHAIN_GAP
     (rng,) = extract_ranges(m, _damaged(m, 180 * 5e-5, 270 * 5e-5))
     assert 197 * 5e-5 <= rng.z_start <= 200 * 5e-5
+
+
+def test_a_groove_narrower_than_a_bin_is_said_to_read_shallow():
+    # 0.1 mm wide in 1-degree bins of 0.22 mm: every bin it crosses averages its floor with
+    # the surface beside it.
+    groove = Scratch(0.004, 0.016, 3.3, 1.5e-4, 4e-4)
+    m = scan([groove], seed=5, angle_bins=360)
+    prob = ((m.z_centers > 0.004) & (m.z_centers < 0.016)).astype(float)
+    warnings: list[str] = []
+    (rng,) = extract_ranges(m, prob, warnings=warnings)
+    assert rng.max_depth < 0.75 * groove.depth
+    (said,) = [w for w in warnings if "lower bound" in w]
+    assert said.startswith("range 0 ") and "(0.22 mm) wide around the axis" in said
+    # The same groove in bins it spans (1440 around: 0.055 mm) reads its depth, unflagged.
+    m = scan([groove], seed=5, angle_bins=1440)
+    warnings = []
+    (rng,) = extract_ranges(m, prob, warnings=warnings)
+    assert rng.max_depth == pytest.approx(groove.depth, abs=15e-6 + 0.1 * groove.depth)
+    assert not any("lower bound" in w for w in warnings)

@@ -107,6 +107,13 @@ RIM_TOLERANCE = 1.0
 TIP_BINS = 3
 #: Where in an unresolved gap before a step its boundary is put, from the gap's outer end.
 STEP_FRACTION = 0.25
+#: Bins above that level a region needs before its width is judged (:func:`_one_bin_across`).
+NARROW_MIN_BINS = 3
+#: Depth (map sigmas) a region needs before its width is judged.
+NARROW_MIN_SIGMA = 10.0
+#: Fraction of a region's depth above which its width is judged (a V-groove's floor is
+#: narrower than its mouth at any level; a quarter of the way down it is 3/4 of its width).
+NARROW_LEVEL = 0.25
 
 
 def _runs(flags: np.ndarray) -> list[tuple[int, int]]:
@@ -326,10 +333,15 @@ def _extract(dmap: DeviationMap, prob: np.ndarray, damaged: np.ndarray,
     sigma = dmap.map_sigma if math.isfinite(dmap.map_sigma) and dmap.map_sigma > 0 else tol
     boxes = ndimage.find_objects(labels, max_label=n_reg) if n_reg else []
     norm = residual / np.float32(sigma) if refine_boundaries and hit.any() else None
+    narrow: dict[int, str] = {}  # id(range) -> the direction it is one bin wide in
     for lab in np.flatnonzero(hit):
         box = boxes[lab - 1]
         rng = _region_range(dmap, residual, peak, labels, int(lab), box, int(signs[lab - 1]),
                             prob)
+        across = _one_bin_across(residual, labels, int(lab), box, int(signs[lab - 1]),
+                                 rng.max_depth, sigma)
+        if across:
+            narrow[id(rng)] = across
         if norm is not None:
             _refine_z(rng, dmap, norm, labels, int(lab), box[0], int(signs[lab - 1]))
         covered[rng.slice_start:rng.slice_end + 1] = True
@@ -365,7 +377,41 @@ def _extract(dmap: DeviationMap, prob: np.ndarray, damaged: np.ndarray,
         r.id = i
         r.slice_start += row0
         r.slice_end += row0
+        if id(r) in narrow:
+            size = (dmap.radius * dmap.angle_step if narrow[id(r)] == "angle"
+                     else dmap.slice_pitch)
+            where = "around the axis" if narrow[id(r)] == "angle" else "along z"
+            warn.append(f"range {i} (z {r.z_start * 1e3:.3f}-{r.z_end * 1e3:.3f} mm) is one map "
+                        f"bin ({size * 1e3:.2f} mm) wide {where}: a narrower groove or pit reads "
+                        f"shallower than it is, so its depth {r.max_depth * 1e6:.0f} um is "
+                        "likely a lower bound")
     return out
+
+
+def _one_bin_across(residual: np.ndarray, labels: np.ndarray, lab: int,
+                    box: tuple[slice, slice], sign: int, depth: float, sigma: float) -> str:
+    """"angle" or "z" when the region is one bin wide in that direction where it is deeper
+    than :data:`NARROW_LEVEL` of its depth (the median over its rows, or columns), else "".
+
+    A groove narrower than a bin is averaged with the surface beside it in every bin it
+    crosses; the map cannot say how deep its floor is. Only judged on regions deeper than
+    :data:`NARROW_MIN_SIGMA` map sigmas (``sigma``), where that level stands out of the
+    noise: in a shallower one, single bins above it are noise, not a groove.
+    """
+    if not depth > NARROW_MIN_SIGMA * sigma:
+        return ""
+    rows = box[0]
+    with np.errstate(invalid="ignore"):
+        core = (labels[rows] == lab) & (sign * residual[rows] > NARROW_LEVEL * depth)
+    if np.count_nonzero(core) < NARROW_MIN_BINS:
+        return ""
+    per_row = core.sum(axis=1)
+    per_col = core.sum(axis=0)
+    if float(np.median(per_row[per_row > 0])) <= 1.0:
+        return "angle"
+    if float(np.median(per_col[per_col > 0])) <= 1.0:
+        return "z"
+    return ""
 
 
 def _near(mask: np.ndarray, gap: float, dmap: DeviationMap) -> np.ndarray:
