@@ -120,5 +120,8 @@ def test_paired_depth_scores_only_the_damages_both_detectors_found():
     assert evaluation._depth_rel_ok([case], "lstm") == 0.5
     assert evaluation._depth_rel_ok([case], "lstm", common=True) == 1.0
     assert evaluation._depth_rel_ok([case], "threshold", common=True) == 1.0
-    assert "on the damages both detectors found: diagnostic | 100.0 % | 100.0 %" in (
-        evaluation.summary_table([case]))
+    text = evaluation.summary_table([case])
+    assert "on the damages both detectors found: diagnostic | 100.0 % | 100.0 %" in text
+    # The paired z errors: the exact boundaries of the one damage both found.
+    assert evaluation._paired_z_errors([case], "lstm").tolist() == [0.0, 0.0]
+    assert "z boundary error median, mm, on the damages both detectors found" in text

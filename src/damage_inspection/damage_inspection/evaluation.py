@@ -280,6 +280,11 @@ def summary_table(cases: Sequence[CaseResult]) -> str:
     paired = {d: _depth_rel_ok(cases, d, common=True) for d in DETECTORS}
     lines.append("| depth within 15 um + 10 %, on the damages both detectors found: diagnostic "
                  f"| {_fmt(paired['lstm'], True)} | {_fmt(paired['threshold'], True)} | |")
+    z_paired = {d: _paired_z_errors(cases, d) for d in DETECTORS}
+    cells = [_fmt(float(np.median(z_paired[d])) * 1e3) if z_paired[d].size else "-"
+             for d in DETECTORS]
+    lines.append("| z boundary error median, mm, on the damages both detectors found: "
+                 f"diagnostic | {cells[0]} | {cells[1]} | |")
     deep = {d: _recall_where(cases, d, lambda depth, noise, _reg: depth > 4 * noise)
             for d in DETECTORS}
     lines.append(f"| recall, damage deeper than 4 noise sigma | {_fmt(deep['lstm'], True)} | "
@@ -328,18 +333,34 @@ def visible_z_errors(cases: Sequence[CaseResult], det: str) -> np.ndarray:
     return np.asarray(errs, dtype=np.float64)
 
 
+def _matched_by_all(c: CaseResult) -> dict[str, dict[int, int]]:
+    """Per detector, ``{true index: detected index}`` of its one-to-one matches."""
+    from damage_inspection.metrics import match_ranges
+
+    return {d: {j: i for i, j in match_ranges(c.detected[d], c.truth)[0]} for d in DETECTORS}
+
+
+def _paired_z_errors(cases: Sequence[CaseResult], det: str) -> np.ndarray:
+    """z boundary errors (metres) of ``det`` on the true damages every detector matched."""
+    errs: list[float] = []
+    for c in cases:
+        matched = _matched_by_all(c)
+        for j, i in matched[det].items():
+            if all(j in matched[d] for d in DETECTORS):
+                r, t = c.detected[det][i], c.truth[j]
+                errs += [abs(r.z_start - t.z_start), abs(r.z_end - t.z_end)]
+    return np.asarray(errs, dtype=np.float64)
+
+
 def _depth_rel_ok(cases: Sequence[CaseResult], det: str, common: bool = False) -> float:
     """Fraction of the matched ranges whose depth is within 15 um + 10 % of the truth.
 
     ``common``: only the true damages that every detector matched (a paired comparison:
     a detector that finds more shallow damages is otherwise scored on harder ones).
     """
-    from damage_inspection.metrics import match_ranges
-
     ok = n = 0
     for c in cases:
-        matched = {d: dict((j, i) for i, j in match_ranges(c.detected[d], c.truth)[0])
-                   for d in DETECTORS}
+        matched = _matched_by_all(c)
         for j, i in matched[det].items():
             if common and not all(j in matched[d] for d in DETECTORS):
                 continue
