@@ -39,7 +39,8 @@ def test_profiles_pool_sign_preserving_with_mask(n_ang):
     r[1, n_ang // 2 + 1] = -2 * sigma
     r[2, : n_ang // 4] = np.nan  # a quarter unseen
     p = slice_profiles(_map(r, sigma))
-    assert p.shape == (3, 2, classifier.PROFILE_LEN) and p.dtype == np.float32
+    assert p.shape == (3, 3, classifier.PROFILE_LEN) and p.dtype == np.float32
+    np.testing.assert_array_equal(slice_profiles(_map(r, sigma), channels=2), p[:, :2])
     assert p[0, 0].min() == pytest.approx(float(classifier.compress(-10.0)))
     assert p[0, 0].max() == 0.0
     assert p[1, 0].max() == pytest.approx(float(classifier.compress(4.0)))
@@ -48,6 +49,30 @@ def test_profiles_pool_sign_preserving_with_mask(n_ang):
     assert np.all(p[:2, 1] == 1.0)
     with pytest.raises(ValueError, match="length"):
         slice_profiles(_map(r, sigma), length=2)
+    with pytest.raises(ValueError, match="channels"):
+        slice_profiles(_map(r, sigma), channels=4)
+
+
+def test_the_mean_channel_adds_up_a_faint_offset_over_the_measured_bins():
+    sigma = 1e-5
+    n_ang, sector = 640, 10  # 64 sectors of 10 bins
+    rng = np.random.default_rng(2)
+    r = rng.standard_normal((400, n_ang)) * sigma
+    r[:200, :sector] -= 1.0 * sigma  # 1 sigma deep: no bin of it stands out
+    m = _map(r, sigma)
+    def expand(y):  # the inverse of classifier.compress (knee 3)
+        return np.sign(y) * 3.0 * np.expm1(np.abs(y) / 3.0)
+
+    p = slice_profiles(m)
+    # Pure noise: a standard normal whatever the sector's size; the faint dent: -sqrt(10).
+    assert np.std(expand(p[200:, 2])) == pytest.approx(1.0, abs=0.05)
+    assert np.mean(expand(p[:200, 2, 0])) == pytest.approx(-math.sqrt(10), abs=0.2)
+    # The max-|.| channel reads the noisiest bin: as much beside the dent as on it.
+    assert abs(np.mean(np.abs(expand(p[:200, 0, 0]))) - np.mean(np.abs(expand(p[200:, 0])))) < 1
+    # Interpolated bins repeat their neighbours: left out of the sum and the count.
+    m.observed[:, 1:sector] = False
+    q = slice_profiles(m)
+    assert np.mean(expand(q[:200, 2, 0])) == pytest.approx(-1.0, abs=0.2)
 
 
 def test_features_are_noise_normalised():
@@ -199,6 +224,32 @@ def test_z_kernel_config_round_trips_and_old_files_still_load(tmp_path):
     torch.save(blob, tmp_path / "zk_mismatch.pt")
     with pytest.raises(ModelError, match="do not fit"):
         load_model(tmp_path / "zk_mismatch.pt")
+
+
+def test_profile_channels_round_trip_and_old_files_read_two(tmp_path):
+    for bad in (1, 4):
+        with pytest.raises(ValueError, match="profile_channels"):
+            ModelConfig(profile_channels=bad).validate()
+    for z_kernel in (1, 3):
+        torch.manual_seed(0)
+        model = SliceLSTM(ModelConfig(hidden=4, conv_channels=3, z_kernel=z_kernel,
+                                      profile_channels=3)).eval()
+        loaded, _ = load_model(save_model(model, tmp_path / f"pc3_{z_kernel}.pt"))
+        assert loaded.config.profile_channels == 3
+        prof = np.random.default_rng(3).normal(size=(20, 3, classifier.PROFILE_LEN))
+        sca = np.zeros((20, classifier.N_SCALARS), np.float32)
+        np.testing.assert_array_equal(classifier.predict(loaded, prof, sca),
+                                      classifier.predict(model, prof, sca))
+    # A map goes in with as many channels as the model reads: the old files' two.
+    blob = _blob(_tiny())
+    del blob["config"]["profile_channels"]
+    torch.save(blob, tmp_path / "old2.pt")
+    old = load_model(tmp_path / "old2.pt")[0]
+    assert old.config.profile_channels == 2
+    r = np.random.default_rng(4).normal(size=(40, 360)) * 1e-5
+    m = _map(r, 1e-5)
+    p = classifier.classify_slices(m, slice_features(m), tmp_path / "old2.pt")
+    assert p.shape == (40,) and np.all((p >= 0) & (p <= 1))
 
 
 def test_shipped_model_finds_a_dent_in_the_pipeline():

@@ -53,10 +53,18 @@ def test_generate_scan_through_the_pipeline(tmp_path):
     (scan,) = training.load_dataset(files)
     n = scan["labels"].shape[0]
     assert 200 <= n <= 241
-    assert scan["profiles"].shape == (n, 2, classifier.PROFILE_LEN)
+    assert scan["profiles"].shape == (n, classifier.PROFILE_CHANNELS, classifier.PROFILE_LEN)
     assert scan["scalars"].shape == (n, classifier.N_SCALARS)
     assert 0 < scan["labels"].sum() < n
     assert abs(float(scan["frame_dz"])) < 1e-4  # fitted vs true frame along the axis
+    # A file cached before the third profile channel is made again, the same but for it.
+    old = dict(scan, profiles=scan["profiles"][:, :2])
+    np.savez_compressed(files[0], **old)
+    with pytest.raises(ValueError, match="regenerate the cache"):
+        training.model_profiles(old, 3)
+    assert training.model_profiles(old, 2).shape == (n, 2, classifier.PROFILE_LEN)
+    (remade,) = training.load_dataset(training.generate_dataset([12], tmp_path, spec))
+    np.testing.assert_array_equal(remade["profiles"], scan["profiles"])
 
 
 def _toy_scans(n_scans, rng):

@@ -14,12 +14,17 @@ encoder (a circular 1-D convolution around each slice), the one of models before
 Inputs per slice (all noise-normalised, so that a model trained on one radius, noise or density
 applies to another):
 
-- **profile** ``(2, PROFILE_LEN)``: the slice's residual row (``dmap.residual``: deviation minus
-  the robust background) divided by ``dmap.map_sigma``, pooled to ``PROFILE_LEN`` equal sectors
-  around the circle by sign-preserving max-|.| (a dent of one bin survives any pooling), NaN
-  taken as 0, then compressed by :func:`compress` (linear to ~3 sigma, logarithmic beyond, so a
-  2 mm flat at 5 um noise does not saturate the network); channel 1 is the fraction of each
-  sector's bins that are finite (the mask: unseen sectors are not "flat").
+- **profile** ``(PROFILE_CHANNELS, PROFILE_LEN)``: the slice's residual row (``dmap.residual``:
+  deviation minus the robust background) divided by ``dmap.map_sigma``, pooled to
+  ``PROFILE_LEN`` equal sectors around the circle by sign-preserving max-|.| (a dent of one bin
+  survives any pooling), NaN taken as 0, then compressed by :func:`compress` (linear to ~3
+  sigma, logarithmic beyond, so a 2 mm flat at 5 um noise does not saturate the network);
+  channel 1 is the fraction of each sector's bins that are finite (the mask: unseen sectors are
+  not "flat"); channel 2 is the sector's measured bins summed and divided by the square root of
+  their count, compressed: the sector's mean deviation in units of its own noise. A damage too
+  faint for any one bin to stand out shifts the mean of all the bins it covers, while the
+  maximum of a sector is its noisiest bin; models before it read channels 0-1 only
+  (``ModelConfig.profile_channels = 2``).
 - **scalars** ``(N_SCALARS,)``: :data:`wavelets.FEATURE_NAMES` (the sigma-normalised ones
   compressed, the fractions as they are), then two absolute-scale numbers:
   ``log10(map_sigma / 10 um)`` and the slice's ``compress(max|r| / 10 um)``: the arm's
@@ -48,6 +53,8 @@ from damage_inspection.wavelets import FEATURE_NAMES
 
 #: Sectors a slice profile is pooled to.
 PROFILE_LEN = 64
+#: Channels of a slice profile: max-|.| pooled residual, finite fraction, measured-mean z-score.
+PROFILE_CHANNELS = 3
 #: Per-slice scalar inputs: the wavelet/deviation features plus two absolute-scale ones.
 SCALAR_NAMES: tuple[str, ...] = FEATURE_NAMES + ("log10_map_sigma_10um", "max_abs_dev_10um")
 N_SCALARS = len(SCALAR_NAMES)
@@ -95,7 +102,8 @@ def _map_scale(dmap: DeviationMap) -> float:
     return max(_raw_scale(dmap), SIGMA_FLOOR)
 
 
-def slice_profiles(dmap: DeviationMap, length: int = PROFILE_LEN) -> np.ndarray:
+def slice_profiles(dmap: DeviationMap, length: int = PROFILE_LEN,
+                   channels: int = PROFILE_CHANNELS) -> np.ndarray:
     """Pooled, normalised deviation profiles of every slice.
 
     Parameters
@@ -103,17 +111,25 @@ def slice_profiles(dmap: DeviationMap, length: int = PROFILE_LEN) -> np.ndarray:
     dmap : DeviationMap
     length : int
         Sectors around the circle, in [4, dmap.angle_bins].
+    channels : int
+        2 or 3: the channels below, the first ``channels`` of them.
 
     Returns
     -------
-    (n_slices, 2, length) float32
+    (n_slices, channels, length) float32
         Channel 0: ``compress(max-|.| of residual / map_sigma)`` per sector (0 where no bin is
-        finite); channel 1: fraction of the sector's bins that are finite.
+        finite); channel 1: fraction of the sector's bins that are finite; channel 2:
+        ``compress(sum(r) / sqrt(n))`` over the sector's ``n`` measured bins (residual in map
+        sigmas; 0 where none is measured). Under pure noise channel 2 is a standard normal
+        whatever ``n``; a damage of depth ``d`` sigmas covering the sector lifts it to
+        ``d sqrt(n)``.
     """
     n, n_ang = dmap.deviation.shape
     if not 4 <= int(length) <= max(n_ang, 4):
         raise ValueError(f"length must be in [4, angle_bins = {n_ang}], got {length}")
-    out = np.zeros((n, 2, int(length)), np.float32)
+    if channels not in (2, 3):
+        raise ValueError(f"channels must be 2 or 3, got {channels!r}")
+    out = np.zeros((n, int(channels), int(length)), np.float32)
     if n == 0 or n_ang == 0:
         return out
     r = dmap.residual.astype(np.float32) / np.float32(_map_scale(dmap))
@@ -125,6 +141,12 @@ def slice_profiles(dmap: DeviationMap, length: int = PROFILE_LEN) -> np.ndarray:
     lo = np.minimum.reduceat(r, starts[:-1], axis=1)
     out[:, 0] = compress(np.where(hi >= -lo, hi, lo))
     out[:, 1] = np.add.reduceat(finite, starts[:-1], axis=1) / widths
+    if channels == 3:
+        # Interpolated bins repeat their neighbours: only the measured ones are independent.
+        measured = finite & np.asarray(dmap.observed, bool)
+        total = np.add.reduceat(np.where(measured, r, np.float32(0.0)), starts[:-1], axis=1)
+        count = np.add.reduceat(measured, starts[:-1], axis=1).astype(np.float32)
+        out[:, 2] = compress(total / np.sqrt(np.maximum(count, np.float32(1.0))))
     return out
 
 
@@ -167,6 +189,8 @@ class ModelConfig:
 
     profile_len: int = PROFILE_LEN
     n_scalars: int = N_SCALARS
+    #: Profile channels read (:func:`slice_profiles`); 2 for the models before the third.
+    profile_channels: int = 2
     conv_channels: int = 16
     hidden: int = 32
     bidirectional: bool = True
@@ -185,6 +209,8 @@ class ModelConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or not lo <= value <= hi:
                 raise ValueError(f"{name} must be an int in [{lo}, {hi}], got {value!r}")
+        if self.profile_channels not in (2, 3) or not isinstance(self.profile_channels, int):
+            raise ValueError(f"profile_channels must be 2 or 3, got {self.profile_channels!r}")
         if not isinstance(self.z_kernel, int) or self.z_kernel < 1 or self.z_kernel % 2 == 0 \
                 or self.z_kernel > 63:
             raise ValueError(f"z_kernel must be an odd int in [1, 63], got {self.z_kernel!r}")
@@ -195,7 +221,8 @@ class ModelConfig:
 class SliceLSTM(nn.Module):
     """Profile encoder, two (bi)LSTM layers each followed by dropout, a linear layer.
 
-    ``forward(profile (B, T, 2, P), scalars (B, T, S)) -> logits (B, T, 2)``; softmax of the
+    ``forward(profile (B, T, C, P), scalars (B, T, S)) -> logits (B, T, 2)``, ``C`` =
+    ``config.profile_channels``; softmax of the
     logits gives P(good), P(damaged) per slice.
     """
 
@@ -205,11 +232,12 @@ class SliceLSTM(nn.Module):
         self.config.validate()
         c = self.config
         if c.encoder and c.z_kernel > 1:
-            self.conv = _SliceSectorEncoder(c.conv_channels, c.z_kernel)
+            self.conv = _SliceSectorEncoder(c.conv_channels, c.z_kernel, c.profile_channels)
             enc = 2 * c.conv_channels + c.n_scalars
         elif c.encoder:
             self.conv = nn.Sequential(
-                nn.Conv1d(2, c.conv_channels, 5, padding=2, padding_mode="circular"),
+                nn.Conv1d(c.profile_channels, c.conv_channels, 5, padding=2,
+                          padding_mode="circular"),
                 nn.ReLU(),
                 nn.Conv1d(c.conv_channels, c.conv_channels, 5, padding=2,
                           padding_mode="circular"),
@@ -217,7 +245,7 @@ class SliceLSTM(nn.Module):
             )
             enc = 2 * c.conv_channels + c.n_scalars
         else:
-            enc = 2 * c.profile_len + c.n_scalars
+            enc = c.profile_channels * c.profile_len + c.n_scalars
         dirs = 2 if c.bidirectional else 1
         self.lstm1 = nn.LSTM(enc, c.hidden, batch_first=True, bidirectional=c.bidirectional)
         self.drop1 = nn.Dropout(c.dropout)
@@ -231,7 +259,7 @@ class SliceLSTM(nn.Module):
         if self.config.encoder and self.config.z_kernel > 1:
             enc = self.conv(profile)
         elif self.config.encoder:
-            h = self.conv(profile.reshape(b * t, 2, -1))
+            h = self.conv(profile.reshape(b * t, self.config.profile_channels, -1))
             enc = torch.cat([h.amax(dim=2), h.mean(dim=2)], dim=1).reshape(b, t, -1)
         else:
             enc = profile.reshape(b, t, -1)
@@ -244,19 +272,20 @@ class SliceLSTM(nn.Module):
 class _SliceSectorEncoder(nn.Module):
     """Two 2-D convolutions over (slice, sector), then max and mean pool around the circle.
 
-    ``(B, T, 2, P) -> (B, T, 2 C)``. Circular in angle, zero-padded along z (beyond the part's
-    ends there is no surface); the second layer is dilated 2x along z, so the encoding of a
-    slice sees ``3 (z_kernel - 1) + 1`` slices.
+    ``(B, T, K, P) -> (B, T, 2 C)`` (``K`` profile channels). Circular in angle, zero-padded
+    along z (beyond the part's ends there is no surface); the second layer is dilated 2x along
+    z, so the encoding of a slice sees ``3 (z_kernel - 1) + 1`` slices.
     """
 
-    def __init__(self, channels: int, z_kernel: int) -> None:
+    def __init__(self, channels: int, z_kernel: int, in_channels: int = 2) -> None:
         super().__init__()
-        self.conv1 = nn.Conv2d(2, channels, (z_kernel, 5), padding=(z_kernel // 2, 0))
+        self.conv1 = nn.Conv2d(in_channels, channels, (z_kernel, 5),
+                               padding=(z_kernel // 2, 0))
         self.conv2 = nn.Conv2d(channels, channels, (z_kernel, 5),
                                padding=(z_kernel // 2 * 2, 0), dilation=(2, 1))
 
     def forward(self, profile: torch.Tensor) -> torch.Tensor:
-        x = profile.permute(0, 2, 1, 3)  # (B, 2, T, P)
+        x = profile.permute(0, 2, 1, 3)  # (B, K, T, P)
         x = torch.relu(self.conv1(nn.functional.pad(x, (2, 2, 0, 0), mode="circular")))
         x = torch.relu(self.conv2(nn.functional.pad(x, (2, 2, 0, 0), mode="circular")))
         pooled = torch.cat([x.amax(dim=3), x.mean(dim=3)], dim=1)  # (B, 2C, T)
@@ -354,7 +383,7 @@ def cached_model(model_path: str | Path = "") -> SliceLSTM:
 
 
 def predict(model: SliceLSTM, profiles: np.ndarray, scalars: np.ndarray) -> np.ndarray:
-    """P(damaged) per slice of one part: ``(T, 2, P)``, ``(T, S)`` -> ``(T,)`` float32."""
+    """P(damaged) per slice of one part: ``(T, C, P)``, ``(T, S)`` -> ``(T,)`` float32."""
     if profiles.shape[0] == 0:
         return np.zeros(0, np.float32)
     with torch.inference_mode():
@@ -388,6 +417,7 @@ def classify_slices(dmap: DeviationMap, features: np.ndarray, model_path: str | 
     n = dmap.n_slices
     if n == 0 or not dmap:
         return np.zeros(n, np.float32)
-    return predict(model, slice_profiles(dmap, model.config.profile_len),
+    return predict(model, slice_profiles(dmap, model.config.profile_len,
+                                         model.config.profile_channels),
                    slice_scalars(dmap, features))
 

@@ -48,7 +48,8 @@ def train_command(args: argparse.Namespace) -> int:
     config = classifier.ModelConfig(hidden=args.hidden, conv_channels=args.channels,
                                     bidirectional=not args.unidirectional,
                                     encoder=not args.no_encoder,
-                                    z_kernel=1 if args.no_encoder else args.z_kernel)
+                                    z_kernel=1 if args.no_encoder else args.z_kernel,
+                                    profile_channels=args.profile_channels)
     config.validate()
     parent: dict[str, Any] | None = None
     init_state = None
@@ -121,7 +122,7 @@ def train_command(args: argparse.Namespace) -> int:
     log(f"decision boundary shift {calibration['shift']:+.2f} (logit margin)")
     val_metrics = training.evaluate_scans(model, val)
     # Inference speed on a 2000-slice sequence (the longest training part).
-    prof = np.zeros((2000, 2, config.profile_len), np.float32)
+    prof = np.zeros((2000, config.profile_channels, config.profile_len), np.float32)
     sca = np.zeros((2000, classifier.N_SCALARS), np.float32)
     classifier.predict(model, prof, sca)
     t2 = time.perf_counter()
@@ -139,8 +140,10 @@ def train_command(args: argparse.Namespace) -> int:
         "python": platform.python_version(),
         "architecture": asdict(config),
         "inputs": {
-            "profile": f"(2, {config.profile_len}): compress(max-|.| pooled residual / "
-                       "map_sigma), finite fraction",
+            "profile": f"({config.profile_channels}, {config.profile_len}): compress(max-|.| "
+                       "pooled residual / map_sigma), finite fraction"
+                       + (", compress(sum / sqrt(count) of the measured residual / map_sigma)"
+                          if config.profile_channels > 2 else ""),
             "scalars": list(classifier.SCALAR_NAMES),
         },
         "data": {
@@ -211,6 +214,8 @@ def add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--z-kernel", type=int, default=9,
                    help="slices the encoder's convolutions span along z (odd; 9: the shipped "
                         "2-D encoder; 1: the per-slice encoder of models before it)")
+    p.add_argument("--profile-channels", type=int, default=3, choices=(2, 3),
+                   help="profile channels read (2: without the measured-mean one, ablation)")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--init", type=Path, default=None,
                    help="fine-tune this model (its architecture and validation scans; the "

@@ -337,6 +337,8 @@ def generate_dataset(seeds: Sequence[int], cache: str | Path = DEFAULT_CACHE,
     A seed whose scan gave no deviation map (no cylinder found) leaves a ``.failed`` marker
     and is skipped from then on.
     """
+    from damage_inspection.classifier import PROFILE_CHANNELS
+
     cache = Path(cache)
     cache.mkdir(parents=True, exist_ok=True)
     files: list[Path] = []
@@ -346,7 +348,8 @@ def generate_dataset(seeds: Sequence[int], cache: str | Path = DEFAULT_CACHE,
         failed = path.with_suffix(".failed")
         if failed.is_file():
             continue  # the pipeline found no cylinder in this scan before: do not retry
-        if not path.is_file():
+        if not path.is_file() or _cached_channels(path) < PROFILE_CHANNELS:
+            # (A file written before the last profile channel was added is made again.)
             arrays = generate_scan(int(seed), spec)
             if arrays is None:
                 failed.write_text("no deviation map (the fit failed)\n")
@@ -360,6 +363,15 @@ def generate_dataset(seeds: Sequence[int], cache: str | Path = DEFAULT_CACHE,
             progress(f"data {i + 1}/{len(seeds)} scans, {el:.0f} s, "
                      f"eta {el / (i + 1) * (len(seeds) - i - 1):.0f} s")
     return files
+
+
+def _cached_channels(path: Path) -> int:
+    """Profile channels of a cached scan (0 when it cannot be read)."""
+    try:
+        with np.load(path) as z:
+            return int(z["profiles"].shape[1])
+    except (OSError, ValueError, KeyError, IndexError):
+        return 0
 
 
 def load_dataset(files: Sequence[str | Path]) -> list[dict[str, np.ndarray]]:
@@ -396,8 +408,22 @@ class TrainParams:
             raise ValueError(f"lr must be in (0, 1), got {self.lr}")
 
 
+def model_profiles(scan: dict[str, np.ndarray], channels: int,
+                   rows: slice = slice(None)) -> np.ndarray:
+    """A cached scan's profiles (its slices ``rows``) as a model reading ``channels`` of them
+    takes them, float32.
+
+    Raises ValueError when the cache holds fewer (written before the channel was added).
+    """
+    prof = scan["profiles"]
+    if prof.shape[1] < channels:
+        raise ValueError(f"cached profiles have {prof.shape[1]} channels, the model reads "
+                         f"{channels}: regenerate the cache")
+    return prof[rows, :channels].astype(np.float32)
+
+
 def _batch(scans: list[dict[str, np.ndarray]], rng: np.random.Generator, batch: int,
-           window: int) -> tuple[Any, Any, Any]:
+           window: int, channels: int = 2) -> tuple[Any, Any, Any]:
     import torch
 
     prof, sca, lab = [], [], []
@@ -406,7 +432,7 @@ def _batch(scans: list[dict[str, np.ndarray]], rng: np.random.Generator, batch: 
         n = s["labels"].shape[0]
         w = min(window, n)
         a = int(rng.integers(0, n - w + 1))
-        p = s["profiles"][a:a + w].astype(np.float32)
+        p = model_profiles(s, channels, slice(a, a + w))
         # Where the damage sits around the axis does not matter: roll the profile.
         p = np.roll(p, int(rng.integers(p.shape[-1])), axis=-1)
         if rng.random() < 0.5:  # nor which end of the part is up
@@ -442,7 +468,8 @@ def evaluate_scans(model: Any, scans: list[dict[str, np.ndarray]]) -> dict[str, 
     from damage_inspection.classifier import predict
 
     model.eval()
-    probs = [predict(model, s["profiles"].astype(np.float32), s["scalars"]) for s in scans]
+    ch = model.config.profile_channels
+    probs = [predict(model, model_profiles(s, ch), s["scalars"]) for s in scans]
     if not probs:
         return slice_scores(np.zeros(0), np.zeros(0))
     return slice_scores(np.concatenate(probs), np.concatenate([s["labels"] for s in scans]))
@@ -489,7 +516,8 @@ def train_model(
         model.train()
         total = 0.0
         for _step in range(steps):
-            prof, sca, lab = _batch(train, rng, params.batch_size, params.window)
+            prof, sca, lab = _batch(train, rng, params.batch_size, params.window,
+                                    model.config.profile_channels)
             logits = model(prof, sca)
             loss = torch.nn.functional.cross_entropy(
                 logits.reshape(-1, 2), lab[:, 0].reshape(-1).long(), weight=weight,
@@ -528,7 +556,8 @@ def _logit_margins(model: Any, scans: list[dict[str, np.ndarray]]) -> list[np.nd
     out = []
     with torch.inference_mode():
         for sc in scans:
-            logits = model(torch.from_numpy(sc["profiles"].astype(np.float32))[None],
+            prof = model_profiles(sc, model.config.profile_channels)
+            logits = model(torch.from_numpy(prof)[None],
                            torch.from_numpy(np.ascontiguousarray(sc["scalars"],
                                                                  np.float32))[None])[0]
             out.append((logits[:, 1] - logits[:, 0]).numpy().astype(np.float64))
