@@ -171,7 +171,8 @@ def test_shipped_model_loads_and_is_small():
     assert meta["card"]["validation"]["f1"] > 0.75
     # A whole 100 mm part (2000 slices) is one sequence; its speed is the card's
     # inference_2000_slices_s and benchmarks/bench_pipeline.py's classify stage.
-    prof = np.zeros((2000, 2, model.config.profile_len), np.float32)
+    prof = np.zeros((2000, model.config.profile_channels, model.config.profile_len),
+                    np.float32)
     sca = np.zeros((2000, classifier.N_SCALARS), np.float32)
     p = classifier.predict(model, prof, sca)
     assert p.shape == (2000,) and np.all(np.isfinite(p))
@@ -250,6 +251,35 @@ def test_profile_channels_round_trip_and_old_files_read_two(tmp_path):
     m = _map(r, 1e-5)
     p = classifier.classify_slices(m, slice_features(m), tmp_path / "old2.pt")
     assert p.shape == (40,) and np.all((p >= 0) & (p <= 1))
+
+
+def test_an_ensemble_averages_its_members_and_round_trips(tmp_path):
+    torch.manual_seed(0)
+    two = SliceLSTM(ModelConfig(hidden=4, conv_channels=3, z_kernel=3)).eval()
+    three = SliceLSTM(ModelConfig(hidden=4, conv_channels=3, z_kernel=3,
+                                  profile_channels=3)).eval()
+    ens = classifier.SliceEnsemble([two, three]).eval()
+    assert ens.config.profile_channels == 3  # the inputs of its widest member
+    prof = np.random.default_rng(5).normal(size=(30, 3, classifier.PROFILE_LEN))
+    sca = np.random.default_rng(6).normal(size=(30, classifier.N_SCALARS))
+    expected = (classifier.predict(two, prof[:, :2], sca)
+                + classifier.predict(three, prof, sca)) / 2
+    np.testing.assert_allclose(classifier.predict(ens, prof, sca), expected, atol=1e-6)
+    loaded, meta = load_model(save_model(ens, tmp_path / "ens.pt", {"card": {"n": 2}}))
+    assert isinstance(loaded, classifier.SliceEnsemble) and meta["card"]["n"] == 2
+    np.testing.assert_allclose(classifier.predict(loaded, prof, sca), expected, atol=1e-6)
+    # A member that is not ours, or no member at all, is refused like any foreign file.
+    blob = torch.load(tmp_path / "ens.pt", weights_only=True)
+    blob["members"][1]["state_dict"] = {"x": torch.zeros(2)}
+    torch.save(blob, tmp_path / "bad_member.pt")
+    blob["members"] = []
+    torch.save(blob, tmp_path / "no_members.pt")
+    for name in ("bad_member.pt", "no_members.pt"):
+        with pytest.raises(ModelError, match="do not fit"):
+            load_model(tmp_path / name)
+    with pytest.raises(ValueError, match="same profile length"):
+        classifier.SliceEnsemble([two, SliceLSTM(ModelConfig(hidden=4, conv_channels=3,
+                                                             profile_len=32))])
 
 
 def test_shipped_model_finds_a_dent_in_the_pipeline():

@@ -269,6 +269,19 @@ def test_train_command_end_to_end(tmp_path, capsys):
                  "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "x.pt")]) == 2
     assert "no model card with its validation seeds" in capsys.readouterr().err
 
+    # The parent and its fine-tuned child averaged: validated on the scans both held out.
+    ens = tmp_path / "ens.pt"
+    assert main(["ensemble", str(out), str(tuned), "--out", str(ens), "--threads", "1",
+                 "--cache", str(tmp_path / "cache")]) == 0
+    card3 = json.loads(ens.with_suffix(".json").read_text())
+    assert [m["sha256"] for m in card3["members"]] == [card2["training"]["init"]["sha256"],
+                                                       card3["members"][1]["sha256"]]
+    assert "every member held out" in card3["validation_scans"]
+    assert isinstance(classifier.load_model(ens)[0], classifier.SliceEnsemble)
+    assert main(["ensemble", str(out), "--out", str(tmp_path / "one.pt")]) == 2
+    assert main(["ensemble", str(ens), str(out), "--out", str(tmp_path / "two.pt")]) == 2
+    assert "already an ensemble" in capsys.readouterr().err
+
 
 def test_points_that_measure_the_rim_do_not_sample_the_damage():
     from damage_inspection.simulator import SURFACE

@@ -292,31 +292,69 @@ class _SliceSectorEncoder(nn.Module):
         return pooled.permute(0, 2, 1)
 
 
+class SliceEnsemble(nn.Module):
+    """Several :class:`SliceLSTM` whose damage probabilities are averaged.
+
+    ``forward`` takes the profiles with the channels of its widest member (each member reads
+    its own first ``profile_channels``) and returns ``log`` of the mean probabilities, so that
+    a softmax of its output is that mean, as for one model. ``config`` is the first member's
+    with the widest member's ``profile_channels``: what the inputs must be.
+    """
+
+    def __init__(self, members: list[SliceLSTM]) -> None:
+        super().__init__()
+        if not members:
+            raise ValueError("an ensemble needs at least one member")
+        first = members[0].config
+        for m in members[1:]:
+            if (m.config.profile_len, m.config.n_scalars) != (first.profile_len,
+                                                              first.n_scalars):
+                raise ValueError("ensemble members must read the same profile length and "
+                                 "scalars")
+        self.members = nn.ModuleList(members)
+        self.config = ModelConfig(**{**asdict(first), "profile_channels": max(
+            m.config.profile_channels for m in members)})
+
+    def forward(self, profile: torch.Tensor, scalars: torch.Tensor) -> torch.Tensor:
+        probs = torch.stack([
+            torch.softmax(m(profile[:, :, :m.config.profile_channels], scalars), dim=-1)
+            for m in self.members]).mean(dim=0)
+        return torch.log(probs.clamp_min(1e-12))
+
+
 # -- save / load ---------------------------------------------------------------------------
 
 
-def save_model(model: SliceLSTM, path: str | Path, metadata: dict[str, Any] | None = None
-               ) -> Path:
-    """Write ``model`` as a plain state_dict plus metadata (loads with ``weights_only=True``).
+def save_model(model: SliceLSTM | SliceEnsemble, path: str | Path,
+               metadata: dict[str, Any] | None = None) -> Path:
+    """Write ``model`` as plain state_dicts plus metadata (loads with ``weights_only=True``).
 
+    An ensemble is stored as its members' configs and state_dicts (``members``).
     ``metadata`` must hold only str, int, float, bool, None, lists and dicts of those.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    blob = {
+
+    def one(m: SliceLSTM) -> dict[str, Any]:
+        return {"config": asdict(m.config),
+                "state_dict": {k: v.detach().cpu().clone() for k, v in m.state_dict().items()}}
+
+    blob: dict[str, Any] = {
         "format": FORMAT,
         "version": FORMAT_VERSION,
-        "config": asdict(model.config),
         "scalar_names": list(SCALAR_NAMES),
-        "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
         "metadata": dict(metadata or {}),
     }
+    if isinstance(model, SliceEnsemble):
+        blob["members"] = [one(m) for m in model.members]
+    else:
+        blob.update(one(model))
     torch.save(blob, path)
     return path
 
 
-def load_model(path: str | Path) -> tuple[SliceLSTM, dict[str, Any]]:
-    """Load a model written by :func:`save_model`, in eval mode.
+def load_model(path: str | Path) -> tuple[SliceLSTM | SliceEnsemble, dict[str, Any]]:
+    """Load a model (or an ensemble) written by :func:`save_model`, in eval mode.
 
     Raises
     ------
@@ -340,14 +378,13 @@ def load_model(path: str | Path) -> tuple[SliceLSTM, dict[str, Any]]:
     if list(blob.get("scalar_names", [])) != list(SCALAR_NAMES):
         raise ModelError(f"{path}: trained on other features {blob.get('scalar_names')!r}")
     try:
-        config = ModelConfig(**blob["config"])
-        config.validate()
-        model = SliceLSTM(config)
-        state = blob["state_dict"]
-        if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor)
-                                                  for v in state.values()):
-            raise ValueError("state_dict is not a dict of tensors")
-        model.load_state_dict(state, strict=True)
+        if "members" in blob:
+            if not isinstance(blob["members"], list) or not blob["members"]:
+                raise ValueError("members is not a non-empty list")
+            model: SliceLSTM | SliceEnsemble = SliceEnsemble(
+                [_one_model(m) for m in blob["members"]])
+        else:
+            model = _one_model(blob)
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise ModelError(f"{path}: weights do not fit the slice-LSTM "
                          f"({type(exc).__name__}: {_first_line(exc)})") from None
@@ -356,16 +393,31 @@ def load_model(path: str | Path) -> tuple[SliceLSTM, dict[str, Any]]:
     return model, meta if isinstance(meta, dict) else {}
 
 
+def _one_model(entry: dict[str, Any]) -> SliceLSTM:
+    """A SliceLSTM from a stored ``{"config", "state_dict"}``; raises on anything else."""
+    if not isinstance(entry, dict):
+        raise TypeError("a model entry is not a dict")
+    config = ModelConfig(**entry["config"])
+    config.validate()
+    model = SliceLSTM(config)
+    state = entry["state_dict"]
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor)
+                                              for v in state.values()):
+        raise ValueError("state_dict is not a dict of tensors")
+    model.load_state_dict(state, strict=True)
+    return model
+
+
 def _first_line(exc: BaseException) -> str:
     lines = str(exc).strip().splitlines()
     return lines[0][:300] if lines else "no message"
 
 
-_CACHE: dict[tuple[str, int, int], SliceLSTM] = {}
+_CACHE: dict[tuple[str, int, int], SliceLSTM | SliceEnsemble] = {}
 _CACHE_LOCK = threading.Lock()
 
 
-def cached_model(model_path: str | Path = "") -> SliceLSTM:
+def cached_model(model_path: str | Path = "") -> SliceLSTM | SliceEnsemble:
     """The model at ``model_path`` (empty: the shipped one), loaded once per process."""
     path = Path(model_path) if str(model_path) else DEFAULT_MODEL
     try:
@@ -382,7 +434,8 @@ def cached_model(model_path: str | Path = "") -> SliceLSTM:
 # -- inference -----------------------------------------------------------------------------
 
 
-def predict(model: SliceLSTM, profiles: np.ndarray, scalars: np.ndarray) -> np.ndarray:
+def predict(model: SliceLSTM | SliceEnsemble, profiles: np.ndarray, scalars: np.ndarray
+            ) -> np.ndarray:
     """P(damaged) per slice of one part: ``(T, C, P)``, ``(T, S)`` -> ``(T,)`` float32."""
     if profiles.shape[0] == 0:
         return np.zeros(0, np.float32)

@@ -260,3 +260,87 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-thesis", action="store_true", help="skip the thesis experiments")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.set_defaults(handler=evaluate_command)
+
+
+def ensemble_command(args: argparse.Namespace) -> int:
+    """Average trained models into one file, with a card naming its members."""
+    import numpy as np
+    import torch
+
+    from damage_inspection import classifier, training
+
+    if len(args.members) < 2:
+        raise ValueError("an ensemble needs at least two member models")
+    torch.set_num_threads(max(1, args.threads))
+    members, cards = [], []
+    for path in args.members:
+        model, _ = classifier.load_model(path)
+        if isinstance(model, classifier.SliceEnsemble):
+            raise ValueError(f"{path}: already an ensemble; give its members")
+        card_path = Path(path).with_suffix(".json")
+        members.append(model)
+        cards.append({"path": str(path),
+                      "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest(),
+                      "card": (json.loads(card_path.read_text()) if card_path.is_file()
+                               else None)})
+    ensemble = classifier.SliceEnsemble(members)
+    # Validation on the scans no member trained on: those every member held out.
+    held = [set(c["card"]["data"]["val_seeds"]) if c["card"] else set() for c in cards]
+    common = sorted(set.intersection(*held))
+    files = [f for s in common
+             if (f := Path(args.cache) / f"scan_{s:07d}.npz").is_file()]
+    validation: dict[str, Any] = {}
+    if files:
+        scans = training.load_dataset(files)
+        validation = {"scans": len(files),
+                      "ensemble": training.evaluate_scans(ensemble, scans),
+                      "members": [training.evaluate_scans(m, scans) for m in members]}
+    prof = np.zeros((2000, ensemble.config.profile_channels, ensemble.config.profile_len),
+                    np.float32)
+    sca = np.zeros((2000, classifier.N_SCALARS), np.float32)
+    classifier.predict(ensemble, prof, sca)
+    t0 = time.perf_counter()
+    classifier.predict(ensemble, prof, sca)
+    t_inf = time.perf_counter() - t0
+    summary = validation.get("ensemble", {})
+    card: dict[str, Any] = {
+        "name": "slice_lstm",
+        "card_version": CARD_VERSION,
+        "format": classifier.FORMAT,
+        "format_version": classifier.FORMAT_VERSION,
+        "created_unix": int(time.time()),
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "ensemble": "mean of the members' damage probabilities",
+        "inputs_profile_channels": ensemble.config.profile_channels,
+        "members": cards,
+        "validation_scans": ("the scans every member held out: "
+                             f"{len(files)} found in {args.cache}"),
+        "validation": {k: (None if isinstance(v, float) and math.isnan(v) else v)
+                       for k, v in summary.items()},
+        "validation_members": validation.get("members", []),
+        "inference_2000_slices_s": round(t_inf, 4),
+    }
+    out = Path(args.out)
+    classifier.save_model(ensemble, out, {"card": {k: card[k] for k in
+                                                   ("name", "card_version", "validation")}})
+    card["size_bytes"] = out.stat().st_size
+    out.with_suffix(".json").write_text(json.dumps(card, indent=1) + "\n")
+    print(f"ensemble {out} ({out.stat().st_size / 1e3:.0f} kB) of {len(members)} models; "
+          + (f"validation on {len(files)} scans no member trained on: "
+             + ", ".join(f"{k} {v:.4f}" for k, v in summary.items()) if files
+             else "no held-out scans of every member in the cache: no validation"))
+    return 0
+
+
+def add_ensemble(sub: argparse._SubParsersAction) -> None:
+    """Register ``damage-inspect ensemble``."""
+    from damage_inspection.training import DEFAULT_CACHE
+
+    p = sub.add_parser("ensemble", help="average trained slice-LSTM models into one file")
+    p.add_argument("members", nargs="+", type=Path, help="model files (.pt, cards beside)")
+    p.add_argument("--out", type=Path, required=True, help="ensemble file (.pt)")
+    p.add_argument("--cache", type=Path, default=DEFAULT_CACHE,
+                   help="generated-scan cache holding the members' held-out scans")
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.set_defaults(handler=ensemble_command)
