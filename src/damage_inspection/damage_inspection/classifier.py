@@ -9,7 +9,9 @@ first go through a small convolutional encoder followed by a max and mean pool a
 encoder is 2-D over (slice, sector), 25 slices deep (``ModelConfig.z_kernel = 9``): a faint
 damage is a weak signal at the same angle in slice after slice, which an encoder of one slice
 at a time pools away before the LSTMs could add it up. ``z_kernel = 1`` is that per-slice
-encoder (a circular 1-D convolution around each slice), the one of models before it.
+encoder (a circular 1-D convolution around each slice), the one of models before it. The
+shipped file is a :class:`SliceEnsemble` of two such models, one reading two profile channels
+and one three, whose probabilities are averaged: they err on different slices.
 
 Inputs per slice (all noise-normalised, so that a model trained on one radius, noise or density
 applies to another):
