@@ -29,6 +29,49 @@ def _positive_int(name: str, value: int, lo: int = 1) -> int:
     return value
 
 
+def _inference_2000_slices_s(model: Any) -> float:
+    """Seconds to classify a 2000-slice sequence (the longest training part), after a warm-up."""
+    import numpy as np
+
+    from damage_inspection import classifier
+
+    prof = np.zeros((2000, model.config.profile_channels, model.config.profile_len), np.float32)
+    sca = np.zeros((2000, classifier.N_SCALARS), np.float32)
+    classifier.predict(model, prof, sca)
+    t0 = time.perf_counter()
+    classifier.predict(model, prof, sca)
+    return time.perf_counter() - t0
+
+
+def _card_header() -> dict[str, Any]:
+    """The fields every model card starts with."""
+    import torch
+
+    from damage_inspection import classifier
+
+    return {"name": "slice_lstm", "card_version": CARD_VERSION, "format": classifier.FORMAT,
+            "format_version": classifier.FORMAT_VERSION, "created_unix": int(time.time()),
+            "torch": torch.__version__, "python": platform.python_version()}
+
+
+def _save_with_card(model: Any, out: Path, card: dict[str, Any]) -> Path:
+    """Write the weights (with the card's name and validation inside) and the card beside."""
+    from damage_inspection import classifier
+
+    classifier.save_model(model, out, {"card": {k: card[k] for k in
+                                                ("name", "card_version", "validation")}})
+    card["size_bytes"] = out.stat().st_size
+    card_path = out.with_suffix(".json")
+    card_path.write_text(json.dumps(card, indent=1) + "\n")
+    return card_path
+
+
+def _finite(metrics: dict[str, Any]) -> dict[str, Any]:
+    """NaN metrics as None (JSON has no NaN)."""
+    return {k: (None if isinstance(v, float) and math.isnan(v) else v)
+            for k, v in metrics.items()}
+
+
 def train_command(args: argparse.Namespace) -> int:
     """Generate (or reuse) the training scans, train, validate, save weights and card."""
     import numpy as np
@@ -121,23 +164,11 @@ def train_command(args: argparse.Namespace) -> int:
                    else {"shift": 0.0})
     log(f"decision boundary shift {calibration['shift']:+.2f} (logit margin)")
     val_metrics = training.evaluate_scans(model, val)
-    # Inference speed on a 2000-slice sequence (the longest training part).
-    prof = np.zeros((2000, config.profile_channels, config.profile_len), np.float32)
-    sca = np.zeros((2000, classifier.N_SCALARS), np.float32)
-    classifier.predict(model, prof, sca)
-    t2 = time.perf_counter()
-    classifier.predict(model, prof, sca)
-    t_inf = time.perf_counter() - t2
+    t_inf = _inference_2000_slices_s(model)
     file_seeds = [int(f.stem.rsplit("_", 1)[1]) for f in files]
     val_idx = {int(i) for i in order[:n_val]}
     card: dict[str, Any] = {
-        "name": "slice_lstm",
-        "card_version": CARD_VERSION,
-        "format": classifier.FORMAT,
-        "format_version": classifier.FORMAT_VERSION,
-        "created_unix": int(time.time()),
-        "torch": torch.__version__,
-        "python": platform.python_version(),
+        **_card_header(),
         "architecture": asdict(config),
         "inputs": {
             "profile": f"({config.profile_channels}, {config.profile_len}): compress(max-|.| "
@@ -171,16 +202,11 @@ def train_command(args: argparse.Namespace) -> int:
                      "history": hist["history"], "data_seconds": round(t_data, 1),
                      "train_seconds": round(t_train, 1), "threads": args.threads,
                      "calibration": calibration},
-        "validation": {k: (None if isinstance(v, float) and math.isnan(v) else v)
-                       for k, v in val_metrics.items()},
+        "validation": _finite(val_metrics),
         "inference_2000_slices_s": round(t_inf, 4),
     }
     out = Path(args.out)
-    classifier.save_model(model, out, {"card": {k: card[k] for k in
-                                                ("name", "card_version", "validation")}})
-    card["size_bytes"] = out.stat().st_size
-    card_path = out.with_suffix(".json")
-    card_path.write_text(json.dumps(card, indent=1) + "\n")
+    card_path = _save_with_card(model, out, card)
     print(f"model {out} ({out.stat().st_size / 1e3:.0f} kB), card {card_path}; validation "
           + ", ".join(f"{k} {v:.4f}" for k, v in val_metrics.items())
           + f"; data {t_data:.0f} s, training {t_train:.0f} s")
@@ -264,7 +290,6 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
 
 def ensemble_command(args: argparse.Namespace) -> int:
     """Average trained models into one file, with a card naming its members."""
-    import numpy as np
     import torch
 
     from damage_inspection import classifier, training
@@ -295,37 +320,21 @@ def ensemble_command(args: argparse.Namespace) -> int:
         validation = {"scans": len(files),
                       "ensemble": training.evaluate_scans(ensemble, scans),
                       "members": [training.evaluate_scans(m, scans) for m in members]}
-    prof = np.zeros((2000, ensemble.config.profile_channels, ensemble.config.profile_len),
-                    np.float32)
-    sca = np.zeros((2000, classifier.N_SCALARS), np.float32)
-    classifier.predict(ensemble, prof, sca)
-    t0 = time.perf_counter()
-    classifier.predict(ensemble, prof, sca)
-    t_inf = time.perf_counter() - t0
+    t_inf = _inference_2000_slices_s(ensemble)
     summary = validation.get("ensemble", {})
     card: dict[str, Any] = {
-        "name": "slice_lstm",
-        "card_version": CARD_VERSION,
-        "format": classifier.FORMAT,
-        "format_version": classifier.FORMAT_VERSION,
-        "created_unix": int(time.time()),
-        "torch": torch.__version__,
-        "python": platform.python_version(),
+        **_card_header(),
         "ensemble": "mean of the members' damage probabilities",
         "inputs_profile_channels": ensemble.config.profile_channels,
         "members": cards,
         "validation_scans": ("the scans every member held out: "
                              f"{len(files)} found in {args.cache}"),
-        "validation": {k: (None if isinstance(v, float) and math.isnan(v) else v)
-                       for k, v in summary.items()},
+        "validation": _finite(summary),
         "validation_members": validation.get("members", []),
         "inference_2000_slices_s": round(t_inf, 4),
     }
     out = Path(args.out)
-    classifier.save_model(ensemble, out, {"card": {k: card[k] for k in
-                                                   ("name", "card_version", "validation")}})
-    card["size_bytes"] = out.stat().st_size
-    out.with_suffix(".json").write_text(json.dumps(card, indent=1) + "\n")
+    _save_with_card(ensemble, out, card)
     print(f"ensemble {out} ({out.stat().st_size / 1e3:.0f} kB) of {len(members)} models; "
           + (f"validation on {len(files)} scans no member trained on: "
              + ", ".join(f"{k} {v:.4f}" for k, v in summary.items()) if files
