@@ -63,6 +63,9 @@ def test_generate_scan_through_the_pipeline(tmp_path):
     with pytest.raises(ValueError, match="regenerate the cache"):
         training.model_profiles(old, 3)
     assert training.model_profiles(old, 2).shape == (n, 2, classifier.PROFILE_LEN)
+    # ...unless the model it is for reads no more than it has.
+    kept = training.generate_dataset([12], tmp_path, spec, channels=2)
+    assert training.load_dataset(kept)[0]["profiles"].shape[1] == 2
     (remade,) = training.load_dataset(training.generate_dataset([12], tmp_path, spec))
     np.testing.assert_array_equal(remade["profiles"], scan["profiles"])
 

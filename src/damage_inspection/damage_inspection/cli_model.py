@@ -123,12 +123,13 @@ def train_command(args: argparse.Namespace) -> int:
     files = []
     for block in dict.fromkeys(data_seeds):  # each block of seeds once, in the order given
         seeds = [TRAIN_SEED_BASE + 100_000 * block + i for i in range(n)]
-        files += training.generate_dataset(seeds, args.cache, spec, progress=log)
+        files += training.generate_dataset(seeds, args.cache, spec, progress=log,
+                                           channels=config.profile_channels)
         if args.low_noise_scans:
             base = TRAIN_SEED_BASE + 100_000 * block + training.LOW_NOISE_SEED_OFFSET
             files += training.generate_dataset(
                 [base + i for i in range(args.low_noise_scans)], args.cache,
-                training.LOW_NOISE_SPEC, progress=log)
+                training.LOW_NOISE_SPEC, progress=log, channels=config.profile_channels)
     t_data = time.perf_counter() - t0
     scans = training.load_dataset(files)
     # A fit whose origin is far off the truth (it happens on short, wide parts) would teach

@@ -331,14 +331,18 @@ def generate_scan(seed: int, spec: DataSpec | None = None) -> dict[str, Any] | N
 
 def generate_dataset(seeds: Sequence[int], cache: str | Path = DEFAULT_CACHE,
                      spec: DataSpec | None = None,
-                     progress: Callable[[str], None] | None = None) -> list[Path]:
+                     progress: Callable[[str], None] | None = None,
+                     channels: int | None = None) -> list[Path]:
     """Generate (or reuse from ``cache``) one ``.npz`` per seed; returns the files made.
 
     A seed whose scan gave no deviation map (no cylinder found) leaves a ``.failed`` marker
-    and is skipped from then on.
+    and is skipped from then on. A cached file with fewer than ``channels`` profile channels
+    (None: all of :data:`classifier.PROFILE_CHANNELS`), written before the last channel was
+    added, is made again; one with enough is reused as it is.
     """
     from damage_inspection.classifier import PROFILE_CHANNELS
 
+    need = PROFILE_CHANNELS if channels is None else int(channels)
     cache = Path(cache)
     cache.mkdir(parents=True, exist_ok=True)
     files: list[Path] = []
@@ -348,8 +352,7 @@ def generate_dataset(seeds: Sequence[int], cache: str | Path = DEFAULT_CACHE,
         failed = path.with_suffix(".failed")
         if failed.is_file():
             continue  # the pipeline found no cylinder in this scan before: do not retry
-        if not path.is_file() or _cached_channels(path) < PROFILE_CHANNELS:
-            # (A file written before the last profile channel was added is made again.)
+        if not path.is_file() or _cached_channels(path) < need:
             arrays = generate_scan(int(seed), spec)
             if arrays is None:
                 failed.write_text("no deviation map (the fit failed)\n")
