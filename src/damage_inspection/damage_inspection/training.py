@@ -369,11 +369,21 @@ def generate_dataset(seeds: Sequence[int], cache: str | Path = DEFAULT_CACHE,
 
 
 def _cached_channels(path: Path) -> int:
-    """Profile channels of a cached scan (0 when it cannot be read)."""
+    """Profile channels of a cached scan (0 when it cannot be read).
+
+    Read from the ``profiles`` array's header alone: decompressing every cached scan only to
+    look at its shape cost as much as loading the cache.
+    """
+    import zipfile
+
     try:
-        with np.load(path) as z:
-            return int(z["profiles"].shape[1])
-    except (OSError, ValueError, KeyError, IndexError):
+        with zipfile.ZipFile(path) as zf, zf.open("profiles.npy") as f:
+            fmt = np.lib.format
+            major, _ = fmt.read_magic(f)
+            read_header = fmt.read_array_header_1_0 if major == 1 else fmt.read_array_header_2_0
+            shape, _, _ = read_header(f)
+        return int(shape[1])
+    except (OSError, ValueError, KeyError, IndexError, zipfile.BadZipFile):
         return 0
 
 
