@@ -282,6 +282,9 @@ def test_train_command_end_to_end(tmp_path, capsys):
     assert "every member held out" in card3["validation_scans"]
     assert isinstance(classifier.load_model(ens)[0], classifier.SliceEnsemble)
     assert main(["ensemble", str(out), "--out", str(tmp_path / "one.pt")]) == 2
+    assert main(["train", "--scans", "2", "--epochs", "1", "--init", str(ens),
+                 "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "y.pt")]) == 2
+    assert "an ensemble; fine-tune one of its members" in capsys.readouterr().err
     assert main(["ensemble", str(ens), str(out), "--out", str(tmp_path / "two.pt")]) == 2
     assert "already an ensemble" in capsys.readouterr().err
 

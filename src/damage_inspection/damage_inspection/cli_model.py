@@ -100,6 +100,9 @@ def train_command(args: argparse.Namespace) -> int:
         # Fine-tuning: the parent's architecture, weights and held-out scans (so validation
         # stays on scans neither model trained on); the architecture flags do not apply.
         parent_model, _ = classifier.load_model(args.init)
+        if isinstance(parent_model, classifier.SliceEnsemble):
+            raise ValueError(f"--init {args.init}: an ensemble; fine-tune one of its members "
+                             "(its card names them)")
         config = parent_model.config
         init_state = parent_model.state_dict()
         parent_card_path = Path(args.init).with_suffix(".json")
