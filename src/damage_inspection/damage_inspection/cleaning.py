@@ -1805,7 +1805,8 @@ class CleanResult:
 
     ``points`` (M, 3) metres; ``counts`` maps each reason of :data:`REASONS` to the points it
     dropped (they add up to ``input_count - len(points)``); ``table`` is the clipping plane or
-    None; ``timing_s`` the seconds per step.
+    None; ``timing_s`` the seconds per step; ``point_pass`` the pass of each kept point when
+    the input's was given (None otherwise, or after decimation, which merges passes).
     """
 
     points: np.ndarray
@@ -1814,6 +1815,7 @@ class CleanResult:
     table: PlaneFit | None = None
     warnings: list[str] = field(default_factory=list)
     timing_s: dict[str, float] = field(default_factory=dict)
+    point_pass: np.ndarray | None = None
 
     @property
     def kept_count(self) -> int:
@@ -1870,6 +1872,7 @@ def clean_scan(
     rng: np.random.Generator | int | None = None,
     overwrite_input: bool = False,
     on_table_clipped: Callable[[np.ndarray], None] | None = None,
+    point_pass: np.ndarray | None = None,
 ) -> CleanResult:
     """Clean a whole scan: non-finite, table, outliers, duplicates, optional decimation.
 
@@ -1887,6 +1890,9 @@ def clean_scan(
         Called with the points once the non-finite rows and the table are gone, before the
         outlier and duplicate steps (the node suite starts the cylinder fit on them then). The
         array is only lent: the steps after overwrite it; copy what is kept.
+    point_pass : (N,) integer array or None
+        The pass of each point (:class:`scan_assembly.AssembledScan`), kept alongside the
+        points (``result.point_pass``) for the per-pass registration of the slicer.
 
     Returns
     -------
@@ -1901,6 +1907,10 @@ def clean_scan(
     owned = (overwrite_input and pts.flags.writeable) or pts is not points
     del points
     result = CleanResult(points=pts, input_count=int(pts.shape[0]))
+    passes = None if point_pass is None else np.asarray(point_pass).reshape(-1)
+    if passes is not None and passes.shape[0] != pts.shape[0]:
+        raise ValueError(f"point_pass must have one value per point ({pts.shape[0]}), got "
+                         f"{passes.shape[0]}")
     clock = time.perf_counter()
 
     def lap(name: str) -> None:
@@ -1913,6 +1923,7 @@ def clean_scan(
     result.counts["non_finite"] = int(pts.shape[0] - np.count_nonzero(finite))
     if result.counts["non_finite"]:
         pts, owned = _take_rows(pts, finite, owned), True
+        passes = None if passes is None else passes[finite]
     del finite
     lap("non_finite")
 
@@ -1933,6 +1944,7 @@ def clean_scan(
             keep, counts = table_mask(pts, plane, band)
             result.counts.update(counts)
             pts, owned = _take_rows(pts, keep, owned), True
+            passes = None if passes is None else passes[keep]
             del keep
         lap("table")
     if on_table_clipped is not None:
@@ -1951,6 +1963,7 @@ def clean_scan(
         )
         result.counts.update(counts)
         pts, owned = _take_rows(pts, keep, owned), True
+        passes = None if passes is None else passes[keep]
         del keep
         lap("outliers")
 
@@ -1965,12 +1978,17 @@ def clean_scan(
             result.counts.update(counts)
             if counts["duplicate"]:
                 pts, owned = _take_rows(pts, keep, owned), True
+                passes = None if passes is None else passes[keep]
             del keep
         lap("duplicates")
 
     if params.decimate_voxel is not None and pts.shape[0] > 1:
         pts, counts = decimate(pts, params.decimate_voxel, method=params.decimate_method)
         result.counts.update(counts)
+        if passes is not None and np.any(passes != passes[0]):
+            result.warnings.append("passes not registered to the cylinder: decimation merges "
+                                   "points of different passes")
+        passes = None
         lap("decimate")
 
     if pts.base is not None and pts.base.size > pts.size:
@@ -1980,4 +1998,5 @@ def clean_scan(
     if pts.shape[0] == 0:
         result.warnings.append("cleaning left no points")
     result.points = pts
+    result.point_pass = passes
     return result

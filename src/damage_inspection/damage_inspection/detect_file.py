@@ -50,7 +50,7 @@ def detect_input(
         timing = {"read": time.perf_counter() - t0}
         return detect_points(_hand_over(scan), params, scan_id=scan.scan_id, source=str(path),
                              complete=scan.complete, warnings=scan.warnings, timing_s=timing,
-                             consume=True)
+                             consume=True, point_pass=scan.point_pass)
     raise ValueError(f"{path}: unknown input type {path.suffix!r} (a .mcap bag or one of "
                      f"{', '.join(sorted(POINT_FILE_SUFFIXES))})")
 
@@ -60,6 +60,7 @@ def detect_command(args: Any) -> int:
     params = DetectParams(
         slice_pitch=args.slice_pitch_mm * 1e-3,
         angle_bins=args.angle_bins,
+        register_passes=args.register_passes,
         # A model named on the command line is meant to be used: a bad file is an error.
         detector="lstm" if args.model and args.detector == "auto" else args.detector,
         model_path=args.model or "",

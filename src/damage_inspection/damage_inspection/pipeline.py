@@ -36,6 +36,7 @@ from damage_inspection.fitting import (
 )
 from damage_inspection.frames import PartFrame
 from damage_inspection.ranges import extract_ranges
+from damage_inspection.registration import PassRegistration, register_passes
 from damage_inspection.report import DamageRange, DamageReportData, PartEstimate
 from damage_inspection.slicing import DeviationMap, build_deviation_map
 from damage_inspection.threshold_detector import threshold_detect
@@ -58,6 +59,9 @@ class DetectParams:
         Slice thickness along the axis, metres (thesis 6.2.6: 0.05 mm).
     angle_bins : int
         Samples around a slice; 0 chooses them from the arc length (never fewer than 360).
+    register_passes : bool
+        Move each pass onto the fitted cylinder before the map is built
+        (:func:`registration.register_passes`), where the points' passes are known.
     detector : {"auto", "lstm", "threshold"}
         "auto" uses the shipped LSTM when one loads, else the threshold detector.
     model_path : str
@@ -74,6 +78,7 @@ class DetectParams:
     clean_lines: bool = True
     slice_pitch: float = 5e-5
     angle_bins: int = 0
+    register_passes: bool = True
     detector: str = "auto"
     model_path: str = ""
     probability_threshold: float = 0.5
@@ -109,6 +114,7 @@ class SliceStage:
     features: np.ndarray
     warnings: list[str] = field(default_factory=list)
     end_face_points: dict[str, int] = field(default_factory=dict)
+    registration: PassRegistration | None = None
 
 
 @dataclass
@@ -135,17 +141,19 @@ class DetectResult:
 
 
 def clean_stage(points: np.ndarray, params: DetectParams, overwrite_input: bool = False,
-                on_sample: Callable[[np.ndarray], None] | None = None) -> CleanResult:
+                on_sample: Callable[[np.ndarray], None] | None = None,
+                point_pass: np.ndarray | None = None) -> CleanResult:
     """Whole-scan cleaning: non-finite, table, outliers, duplicates, optional decimation.
 
     ``overwrite_input``: the caller gives ``points`` away (see :func:`cleaning.clean_scan`).
     ``on_sample``: called with the scan's stride for :func:`fit_stage` (a copy, at most
     :data:`fitting.FIT_SAMPLE_POINTS`) as soon as the table is clipped, before the outlier and
     duplicate steps: the node suite fits it while the cleaner goes on.
+    ``point_pass``: the pass of each point, kept alongside (``result.point_pass``).
     """
     hook = None if on_sample is None else (lambda pts: on_sample(fit_sample(pts).copy()))
     return clean_scan(points, params.clean, rng=params.seed, overwrite_input=overwrite_input,
-                      on_table_clipped=hook)
+                      on_table_clipped=hook, point_pass=point_pass)
 
 
 def fit_stage(sample: np.ndarray, params: DetectParams) -> CylinderEstimate | FailedFit:
@@ -204,11 +212,14 @@ def part_estimate(fit: CylinderFit | FailedFit | None) -> PartEstimate:
 
 
 def slice_stage(points: np.ndarray, part: PartEstimate, params: DetectParams,
-                cylindrical: Cylindrical | None = None) -> SliceStage:
+                cylindrical: Cylindrical | None = None,
+                point_pass: np.ndarray | None = None) -> SliceStage:
     """Deviation map at ``slice_pitch`` and the classifier features of every slice.
 
     ``cylindrical``: the points' ``(z, angle, rho)`` in ``part``'s frame when the caller has
-    them (:func:`seat_stage`); they may be overwritten.
+    them (:func:`seat_stage`); they may be overwritten. ``point_pass``: the pass of each
+    point; with ``params.register_passes`` each pass is first moved onto the cylinder
+    (:func:`registration.register_passes`: the arm places every pass with its own error).
     """
     frame = PartFrame(np.asarray(part.axis_origin), np.asarray(part.axis_direction))
     if cylindrical is None:
@@ -220,6 +231,11 @@ def slice_stage(points: np.ndarray, part: PartEstimate, params: DetectParams,
     # Slices start at the part-frame origin; an end face's slab is left out at either end.
     z_lo = max(0.0, z_lo)
     z_hi = min(part.length, z_hi) if z_hi > z_lo else part.length
+    registration = None
+    if params.register_passes and point_pass is not None:
+        if not rho.flags.writeable:
+            rho = rho.copy()
+        registration = register_passes(z, ang, rho, part.radius, point_pass, (z_lo, z_hi))
     dmap = build_deviation_map(
         None, frame, part.radius, slice_pitch=params.slice_pitch,
         angle_bins=params.angle_bins or None, z_range=(0.0, z_hi), cylindrical=(z, ang, rho),
@@ -227,8 +243,9 @@ def slice_stage(points: np.ndarray, part: PartEstimate, params: DetectParams,
     )
     del z, ang, rho, mask
     features = slice_features(dmap) if dmap else np.zeros((dmap.n_slices, 0), np.float32)
-    return SliceStage(dmap=dmap, features=features, warnings=list(dmap.warnings),
-                      end_face_points=faces)
+    warnings = list(registration.warnings if registration is not None else []) + dmap.warnings
+    return SliceStage(dmap=dmap, features=features, warnings=warnings, end_face_points=faces,
+                      registration=registration)
 
 
 def classify_stage(stage: SliceStage, params: DetectParams) -> Classification:
@@ -332,6 +349,7 @@ def detect_points(
     warnings: list[str] | None = None,
     timing_s: dict[str, float] | None = None,
     consume: bool = False,
+    point_pass: np.ndarray | None = None,
 ) -> DetectResult:
     """Run clean -> fit -> slice -> classify -> ranges on one scan's points.
 
@@ -353,6 +371,9 @@ def detect_points(
         (:func:`cleaning.clean_scan`), and the cleaned cloud is dropped once sliced
         (``result.clean.points`` is then empty), so that neither is held while the classifier
         loads.
+    point_pass : (N,) integer array, optional
+        The pass of each point (:class:`scan_assembly.AssembledScan`), for the per-pass
+        registration (``params.register_passes``).
 
     Returns
     -------
@@ -376,7 +397,7 @@ def detect_points(
     # does while the cleaner goes on.
     samples: list[np.ndarray] = []
     cleaned = clean_stage(np.asarray(points), params, overwrite_input=consume,
-                          on_sample=samples.append)
+                          on_sample=samples.append, point_pass=point_pass)
     # The raw cloud is not needed past cleaning: if the caller handed over its only reference
     # (``detect_file`` does), a 10 M-point scan frees 120 MB here.
     del points
@@ -399,7 +420,7 @@ def detect_points(
         return DetectResult(report=report, clean=cleaned, fit=fit)
     notes += fit.warnings
     part = part_estimate(fit)
-    stage = slice_stage(cleaned.points, part, params, cylindrical)
+    stage = slice_stage(cleaned.points, part, params, cylindrical, cleaned.point_pass)
     del cylindrical
     if consume:
         cleaned.points = cleaned.points[:0].copy()

@@ -19,6 +19,7 @@ __all__ = [
     "CloudInfo",
     "MalformedCloudError",
     "POINTFIELD_DTYPES",
+    "cloud_field",
     "cloud_to_xyz",
     "xyz_to_cloud",
 ]
@@ -175,6 +176,38 @@ def cloud_to_xyz(msg: Any, *, drop_nonfinite: bool = False) -> tuple[np.ndarray,
         points = points[finite]
         info.zero_copy = False
     return points, info
+
+
+def cloud_field(msg: Any, name: str) -> np.ndarray | None:
+    """One scalar field of a PointCloud2 as an (N,) array of its own type, None when absent.
+
+    For a cloud that :func:`cloud_to_xyz` has read (its layout is then known to fit its
+    data); a field of ``count`` > 1 gives its first element.
+
+    Raises
+    ------
+    MalformedCloudError
+        The field's datatype is unknown or it does not fit the data.
+    """
+    found = [f for f in msg.fields if str(f.name) == name]
+    if not found:
+        return None
+    f = found[0]
+    code, offset = int(f.datatype), int(f.offset)
+    if code not in POINTFIELD_DTYPES:
+        raise MalformedCloudError(f"field {name!r} has unknown datatype {code}")
+    width, height = int(msg.width), int(msg.height)
+    point_step, row_step = int(msg.point_step), int(msg.row_step)
+    dtype = np.dtype((">" if bool(msg.is_bigendian) else "<") + POINTFIELD_DTYPES[code])
+    raw = _data_buffer(msg.data)
+    if width * height == 0:
+        return np.empty(0, dtype=dtype.newbyteorder("="))
+    if (offset < 0 or offset + dtype.itemsize > point_step or row_step < width * point_step
+            or raw.size < row_step * height):
+        raise MalformedCloudError(f"field {name!r} does not fit the cloud's data")
+    col = np.ndarray(shape=(height, width), dtype=dtype, buffer=raw, offset=offset,
+                     strides=(row_step, point_step))
+    return col.reshape(-1).astype(dtype.newbyteorder("="))
 
 
 def xyz_to_cloud(

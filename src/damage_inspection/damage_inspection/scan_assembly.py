@@ -26,6 +26,7 @@ from damage_inspection.cleaning import (
     clean_lines,
     select_rows,
 )
+from damage_inspection.registration import passes_from_stamps
 
 _BEFORE_STARTED = "lines arrived before a STARTED marker"
 
@@ -98,6 +99,9 @@ class AssembledScan:
     complete : bool
         True when an end marker said COMPLETED and every line it announced arrived readable.
     warnings : list of str
+    point_pass : (N,) uint16 or None
+        The pass of each point (:func:`registration.passes_from_stamps` on the lines' stamps),
+        or None when some readable line came without a stamp.
     """
 
     scan_id: str
@@ -110,6 +114,7 @@ class AssembledScan:
     line_stats: LineCleanStats
     complete: bool
     warnings: list[str] = field(default_factory=list)
+    point_pass: np.ndarray | None = None
 
     def removed_counts(self) -> dict[str, int]:
         """Points lost before whole-scan cleaning, by reason."""
@@ -147,6 +152,10 @@ class ScanAssembler:
         self._expected: tuple[int, int] | None = None
         self._ended_state: str | None = None
         self._implicit = False
+        # Stamp and surviving points of every readable line, for the pass of each point.
+        self._line_stamps: list[np.ndarray] = []
+        self._line_kept: list[np.ndarray] = []
+        self._stamps_missing = False
 
     # -- stream events --------------------------------------------------------------------
     @property
@@ -180,8 +189,10 @@ class ScanAssembler:
         self._reset()
         return previous
 
-    def add_line(self, points: np.ndarray, declared_points: int | None = None) -> LineCleanStats:
-        """One readable line: (N, 3) metres, in line order."""
+    def add_line(self, points: np.ndarray, declared_points: int | None = None,
+                 stamp_ns: int | None = None) -> LineCleanStats:
+        """One readable line: (N, 3) metres, in line order; ``stamp_ns`` its header stamp
+        (passes are told apart by the pauses between them)."""
         if not self.active:
             self.scan_id = "unnamed-scan"
             self._implicit = True
@@ -198,10 +209,34 @@ class ScanAssembler:
                                    kept=int(kept.shape[0]))
         self._stats = self._stats + stats
         self._store.append(kept)
+        self._note_stamps(None if stamp_ns is None else np.array([stamp_ns]),
+                          np.array([kept.shape[0]]))
         return stats
 
+    def _note_stamps(self, stamps_ns: np.ndarray | None, kept: np.ndarray) -> None:
+        if stamps_ns is None:
+            self._stamps_missing = True
+            return
+        stamps = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+        if stamps.size != kept.size:
+            raise ValueError(f"stamps_ns must have one stamp per line ({kept.size}), got "
+                             f"{stamps.size}")
+        self._line_stamps.append(stamps)
+        self._line_kept.append(np.asarray(kept, dtype=np.int64))
+
+    def _point_pass(self, n_points: int) -> np.ndarray | None:
+        """The pass of every surviving point, or None when a line had no stamp."""
+        if self._stamps_missing or not self._line_stamps:
+            return None
+        kept = np.concatenate(self._line_kept)
+        if int(kept.sum()) != n_points:  # cannot happen; never a wrong pass for a point
+            return None
+        passes = passes_from_stamps(np.concatenate(self._line_stamps))
+        return np.repeat(np.minimum(passes, np.iinfo(np.uint16).max).astype(np.uint16), kept)
+
     def add_lines(self, points: np.ndarray, line_starts: np.ndarray,
-                  declared_points: np.ndarray | None = None) -> LineBatchStats:
+                  declared_points: np.ndarray | None = None,
+                  stamps_ns: np.ndarray | None = None) -> LineBatchStats:
         """Readable lines that are all there at once (a bag): the account and the points are
         those of :meth:`add_line` on each line in turn.
 
@@ -210,12 +245,16 @@ class ScanAssembler:
         points : (N, 3) metres, the lines one after another, each in line order
         line_starts : (L,) int, where each line starts in ``points`` (the first at 0)
         declared_points : (L,) int, optional, each line message's ``width * height``
+        stamps_ns : (L,) int, optional, each line message's header stamp
         """
         starts = np.asarray(line_starts, dtype=np.int64).reshape(-1)
         if starts.size == 0:
             if points.shape[0]:
                 raise ValueError("line_starts is empty but points are not")
             return LineBatchStats.empty(np.zeros(0, dtype=np.int64))
+        if stamps_ns is not None and np.size(stamps_ns) != starts.size:
+            raise ValueError(f"stamps_ns must have one stamp per line ({starts.size}), got "
+                             f"{np.size(stamps_ns)}")
         if not self.active:
             self.scan_id = "unnamed-scan"
             self._implicit = True
@@ -234,6 +273,7 @@ class ScanAssembler:
             stats.non_finite[:] = lengths - stats.kept
         self._stats = self._stats + stats.total()
         self._store.append(select_rows(points, keep))
+        self._note_stamps(stamps_ns, stats.kept)
         return stats
 
     def add_malformed(self, reason: str, declared_points: int = 0) -> None:
@@ -302,6 +342,7 @@ class ScanAssembler:
             warnings.append(f"{self._malformed} malformed line messages skipped ({reasons})")
             complete = False
         points = self._store.take()
+        point_pass = self._point_pass(int(points.shape[0]))
         scan = AssembledScan(
             scan_id=scan_id,
             points=points,
@@ -313,6 +354,7 @@ class ScanAssembler:
             line_stats=self._stats,
             complete=complete,
             warnings=warnings,
+            point_pass=point_pass,
         )
         self.scan_id = None
         self._reset()

@@ -48,6 +48,7 @@ from damage_inspection.damage_shapes import (
     PitCluster,
     Scratch,
 )
+from damage_inspection.messages import stamp_to_ns
 from damage_inspection.pointcloud import MalformedCloudError, cloud_to_xyz
 from damage_inspection.pointfiles import group_into_lines, read_point_file
 from damage_inspection.scan_assembly import AssembledScan, ScanAssembler
@@ -508,6 +509,14 @@ class _Stream:
     synthesised: bool = False
 
 
+def _header_ns(msg: Any) -> int | None:
+    """The message's header stamp in ns (what the cleaner node reads), None if unreadable."""
+    try:
+        return stamp_to_ns(msg.header.stamp)
+    except (AttributeError, TypeError, ValueError):
+        return None
+
+
 def _declared(msg: Any) -> int:
     try:
         return max(int(msg.width) * int(msg.height), 0)
@@ -576,7 +585,8 @@ def _cloud_from_cdr(data: bytes) -> SimpleNamespace | None:
 def _events(path: Path, stream: _Stream, scan_id: str | None) -> Iterator[tuple]:
     """The scan events a cleaner would see when this bag is replayed.
 
-    Yields ``("start", scan_id)``, ``("line", points (N, 3) float32, declared, stamp_ns)``,
+    Yields ``("start", scan_id)``, ``("line", points (N, 3) float32, declared, stamp_ns,
+    header_stamp_ns)`` (the header's stamp None when unreadable),
     ``("malformed", reason, declared, stamp_ns)`` and ``("end", scan_id, state, lines_sent,
     points_sent)``. Raises BagError when the bag cannot be read at all.
     """
@@ -634,7 +644,7 @@ def _events(path: Path, stream: _Stream, scan_id: str | None) -> Iterator[tuple]
                 else:
                     points += declared
                     stream.frame_ids[str(msg.header.frame_id)] += 1
-                    yield ("line", xyz, declared, log_ns)
+                    yield ("line", xyz, declared, log_ns, _header_ns(msg))
                     continue
             declared = _declared(msg) if msg is not None else 0
             points += declared
@@ -814,27 +824,33 @@ class _LineBatch:
         self._n = 0
         self._starts: list[int] = []
         self._declared: list[int] = []
+        self._stamps: list[int | None] = []
 
-    def add(self, points: np.ndarray, declared: int) -> None:
+    def add(self, points: np.ndarray, declared: int, stamp_ns: int | None = None) -> None:
         k = int(points.shape[0])
         if self._n + k > self._buffer.shape[0] or points.dtype != np.float32:
             self.flush()
             if k > self._buffer.shape[0] or points.dtype != np.float32:
                 self.assembler.add_lines(points, np.zeros(1, dtype=np.int64),
-                                         np.array([declared]))
+                                         np.array([declared]),
+                                         None if stamp_ns is None else np.array([stamp_ns]))
                 return
         self._buffer[self._n:self._n + k] = points
         self._starts.append(self._n)
         self._declared.append(int(declared))
+        self._stamps.append(stamp_ns)
         self._n += k
 
     def flush(self) -> None:
         if self._starts:
+            stamps = (None if any(t is None for t in self._stamps)
+                      else np.array(self._stamps, dtype=np.int64))
             self.assembler.add_lines(self._buffer[:self._n], np.array(self._starts),
-                                     np.array(self._declared))
+                                     np.array(self._declared), stamps)
         self._n = 0
         self._starts.clear()
         self._declared.clear()
+        self._stamps.clear()
 
 
 def feed_bag_to_assembler(
@@ -882,7 +898,7 @@ def feed_bag_to_assembler(
     for ev in _events(path, stream, scan_id):
         kind = ev[0]
         if kind == "line":
-            pending.add(ev[1], ev[2])
+            pending.add(ev[1], ev[2], ev[4])
             first = ev[3] if first is None else first
             last = ev[3]
             continue

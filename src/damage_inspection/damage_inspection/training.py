@@ -293,11 +293,12 @@ def detect_simulated(sim: Any, params: Any) -> Any:
     assembler = ScanAssembler(clean_lines=True)
     scan_id = sim.truth.scan_id or "simulated"
     assembler.start(scan_id)
-    for line in sim.lines:
-        assembler.add_line(line)
+    for line, stamp in zip(sim.lines, sim.line_stamps_ns, strict=True):
+        assembler.add_line(line, stamp_ns=int(stamp))
     assembler.end(scan_id, "COMPLETED", len(sim.lines), sim.n_points)
     scan = assembler.finish()
-    return detect_points(scan.points, params, scan_id=scan.scan_id, warnings=scan.warnings)
+    return detect_points(scan.points, params, scan_id=scan.scan_id, warnings=scan.warnings,
+                         point_pass=scan.point_pass)
 
 
 def generate_scan(seed: int, spec: DataSpec | None = None) -> dict[str, Any] | None:

@@ -21,9 +21,10 @@ import numpy as np
 from rclpy.node import Node
 
 from damage_inspection.cleaning import CleanResult
-from damage_inspection.messages import header
+from damage_inspection.messages import header, stamp_to_ns
 from damage_inspection.pipeline import clean_stage, table_band
 from damage_inspection.pointcloud import MalformedCloudError, cloud_to_xyz, xyz_to_cloud
+from damage_inspection.registration import PASS_FIELD
 from damage_inspection.ros.node_main import run_node, stage_failure
 from damage_inspection.ros.params import declare, declare_detect_params
 from damage_inspection.ros.qos import (
@@ -98,11 +99,13 @@ class Cleaner(Node):
             self._malformed_logged[reason] += 1
             return
         self._frame_id = msg.header.frame_id or self._frame_id
+        # The scanner's stamp of the line: the pauses between passes are read from it.
+        stamp_ns = stamp_to_ns(msg.header.stamp)
         if points.shape[0] == 0:
             self._flush_lines()
-            self.assembler.add_line(points, declared)
+            self.assembler.add_line(points, declared, stamp_ns)
         else:
-            self._pending.append((points, declared))
+            self._pending.append((points, declared, stamp_ns))
         # Lines are cleaned a batch at a time (half the CPU of one at a time at 10x the RS4's
         # rate, so the cleaner keeps up with the stream); one at a time once the end marker
         # is in and the last lines are awaited.
@@ -124,10 +127,11 @@ class Cleaner(Node):
         if len(pending) == 1:
             self.assembler.add_line(*pending[0])
             return
-        sizes = np.array([p.shape[0] for p, _ in pending])
-        self.assembler.add_lines(np.concatenate([p for p, _ in pending]),
+        sizes = np.array([p.shape[0] for p, _, _ in pending])
+        self.assembler.add_lines(np.concatenate([p for p, _, _ in pending]),
                                  np.cumsum(sizes) - sizes,
-                                 np.array([d for _, d in pending]))
+                                 np.array([d for _, d, _ in pending]),
+                                 np.array([t for _, _, t in pending], dtype=np.int64))
 
     def _on_status(self, msg: Any) -> None:
         self._last_event = time.monotonic()
@@ -202,7 +206,8 @@ class Cleaner(Node):
 
         warnings = list(scan.warnings)
         try:
-            cleaned = clean_stage(scan.points, self.params, on_sample=send_sample)
+            cleaned = clean_stage(scan.points, self.params, on_sample=send_sample,
+                                  point_pass=scan.point_pass)
         except Exception as exc:  # noqa: BLE001 - one bad scan must not stop the node
             warnings.append(stage_failure(self, "cleaning", exc))
             cleaned = CleanResult(points=scan.points[:0], input_count=int(scan.points.shape[0]))
@@ -216,7 +221,10 @@ class Cleaner(Node):
         msg = CleanedScan(
             header=header(self._frame_id, stamp_ns),
             scan_id=scan.scan_id,
-            cloud=xyz_to_cloud(cleaned.points, self._frame_id, stamp_ns),
+            # Each point's pass travels with it, for the slicer's per-pass registration.
+            cloud=xyz_to_cloud(cleaned.points, self._frame_id, stamp_ns, None
+                               if cleaned.point_pass is None
+                               else {PASS_FIELD: cleaned.point_pass.astype(np.uint16)}),
             complete=scan.complete,
             lines_expected=scan.lines_expected if scan.lines_expected is not None else 0,
             lines_received=scan.lines_received,

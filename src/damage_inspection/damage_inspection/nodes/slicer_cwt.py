@@ -18,7 +18,8 @@ from rclpy.node import Node
 
 from damage_inspection.messages import estimate_from_msg, header, part_to_msg, table_from_msg
 from damage_inspection.pipeline import part_estimate, seat_stage, slice_stage
-from damage_inspection.pointcloud import cloud_to_xyz
+from damage_inspection.pointcloud import cloud_field, cloud_to_xyz
+from damage_inspection.registration import PASS_FIELD
 from damage_inspection.ros.node_main import HistoryFilter, run_node, stage_failure
 from damage_inspection.ros.params import declare, declare_detect_params
 from damage_inspection.ros.qos import STAGE, TOPIC_CLEANED, TOPIC_PART, TOPIC_SLICES
@@ -47,11 +48,13 @@ class SlicerCwt(Node):
             return
         # Read the cloud now, not once the nominal has come; a failure is reported with the
         # scan.
+        point_pass = None
         try:
             points: Any = cloud_to_xyz(msg.cloud)[0]
+            point_pass = cloud_field(msg.cloud, PASS_FIELD)
         except Exception as exc:  # noqa: BLE001 - reported in _on_pair, as any slicing failure
             points = exc
-        self._joiner.add_first(msg.scan_id, (msg, points))
+        self._joiner.add_first(msg.scan_id, (msg, points, point_pass))
 
     def _on_part(self, msg: Any) -> None:
         if not self._history.is_history(msg):
@@ -60,10 +63,10 @@ class SlicerCwt(Node):
     def _dropped(self, scan_id: str) -> None:
         self.get_logger().warning(f"scan {scan_id!r}: gave up waiting for its other half")
 
-    def _on_pair(self, cleaned: tuple[Any, Any], msg: Any) -> None:
+    def _on_pair(self, cleaned: tuple[Any, Any, Any], msg: Any) -> None:
         from damage_inspection_msgs.msg import SliceProfiles
 
-        cleaned_msg, points = cleaned
+        cleaned_msg, points, point_pass = cleaned
         t0 = time.perf_counter()
         # The cleaner's account and warnings, then the fitter's own.
         warnings = list(cleaned_msg.warnings) + list(msg.warnings)
@@ -87,9 +90,15 @@ class SlicerCwt(Node):
                 t0 = time.perf_counter()
                 if fit:
                     warnings += fit.warnings
-                    stage = slice_stage(points, part, params, cylindrical)
+                    stage = slice_stage(points, part, params, cylindrical, point_pass)
                     del cylindrical
                     warnings += stage.warnings
+                    registered = stage.registration
+                    if registered is not None and registered.registered:
+                        self.get_logger().info(
+                            f"scan {msg.scan_id!r}: {registered.registered} passes registered "
+                            f"to the cylinder, largest correction "
+                            f"{1e3 * float(registered.max_offset.max()):.3f} mm")
                     fields = dmap_to_fields(stage.dmap, stage.features)
                 else:
                     warnings.append(f"no cylinder found: {fit.reason}")

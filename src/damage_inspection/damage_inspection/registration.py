@@ -1,0 +1,215 @@
+"""Per-pass registration against the fitted cylinder (ROS-free, numpy in, numpy out).
+
+An articulated arm places each pass of the scanner with its own small rigid error (the arm's
+volumetric error, about 0.040 mm for the RS4 on a ROMER arm): the passes of one scan disagree
+by tens of micrometres where they overlap, and each pass sits a little off the nominal
+cylinder in a pattern that spans its whole arc. Those offsets are regions of the same depth,
+size and shape as shallow damage. Each pass is therefore registered to the cylinder fitted to
+the whole scan before the deviation map is built.
+
+Passes are told apart by the operator's pauses: a gap between consecutive laser lines much
+longer than the line period (:func:`passes_from_stamps`). A rigid motion of a pass moves its
+points radially by (to first order in the small rotation)
+
+    delta(phi, z) = (a + b zeta) cos(phi) + (c + d zeta) sin(phi),
+
+with ``phi`` the point's angle about the axis and ``zeta`` its normalised axial position: a
+translation perpendicular to the axis (``a``, ``c``) and a rotation about an axis
+perpendicular to it (``b``, ``d``). The two other rigid motions, along and about the axis,
+move a cylinder onto itself and cannot be seen (they shift damage by tens of micrometres, less
+than a slice). The four coefficients are fitted robustly (Tukey biweight, so that damage does
+not pull them) to the pass's radial residuals and subtracted.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: A new pass starts where consecutive lines are further apart in time than this many line
+#: periods (median spacing of the stamps) and at least :data:`MIN_PASS_GAP_S`.
+PASS_GAP_PERIODS = 20.0
+MIN_PASS_GAP_S = 0.2
+#: Passes with fewer points, or seeing less arc than this, are left as they are.
+MIN_PASS_POINTS = 2000
+MIN_PASS_ARC = math.radians(20.0)
+#: Points per pass the coefficients are fitted on (a stride; more changes nothing).
+FIT_POINTS = 40_000
+#: Corrections larger than this are reported (a pass this far off is a fault, not arm error).
+LARGE_OFFSET = 2e-4
+_TUKEY_C = 4.685
+_ITERATIONS = 8
+#: Pass index of points whose pass is not known (they are not moved).
+UNKNOWN_PASS = -1
+#: The field of the cleaned PointCloud2 (cleaner -> slicer) that carries each point's pass.
+PASS_FIELD = "pass"
+
+
+@dataclass
+class PassRegistration:
+    """What :func:`register_passes` did.
+
+    ``coefficients`` (P, 4): ``a, b, c, d`` of each pass in metres (NaN: pass left alone);
+    ``max_offset`` (P,): the largest radial correction of the pass's points, metres;
+    ``points`` (P,): points per pass; ``warnings``: passes left alone or corrected by much.
+    """
+
+    coefficients: np.ndarray
+    max_offset: np.ndarray
+    points: np.ndarray
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def registered(self) -> int:
+        """How many passes were moved."""
+        return int(np.count_nonzero(np.isfinite(self.coefficients[:, 0])))
+
+
+def passes_from_stamps(stamps_ns: np.ndarray, gap_periods: float = PASS_GAP_PERIODS,
+                       min_gap_s: float = MIN_PASS_GAP_S) -> np.ndarray:
+    """Pass index of every line from the lines' time stamps.
+
+    Parameters
+    ----------
+    stamps_ns : (L,) int64
+        Stamp of each line in scan order, nanoseconds.
+    gap_periods, min_gap_s : float
+        A pass ends where the next line comes more than ``max(min_gap_s, gap_periods *
+        median line period)`` later (or earlier: a clock that jumps back also breaks a pass).
+
+    Returns
+    -------
+    (L,) int32, 0 for the first pass. All zeros when the stamps say nothing (fewer than three
+    lines, or all equal).
+    """
+    stamps = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+    out = np.zeros(stamps.size, dtype=np.int32)
+    if stamps.size < 3:
+        return out
+    step = np.diff(stamps)
+    forward = step[step > 0]
+    if forward.size == 0:
+        return out
+    gap = max(min_gap_s * 1e9, gap_periods * float(np.median(forward)))
+    breaks = (step > gap) | (step < 0)
+    out[1:] = np.cumsum(breaks)
+    return out
+
+
+def _tukey_fit(design: np.ndarray, residual: np.ndarray) -> np.ndarray | None:
+    """Biweight regression of ``residual`` on ``design`` (IRLS from zero); None if singular."""
+    coef = np.zeros(design.shape[1])
+    weights = np.ones(residual.size)
+    for _ in range(_ITERATIONS):
+        r = residual - design @ coef
+        scale = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+        if not scale > 0:
+            break
+        u = r / (_TUKEY_C * scale)
+        weights = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+        if np.count_nonzero(weights) < 4 * design.shape[1]:
+            return None
+        wd = design * weights[:, None]
+        normal = wd.T @ design
+        # A whisker of ridge keeps a pass that sees little arc (tangential shift barely seen)
+        # solvable; it moves the fitted offsets by far less than a nanometre.
+        normal += np.eye(design.shape[1]) * 1e-9 * np.trace(normal)
+        try:
+            new = np.linalg.solve(normal, wd.T @ residual)
+        except np.linalg.LinAlgError:
+            return None
+        if np.max(np.abs(new - coef)) < 1e-8:
+            coef = new
+            break
+        coef = new
+    return coef
+
+
+def _arc(angle: np.ndarray) -> float:
+    """Angular extent covered by ``angle`` (radians, 1-degree bins): the full turn less the
+    widest gap between seen bins."""
+    seen = np.unique((np.mod(angle, 2.0 * math.pi) * (180.0 / math.pi)).astype(np.int64) % 360)
+    if seen.size == 0:
+        return 0.0
+    gaps = np.diff(np.append(seen, seen[0] + 360)) - 1
+    return math.radians(360 - int(gaps.max()))
+
+
+def register_passes(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radius: float,
+                    pass_index: np.ndarray, z_range: tuple[float, float] | None = None,
+                    inlier_band: float | None = None) -> PassRegistration:
+    """Move every pass onto the nominal cylinder: ``rho`` is corrected in place.
+
+    Parameters
+    ----------
+    z, angle, rho : (N,) arrays
+        Part-frame cylindrical coordinates of the cleaned points (metres, radians).
+    radius : float
+        Nominal radius, metres.
+    pass_index : (N,) integer array
+        Pass of each point; :data:`UNKNOWN_PASS` (or any negative value) is not moved.
+    z_range : (lo, hi) or None
+        The lateral surface's axial extent: only points inside it fit the coefficients (end
+        faces are not the cylinder), and ``zeta`` is normalised over it. None: all points.
+    inlier_band : float or None
+        Points further than this from the nominal radius (after the coarse offset) are left
+        out of the fit (end faces, deep damage). None: 1 mm or a tenth of the radius.
+
+    Returns
+    -------
+    PassRegistration
+    """
+    pass_index = np.asarray(pass_index).reshape(-1)
+    n_pass = int(pass_index.max()) + 1 if pass_index.size and pass_index.max() >= 0 else 0
+    coefficients = np.full((n_pass, 4), np.nan)
+    max_offset = np.zeros(n_pass)
+    counts = np.bincount(pass_index[pass_index >= 0], minlength=n_pass) if n_pass else \
+        np.zeros(0, np.int64)
+    result = PassRegistration(coefficients, max_offset, counts.astype(np.int64))
+    if n_pass < 2:
+        return result
+    lo, hi = z_range if z_range is not None else (float(np.nanmin(z)), float(np.nanmax(z)))
+    mid, half = 0.5 * (lo + hi), max(0.5 * (hi - lo), 1e-6)
+    band = inlier_band if inlier_band is not None else min(1e-3, 0.1 * radius)
+    order = np.argsort(pass_index, kind="stable")
+    starts = np.searchsorted(pass_index[order], np.arange(n_pass + 1))
+    skipped = []
+    for k in range(n_pass):
+        rows = order[starts[k]:starts[k + 1]]
+        if rows.size < MIN_PASS_POINTS:
+            skipped.append(f"{k} ({rows.size} points)")
+            continue
+        step = max(1, rows.size // FIT_POINTS)
+        sample = rows[::step]
+        zs = z[sample].astype(np.float64)
+        ok = np.isfinite(zs) & (zs >= lo) & (zs <= hi)
+        r = rho[sample].astype(np.float64) - radius
+        ok &= np.isfinite(r) & (np.abs(r) < band)
+        if np.count_nonzero(ok) < MIN_PASS_POINTS // 4 or _arc(angle[sample][ok]) < MIN_PASS_ARC:
+            skipped.append(f"{k} (too little of the surface)")
+            continue
+        phi = angle[sample][ok].astype(np.float64)
+        zeta = (zs[ok] - mid) / half
+        c, s = np.cos(phi), np.sin(phi)
+        coef = _tukey_fit(np.stack([c, zeta * c, s, zeta * s], axis=1), r[ok])
+        if coef is None:
+            skipped.append(f"{k} (no robust fit)")
+            continue
+        phi_all = angle[rows].astype(np.float64)
+        zeta_all = (z[rows].astype(np.float64) - mid) / half
+        delta = ((coef[0] + coef[1] * zeta_all) * np.cos(phi_all)
+                 + (coef[2] + coef[3] * zeta_all) * np.sin(phi_all))
+        rho[rows] -= delta.astype(rho.dtype)
+        coefficients[k] = coef
+        max_offset[k] = float(np.max(np.abs(delta))) if delta.size else 0.0
+    if skipped:
+        result.warnings.append("passes not registered to the cylinder: " + ", ".join(skipped))
+    large = np.flatnonzero(max_offset > LARGE_OFFSET)
+    if large.size:
+        result.warnings.append(
+            "passes far off the cylinder, moved back: " + ", ".join(
+                f"{k} by {1e3 * max_offset[k]:.3f} mm" for k in large)
+            + " (more than the arm's error: check the arm's registration)")
+    return result

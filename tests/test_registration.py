@@ -1,0 +1,250 @@
+"""Per-pass registration: passes told apart by their pauses, each moved onto the cylinder."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from damage_inspection.cleaning import CleanParams, clean_scan
+from damage_inspection.pointcloud import cloud_field, xyz_to_cloud
+from damage_inspection.registration import (
+    LARGE_OFFSET,
+    MIN_PASS_POINTS,
+    PASS_FIELD,
+    passes_from_stamps,
+    register_passes,
+)
+from damage_inspection.scan_assembly import ScanAssembler
+
+RADIUS, LENGTH = 0.012, 0.04
+
+
+def test_pauses_between_lines_start_new_passes() -> None:
+    period = 10_000_000  # 100 lines/s
+    stamps = np.concatenate([np.arange(50) * period, 50 * period + 1_500_000_000
+                             + np.arange(30) * period])
+    stamps = np.concatenate([stamps, stamps[-1] + 2_000_000_000 + np.arange(20) * period])
+    passes = passes_from_stamps(stamps)
+    assert passes.tolist() == [0] * 50 + [1] * 30 + [2] * 20
+
+
+def test_an_uneven_hand_held_rate_is_not_a_pause() -> None:
+    rng = np.random.default_rng(0)
+    steps = rng.uniform(5e6, 15e6, 500).astype(np.int64)  # 5-15 ms between lines
+    assert passes_from_stamps(np.cumsum(steps)).max() == 0
+
+
+@pytest.mark.parametrize("stamps", [[], [5], [0, 10], [7, 7, 7, 7]])
+def test_stamps_that_say_nothing_give_one_pass(stamps: list[int]) -> None:
+    out = passes_from_stamps(np.array(stamps, dtype=np.int64))
+    assert out.shape == (len(stamps),) and not out.any()
+
+
+def test_a_clock_that_jumps_back_starts_a_new_pass() -> None:
+    stamps = np.array([0, 10, 20, 30, 5, 15, 25], dtype=np.int64) * 1_000_000
+    assert passes_from_stamps(stamps).tolist() == [0, 0, 0, 0, 1, 1, 1]
+
+
+def _passes(offsets: list[tuple[float, float, float, float]], noise: float = 5e-6,
+            n: int = 20_000, seed: int = 0) -> tuple[np.ndarray, ...]:
+    """Cylindrical coordinates of passes, each seeing 160 degrees, moved rigidly.
+
+    ``offsets``: per pass ``(a, b, c, d)`` of ``delta = (a + b zeta) cos + (c + d zeta) sin``.
+    """
+    rng = np.random.default_rng(seed)
+    zs, angs, rhos, ids = [], [], [], []
+    for k, (a, b, c, d) in enumerate(offsets):
+        centre = 2.0 * math.pi * k / len(offsets)
+        ang = np.mod(centre + rng.uniform(-1.4, 1.4, n), 2.0 * math.pi)
+        z = rng.uniform(0.0, LENGTH, n)
+        zeta = (z - 0.5 * LENGTH) / (0.5 * LENGTH)
+        delta = (a + b * zeta) * np.cos(ang) + (c + d * zeta) * np.sin(ang)
+        zs.append(z)
+        angs.append(ang)
+        rhos.append(RADIUS + delta + rng.normal(0.0, noise, n))
+        ids.append(np.full(n, k))
+    return (np.concatenate(zs), np.concatenate(angs), np.concatenate(rhos),
+            np.concatenate(ids))
+
+
+OFFSETS = [(2e-5, -1e-5, 1.5e-5, 5e-6), (-3e-5, 8e-6, 1e-5, -1e-5), (1e-5, 0.0, -2.5e-5, 1e-5)]
+
+
+def test_each_pass_is_moved_back_onto_the_cylinder() -> None:
+    z, ang, rho, ids = _passes(OFFSETS)
+    before = float(np.std(rho - RADIUS))
+    reg = register_passes(z, ang, rho, RADIUS, ids, (0.0, LENGTH))
+    assert reg.registered == 3 and reg.warnings == []
+    np.testing.assert_allclose(reg.coefficients, np.array(OFFSETS), atol=1e-6)
+    after = float(np.std(rho - RADIUS))
+    assert before > 3 * after and after == pytest.approx(5e-6, rel=0.05)
+    assert reg.points.tolist() == [20_000] * 3
+
+
+def test_a_dent_does_not_pull_its_pass_and_keeps_its_depth() -> None:
+    z, ang, rho, ids = _passes(OFFSETS)
+    # A 0.2 mm deep dent over a fifth of pass 0's arc and a quarter of the length.
+    in_dent = (ids == 0) & (np.abs(ang - 0.3) < 0.3) & (np.abs(z - 0.02) < 0.005)
+    rho[in_dent] -= 2e-4
+    reg = register_passes(z, ang, rho, RADIUS, ids, (0.0, LENGTH))
+    np.testing.assert_allclose(reg.coefficients, np.array(OFFSETS), atol=2e-6)
+    assert np.median(RADIUS - rho[in_dent]) == pytest.approx(2e-4, abs=3e-6)
+
+
+def test_one_pass_or_unknown_passes_are_left_alone() -> None:
+    z, ang, rho, ids = _passes(OFFSETS[:1])
+    kept = rho.copy()
+    assert register_passes(z, ang, rho, RADIUS, ids).registered == 0
+    np.testing.assert_array_equal(rho, kept)
+    z, ang, rho, ids = _passes(OFFSETS)
+    kept = rho.copy()
+    reg = register_passes(z, ang, rho, RADIUS, np.full(ids.size, -1))
+    assert reg.registered == 0
+    np.testing.assert_array_equal(rho, kept)
+
+
+def test_a_pass_too_small_to_fit_is_left_alone_and_said() -> None:
+    z, ang, rho, ids = _passes(OFFSETS)
+    small = np.flatnonzero(ids == 2)[MIN_PASS_POINTS // 2:]
+    keep = np.ones(ids.size, bool)
+    keep[small] = False
+    z, ang, rho, ids = z[keep], ang[keep], rho[keep], ids[keep]
+    untouched = rho[ids == 2].copy()
+    reg = register_passes(z, ang, rho, RADIUS, ids, (0.0, LENGTH))
+    assert reg.registered == 2 and np.isnan(reg.coefficients[2]).all()
+    np.testing.assert_array_equal(rho[ids == 2], untouched)
+    assert any("passes not registered" in w and "2 (" in w for w in reg.warnings)
+
+
+def test_a_pass_far_off_is_moved_back_and_said() -> None:
+    far = [(3e-4, 0.0, 0.0, 0.0)] + OFFSETS[1:]
+    z, ang, rho, ids = _passes(far)
+    reg = register_passes(z, ang, rho, RADIUS, ids, (0.0, LENGTH))
+    assert reg.max_offset[0] > LARGE_OFFSET
+    assert any("far off the cylinder" in w and "0 by 0.3" in w for w in reg.warnings)
+    assert float(np.std(rho - RADIUS)) < 6e-6
+
+
+def _line(n: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    x = np.arange(n) * 1e-4
+    return np.stack([x, np.zeros(n), 0.165 + rng.normal(0, 5e-6, n)], axis=1).astype(np.float32)
+
+
+def test_the_assembler_gives_every_surviving_point_its_pass() -> None:
+    period = 10_000_000
+    stamps = [i * period for i in range(6)] + [2_000_000_000 + i * period for i in range(6)]
+    lines = [_line(100 + i, i) for i in range(12)]
+    lines[3][40] = np.nan  # dropped, and its pass entry with it
+    one, batch = ScanAssembler(), ScanAssembler()
+    for asm in (one, batch):
+        asm.start("s")
+    for pts, t in zip(lines, stamps, strict=True):
+        one.add_line(pts, stamp_ns=t)
+    sizes = np.array([p.shape[0] for p in lines])
+    batch.add_lines(np.concatenate(lines), np.cumsum(sizes) - sizes, None,
+                    np.array(stamps, dtype=np.int64))
+    for asm in (one, batch):
+        asm.end("s", "COMPLETED", 12, int(sizes.sum()))
+    a, b = one.finish(), batch.finish()
+    np.testing.assert_array_equal(a.point_pass, b.point_pass)
+    expected = np.repeat([0] * 6 + [1] * 6, sizes)
+    expected = np.delete(expected, sizes[:3].sum() + 40)
+    np.testing.assert_array_equal(a.point_pass, expected)
+    assert a.point_pass.shape[0] == a.points.shape[0]
+
+
+def test_a_line_without_a_stamp_leaves_the_passes_unknown() -> None:
+    asm = ScanAssembler()
+    asm.start("s")
+    asm.add_line(_line(100, 0), stamp_ns=0)
+    asm.add_line(_line(100, 1))
+    asm.end("s", "COMPLETED", 2, 200)
+    assert asm.finish().point_pass is None
+
+
+def test_a_stamp_count_that_is_not_the_line_count_is_refused() -> None:
+    asm = ScanAssembler()
+    asm.start("s")
+    with pytest.raises(ValueError, match="one stamp per line"):
+        asm.add_lines(np.zeros((10, 3), np.float32), np.array([0, 5]), None, np.array([1]))
+
+
+def test_cleaning_keeps_each_points_pass_with_it() -> None:
+    rng = np.random.default_rng(3)
+    pts = rng.normal(0.0, 0.01, (5000, 3))
+    pts[::50] = np.nan
+    ids = np.arange(5000) % 7
+    tagged = pts.copy()
+    tagged[:, 0] = np.where(np.isfinite(pts[:, 0]), ids, np.nan)  # the id in x, to check
+    res = clean_scan(tagged, CleanParams(find_table=False, outliers=False), point_pass=ids)
+    np.testing.assert_array_equal(res.point_pass, res.points[:, 0].astype(int))
+    with pytest.raises(ValueError, match="one value per point"):
+        clean_scan(pts, point_pass=ids[:10])
+
+
+def test_decimation_merges_passes_and_says_so() -> None:
+    rng = np.random.default_rng(4)
+    pts = rng.normal(0.0, 0.002, (4000, 3))
+    res = clean_scan(pts, CleanParams(find_table=False, outliers=False, decimate_voxel=1e-3),
+                     point_pass=np.arange(4000) % 2)
+    assert res.point_pass is None
+    assert any("decimation merges" in w for w in res.warnings)
+
+
+def test_the_pass_field_travels_in_the_cleaned_cloud() -> None:
+    pytest.importorskip("sensor_msgs.msg")
+    pts = np.random.default_rng(5).normal(size=(300, 3)).astype(np.float32)
+    ids = (np.arange(300) // 100).astype(np.uint16)
+    msg = xyz_to_cloud(pts, "aacmm_base", 0, {PASS_FIELD: ids})
+    got = cloud_field(msg, PASS_FIELD)
+    assert got.dtype == np.uint16
+    np.testing.assert_array_equal(got, ids)
+    assert cloud_field(xyz_to_cloud(pts, "aacmm_base", 0), PASS_FIELD) is None
+
+
+def test_a_bag_s_passes_come_from_its_line_stamps_and_are_registered() -> None:
+    from pathlib import Path
+
+    from damage_inspection.detect_file import detect_input
+    from damage_inspection.pipeline import DetectParams
+    from damage_inspection.scan_bags import feed_bag_to_assembler
+
+    bag = Path(__file__).resolve().parent.parent / "bags" / "validation_part.mcap"
+    scan, _ = feed_bag_to_assembler(bag)
+    assert scan.point_pass is not None and scan.point_pass.shape == (scan.points.shape[0],)
+    n_pass = int(scan.point_pass.max()) + 1
+    assert n_pass >= 2
+    result = detect_input(bag, DetectParams(detector="threshold"))
+    assert result.slices.registration.registered == n_pass
+    off = detect_input(bag, DetectParams(detector="threshold", register_passes=False))
+    assert off.slices.registration is None
+
+
+def test_registration_takes_the_arm_s_error_out_of_the_map() -> None:
+    from damage_inspection.damage_shapes import make_damage
+    from damage_inspection.pipeline import DetectParams
+    from damage_inspection.simulator import PartSpec, ScanSpec, simulate_scan
+    from damage_inspection.training import detect_simulated
+
+    part = PartSpec(radius=0.015, length=0.03, damages=[
+        make_damage("dent", z_center=0.015, angle_center=1.0, width=4e-3, height=4e-3,
+                    depth=6e-5)])
+    sim = simulate_scan(part, scan=ScanSpec(target_points=400_000, noise_sigma=5e-6,
+                                            registration_sigma=3e-5), rng=7)
+    maps = {}
+    for on in (False, True):
+        res = detect_simulated(sim, DetectParams(detector="threshold", register_passes=on))
+        maps[on] = res.slices.dmap
+    assert res.slices.registration.registered == 4
+    # Away from the dent the map is intact surface: its spread is the arm's error plus noise
+    # without registration, close to the noise with it.
+    away = np.abs(maps[True].z_centers - 0.015)[:, None] > 4e-3
+    spread = {on: float(np.nanstd(np.where(away, m.deviation, np.nan)))
+              for on, m in maps.items()}
+    assert spread[True] < 0.6 * spread[False], spread
+    # The dent keeps its depth (within the report's tolerance, 15 um + 10 %).
+    near = np.abs(maps[True].z_centers - 0.015) < 5e-4
+    assert -float(np.nanmin(maps[True].deviation[near])) == pytest.approx(6e-5, abs=21e-6)
