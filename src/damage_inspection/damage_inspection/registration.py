@@ -36,7 +36,7 @@ MIN_PASS_GAP_S = 0.2
 MIN_PASS_POINTS = 2000
 MIN_PASS_ARC = math.radians(20.0)
 #: Points per pass the coefficients are fitted on (a stride; more changes nothing).
-FIT_POINTS = 40_000
+FIT_POINTS = 20_000
 #: Corrections larger than this are reported (a pass this far off is a fault, not arm error).
 LARGE_OFFSET = 2e-4
 _TUKEY_C = 4.685
@@ -173,11 +173,16 @@ def register_passes(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radius: f
     lo, hi = z_range if z_range is not None else (float(np.nanmin(z)), float(np.nanmax(z)))
     mid, half = 0.5 * (lo + hi), max(0.5 * (hi - lo), 1e-6)
     band = inlier_band if inlier_band is not None else min(1e-3, 0.1 * radius)
-    order = np.argsort(pass_index, kind="stable")
-    starts = np.searchsorted(pass_index[order], np.arange(n_pass + 1))
+    # Lines arrive pass after pass and the cleaning keeps their order: each pass is then one
+    # slice of the arrays, with no gather.
+    in_order = bool(np.all(pass_index[1:] >= pass_index[:-1]))
+    order = None if in_order else np.argsort(pass_index, kind="stable")
+    starts = np.searchsorted(pass_index if in_order else pass_index[order],
+                             np.arange(n_pass + 1))
     skipped = []
     for k in range(n_pass):
-        rows = order[starts[k]:starts[k + 1]]
+        rows = (np.arange(starts[k], starts[k + 1]) if order is None
+                else order[starts[k]:starts[k + 1]])
         if rows.size < MIN_PASS_POINTS:
             skipped.append(f"{k} ({rows.size} points)")
             continue
@@ -197,11 +202,15 @@ def register_passes(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radius: f
         if coef is None:
             skipped.append(f"{k} (no robust fit)")
             continue
-        phi_all = angle[rows].astype(np.float64)
-        zeta_all = (z[rows].astype(np.float64) - mid) / half
-        delta = ((coef[0] + coef[1] * zeta_all) * np.cos(phi_all)
-                 + (coef[2] + coef[3] * zeta_all) * np.sin(phi_all))
-        rho[rows] -= delta.astype(rho.dtype)
+        # In the coordinates' own precision (float32 for a scan: nm of round-off on a
+        # correction of tens of um, half the time).
+        sel = slice(starts[k], starts[k + 1]) if order is None else rows
+        ft = rho.dtype.type
+        phi_all = angle[sel].astype(rho.dtype, copy=False)
+        zeta_all = (z[sel].astype(rho.dtype) - ft(mid)) * ft(1.0 / half)
+        delta = np.cos(phi_all) * (ft(coef[0]) + ft(coef[1]) * zeta_all)
+        delta += np.sin(phi_all) * (ft(coef[2]) + ft(coef[3]) * zeta_all)
+        rho[sel] -= delta
         coefficients[k] = coef
         max_offset[k] = float(np.max(np.abs(delta))) if delta.size else 0.0
     if skipped:
