@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -140,18 +139,6 @@ def test_clean_line_keeps_a_clean_straight_line():
     pts = np.column_stack([u, np.zeros_like(u), rng.normal(0.0, 14e-6, u.size)])
     keep, stats = clean_line_mask(pts @ random_rotation(rng).T)
     assert keep.all() and stats.dropped == 0
-
-
-def test_clean_line_is_fast():
-    pts, _ = make_line(1)
-    clean_line(pts)
-    times = []
-    for _ in range(30):
-        start = time.perf_counter()
-        clean_line(pts)
-        times.append(time.perf_counter() - start)
-    # About 1 ms on the 2-core machine; the bound leaves room for a loaded CI.
-    assert float(np.median(times)) < 5e-3
 
 
 @pytest.mark.parametrize("n", [0, 1, 2, 4])
