@@ -186,9 +186,13 @@ def test_detect_simulated_cleans_line_by_line():
     sim = _one_dent_scan(90.0, target_points=60_000)
     params = DetectParams(detector="threshold", seed=1)
     by_line = training.detect_simulated(sim, params)
-    kept = np.concatenate([clean_line(line)[0] for line in sim.lines])
+    kept_lines = [clean_line(line)[0] for line in sim.lines]
+    kept = np.concatenate(kept_lines)
     assert kept.shape[0] < sim.n_points  # the line stage removes something on this scan
-    by_hand = detect_points(kept, params)
+    # The passes the stamps tell apart are the simulator's.
+    passes = np.repeat(sim.line_pass, [k.shape[0] for k in kept_lines])
+    by_hand = detect_points(kept, params, point_pass=passes)
+    assert by_line.slices.registration.registered == sim.line_pass.max() + 1
     assert len(by_line.report.ranges) == 1
     assert [(r.z_start, r.z_end, r.angle_start, r.max_depth) for r in by_line.report.ranges] == \
         [(r.z_start, r.z_end, r.angle_start, r.max_depth) for r in by_hand.report.ranges]
