@@ -61,8 +61,11 @@ _TWO_PI = 2.0 * math.pi
 
 #: Damaged slices this close to a region's slices are its boundary, not a damage of their own.
 EDGE_SLICES = 3
-#: Least core level inside the damaged slices, metres (see ``extract_ranges``).
-INSIDE_MIN_TOLERANCE = 60e-6
+#: Least core level inside the damaged slices, metres (see ``extract_ranges``). 60 um before
+#: the passes were registered to the cylinder (``registration``); their offsets then made
+#: regions of 30-60 um on intact surface (a 30 um floor gave 50 false ranges on 120 scans, now
+#: none more than at 60 um).
+INSIDE_MIN_TOLERANCE = 30e-6
 #: A damaged run with no region under it is reported only if its largest deviation is at least
 #: this many map sigmas (the largest of a few hundred noise bins is about 3.5 sigma).
 FALLBACK_MIN_SIGMA = 5.0
