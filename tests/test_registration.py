@@ -248,3 +248,27 @@ def test_registration_takes_the_arm_s_error_out_of_the_map() -> None:
     # The dent keeps its depth (within the report's tolerance, 15 um + 10 %).
     near = np.abs(maps[True].z_centers - 0.015) < 5e-4
     assert -float(np.nanmin(maps[True].deviation[near])) == pytest.approx(6e-5, abs=21e-6)
+
+
+@pytest.mark.parametrize(("share", "depth"), [(0.3, 3e-5), (0.3, 1e-4), (0.5, 3e-5), (0.5, 1e-4)])
+def test_a_flat_along_the_whole_part_is_not_taken_for_a_pass_offset(share: float,
+                                                                     depth: float) -> None:
+    # A flat (a D-shaft's, or wear) along the whole length over a third or half of pass 0's
+    # arc: a shift of the pass would explain much of it. The consensus start and the noise
+    # scale keep it out of the fit, so it keeps its depth.
+    z, ang, rho, ids = _passes(OFFSETS)
+    on_flat = (ids == 0) & (np.angle(np.exp(1j * ang)) > 1.4 - 2.8 * share)
+    rho[on_flat] -= depth
+    reg = register_passes(z, ang, rho, RADIUS, ids, (0.0, LENGTH))
+    np.testing.assert_allclose(reg.coefficients, np.array(OFFSETS), atol=3e-6)
+    assert np.median(RADIUS - rho[on_flat]) == pytest.approx(depth, rel=0.12)
+
+
+def test_form_error_the_rigid_model_cannot_describe_still_gives_a_fit() -> None:
+    # An oval part (40 um of cos 2 phi): most of each pass lies off any rigid correction at
+    # the noise level; the scale then follows the residuals and the fit still converges.
+    z, ang, rho, ids = _passes(OFFSETS)
+    rho += 4e-5 * np.cos(2.0 * ang)
+    reg = register_passes(z, ang, rho, RADIUS, ids, (0.0, LENGTH))
+    assert reg.registered == 3 and np.all(np.isfinite(reg.coefficients))
+    assert np.all(reg.max_offset < 1.5e-4)

@@ -37,6 +37,17 @@ MIN_PASS_POINTS = 2000
 MIN_PASS_ARC = math.radians(20.0)
 #: Points per pass the coefficients are fitted on (a stride; more changes nothing).
 FIT_POINTS = 20_000
+#: Cells of the consensus start (:func:`_consensus_start`): degrees of arc, rows along the axis,
+#: least points, model slack (line drift and the second-order terms, metres), draws.
+CELL_DEGREES = 10.0
+CELL_ROWS = 4
+CELL_MIN_POINTS = 20
+CELL_SLACK = 5e-6
+CONSENSUS_DRAWS = 300
+#: Least scale of the biweight, metres (a noise-free scan) ...
+MIN_SCALE = 2e-6
+#: ... kept while at least this fraction of the pass's points has weight.
+MIN_WEIGHTED = 0.4
 #: Corrections larger than this are reported (a pass this far off is a fault, not arm error).
 LARGE_OFFSET = 2e-4
 _TUKEY_C = 4.685
@@ -98,17 +109,83 @@ def passes_from_stamps(stamps_ns: np.ndarray, gap_periods: float = PASS_GAP_PERI
     return out
 
 
-def _tukey_fit(design: np.ndarray, residual: np.ndarray) -> np.ndarray | None:
-    """Biweight regression of ``residual`` on ``design`` (IRLS from zero); None if singular."""
-    coef = np.zeros(design.shape[1])
+def _consensus_start(phi: np.ndarray, zeta: np.ndarray, design: np.ndarray,
+                     residual: np.ndarray) -> tuple[np.ndarray, float | None]:
+    """A start and a scale for :func:`_tukey_fit` that a damage covering much of the pass
+    cannot pull.
+
+    A biweight fit started from zero takes its scale from residuals that still hold the pass's
+    offset (tens of um): a flat across a third of the pass's arc, 0.1 mm deep, then keeps
+    weight and pulls the fit, and reads 0.04 mm deep. So the pass is first cut into cells
+    (:data:`CELL_DEGREES` of arc by :data:`CELL_ROWS` along the axis); the coefficients that
+    most cells' medians agree with, within three of their own noise sigmas and
+    :data:`CELL_SLACK` (sample consensus over 4-cell draws, seeded: the same scan gives the
+    same answer), fitted by least squares over those cells, are the start. The scale is the
+    points' noise, the median spread within a cell (a cell is too small to hold the pass's
+    offset pattern), not the spread about the fit, which a wide damage inflates until it
+    keeps weight. Damage then lies many noise sigmas off the start and gets none. None for
+    the scale when the pass has too few cells.
+    """
+    sector = np.floor(np.mod(phi, 2.0 * math.pi) * (180.0 / math.pi) / CELL_DEGREES)
+    row = np.clip(np.floor((zeta + 1.0) * 0.5 * CELL_ROWS), 0, CELL_ROWS - 1)
+    cell = (sector * CELL_ROWS + row).astype(np.int64)
+    order = np.argsort(cell, kind="stable")
+    cells, first, counts = np.unique(cell[order], return_index=True, return_counts=True)
+    keep = counts >= CELL_MIN_POINTS
+    if np.count_nonzero(keep) < 8:
+        return np.zeros(design.shape[1]), None
+    med = np.empty(cells.size)
+    spread = np.empty(cells.size)
+    mean_design = np.empty((cells.size, design.shape[1]))
+    for i, (a, n) in enumerate(zip(first, counts, strict=True)):
+        rows = order[a:a + n]
+        values = residual[rows]
+        med[i] = np.median(values)
+        spread[i] = 1.4826 * np.median(np.abs(values - med[i]))
+        mean_design[i] = design[rows].mean(axis=0)
+    med, spread, mean_design, counts = med[keep], spread[keep], mean_design[keep], counts[keep]
+    point_sigma = float(np.median(spread))
+    # The median of a cell of n points has a sigma of about 1.25 sigma / sqrt(n).
+    cell_sigma = 1.25 * point_sigma / np.sqrt(counts)
+    band = 3.0 * cell_sigma + CELL_SLACK
+    rng = np.random.default_rng(0)
+    best, best_cost = np.zeros(design.shape[1]), float(np.sum(np.minimum(med**2, band**2)))
+    for _ in range(CONSENSUS_DRAWS):
+        pick = rng.choice(med.size, design.shape[1], replace=False)
+        a = mean_design[pick]
+        if abs(np.linalg.det(a)) < 1e-12:
+            continue
+        coef = np.linalg.solve(a, med[pick])
+        cost = float(np.sum(np.minimum((med - mean_design @ coef) ** 2, band**2)))
+        if cost < best_cost:
+            best, best_cost = coef, cost
+    inliers = np.abs(med - mean_design @ best) < band
+    if np.count_nonzero(inliers) >= 2 * design.shape[1]:
+        sol, *_ = np.linalg.lstsq(mean_design[inliers], med[inliers], rcond=None)
+        best = sol
+    # A floor keeps a noise-free scan's scale above zero.
+    return best, max(point_sigma, MIN_SCALE)
+
+
+def _tukey_fit(design: np.ndarray, residual: np.ndarray, start: np.ndarray | None = None,
+               fixed_scale: float | None = None) -> np.ndarray | None:
+    """Biweight regression of ``residual`` on ``design`` (IRLS from ``start``, default zero;
+    the scale re-estimated from the residuals unless ``fixed_scale``); None if singular."""
+    coef = np.zeros(design.shape[1]) if start is None else np.asarray(start, float).copy()
     weights = np.ones(residual.size)
     for _ in range(_ITERATIONS):
         r = residual - design @ coef
-        scale = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+        scale = (fixed_scale if fixed_scale is not None
+                 else 1.4826 * float(np.median(np.abs(r - np.median(r)))))
         if not scale > 0:
             break
         u = r / (_TUKEY_C * scale)
         weights = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+        if fixed_scale is not None and np.count_nonzero(weights) < MIN_WEIGHTED * r.size:
+            # The model does not describe most of the pass at the noise level (form error of
+            # a real part, not a rigid offset): the scale follows the residuals instead.
+            fixed_scale = None
+            continue
         if np.count_nonzero(weights) < 4 * design.shape[1]:
             return None
         wd = design * weights[:, None]
@@ -198,7 +275,9 @@ def register_passes(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radius: f
         phi = angle[sample][ok].astype(np.float64)
         zeta = (zs[ok] - mid) / half
         c, s = np.cos(phi), np.sin(phi)
-        coef = _tukey_fit(np.stack([c, zeta * c, s, zeta * s], axis=1), r[ok])
+        design = np.stack([c, zeta * c, s, zeta * s], axis=1)
+        start, scale = _consensus_start(phi, zeta, design, r[ok])
+        coef = _tukey_fit(design, r[ok], start, scale)
         if coef is None:
             skipped.append(f"{k} (no robust fit)")
             continue
