@@ -272,3 +272,13 @@ def test_form_error_the_rigid_model_cannot_describe_still_gives_a_fit() -> None:
     reg = register_passes(z, ang, rho, RADIUS, ids, (0.0, LENGTH))
     assert reg.registered == 3 and np.all(np.isfinite(reg.coefficients))
     assert np.all(reg.max_offset < 1.5e-4)
+
+
+def test_a_stamp_stream_that_breaks_at_every_line_names_a_few_passes() -> None:
+    z, ang, rho, ids = _passes(OFFSETS)
+    ids = np.arange(ids.size) % 1000  # a thousand passes of 60 points each
+    reg = register_passes(z, ang, rho, RADIUS, np.sort(ids), (0.0, LENGTH))
+    assert reg.registered == 0
+    (warning,) = reg.warnings
+    assert warning.startswith("1000 of 1000 passes not registered") and "995 more" in warning
+    assert len(warning) < 200

@@ -52,6 +52,8 @@ MIN_WEIGHTED = 0.4
 LARGE_OFFSET = 2e-4
 _TUKEY_C = 4.685
 _ITERATIONS = 8
+#: Passes named at most in one warning.
+MAX_NAMED = 5
 #: Pass index of points whose pass is not known (they are not moved).
 UNKNOWN_PASS = -1
 #: The field of the cleaned PointCloud2 (cleaner -> slicer) that carries each point's pass.
@@ -293,11 +295,16 @@ def register_passes(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radius: f
         coefficients[k] = coef
         max_offset[k] = float(np.max(np.abs(delta))) if delta.size else 0.0
     if skipped:
-        result.warnings.append("passes not registered to the cylinder: " + ", ".join(skipped))
+        # A stamp stream that breaks at every line makes thousands of passes: name a few.
+        shown = ", ".join(skipped[:MAX_NAMED])
+        more = f" and {len(skipped) - MAX_NAMED} more" if len(skipped) > MAX_NAMED else ""
+        result.warnings.append(f"{len(skipped)} of {n_pass} passes not registered to the "
+                               f"cylinder: {shown}{more}")
     large = np.flatnonzero(max_offset > LARGE_OFFSET)
     if large.size:
+        more = f" and {large.size - MAX_NAMED} more" if large.size > MAX_NAMED else ""
         result.warnings.append(
             "passes far off the cylinder, moved back: " + ", ".join(
-                f"{k} by {1e3 * max_offset[k]:.3f} mm" for k in large)
-            + " (more than the arm's error: check the arm's registration)")
+                f"{k} by {1e3 * max_offset[k]:.3f} mm" for k in large[:MAX_NAMED])
+            + more + " (more than the arm's error: check the arm's registration)")
     return result

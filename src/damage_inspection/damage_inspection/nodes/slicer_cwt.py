@@ -48,12 +48,16 @@ class SlicerCwt(Node):
             return
         # Read the cloud now, not once the nominal has come; a failure is reported with the
         # scan.
-        point_pass = None
+        point_pass: Any = None
         try:
             points: Any = cloud_to_xyz(msg.cloud)[0]
-            point_pass = cloud_field(msg.cloud, PASS_FIELD)
         except Exception as exc:  # noqa: BLE001 - reported in _on_pair, as any slicing failure
             points = exc
+        else:
+            try:
+                point_pass = cloud_field(msg.cloud, PASS_FIELD)
+            except Exception as exc:  # noqa: BLE001 - the scan is sliced unregistered
+                point_pass = exc
         self._joiner.add_first(msg.scan_id, (msg, points, point_pass))
 
     def _on_part(self, msg: Any) -> None:
@@ -70,6 +74,10 @@ class SlicerCwt(Node):
         t0 = time.perf_counter()
         # The cleaner's account and warnings, then the fitter's own.
         warnings = list(cleaned_msg.warnings) + list(msg.warnings)
+        if isinstance(point_pass, Exception):
+            warnings.append(f"passes not registered to the cylinder: the cloud's "
+                            f"{PASS_FIELD!r} field is unreadable ({point_pass})")
+            point_pass = None
         timing = timing_from(cleaned_msg) | timing_from(msg)
         fields: dict[str, Any] = {"slice_pitch": self.params.slice_pitch}
         part_msg, part_found = msg.part, msg.part_found
