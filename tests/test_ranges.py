@@ -250,6 +250,24 @@ def test_a_shallow_damage_below_tolerance_is_found_inside_the_damaged_slices(sha
     assert extract_ranges(m, np.zeros(m.n_slices)) == []
 
 
+@pytest.mark.parametrize("registered", [True, False])
+def test_the_inside_floor_is_lower_on_a_map_whose_passes_were_registered(registered):
+    # A 45 um dent in the classifier's slices: a region of the map above the 30 um floor of a
+    # registered map; below the 60 um one kept where the arm's pass offsets are still in the
+    # map, so there only the classifier's slices are reported, with a warning.
+    faint = Dent(0.012, 2.0, 4.5e-5, 1.5e-3, 2e-3)
+    m = scan([faint], seed=31, n=800_000, sigma=5e-6)
+    m.passes_registered = registered
+    prob = np.zeros(m.n_slices)
+    prob[(m.z_centers > 0.0105) & (m.z_centers < 0.0135)] = 1.0
+    warnings: list[str] = []
+    (rng,) = extract_ranges(m, prob, warnings=warnings)
+    assert rng.kind == report.DENT
+    assert rng.max_depth == pytest.approx(4.5e-5, abs=15e-6 + 4.5e-6)
+    fallback = any("no out-of-tolerance region" in w for w in warnings)
+    assert fallback is not registered, warnings
+
+
 def test_one_level_everywhere_falls_back_to_the_classifiers_slices(shallow_map):
     m, prob = shallow_map
     warnings: list[str] = []

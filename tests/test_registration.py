@@ -239,6 +239,7 @@ def test_registration_takes_the_arm_s_error_out_of_the_map() -> None:
         res = detect_simulated(sim, DetectParams(detector="threshold", register_passes=on))
         maps[on] = res.slices.dmap
     assert res.slices.registration.registered == 4
+    assert maps[True].passes_registered and not maps[False].passes_registered
     # Away from the dent the map is intact surface: its spread is the arm's error plus noise
     # without registration, close to the noise with it.
     away = np.abs(maps[True].z_centers - 0.015)[:, None] > 4e-3
@@ -282,3 +283,23 @@ def test_a_stamp_stream_that_breaks_at_every_line_names_a_few_passes() -> None:
     (warning,) = reg.warnings
     assert warning.startswith("1000 of 1000 passes not registered") and "995 more" in warning
     assert len(warning) < 200
+
+
+def test_offsets_count_as_removed_for_one_pass_or_most_points_registered() -> None:
+    z, ang, rho, ids = _passes(OFFSETS[:1])
+    assert register_passes(z, ang, rho, RADIUS, ids).offsets_removed  # one pass: none
+    z, ang, rho, ids = _passes(OFFSETS)
+    assert register_passes(z, ang, rho, RADIUS, ids, (0.0, LENGTH)).offsets_removed
+    small = np.flatnonzero(ids == 2)[MIN_PASS_POINTS // 2:]
+    keep = np.ones(ids.size, bool)
+    keep[small] = False
+    # Pass 2 (a twentieth of the points) left alone: still registered as a whole.
+    reg = register_passes(z[keep], ang[keep], rho[keep], RADIUS, ids[keep], (0.0, LENGTH))
+    assert reg.registered == 2 and reg.offsets_removed
+    # Most points in passes left alone: the offsets are still in the map.
+    from damage_inspection.registration import PassRegistration
+
+    coef = np.full((3, 4), np.nan)
+    coef[0] = 0.0
+    reg = PassRegistration(coef, np.zeros(3), np.array([1000, 30_000, 30_000]))
+    assert not reg.offsets_removed

@@ -22,7 +22,7 @@ def _dmap(n_slices: int = 7, n_angles: int = 360, seed: int = 0) -> DeviationMap
         z_edges=1e-3 + 5e-5 * np.arange(n_slices + 1), angle_bins=n_angles, slice_pitch=5e-5,
         radius=0.0125, noise_sigma=1.4e-5, coverage=float(np.isfinite(dev).mean()),
         background=bg, map_sigma=1.1e-5, observed_fraction=0.8, effective_pitch=5e-5,
-        effective_angle_step=2 * np.pi / n_angles, n_points=1234)
+        effective_angle_step=2 * np.pi / n_angles, n_points=1234, passes_registered=True)
 
 
 @pytest.mark.parametrize(("dtype", "code"), [(np.float32, "f"), (np.uint32, "I"),
@@ -57,4 +57,5 @@ def test_slice_profiles_round_trip_through_serialisation() -> None:
     np.testing.assert_array_equal(got_features, features)
     np.testing.assert_allclose(got.z_edges, dmap.z_edges, atol=1e-15)
     assert got.n_points == 1234
+    assert got.passes_registered is dmap.passes_registered is True
     assert got.map_sigma == pytest.approx(1.1e-5)

@@ -30,6 +30,8 @@ float64 observed_fraction
 float64 effective_pitch
 float64 effective_angle_step
 uint64 point_count
+# The arm's pass-to-pass offsets are out of the map (passes registered, or one known pass).
+bool passes_registered
 bool complete
 string[] warnings
 string source

@@ -242,6 +242,7 @@ def slice_stage(points: np.ndarray, part: PartEstimate, params: DetectParams,
         exclude=mask if faces["top_face"] or faces["bottom_face"] else None,
     )
     del z, ang, rho, mask
+    dmap.passes_registered = registration is not None and registration.offsets_removed
     features = slice_features(dmap) if dmap else np.zeros((dmap.n_slices, 0), np.float32)
     warnings = list(registration.warnings if registration is not None else []) + dmap.warnings
     return SliceStage(dmap=dmap, features=features, warnings=warnings, end_face_points=faces,

@@ -66,6 +66,9 @@ EDGE_SLICES = 3
 #: regions of 30-60 um on intact surface (a 30 um floor gave 50 false ranges on 120 scans, now
 #: none more than at 60 um).
 INSIDE_MIN_TOLERANCE = 30e-6
+#: ... and inside those of a map whose passes were not registered
+#: (``DeviationMap.passes_registered`` false: no line stamps, or registration off).
+UNREGISTERED_INSIDE_MIN_TOLERANCE = 60e-6
 #: A damaged run with no region under it is reported only if its largest deviation is at least
 #: this many map sigmas (the largest of a few hundred noise bins is about 3.5 sigma).
 FALLBACK_MIN_SIGMA = 5.0
@@ -183,7 +186,9 @@ def extract_ranges(
         this (metres): the classifier has already said a damage is there, so a region there
         only has to stand out of the map's own noise, not the arm-error floor
         (``min_tolerance``) that keeps pass-registration steps out of the rest of the part.
-        None: one level everywhere. Ignored when ``tolerance`` is given.
+        On a map whose passes were not registered it is at least
+        :data:`UNREGISTERED_INSIDE_MIN_TOLERANCE`. None: one level everywhere. Ignored when
+        ``tolerance`` is given.
     merge_gap : float
         Same-sign regions closer than this on the surface (metres, >= 0) whose gap lies in
         damaged slices are one range (:func:`_merge_fragments`); elongated pieces along one
@@ -231,6 +236,10 @@ def extract_ranges(
     damaged = np.nan_to_num(prob, nan=0.0) >= threshold
     if dmap.n_slices == 0 or not damaged.any():
         return []
+    if inside_min_tolerance is not None and not dmap.passes_registered:
+        # The pass offsets are still in the map: they make regions of 30-60 um.
+        inside_min_tolerance = max(float(inside_min_tolerance),
+                                   UNREGISTERED_INSIDE_MIN_TOLERANCE)
     opts = dict(tolerance=tolerance, k_sigma=k_sigma, min_area=min_area, grow_sigma=grow_sigma,
                 min_tolerance=min_tolerance, inside_min_tolerance=inside_min_tolerance,
                 merge_gap=merge_gap, refine_boundaries=refine_boundaries, chain_gap=chain_gap,

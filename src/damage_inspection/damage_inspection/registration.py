@@ -52,6 +52,8 @@ MIN_WEIGHTED = 0.4
 LARGE_OFFSET = 2e-4
 _TUKEY_C = 4.685
 _ITERATIONS = 8
+#: Share of the points in registered passes for a map to count as registered.
+REGISTERED_SHARE = 0.9
 #: Passes named at most in one warning.
 MAX_NAMED = 5
 #: Pass index of points whose pass is not known (they are not moved).
@@ -78,6 +80,15 @@ class PassRegistration:
     def registered(self) -> int:
         """How many passes were moved."""
         return int(np.count_nonzero(np.isfinite(self.coefficients[:, 0])))
+
+    @property
+    def offsets_removed(self) -> bool:
+        """No pass offset is left in the points: one pass only, or the passes moved hold at
+        least :data:`REGISTERED_SHARE` of the points."""
+        if self.points.size < 2:
+            return True
+        moved = np.isfinite(self.coefficients[:, 0])
+        return bool(self.points[moved].sum() >= REGISTERED_SHARE * max(self.points.sum(), 1))
 
 
 def passes_from_stamps(stamps_ns: np.ndarray, gap_periods: float = PASS_GAP_PERIODS,

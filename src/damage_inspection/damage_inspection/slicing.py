@@ -89,6 +89,11 @@ class DeviationMap:
         finite bin in any slice.
     n_points : int
         Points that went into the map.
+    passes_registered : bool
+        The arm's pass-to-pass offsets are out of the map: its passes were registered to the
+        cylinder (:mod:`registration`) or it came from one known pass. False when that is not
+        known (no line stamps) or registration was off; the range stage then keeps a higher
+        floor (:data:`ranges.UNREGISTERED_INSIDE_MIN_TOLERANCE`).
     """
 
     deviation: np.ndarray
@@ -108,6 +113,7 @@ class DeviationMap:
     effective_angle_step: float = math.nan
     unseen_sectors: list[tuple[float, float]] = field(default_factory=list)
     n_points: int = 0
+    passes_registered: bool = False
 
     def __post_init__(self) -> None:
         if self.background is None:

@@ -40,6 +40,9 @@ class DataSpec:
     """Ranges the training scans are drawn from (SI units).
 
     Radius, noise and depth are drawn log-uniformly, length and point count uniformly.
+    ``p_unregistered`` of the scans go through the pipeline without per-pass registration
+    (:func:`unregistered`): the maps of inputs that carry no line stamps (point files,
+    converted exports), which keep the arm's pass offsets, so that the network knows both.
     """
 
     radius: tuple[float, float] = (5e-3, 60e-3)
@@ -50,6 +53,7 @@ class DataSpec:
     p_undamaged: float = 0.15
     target_points: tuple[int, int] = (100_000, 300_000)
     passes: tuple[int, int] = (2, 6)
+    p_unregistered: float = 0.3
 
     def validate(self) -> None:
         """Raise ValueError naming the first impossible range."""
@@ -59,8 +63,9 @@ class DataSpec:
                 raise ValueError(f"{name} must be a range 0 < lo <= hi, got {(lo, hi)}")
         if not 0 <= int(self.max_damages) <= 20:
             raise ValueError(f"max_damages must be in [0, 20], got {self.max_damages}")
-        if not 0.0 <= self.p_undamaged <= 1.0:
-            raise ValueError(f"p_undamaged must be in [0, 1], got {self.p_undamaged}")
+        for name in ("p_undamaged", "p_unregistered"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
 
 
 #: Extra training scans below the issue's 5-50 um noise range, so that noise-free data (the
@@ -301,6 +306,15 @@ def detect_simulated(sim: Any, params: Any) -> Any:
                          point_pass=scan.point_pass)
 
 
+def unregistered(seed: int, spec: DataSpec | None = None) -> bool:
+    """Whether training scan ``seed`` is sliced without per-pass registration.
+
+    Drawn from its own stream (``[seed, 1]``), so that the scan itself is the same either way.
+    """
+    p = (spec or DataSpec()).p_unregistered
+    return bool(np.random.default_rng([int(seed), 1]).random() < p)
+
+
 def generate_scan(seed: int, spec: DataSpec | None = None) -> dict[str, Any] | None:
     """Simulate, run the pipeline and label one training scan (None if no map came out).
 
@@ -313,7 +327,9 @@ def generate_scan(seed: int, spec: DataSpec | None = None) -> dict[str, Any] | N
 
     case = random_scan_case(seed, spec)
     sim = simulate_scan(case["part"], scan=case["scan"], rng=seed)
-    res = detect_simulated(sim, DetectParams(detector="threshold", seed=seed))
+    register = not unregistered(seed, spec)
+    res = detect_simulated(sim, DetectParams(detector="threshold", seed=seed,
+                                             register_passes=register))
     if res.slices is None or not res.slices.dmap:
         return None
     dmap = res.slices.dmap
@@ -325,6 +341,7 @@ def generate_scan(seed: int, spec: DataSpec | None = None) -> dict[str, Any] | N
     fitted = np.asarray(res.report.part.axis_origin)
     out["frame_dz"] = np.float32((fitted - sim.frame.origin) @ sim.frame.axis)
     out["map_sigma"] = np.float32(dmap.map_sigma)
+    out["registered"] = np.bool_(register)
     for key, value in case["info"].items():
         out[key] = np.float32(value)
     return out

@@ -86,6 +86,7 @@ def dmap_to_fields(dmap: DeviationMap, features: np.ndarray) -> dict[str, Any]:
         "effective_pitch": float(dmap.effective_pitch),
         "effective_angle_step": float(dmap.effective_angle_step),
         "point_count": int(dmap.n_points),
+        "passes_registered": bool(dmap.passes_registered),
     }
 
 
@@ -116,6 +117,7 @@ def dmap_from_msg(msg: Any, radius: float) -> tuple[DeviationMap, np.ndarray]:
         effective_pitch=float(msg.effective_pitch),
         effective_angle_step=float(msg.effective_angle_step),
         n_points=int(msg.point_count),
+        passes_registered=bool(msg.passes_registered),
     )
     return dmap, features
 
