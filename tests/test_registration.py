@@ -285,9 +285,10 @@ def test_a_stamp_stream_that_breaks_at_every_line_names_a_few_passes() -> None:
     assert len(warning) < 200
 
 
-def test_offsets_count_as_removed_for_one_pass_or_most_points_registered() -> None:
+def test_offsets_count_as_removed_when_most_points_are_in_registered_passes() -> None:
     z, ang, rho, ids = _passes(OFFSETS[:1])
-    assert register_passes(z, ang, rho, RADIUS, ids).offsets_removed  # one pass: none
+    # One pass: stamps without pauses cannot tell it from several merged.
+    assert not register_passes(z, ang, rho, RADIUS, ids).offsets_removed
     z, ang, rho, ids = _passes(OFFSETS)
     assert register_passes(z, ang, rho, RADIUS, ids, (0.0, LENGTH)).offsets_removed
     small = np.flatnonzero(ids == 2)[MIN_PASS_POINTS // 2:]

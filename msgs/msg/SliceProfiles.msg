@@ -30,7 +30,7 @@ float64 observed_fraction
 float64 effective_pitch
 float64 effective_angle_step
 uint64 point_count
-# The arm's pass-to-pass offsets are out of the map (passes registered, or one known pass).
+# The arm's pass-to-pass offsets are out of the map (two or more passes registered).
 bool passes_registered
 bool complete
 string[] warnings

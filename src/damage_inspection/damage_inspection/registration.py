@@ -83,10 +83,11 @@ class PassRegistration:
 
     @property
     def offsets_removed(self) -> bool:
-        """No pass offset is left in the points: one pass only, or the passes moved hold at
-        least :data:`REGISTERED_SHARE` of the points."""
+        """The pass offsets are out of the points: two passes or more, and those moved hold
+        at least :data:`REGISTERED_SHARE` of the points. One pass is not enough to say so:
+        stamps without pauses (a converted point file's) cannot tell one pass from several."""
         if self.points.size < 2:
-            return True
+            return False
         moved = np.isfinite(self.coefficients[:, 0])
         return bool(self.points[moved].sum() >= REGISTERED_SHARE * max(self.points.sum(), 1))
 

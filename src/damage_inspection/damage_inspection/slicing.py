@@ -90,10 +90,11 @@ class DeviationMap:
     n_points : int
         Points that went into the map.
     passes_registered : bool
-        The arm's pass-to-pass offsets are out of the map: its passes were registered to the
-        cylinder (:mod:`registration`) or it came from one known pass. False when that is not
-        known (no line stamps) or registration was off; the range stage then keeps a higher
-        floor (:data:`ranges.UNREGISTERED_INSIDE_MIN_TOLERANCE`).
+        The arm's pass-to-pass offsets are out of the map: its passes (two or more, told apart
+        by the pauses between lines) were registered to the cylinder (:mod:`registration`).
+        False when that is not known (no line stamps, stamps without pauses) or registration
+        was off; the range stage then keeps a higher floor
+        (:data:`ranges.UNREGISTERED_INSIDE_MIN_TOLERANCE`).
     """
 
     deviation: np.ndarray
