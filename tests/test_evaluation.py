@@ -125,3 +125,17 @@ def test_paired_depth_scores_only_the_damages_both_detectors_found():
     # The paired z errors: the exact boundaries of the one damage both found.
     assert evaluation._paired_z_errors([case], "lstm").tolist() == [0.0, 0.0]
     assert "z boundary error median, mm, on the damages both detectors found" in text
+
+
+@pytest.mark.parametrize("register", [True, False])
+def test_the_suite_can_be_scored_as_input_without_line_stamps(monkeypatch, register):
+    seen = []
+    real = evaluation.detect_simulated
+
+    def spy(sim, params):
+        seen.append(params.register_passes)
+        return real(sim, params)
+
+    monkeypatch.setattr(evaluation, "detect_simulated", spy)
+    evaluation.random_suite(1, seed=0, register_passes=register)
+    assert seen == [register]

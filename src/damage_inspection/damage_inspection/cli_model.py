@@ -269,9 +269,11 @@ def evaluate_command(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
     text, _ = evaluation.evaluate(args.scans, args.seed, args.model or "",
                                   thesis=not args.no_thesis,
-                                  progress=training.stderr_progress)
+                                  progress=training.stderr_progress,
+                                  register_passes=args.register_passes)
     header = (f"# damage-inspect evaluate --scans {args.scans} --seed {args.seed}"
-              f"{' --model ' + str(args.model) if args.model else ''}\n\n")
+              f"{' --model ' + str(args.model) if args.model else ''}"
+              f"{'' if args.register_passes else ' --no-pass-registration'}\n\n")
     print(header + text)
     if args.out is not None:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -288,6 +290,9 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=None, help="markdown table to write")
     p.add_argument("--model", default="", help="weights (default: the shipped model)")
     p.add_argument("--no-thesis", action="store_true", help="skip the thesis experiments")
+    p.add_argument("--no-pass-registration", dest="register_passes", action="store_false",
+                   help="detect every scan as input without line stamps (point files) is: "
+                        "passes not registered")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.set_defaults(handler=evaluate_command)
 

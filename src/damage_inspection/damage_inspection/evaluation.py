@@ -136,7 +136,7 @@ def visible_slices(z_edges: np.ndarray, visible: Sequence[tuple[float, float] | 
 
 
 def score_simulation(sim: Any, name: str, noise_sigma: float, model_path: str = "",
-                     seed: int = 0) -> CaseResult:
+                     seed: int = 0, register_passes: bool = True) -> CaseResult:
     """Run the pipeline once on a simulated scan and score both detectors against its truth.
 
     The scan goes through the pipeline as a bag does (:func:`training.detect_simulated`: per-line
@@ -148,7 +148,7 @@ def score_simulation(sim: Any, name: str, noise_sigma: float, model_path: str = 
     from damage_inspection.pipeline import DetectParams
     from damage_inspection.ranges import extract_ranges
 
-    params = DetectParams(detector="threshold", seed=seed)
+    params = DetectParams(detector="threshold", seed=seed, register_passes=register_passes)
     t0 = time.perf_counter()
     res = detect_simulated(sim, params)
     t_pipe = time.perf_counter() - t0
@@ -186,8 +186,12 @@ def score_simulation(sim: Any, name: str, noise_sigma: float, model_path: str = 
 
 
 def random_suite(n_scans: int, seed: int = 0, model_path: str = "",
-                 progress: Callable[[str], None] | None = None) -> list[CaseResult]:
-    """Random scans from the training distribution, unseen seeds; every 5th one undamaged."""
+                 progress: Callable[[str], None] | None = None,
+                 register_passes: bool = True) -> list[CaseResult]:
+    """Random scans from the training distribution, unseen seeds; every 5th one undamaged.
+
+    ``register_passes=False`` scores them as input without line stamps (point files) is
+    detected: the passes left where the arm put them."""
     from damage_inspection.simulator import simulate_scan
 
     if n_scans < 1:
@@ -199,25 +203,26 @@ def random_suite(n_scans: int, seed: int = 0, model_path: str = "",
         case = random_scan_case(s, spec)
         sim = simulate_scan(case["part"], scan=case["scan"], rng=s)
         out.append(score_simulation(sim, f"random-{s}", case["info"]["noise_sigma"],
-                                    model_path, seed=s))
+                                    model_path, seed=s, register_passes=register_passes))
         if progress is not None:
             progress(f"evaluate {i + 1}/{n_scans} scans")
     return out
 
 
-def thesis_suite(model_path: str = "", progress: Callable[[str], None] | None = None
-                 ) -> list[CaseResult]:
+def thesis_suite(model_path: str = "", progress: Callable[[str], None] | None = None,
+                 register_passes: bool = True) -> list[CaseResult]:
     """The thesis's experiments: ordered grid, random cylinder (noise 0 / 10 / 50 um) and the
     validation part (7.1) at RS4 noise and at 50 um."""
     from damage_inspection import simulator as sim
 
     cases: list[CaseResult] = []
     grid = sim.simulate_ordered_grid()
-    cases.append(score_simulation(grid, "ordered grid (App. G)", 0.0, model_path))
+    reg = {"register_passes": register_passes}
+    cases.append(score_simulation(grid, "ordered grid (App. G)", 0.0, model_path, **reg))
     for noise in (0.0, 10e-6, 50e-6):
         rc = sim.simulate_random_cylinder(noise_sigma=noise, rng=6203)
         cases.append(score_simulation(rc, f"random cylinder, noise {noise * 1e6:.0f} um",
-                                      noise, model_path))
+                                      noise, model_path, **reg))
     mm, deg = 1e-3, math.pi / 180
     part = sim.PartSpec(12.51 * mm, 35.0 * mm, [
         ds.Dent(19.75 * mm, 90.0 * deg, width=4.05 * mm, height=2.4 * mm, depth=0.80 * mm),
@@ -228,7 +233,8 @@ def thesis_suite(model_path: str = "", progress: Callable[[str], None] | None = 
             scan = sim.simulate_scan(part, scan=sim.ScanSpec(target_points=200_000,
                                                              noise_sigma=noise), rng=7101 + k)
             cases.append(score_simulation(
-                scan, f"validation part (7.1), noise {noise * 1e6:.0f} um", noise, model_path))
+                scan, f"validation part (7.1), noise {noise * 1e6:.0f} um", noise, model_path,
+                **reg))
     if progress is not None:
         progress(f"thesis experiments: {len(cases)} scans")
     return cases
@@ -447,10 +453,13 @@ def thesis_table(cases: Sequence[CaseResult]) -> str:
 
 
 def evaluate(n_scans: int = 60, seed: int = 0, model_path: str = "", thesis: bool = True,
-             progress: Callable[[str], None] | None = None) -> tuple[str, dict[str, Any]]:
-    """Run the suite; returns the markdown report and the raw summaries."""
+             progress: Callable[[str], None] | None = None,
+             register_passes: bool = True) -> tuple[str, dict[str, Any]]:
+    """Run the suite; returns the markdown report and the raw summaries.
+
+    ``register_passes=False``: every scan as input without line stamps is detected."""
     t0 = time.perf_counter()
-    cases = random_suite(n_scans, seed, model_path, progress)
+    cases = random_suite(n_scans, seed, model_path, progress, register_passes)
     t_suite = time.perf_counter() - t0
     lstm_s = [c.seconds.get("lstm", math.nan) for c in cases]
     parts = [
@@ -461,7 +470,7 @@ def evaluate(n_scans: int = 60, seed: int = 0, model_path: str = "", thesis: boo
     ]
     th: list[CaseResult] = []
     if thesis:
-        th = thesis_suite(model_path, progress)
+        th = thesis_suite(model_path, progress, register_passes)
         parts += ["", "## The thesis's experiments", "", thesis_table(th)]
     raw = {d: summarise([c.metrics[d] for c in cases]) for d in DETECTORS}
     return "\n".join(parts) + "\n", {"random": raw, "cases": cases, "thesis_cases": th}
