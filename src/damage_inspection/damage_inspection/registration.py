@@ -17,8 +17,9 @@ with ``phi`` the point's angle about the axis and ``zeta`` its normalised axial 
 translation perpendicular to the axis (``a``, ``c``) and a rotation about an axis
 perpendicular to it (``b``, ``d``). The two other rigid motions, along and about the axis,
 move a cylinder onto itself and cannot be seen (they shift damage by tens of micrometres, less
-than a slice). The four coefficients are fitted robustly (Tukey biweight, so that damage does
-not pull them) to the pass's radial residuals and subtracted.
+than a slice). The four coefficients are fitted robustly to the pass's radial residuals and
+subtracted: a sample consensus of cell medians for a start, then a Tukey biweight at the
+points' own noise, so that damage, even a flat along the whole part, does not pull them.
 """
 
 from __future__ import annotations
