@@ -304,3 +304,12 @@ def test_offsets_count_as_removed_when_most_points_are_in_registered_passes() ->
     coef[0] = 0.0
     reg = PassRegistration(coef, np.zeros(3), np.array([1000, 30_000, 30_000]))
     assert not reg.offsets_removed
+
+
+def test_points_out_of_pass_order_get_the_same_correction() -> None:
+    z, ang, rho, ids = _passes(OFFSETS)
+    shuffle = np.random.default_rng(9).permutation(ids.size)
+    in_order, shuffled = rho.copy(), rho[shuffle].copy()
+    register_passes(z, ang, in_order, RADIUS, ids, (0.0, LENGTH))
+    register_passes(z[shuffle], ang[shuffle], shuffled, RADIUS, ids[shuffle], (0.0, LENGTH))
+    np.testing.assert_allclose(shuffled, in_order[shuffle], atol=2e-7)

@@ -255,31 +255,30 @@ def register_passes(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radius: f
     """
     pass_index = np.asarray(pass_index).reshape(-1)
     n_pass = int(pass_index.max()) + 1 if pass_index.size and pass_index.max() >= 0 else 0
-    coefficients = np.full((n_pass, 4), np.nan)
-    max_offset = np.zeros(n_pass)
-    counts = np.bincount(pass_index[pass_index >= 0], minlength=n_pass) if n_pass else \
-        np.zeros(0, np.int64)
-    result = PassRegistration(coefficients, max_offset, counts.astype(np.int64))
+    # Lines arrive pass after pass and the cleaning keeps their order: each pass is then one
+    # slice of the arrays, with no gather (unknown passes, negative, come first).
+    in_order = bool(np.all(pass_index[1:] >= pass_index[:-1]))
+    order = None if in_order else np.argsort(pass_index, kind="stable")
+    starts = np.searchsorted(pass_index if in_order else pass_index[order],
+                             np.arange(n_pass + 1))
+    result = PassRegistration(np.full((n_pass, 4), np.nan), np.zeros(n_pass),
+                              np.diff(starts).astype(np.int64))
+    coefficients, max_offset = result.coefficients, result.max_offset
     if n_pass < 2:
         return result
     lo, hi = z_range if z_range is not None else (float(np.nanmin(z)), float(np.nanmax(z)))
     mid, half = 0.5 * (lo + hi), max(0.5 * (hi - lo), 1e-6)
     band = inlier_band if inlier_band is not None else min(1e-3, 0.1 * radius)
-    # Lines arrive pass after pass and the cleaning keeps their order: each pass is then one
-    # slice of the arrays, with no gather.
-    in_order = bool(np.all(pass_index[1:] >= pass_index[:-1]))
-    order = None if in_order else np.argsort(pass_index, kind="stable")
-    starts = np.searchsorted(pass_index if in_order else pass_index[order],
-                             np.arange(n_pass + 1))
     skipped = []
     for k in range(n_pass):
-        rows = (np.arange(starts[k], starts[k + 1]) if order is None
-                else order[starts[k]:starts[k + 1]])
-        if rows.size < MIN_PASS_POINTS:
-            skipped.append(f"{k} ({rows.size} points)")
+        a, b = int(starts[k]), int(starts[k + 1])
+        if b - a < MIN_PASS_POINTS:
+            skipped.append(f"{k} ({b - a} points)")
             continue
-        step = max(1, rows.size // FIT_POINTS)
-        sample = rows[::step]
+        step = max(1, (b - a) // FIT_POINTS)
+        # The pass's rows: a slice in scan order, else its run of the sort.
+        rows: slice | np.ndarray = slice(a, b) if order is None else order[a:b]
+        sample = np.arange(a, b, step) if order is None else order[a:b:step]
         zs = z[sample].astype(np.float64)
         ok = np.isfinite(zs) & (zs >= lo) & (zs <= hi)
         r = rho[sample].astype(np.float64) - radius
@@ -298,13 +297,12 @@ def register_passes(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radius: f
             continue
         # In the coordinates' own precision (float32 for a scan: nm of round-off on a
         # correction of tens of um, half the time).
-        sel = slice(starts[k], starts[k + 1]) if order is None else rows
         ft = rho.dtype.type
-        phi_all = angle[sel].astype(rho.dtype, copy=False)
-        zeta_all = (z[sel].astype(rho.dtype) - ft(mid)) * ft(1.0 / half)
+        phi_all = angle[rows].astype(rho.dtype, copy=False)
+        zeta_all = (z[rows].astype(rho.dtype) - ft(mid)) * ft(1.0 / half)
         delta = np.cos(phi_all) * (ft(coef[0]) + ft(coef[1]) * zeta_all)
         delta += np.sin(phi_all) * (ft(coef[2]) + ft(coef[3]) * zeta_all)
-        rho[sel] -= delta
+        rho[rows] -= delta
         coefficients[k] = coef
         max_offset[k] = float(np.max(np.abs(delta))) if delta.size else 0.0
     if skipped:
