@@ -1919,11 +1919,17 @@ def clean_scan(
         result.timing_s[name] = now - clock
         clock = now
 
+    def take(keep: np.ndarray) -> None:
+        """Keep the rows ``keep`` of the points, and their passes with them."""
+        nonlocal pts, owned, passes
+        pts, owned = _take_rows(pts, keep, owned), True
+        if passes is not None:
+            passes = passes[keep]
+
     finite = finite_rows(pts)
     result.counts["non_finite"] = int(pts.shape[0] - np.count_nonzero(finite))
     if result.counts["non_finite"]:
-        pts, owned = _take_rows(pts, finite, owned), True
-        passes = None if passes is None else passes[finite]
+        take(finite)
     del finite
     lap("non_finite")
 
@@ -1943,8 +1949,7 @@ def clean_scan(
             band = clipped_band(params, plane)
             keep, counts = table_mask(pts, plane, band)
             result.counts.update(counts)
-            pts, owned = _take_rows(pts, keep, owned), True
-            passes = None if passes is None else passes[keep]
+            take(keep)
             del keep
         lap("table")
     if on_table_clipped is not None:
@@ -1962,8 +1967,7 @@ def clean_scan(
             rng=gen,
         )
         result.counts.update(counts)
-        pts, owned = _take_rows(pts, keep, owned), True
-        passes = None if passes is None else passes[keep]
+        take(keep)
         del keep
         lap("outliers")
 
@@ -1977,8 +1981,7 @@ def clean_scan(
         else:
             result.counts.update(counts)
             if counts["duplicate"]:
-                pts, owned = _take_rows(pts, keep, owned), True
-                passes = None if passes is None else passes[keep]
+                take(keep)
             del keep
         lap("duplicates")
 
