@@ -106,22 +106,7 @@ def cloud_to_xyz(msg: Any, *, drop_nonfinite: bool = False) -> tuple[np.ndarray,
         info.warnings.append("empty cloud (width * height == 0)")
         info.zero_copy = False
         return np.empty((0, 3), dtype=np.float32), info
-    fields: dict[str, tuple[int, int, int]] = {}
-    for f in msg.fields:
-        name, offset, code, count = str(f.name), int(f.offset), int(f.datatype), int(f.count)
-        if code not in POINTFIELD_DTYPES:
-            raise MalformedCloudError(f"field {name!r} has unknown datatype {code}")
-        if name in fields:
-            raise MalformedCloudError(f"field {name!r} appears twice")
-        if count == 0:
-            info.warnings.append(f"field {name!r} has count 0, read as 1")
-            count = 1
-        end = offset + np.dtype(POINTFIELD_DTYPES[code]).itemsize * count
-        if offset < 0 or end > point_step:
-            raise MalformedCloudError(
-                f"field {name!r} spans bytes {offset}..{end} past point_step {point_step}"
-            )
-        fields[name] = (offset, code, count)
+    fields = _field_layout(msg, info.warnings)
     for axis in "xyz":
         if axis not in fields:
             raise MalformedCloudError(f"no field {axis!r} (fields {sorted(fields)})")
@@ -160,11 +145,7 @@ def cloud_to_xyz(msg: Any, *, drop_nonfinite: bool = False) -> tuple[np.ndarray,
     else:
         points = np.empty((n, 3), dtype=np.float32)
         for i, (off, code, _) in enumerate((fields["x"], fields["y"], fields["z"])):
-            col = np.ndarray(
-                shape=(height, width), dtype=order + POINTFIELD_DTYPES[code], buffer=raw,
-                offset=off, strides=(row_step, point_step),
-            )  # fmt: skip
-            points[:, i] = col.reshape(n)
+            points[:, i] = _column(msg, raw, off, code).reshape(n)
     # A NaN or Inf anywhere makes the sum non-finite: one fast pass settles the usual case (an
     # overflowing sum only sends a finite cloud down the exact row-wise count).
     if np.isfinite(np.add.reduce(points.reshape(-1), dtype=np.float64)):
@@ -178,36 +159,59 @@ def cloud_to_xyz(msg: Any, *, drop_nonfinite: bool = False) -> tuple[np.ndarray,
     return points, info
 
 
+def _field_layout(msg: Any, warnings: list[str] | None = None
+                  ) -> dict[str, tuple[int, int, int]]:
+    """``name -> (offset, datatype, count)`` of the message's fields, checked against its
+    ``point_step`` (a count of 0, read as 1, is said in ``warnings``)."""
+    point_step = int(msg.point_step)
+    fields: dict[str, tuple[int, int, int]] = {}
+    for f in msg.fields:
+        name, offset, code, count = str(f.name), int(f.offset), int(f.datatype), int(f.count)
+        if code not in POINTFIELD_DTYPES:
+            raise MalformedCloudError(f"field {name!r} has unknown datatype {code}")
+        if name in fields:
+            raise MalformedCloudError(f"field {name!r} appears twice")
+        if count == 0:
+            if warnings is not None:
+                warnings.append(f"field {name!r} has count 0, read as 1")
+            count = 1
+        end = offset + np.dtype(POINTFIELD_DTYPES[code]).itemsize * count
+        if offset < 0 or end > point_step:
+            raise MalformedCloudError(
+                f"field {name!r} spans bytes {offset}..{end} past point_step {point_step}"
+            )
+        fields[name] = (offset, code, count)
+    return fields
+
+
+def _column(msg: Any, raw: np.ndarray, offset: int, code: int) -> np.ndarray:
+    """(height, width) view of one scalar field in the message's byte order."""
+    order = ">" if bool(msg.is_bigendian) else "<"
+    return np.ndarray(
+        shape=(int(msg.height), int(msg.width)), dtype=order + POINTFIELD_DTYPES[code],
+        buffer=raw, offset=offset, strides=(int(msg.row_step), int(msg.point_step)),
+    )  # fmt: skip
+
+
 def cloud_field(msg: Any, name: str) -> np.ndarray | None:
     """One scalar field of a PointCloud2 as an (N,) array of its own type, None when absent.
 
-    For a cloud that :func:`cloud_to_xyz` has read (its layout is then known to fit its
+    For a cloud that :func:`cloud_to_xyz` has read (its steps are then known to fit its
     data); a field of ``count`` > 1 gives its first element.
 
     Raises
     ------
     MalformedCloudError
-        The field's datatype is unknown or it does not fit the data.
+        The field layout is malformed (:func:`cloud_to_xyz`'s checks).
     """
-    found = [f for f in msg.fields if str(f.name) == name]
-    if not found:
+    layout = _field_layout(msg)
+    if name not in layout:
         return None
-    f = found[0]
-    code, offset = int(f.datatype), int(f.offset)
-    if code not in POINTFIELD_DTYPES:
-        raise MalformedCloudError(f"field {name!r} has unknown datatype {code}")
-    width, height = int(msg.width), int(msg.height)
-    point_step, row_step = int(msg.point_step), int(msg.row_step)
-    dtype = np.dtype((">" if bool(msg.is_bigendian) else "<") + POINTFIELD_DTYPES[code])
-    raw = _data_buffer(msg.data)
-    if width * height == 0:
-        return np.empty(0, dtype=dtype.newbyteorder("="))
-    if (offset < 0 or offset + dtype.itemsize > point_step or row_step < width * point_step
-            or raw.size < row_step * height):
-        raise MalformedCloudError(f"field {name!r} does not fit the cloud's data")
-    col = np.ndarray(shape=(height, width), dtype=dtype, buffer=raw, offset=offset,
-                     strides=(row_step, point_step))
-    return col.reshape(-1).astype(dtype.newbyteorder("="))
+    offset, code, _ = layout[name]
+    dtype = np.dtype(POINTFIELD_DTYPES[code])
+    if int(msg.width) * int(msg.height) == 0:
+        return np.empty(0, dtype=dtype)
+    return _column(msg, _data_buffer(msg.data), offset, code).reshape(-1).astype(dtype)
 
 
 def xyz_to_cloud(
