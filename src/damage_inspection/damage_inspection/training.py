@@ -341,7 +341,6 @@ def generate_scan(seed: int, spec: DataSpec | None = None) -> dict[str, Any] | N
     fitted = np.asarray(res.report.part.axis_origin)
     out["frame_dz"] = np.float32((fitted - sim.frame.origin) @ sim.frame.axis)
     out["map_sigma"] = np.float32(dmap.map_sigma)
-    out["registered"] = np.bool_(register)
     for key, value in case["info"].items():
         out[key] = np.float32(value)
     return out
