@@ -157,7 +157,7 @@ def extract_ranges(
     min_area: float | None = None,
     grow_sigma: float = 2.5,
     min_tolerance: float = MIN_TOLERANCE,
-    inside_min_tolerance: float | None = INSIDE_MIN_TOLERANCE,
+    inside_min_tolerance: float | str | None = "auto",
     merge_gap: float = MERGE_GAP,
     refine_boundaries: bool = True,
     chain_gap: float = CHAIN_GAP,
@@ -181,14 +181,14 @@ def extract_ranges(
         Core level, metres, > 0; ``None``: :func:`threshold_detector.auto_tolerance`.
     k_sigma, min_area, grow_sigma, min_tolerance
         As :func:`threshold_detector.threshold_detect`.
-    inside_min_tolerance : float or None
+    inside_min_tolerance : float, "auto" or None
         Inside the damaged slices the core level drops to ``k_sigma`` map sigmas, but not below
         this (metres): the classifier has already said a damage is there, so a region there
         only has to stand out of the map's own noise, not the arm-error floor
         (``min_tolerance``) that keeps pass-registration steps out of the rest of the part.
-        On a map whose passes were not registered it is at least
-        :data:`UNREGISTERED_INSIDE_MIN_TOLERANCE`. None: one level everywhere. Ignored when
-        ``tolerance`` is given.
+        "auto": :data:`INSIDE_MIN_TOLERANCE` on a map whose passes were registered
+        (``dmap.passes_registered``), else :data:`UNREGISTERED_INSIDE_MIN_TOLERANCE`. None: one
+        level everywhere. Ignored when ``tolerance`` is given.
     merge_gap : float
         Same-sign regions closer than this on the surface (metres, >= 0) whose gap lies in
         damaged slices are one range (:func:`_merge_fragments`); elongated pieces along one
@@ -232,14 +232,17 @@ def extract_ranges(
     if damage_mask is not None and np.shape(damage_mask) != dmap.deviation.shape:
         raise ValueError(f"damage_mask must have shape {dmap.deviation.shape}, got "
                          f"{np.shape(damage_mask)}")
+    if isinstance(inside_min_tolerance, str):
+        if inside_min_tolerance != "auto":
+            raise ValueError(f"inside_min_tolerance must be a number, 'auto' or None, got "
+                             f"{inside_min_tolerance!r}")
+        # Where the pass offsets are still in the map they make regions of 30-60 um.
+        inside_min_tolerance = (INSIDE_MIN_TOLERANCE if dmap.passes_registered
+                                else UNREGISTERED_INSIDE_MIN_TOLERANCE)
     warn = warnings if warnings is not None else []
     damaged = np.nan_to_num(prob, nan=0.0) >= threshold
     if dmap.n_slices == 0 or not damaged.any():
         return []
-    if inside_min_tolerance is not None and not dmap.passes_registered:
-        # The pass offsets are still in the map: they make regions of 30-60 um.
-        inside_min_tolerance = max(float(inside_min_tolerance),
-                                   UNREGISTERED_INSIDE_MIN_TOLERANCE)
     opts = dict(tolerance=tolerance, k_sigma=k_sigma, min_area=min_area, grow_sigma=grow_sigma,
                 min_tolerance=min_tolerance, inside_min_tolerance=inside_min_tolerance,
                 merge_gap=merge_gap, refine_boundaries=refine_boundaries, chain_gap=chain_gap,
