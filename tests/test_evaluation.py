@@ -127,15 +127,22 @@ def test_paired_depth_scores_only_the_damages_both_detectors_found():
     assert "z boundary error median, mm, on the damages both detectors found" in text
 
 
-@pytest.mark.parametrize("register", [True, False])
-def test_the_suite_can_be_scored_as_input_without_line_stamps(monkeypatch, register):
+@pytest.mark.parametrize(("scan_input", "register", "stamps"), [
+    ("stamped", True, True), ("unstamped", True, False), ("unregistered", False, True)])
+def test_the_suite_can_be_scored_as_point_files_or_unregistered(monkeypatch, scan_input,
+                                                                 register, stamps):
     seen = []
     real = evaluation.detect_simulated
 
-    def spy(sim, params):
-        seen.append(params.register_passes)
-        return real(sim, params)
+    def spy(sim, params, stamps=True):
+        seen.append((params.register_passes, stamps))
+        return real(sim, params, stamps)
 
     monkeypatch.setattr(evaluation, "detect_simulated", spy)
-    evaluation.random_suite(1, seed=0, register_passes=register)
-    assert seen == [register]
+    evaluation.random_suite(1, seed=0, scan_input=scan_input)
+    assert seen == [(register, stamps)]
+
+
+def test_an_unknown_scan_input_is_refused():
+    with pytest.raises(ValueError, match="scan_input must be one of"):
+        evaluation.random_suite(1, seed=0, scan_input="bagged")

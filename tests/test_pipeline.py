@@ -71,6 +71,27 @@ def run_cli(*args: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=300)
 
 
+def test_a_point_file_in_scan_order_has_its_passes_registered(dented_scan, tmp_path) -> None:
+    from damage_inspection.detect_file import detect_input
+
+    points = dented_scan.points()
+    path = tmp_path / "export.xyz"
+    write_point_file(path, points, units="mm")
+    result = detect_input(path, DetectParams(detector="threshold"))
+    registration = result.slices.registration
+    # No stamps: the four passes are told apart by where the points turn to another side.
+    assert registration.passes_from == "scan order"
+    assert registration.registered >= 4 and result.slices.dmap.passes_registered
+    # Shuffled, the file says nothing about its passes: the map is left unregistered.
+    shuffled = tmp_path / "shuffled.xyz"
+    write_point_file(shuffled, points[np.random.default_rng(0).permutation(len(points))],
+                     units="mm")
+    result = detect_input(shuffled, DetectParams(detector="threshold"))
+    assert result.slices.registration is None
+    assert not result.slices.dmap.passes_registered
+    assert result.report.ranges, "the dent was not found"
+
+
 def test_detect_on_a_text_export_with_junk_lines_counts_them(dented_scan, tmp_path) -> None:
     path = tmp_path / "export.xyz"
     write_point_file(path, dented_scan.points(), units="mm")

@@ -13,6 +13,8 @@ from damage_inspection.registration import (
     LARGE_OFFSET,
     MIN_PASS_POINTS,
     PASS_FIELD,
+    SEQUENCE_WINDOW_MIN,
+    passes_from_sequence,
     passes_from_stamps,
     register_passes,
 )
@@ -223,6 +225,92 @@ def test_a_bag_s_passes_come_from_its_line_stamps_and_are_registered() -> None:
     assert off.slices.registration is None
 
 
+def _swept_passes(azimuths_deg: list[float], lines: int = 120, per_line: int = 200,
+                  seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``z, angle`` of laser lines in scan order, pass after pass, and each point's pass.
+
+    Each pass sweeps the part's length from its own azimuth; each line crosses the 140 degrees
+    facing the scanner, in order along the line, with a few points lost (dropouts)."""
+    rng = np.random.default_rng(seed)
+    zs, angs, ids = [], [], []
+    for k, az in enumerate(azimuths_deg):
+        for z in np.linspace(0.0, LENGTH, lines)[::(-1) ** k]:  # up, down, up...
+            ang = math.radians(az) + np.linspace(-1.2, 1.2, per_line)
+            kept = rng.random(per_line) > 0.05
+            zs.append(np.full(kept.sum(), z) + rng.normal(0.0, 2e-5, kept.sum()))
+            angs.append(np.mod(ang[kept], 2.0 * math.pi))
+            ids.append(np.full(kept.sum(), k))
+    return np.concatenate(zs), np.concatenate(angs), np.concatenate(ids)
+
+
+def test_passes_without_stamps_are_told_apart_by_the_point_order() -> None:
+    z, ang, ids = _swept_passes([10.0, 100.0, 200.0, 290.0])
+    found = passes_from_sequence(z, ang, np.full(z.size, RADIUS), RADIUS)
+    assert found.max() == 3
+    # Each pass ends within one laser line (200 points) of where it really ends.
+    true_ends = np.flatnonzero(np.diff(ids)) + 1
+    ends = np.flatnonzero(np.diff(found)) + 1
+    assert np.all(np.abs(ends - true_ends) < 200), (ends, true_ends)
+    assert np.mean(found == ids) > 0.99
+
+
+def test_a_simulated_scan_s_passes_end_within_a_few_points_of_its_stamps_pauses() -> None:
+    from damage_inspection.simulator import SURFACE, PartSpec, ScanSpec, simulate_scan
+
+    # Six passes (60 degrees apart), whose sweeps run over the end faces: there the turn's
+    # peak drifts, and the split between the passes' arcs puts the ends back.
+    part = PartSpec(radius=0.02, length=0.05)
+    sim = simulate_scan(part, scan=ScanSpec(passes=6, target_points=150_000), rng=3)
+    surface = sim.point_labels() == SURFACE
+    z, ang, rho = sim.frame.to_cylindrical(sim.points()[surface].astype(np.float64))
+    true_pass = np.repeat(sim.line_pass, [len(line) for line in sim.lines])[surface]
+    found = passes_from_sequence(z, ang, rho, part.radius, (0.0, part.length))
+    true_ends = np.flatnonzero(np.diff(true_pass)) + 1
+    ends = np.flatnonzero(np.diff(found)) + 1
+    assert ends.size == true_ends.size == 5
+    assert np.all(np.abs(ends - true_ends) <= 10), (ends, true_ends)
+
+
+def test_passes_from_nearly_one_azimuth_stay_one() -> None:
+    z, ang, _ = _swept_passes([40.0, 55.0])
+    assert not passes_from_sequence(z, ang, np.full(z.size, RADIUS), RADIUS).any()
+
+
+def test_points_out_of_scan_order_give_one_pass() -> None:
+    from damage_inspection.cleaning import decimate
+
+    z, ang, _ = _swept_passes([10.0, 100.0, 200.0, 290.0])
+    shuffle = np.random.default_rng(1).permutation(z.size)
+    on_radius = np.full(z.size, RADIUS)
+    assert not passes_from_sequence(z[shuffle], ang[shuffle], on_radius, RADIUS).any()
+    # Decimated points come ordered by voxel, not by scan.
+    xyz = np.stack([RADIUS * np.cos(ang), RADIUS * np.sin(ang), z], axis=1)
+    kept, _ = decimate(xyz, 2e-4)
+    assert 0 < kept.shape[0] < z.size
+    assert not passes_from_sequence(kept[:, 2], np.arctan2(kept[:, 1], kept[:, 0]),
+                                    np.hypot(kept[:, 0], kept[:, 1]), RADIUS).any()
+
+
+def test_rings_all_round_the_part_give_one_pass() -> None:
+    # The thesis's ordered grid: each ring of points goes all the way round, so no window of
+    # points faces one way.
+    ang = np.tile(np.linspace(0.0, 2.0 * math.pi, 360, endpoint=False), 100)
+    z = np.repeat(np.linspace(0.0, LENGTH, 100), 360)
+    assert not passes_from_sequence(z, ang, np.full(z.size, RADIUS), RADIUS).any()
+
+
+@pytest.mark.parametrize("n", [0, 1, 2 * SEQUENCE_WINDOW_MIN - 1])
+def test_too_few_points_for_two_windows_give_one_pass(n: int) -> None:
+    z, ang, _ = _swept_passes([10.0, 190.0], lines=3, per_line=200)
+    assert z.size > n
+    # The two passes meet at point 570: a window each side would do, but there is none.
+    out = passes_from_sequence(z[:n], ang[:n], np.full(n, RADIUS), RADIUS)
+    assert out.shape == (n,) and not out.any()
+    # With enough points the same two passes are found.
+    z, ang, _ = _swept_passes([10.0, 190.0], lines=6, per_line=200)
+    assert passes_from_sequence(z, ang, np.full(z.size, RADIUS), RADIUS).max() == 1
+
+
 def test_registration_takes_the_arm_s_error_out_of_the_map() -> None:
     from damage_inspection.damage_shapes import make_damage
     from damage_inspection.pipeline import DetectParams
@@ -239,7 +327,18 @@ def test_registration_takes_the_arm_s_error_out_of_the_map() -> None:
         res = detect_simulated(sim, DetectParams(detector="threshold", register_passes=on))
         maps[on] = res.slices.dmap
     assert res.slices.registration.registered == 4
+    assert res.slices.registration.passes_from == "stamps"
     assert maps[True].passes_registered and not maps[False].passes_registered
+    # Without stamps (a point file in scan order) the passes come from the point order, and
+    # the map is registered as well as with them.
+    unstamped = detect_simulated(sim, DetectParams(detector="threshold"), stamps=False)
+    assert unstamped.slices.registration.passes_from == "scan order"
+    assert unstamped.slices.registration.registered >= 4
+    assert unstamped.slices.dmap.passes_registered
+    # The same map but for a few bins of the lines at the passes' ends (a pass's end is
+    # found to within a line, not at it).
+    differ = np.abs(unstamped.slices.dmap.deviation - maps[True].deviation) > 3e-6
+    assert np.mean(differ) < 1e-3
     # Away from the dent the map is intact surface: its spread is the arm's error plus noise
     # without registration, close to the noise with it.
     away = np.abs(maps[True].z_centers - 0.015)[:, None] > 4e-3

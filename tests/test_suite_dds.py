@@ -99,7 +99,8 @@ def test_suite_replays_the_validation_part_and_reports_its_damage(
         wait_for(lambda: "validation_part" in tap.text("damage_publisher"), 10,
                  "the damage publisher's log")
         # The passes' stamps crossed the cleaner and reached the slicer with the cloud.
-        wait_for(lambda: "passes registered to the cylinder" in tap.text("slicer_cwt"), 10,
+        wait_for(lambda: "passes (from the stamps) registered to the cylinder"
+                 in tap.text("slicer_cwt"), 10,
                  "the slicer's registration log")
         # The latched markers, read the way a user would (`topics echo` joins late).
         echo = subprocess.run(

@@ -270,10 +270,11 @@ def evaluate_command(args: argparse.Namespace) -> int:
     text, _ = evaluation.evaluate(args.scans, args.seed, args.model or "",
                                   thesis=not args.no_thesis,
                                   progress=training.stderr_progress,
-                                  register_passes=args.register_passes)
+                                  scan_input=args.scan_input)
+    flag = {"stamped": "", "unstamped": " --no-stamps",
+            "unregistered": " --no-pass-registration"}[args.scan_input]
     header = (f"# damage-inspect evaluate --scans {args.scans} --seed {args.seed}"
-              f"{' --model ' + str(args.model) if args.model else ''}"
-              f"{'' if args.register_passes else ' --no-pass-registration'}\n\n")
+              f"{' --model ' + str(args.model) if args.model else ''}{flag}\n\n")
     print(header + text)
     if args.out is not None:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -290,9 +291,14 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=None, help="markdown table to write")
     p.add_argument("--model", default="", help="weights (default: the shipped model)")
     p.add_argument("--no-thesis", action="store_true", help="skip the thesis experiments")
-    p.add_argument("--no-pass-registration", dest="register_passes", action="store_false",
-                   help="detect every scan as input without line stamps (point files) is: "
-                        "passes not registered")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--no-stamps", dest="scan_input", action="store_const",
+                      const="unstamped", help="detect every scan as a point file in scan "
+                      "order is: no line stamps, passes told apart by the point order")
+    mode.add_argument("--no-pass-registration", dest="scan_input", action="store_const",
+                      const="unregistered", help="detect every scan with its passes left "
+                      "where the arm put them (no per-pass registration)")
+    p.set_defaults(scan_input="stamped")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.set_defaults(handler=evaluate_command)
 

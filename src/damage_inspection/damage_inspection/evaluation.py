@@ -135,12 +135,18 @@ def visible_slices(z_edges: np.ndarray, visible: Sequence[tuple[float, float] | 
     return out
 
 
+#: How the suite's scans reach the pipeline: as a bag (line stamps), as a point file in scan
+#: order (no stamps: passes told from the point order), or without per-pass registration.
+SCAN_INPUTS = ("stamped", "unstamped", "unregistered")
+
+
 def score_simulation(sim: Any, name: str, noise_sigma: float, model_path: str = "",
-                     seed: int = 0, register_passes: bool = True) -> CaseResult:
+                     seed: int = 0, scan_input: str = "stamped") -> CaseResult:
     """Run the pipeline once on a simulated scan and score both detectors against its truth.
 
     The scan goes through the pipeline as a bag does (:func:`training.detect_simulated`: per-line
-    cleaning, then the whole-scan stages). The truth scored against is what the scan saw of
+    cleaning, then the whole-scan stages), or as ``scan_input`` (:data:`SCAN_INPUTS`) says. The
+    truth scored against is what the scan saw of
     each damage (:func:`training.seen_truth`); damages it holds no points of are counted apart
     (``ScanMetrics.n_unseen``), neither missed nor false alarms when something overlaps them.
     """
@@ -148,9 +154,12 @@ def score_simulation(sim: Any, name: str, noise_sigma: float, model_path: str = 
     from damage_inspection.pipeline import DetectParams
     from damage_inspection.ranges import extract_ranges
 
-    params = DetectParams(detector="threshold", seed=seed, register_passes=register_passes)
+    if scan_input not in SCAN_INPUTS:
+        raise ValueError(f"scan_input must be one of {SCAN_INPUTS}, got {scan_input!r}")
+    params = DetectParams(detector="threshold", seed=seed,
+                          register_passes=scan_input != "unregistered")
     t0 = time.perf_counter()
-    res = detect_simulated(sim, params)
+    res = detect_simulated(sim, params, stamps=scan_input != "unstamped")
     t_pipe = time.perf_counter() - t0
     seen = seen_truth(sim)
     truth = list(seen.ranges)
@@ -187,11 +196,11 @@ def score_simulation(sim: Any, name: str, noise_sigma: float, model_path: str = 
 
 def random_suite(n_scans: int, seed: int = 0, model_path: str = "",
                  progress: Callable[[str], None] | None = None,
-                 register_passes: bool = True) -> list[CaseResult]:
+                 scan_input: str = "stamped") -> list[CaseResult]:
     """Random scans from the training distribution, unseen seeds; every 5th one undamaged.
 
-    ``register_passes=False`` scores them as input without line stamps (point files) is
-    detected: the passes left where the arm put them."""
+    ``scan_input`` (:data:`SCAN_INPUTS`): "unstamped" scores them as a point file in scan
+    order is detected, "unregistered" with the passes left where the arm put them."""
     from damage_inspection.simulator import simulate_scan
 
     if n_scans < 1:
@@ -203,21 +212,21 @@ def random_suite(n_scans: int, seed: int = 0, model_path: str = "",
         case = random_scan_case(s, spec)
         sim = simulate_scan(case["part"], scan=case["scan"], rng=s)
         out.append(score_simulation(sim, f"random-{s}", case["info"]["noise_sigma"],
-                                    model_path, seed=s, register_passes=register_passes))
+                                    model_path, seed=s, scan_input=scan_input))
         if progress is not None:
             progress(f"evaluate {i + 1}/{n_scans} scans")
     return out
 
 
 def thesis_suite(model_path: str = "", progress: Callable[[str], None] | None = None,
-                 register_passes: bool = True) -> list[CaseResult]:
+                 scan_input: str = "stamped") -> list[CaseResult]:
     """The thesis's experiments: ordered grid, random cylinder (noise 0 / 10 / 50 um) and the
     validation part (7.1) at RS4 noise and at 50 um."""
     from damage_inspection import simulator as sim
 
     cases: list[CaseResult] = []
     grid = sim.simulate_ordered_grid()
-    reg = {"register_passes": register_passes}
+    reg = {"scan_input": scan_input}
     cases.append(score_simulation(grid, "ordered grid (App. G)", 0.0, model_path, **reg))
     for noise in (0.0, 10e-6, 50e-6):
         rc = sim.simulate_random_cylinder(noise_sigma=noise, rng=6203)
@@ -454,12 +463,12 @@ def thesis_table(cases: Sequence[CaseResult]) -> str:
 
 def evaluate(n_scans: int = 60, seed: int = 0, model_path: str = "", thesis: bool = True,
              progress: Callable[[str], None] | None = None,
-             register_passes: bool = True) -> tuple[str, dict[str, Any]]:
+             scan_input: str = "stamped") -> tuple[str, dict[str, Any]]:
     """Run the suite; returns the markdown report and the raw summaries.
 
-    ``register_passes=False``: every scan as input without line stamps is detected."""
+    ``scan_input`` (:data:`SCAN_INPUTS`): how every scan reaches the pipeline."""
     t0 = time.perf_counter()
-    cases = random_suite(n_scans, seed, model_path, progress, register_passes)
+    cases = random_suite(n_scans, seed, model_path, progress, scan_input)
     t_suite = time.perf_counter() - t0
     lstm_s = [c.seconds.get("lstm", math.nan) for c in cases]
     parts = [
@@ -470,7 +479,7 @@ def evaluate(n_scans: int = 60, seed: int = 0, model_path: str = "", thesis: boo
     ]
     th: list[CaseResult] = []
     if thesis:
-        th = thesis_suite(model_path, progress, register_passes)
+        th = thesis_suite(model_path, progress, scan_input)
         parts += ["", "## The thesis's experiments", "", thesis_table(th)]
     raw = {d: summarise([c.metrics[d] for c in cases]) for d in DETECTORS}
     return "\n".join(parts) + "\n", {"random": raw, "cases": cases, "thesis_cases": th}

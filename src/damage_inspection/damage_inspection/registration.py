@@ -8,7 +8,10 @@ size and shape as shallow damage. Each pass is therefore registered to the cylin
 the whole scan before the deviation map is built.
 
 Passes are told apart by the operator's pauses: a gap between consecutive laser lines much
-longer than the line period (:func:`passes_from_stamps`). A rigid motion of a pass moves its
+longer than the line period (:func:`passes_from_stamps`). Input without stamps (a point file,
+a bag converted from one) but still in scan order is cut where the side of the part that the
+scanner faces jumps (:func:`passes_from_sequence`): every pass sees the part from its own
+azimuth. A rigid motion of a pass moves its
 points radially by (to first order in the small rotation)
 
     delta(phi, z) = (a + b zeta) cos(phi) + (c + d zeta) sin(phi),
@@ -33,6 +36,23 @@ import numpy as np
 #: periods (median spacing of the stamps) and at least :data:`MIN_PASS_GAP_S`.
 PASS_GAP_PERIODS = 20.0
 MIN_PASS_GAP_S = 0.2
+#: Without stamps, a pass ends where the mean direction (about the axis) of the next
+#: points turns from that of the points before by more than this (radians) ...
+SEQUENCE_JUMP = math.radians(30.0)
+#: ... over windows of this share of the points, within the bounds below ...
+SEQUENCE_WINDOW_SHARE = 0.01
+SEQUENCE_WINDOW_MIN = 500
+SEQUENCE_WINDOW_MAX = 20_000
+#: ... where both windows' points lie on one side (mean resultant length at least this: a
+#: pass sees an arc of at most about 180 degrees, 0.64; points spread around the whole part
+#: have no direction to jump) ...
+SEQUENCE_MIN_RESULTANT = 0.3
+#: ... and when the points are in scan order: neighbours in the array are closer than this
+#: share of the distance between points half the array apart (shuffled or voxel-ordered
+#: points have both about equal).
+SEQUENCE_ORDER_RATIO = 0.1
+#: Pairs of points the order test looks at.
+ORDER_SAMPLE = 5000
 #: Passes with fewer points, or seeing less arc than this, are left as they are.
 MIN_PASS_POINTS = 2000
 MIN_PASS_ARC = math.radians(20.0)
@@ -69,13 +89,16 @@ class PassRegistration:
 
     ``coefficients`` (P, 4): ``a, b, c, d`` of each pass in metres (NaN: pass left alone);
     ``max_offset`` (P,): the largest radial correction of the pass's points, metres;
-    ``points`` (P,): points per pass; ``warnings``: passes left alone or corrected by much.
+    ``points`` (P,): points per pass; ``warnings``: passes left alone or corrected by much;
+    ``passes_from``: what told the passes apart, ``"stamps"`` (the operator's pauses) or
+    ``"scan order"`` (:func:`passes_from_sequence`).
     """
 
     coefficients: np.ndarray
     max_offset: np.ndarray
     points: np.ndarray
     warnings: list[str] = field(default_factory=list)
+    passes_from: str = "stamps"
 
     @property
     def registered(self) -> int:
@@ -122,6 +145,143 @@ def passes_from_stamps(stamps_ns: np.ndarray, gap_periods: float = PASS_GAP_PERI
     breaks = (step > gap) | (step < 0)
     out[1:] = np.cumsum(breaks)
     return out
+
+
+def passes_from_sequence(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radius: float,
+                         z_range: tuple[float, float] | None = None,
+                         inlier_band: float | None = None) -> np.ndarray:
+    """Pass index of every point of a scan without line stamps, from the point order alone.
+
+    Each pass of an articulated-arm scan sees the part from its own azimuth, so in scan order
+    the side of the part the points lie on jumps where a pass ends. With ``u = exp(i angle)``
+    and windows of ``W`` points (:data:`SEQUENCE_WINDOW_SHARE` of them, clipped to
+    :data:`SEQUENCE_WINDOW_MIN`..:data:`SEQUENCE_WINDOW_MAX`), the turn between the mean of
+    ``u`` over the ``W`` points before index ``i`` and over the ``W`` points from ``i`` on is
+    largest where a pass ends (each window then holds one pass only). A pass ends near each
+    run's peak of that turn above :data:`SEQUENCE_JUMP`, where both windows have a mean
+    resultant length of at least :data:`SEQUENCE_MIN_RESULTANT`. A pass holds at least
+    ``2 W`` surface points; of the two ends of a shorter one, the one with the smaller turn
+    goes. Each end is then put where the points split best between the two passes' arcs
+    (:func:`_refine_cut`): on simulated scans, within a few points of the true end.
+
+    Only points on the lateral surface (inside ``z_range``, within ``inlier_band`` of the
+    radius) are judged: an end face, seen at the start of a sweep, lies all round the axis.
+    Each other point takes the pass of the surface point before it. Two passes from nearly
+    the same azimuth stay one (registered together); a pass cut in two is registered as two.
+
+    Parameters
+    ----------
+    z, angle, rho : (N,) arrays
+        Part-frame cylindrical coordinates of the points (metres, radians), in the order they
+        were measured.
+    radius : float
+        Nominal radius, metres.
+    z_range, inlier_band
+        As :func:`register_passes`'s.
+
+    Returns
+    -------
+    (N,) int32, 0 for the first pass. All zeros when the order says nothing: fewer than two
+    windows of points, points not in scan order (:data:`SEQUENCE_ORDER_RATIO`), or no jump.
+    """
+    angle = np.asarray(angle).reshape(-1)
+    out = np.zeros(angle.size, dtype=np.int32)
+    band = inlier_band if inlier_band is not None else min(1e-3, 0.1 * radius)
+    z = np.asarray(z).reshape(-1)
+    lo, hi = z_range if z_range is not None else (-np.inf, np.inf)
+    with np.errstate(invalid="ignore"):
+        judged = np.flatnonzero((np.abs(np.asarray(rho).reshape(-1) - radius) < band)
+                                & (z >= lo) & (z <= hi))
+    n = judged.size
+    w = int(np.clip(round(SEQUENCE_WINDOW_SHARE * n), SEQUENCE_WINDOW_MIN, SEQUENCE_WINDOW_MAX))
+    if n < 2 * w:
+        return out
+    # The order test on a sample of neighbouring and of far pairs: medians of thousands.
+    pick = np.unique(np.linspace(0, n - 2, min(n - 1, ORDER_SAMPLE)).astype(np.int64))
+    near = _distance(z, angle, radius, judged[pick], judged[pick + 1])
+    half = n // 2
+    pick = np.unique(np.linspace(0, n - half - 1, min(n - half, ORDER_SAMPLE)).astype(np.int64))
+    far = _distance(z, angle, radius, judged[pick], judged[pick + half])
+    with np.errstate(invalid="ignore"):
+        if not np.nanmedian(near) < SEQUENCE_ORDER_RATIO * np.nanmedian(far):
+            return out
+    u = np.exp(1j * angle[judged].astype(np.float64))
+    u[~np.isfinite(u)] = 0.0
+    c = np.zeros(n + 1, dtype=np.complex128)
+    np.cumsum(u, out=c[1:])
+    del u
+    # The turn on a coarse grid finds the jumps, then at every point near each for its peak.
+    stride = max(1, w // 64)
+    grid = np.arange(w, n - w + 1, stride)
+    hot = np.concatenate([[0], (_turn(c, grid, w) > SEQUENCE_JUMP).astype(np.int8), [0]])
+    edges = np.flatnonzero(np.diff(hot))
+    cuts, turns = [], []
+    for a, b in zip(edges[::2], edges[1::2], strict=True):
+        fine = np.arange(max(w, int(grid[a]) - stride), min(n - w, int(grid[b - 1]) + stride) + 1)
+        turn = _turn(c, fine, w)
+        cuts.append(int(fine[np.argmax(turn)]))
+        turns.append(float(turn.max()))
+    # A pass holds at least two windows of surface points: where the sweep runs off an end
+    # of the part few surface points are left, and their windows turn without a new pass.
+    while cuts:
+        sizes = np.diff([0, *cuts, n])
+        short = int(np.argmin(sizes))
+        if sizes[short] >= 2 * w:
+            break
+        sides = [k for k in (short - 1, short) if 0 <= k < len(cuts)]
+        drop = min(sides, key=lambda k: turns[k])
+        del cuts[drop], turns[drop]
+    af = angle[judged]
+    bounds = [0, *cuts, n]
+    for k in range(1, len(bounds) - 1):
+        bounds[k] = _refine_cut(af, bounds[k - 1], bounds[k], bounds[k + 1], w)
+        # From the first surface point of the new pass on (the points before it that were
+        # not judged stay with the pass before).
+        out[judged[bounds[k]]:] += 1
+    return out
+
+
+def _refine_cut(angle: np.ndarray, lo: int, cut: int, hi: int, w: int) -> int:
+    """The end of a pass, within ``2 w`` points of ``cut``, that best splits ``angle``
+    between the arcs that the two passes see.
+
+    The turn peaks where the windows hold one pass each only where both are alike all
+    through; where a sweep runs off the part's end its last lines see a narrower arc, and the
+    peak moves. Each pass's arc is its histogram of angles (10-degree bins, one added to
+    every bin) away from the cut; the end is where the log-likelihood of the points before it
+    under the first pass and after it under the second is largest.
+    """
+    before = angle[max(lo, cut - 8 * w):max(lo, cut - w)]
+    after = angle[min(hi, cut + w):min(hi, cut + 8 * w)]
+    if before.size < w // 2 or after.size < w // 2:
+        return cut
+    edges = np.linspace(0.0, 2.0 * math.pi, 37)
+
+    def log_density(a: np.ndarray) -> np.ndarray:
+        h = np.histogram(np.mod(a, 2.0 * math.pi), edges)[0] + 1.0
+        return np.log(h / h.sum())
+
+    a, b = max(lo + 1, cut - 2 * w), min(hi - 1, cut + 2 * w)
+    bins = np.clip((np.mod(angle[a:b], 2.0 * math.pi) * (36 / (2.0 * math.pi))).astype(int),
+                   0, 35)
+    gain = (log_density(before) - log_density(after))[bins]
+    return a + int(np.argmax(np.concatenate([[0.0], np.cumsum(gain)])))
+
+
+def _distance(z: np.ndarray, angle: np.ndarray, radius: float, a: np.ndarray, b: np.ndarray
+              ) -> np.ndarray:
+    """Distance on the unrolled surface between points ``a`` and ``b`` (index arrays)."""
+    turn = np.angle(np.exp(1j * (angle[b].astype(np.float64) - angle[a])))
+    return np.hypot(z[b].astype(np.float64) - z[a], radius * turn)
+
+
+def _turn(c: np.ndarray, at: np.ndarray, w: int) -> np.ndarray:
+    """Angle (radians) between the mean directions of the ``w`` points before and from each
+    index ``at``, from the cumulative sum ``c`` of ``exp(i angle)``; 0 where either window is
+    spread round the axis (mean resultant under :data:`SEQUENCE_MIN_RESULTANT`)."""
+    before, after = c[at] - c[at - w], c[at + w] - c[at]
+    sided = np.minimum(np.abs(before), np.abs(after)) >= SEQUENCE_MIN_RESULTANT * w
+    return np.where(sided, np.abs(np.angle(after * np.conj(before))), 0.0)
 
 
 def _consensus_start(phi: np.ndarray, zeta: np.ndarray, design: np.ndarray,

@@ -41,8 +41,9 @@ class DataSpec:
 
     Radius, noise and depth are drawn log-uniformly, length and point count uniformly.
     ``p_unregistered`` of the scans go through the pipeline without per-pass registration
-    (:func:`unregistered`): the maps of inputs that carry no line stamps (point files,
-    converted exports), which keep the arm's pass offsets, so that the network knows both.
+    (:func:`unregistered`): the maps of inputs whose passes cannot be told apart (a shuffled
+    or decimated point file, passes from one azimuth), which keep the arm's pass offsets, so
+    that the network knows both.
     """
 
     radius: tuple[float, float] = (5e-3, 60e-3)
@@ -272,7 +273,7 @@ def map_arrays(dmap: DeviationMap, features: np.ndarray) -> dict[str, np.ndarray
             "scalars": slice_scalars(dmap, features).astype(np.float32)}
 
 
-def detect_simulated(sim: Any, params: Any) -> Any:
+def detect_simulated(sim: Any, params: Any, stamps: bool = True) -> Any:
     """Run a simulated scan through the pipeline as a bag would go: line by line.
 
     Laser-line scans (``sim.line_pass`` from :func:`simulator.simulate_scan`) go through the
@@ -284,6 +285,9 @@ def detect_simulated(sim: Any, params: Any) -> Any:
     ----------
     sim : simulator.SimulatedScan
     params : pipeline.DetectParams
+    stamps : bool
+        False: the lines come without header stamps, as from a point file in scan order (the
+        passes are then told apart by the point order, if at all).
 
     Returns
     -------
@@ -299,7 +303,7 @@ def detect_simulated(sim: Any, params: Any) -> Any:
     scan_id = sim.truth.scan_id or "simulated"
     assembler.start(scan_id)
     for line, stamp in zip(sim.lines, sim.line_stamps_ns, strict=True):
-        assembler.add_line(line, stamp_ns=int(stamp))
+        assembler.add_line(line, stamp_ns=int(stamp) if stamps else None)
     assembler.end(scan_id, "COMPLETED", len(sim.lines), sim.n_points)
     scan = assembler.finish()
     return detect_points(scan.points, params, scan_id=scan.scan_id, warnings=scan.warnings,

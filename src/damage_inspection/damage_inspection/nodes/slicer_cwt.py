@@ -75,8 +75,8 @@ class SlicerCwt(Node):
         # The cleaner's account and warnings, then the fitter's own.
         warnings = list(cleaned_msg.warnings) + list(msg.warnings)
         if isinstance(point_pass, Exception):
-            warnings.append(f"passes not registered to the cylinder: the cloud's "
-                            f"{PASS_FIELD!r} field is unreadable ({point_pass})")
+            warnings.append(f"the cloud's {PASS_FIELD!r} field is unreadable ({point_pass}): "
+                            "passes told apart by the point order, if at all")
             point_pass = None
         timing = timing_from(cleaned_msg) | timing_from(msg)
         fields: dict[str, Any] = {"slice_pitch": self.params.slice_pitch}
@@ -104,9 +104,9 @@ class SlicerCwt(Node):
                     registered = stage.registration
                     if registered is not None and registered.registered:
                         self.get_logger().info(
-                            f"scan {msg.scan_id!r}: {registered.registered} passes registered "
-                            f"to the cylinder, largest correction "
-                            f"{1e3 * float(registered.max_offset.max()):.3f} mm")
+                            f"scan {msg.scan_id!r}: {registered.registered} passes (from the "
+                            f"{registered.passes_from}) registered to the cylinder, largest "
+                            f"correction {1e3 * float(registered.max_offset.max()):.3f} mm")
                     fields = dmap_to_fields(stage.dmap, stage.features)
                 else:
                     warnings.append(f"no cylinder found: {fit.reason}")

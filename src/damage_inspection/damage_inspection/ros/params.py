@@ -83,9 +83,9 @@ def declare_detect_params(node: Node, clean: bool = False) -> Any:
         angle_bins=declare(node, "angle_bins", d.angle_bins, "samples around a slice; 0 picks "
                            "them from the arc length (at least 360)", 0, 100_000),
         register_passes=declare(node, "register_passes", d.register_passes, "move each pass "
-                                "(told apart by the pauses between lines) onto the fitted "
-                                "cylinder before slicing: the arm places every pass with its "
-                                "own error"),
+                                "(told apart by the pauses between lines, else by the point "
+                                "order) onto the fitted cylinder before slicing: the arm "
+                                "places every pass with its own error"),
         detector=declare(node, "detector", d.detector, "slice classifier: auto (LSTM if a "
                          "model loads), lstm, or threshold (classical tolerance map)"),
         model_path=declare(node, "model_path", d.model_path, "LSTM weights file; empty: the "
