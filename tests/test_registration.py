@@ -271,6 +271,57 @@ def test_a_simulated_scan_s_passes_end_within_a_few_points_of_its_stamps_pauses(
     assert np.all(np.abs(ends - true_ends) <= 10), (ends, true_ends)
 
 
+def _two_offset_passes(offsets: list[tuple[float, float, float, float]], lines: int = 100,
+                       per_line: int = 200) -> tuple[np.ndarray, ...]:
+    """Two passes 60 degrees apart (their arcs overlap over 80 degrees) in scan order, each
+    moved by its rigid offset; ``z, angle, rho`` and each point's pass."""
+    rng = np.random.default_rng(5)
+    zs, angs, rhos, ids = [], [], [], []
+    for k, (a, b, c, d) in enumerate(offsets):
+        for z in np.linspace(0.0, LENGTH, lines)[::(-1) ** k]:
+            ang = np.mod(math.radians(60.0 * k) + np.linspace(-1.2, 1.2, per_line), 2 * math.pi)
+            zeta = (z - 0.5 * LENGTH) / (0.5 * LENGTH)
+            delta = (a + b * zeta) * np.cos(ang) + (c + d * zeta) * np.sin(ang)
+            zs.append(np.full(per_line, z))
+            angs.append(ang)
+            rhos.append(RADIUS + delta + rng.normal(0.0, 3e-6, per_line))
+            ids.append(np.full(per_line, k))
+    return tuple(np.concatenate(v) for v in (zs, angs, rhos, ids))
+
+
+def test_a_line_put_in_the_wrong_pass_is_given_back_to_its_own() -> None:
+    from damage_inspection.registration import settle_pass_ends
+
+    z, ang, rho, ids = _two_offset_passes([(3e-5, 0.0, 0.0, 0.0), (0.0, 0.0, -3e-5, 0.0)])
+    true_end = int(np.flatnonzero(np.diff(ids))[0]) + 1
+    # The first line of the second pass sits where both passes see the part: put it in the
+    # first, as the angles alone might.
+    found = ids.copy()
+    found[true_end:true_end + 200] = 0
+    reg = register_passes(z, ang, rho, RADIUS, found, (0.0, LENGTH))
+    assert reg.registered == 2
+    line = slice(true_end, true_end + 200)
+    assert np.max(np.abs(rho[line] - RADIUS)) > 2e-5  # corrected by the other pass: off
+    moved = settle_pass_ends(z, ang, rho, RADIUS, found, reg, (0.0, LENGTH))
+    assert moved == 200
+    np.testing.assert_array_equal(found, ids)
+    assert np.max(np.abs(rho[line] - RADIUS)) < 2e-5  # its own correction: on the cylinder
+
+
+def test_an_end_between_passes_corrected_alike_is_left_where_it_is() -> None:
+    from damage_inspection.registration import settle_pass_ends
+
+    z, ang, rho, ids = _two_offset_passes([(2e-5, 0.0, 0.0, 0.0)] * 2)
+    found = ids.copy()
+    found[int(np.flatnonzero(np.diff(ids))[0]) + 1:][:200] = 0
+    reg = register_passes(z, ang, rho, RADIUS, found, (0.0, LENGTH))
+    assert settle_pass_ends(z, ang, rho, RADIUS, found, reg, (0.0, LENGTH)) == 0
+    # Passes not in scan order are not settled.
+    shuffle = np.random.default_rng(2).permutation(ids.size)
+    assert settle_pass_ends(z[shuffle], ang[shuffle], rho[shuffle], RADIUS, ids[shuffle], reg,
+                            (0.0, LENGTH)) == 0
+
+
 def test_passes_from_nearly_one_azimuth_stay_one() -> None:
     z, ang, _ = _swept_passes([40.0, 55.0])
     assert not passes_from_sequence(z, ang, np.full(z.size, RADIUS), RADIUS).any()

@@ -40,6 +40,7 @@ from damage_inspection.registration import (
     PassRegistration,
     passes_from_sequence,
     register_passes,
+    settle_pass_ends,
 )
 from damage_inspection.report import DamageRange, DamageReportData, PartEstimate
 from damage_inspection.slicing import DeviationMap, build_deviation_map
@@ -249,6 +250,8 @@ def slice_stage(points: np.ndarray, part: PartEstimate, params: DetectParams,
             rho = rho.copy()
         registration = register_passes(z, ang, rho, part.radius, point_pass, (z_lo, z_hi))
         registration.passes_from = passes_from
+        if passes_from == "scan order":
+            settle_pass_ends(z, ang, rho, part.radius, point_pass, registration, (z_lo, z_hi))
     dmap = build_deviation_map(
         None, frame, part.radius, slice_pitch=params.slice_pitch,
         angle_bins=params.angle_bins or None, z_range=(0.0, z_hi), cylindrical=(z, ang, rho),

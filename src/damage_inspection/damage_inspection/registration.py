@@ -53,6 +53,13 @@ SEQUENCE_MIN_RESULTANT = 0.3
 SEQUENCE_ORDER_RATIO = 0.1
 #: Pairs of points the order test looks at.
 ORDER_SAMPLE = 5000
+#: A laser line starts where the step between consecutive points is this many times their
+#: median step (the jump back across the arc; ``pointfiles.group_into_lines`` uses the same).
+LINE_JUMP = 8.0
+#: Surface points either side of a pass's end that :func:`settle_pass_ends` may move it by,
+#: and the least gain (metres of capped residual per point moved) that moves it.
+SETTLE_POINTS = 2000
+SETTLE_MIN_GAIN = 3e-6
 #: Passes with fewer points, or seeing less arc than this, are left as they are.
 MIN_PASS_POINTS = 2000
 MIN_PASS_ARC = math.radians(20.0)
@@ -91,7 +98,8 @@ class PassRegistration:
     ``max_offset`` (P,): the largest radial correction of the pass's points, metres;
     ``points`` (P,): points per pass; ``warnings``: passes left alone or corrected by much;
     ``passes_from``: what told the passes apart, ``"stamps"`` (the operator's pauses) or
-    ``"scan order"`` (:func:`passes_from_sequence`).
+    ``"scan order"`` (:func:`passes_from_sequence`); ``z_centre``, ``z_half``: the axial
+    position and half length that ``zeta`` is normalised by, metres.
     """
 
     coefficients: np.ndarray
@@ -99,6 +107,18 @@ class PassRegistration:
     points: np.ndarray
     warnings: list[str] = field(default_factory=list)
     passes_from: str = "stamps"
+    z_centre: float = 0.0
+    z_half: float = 1.0
+
+    def correction(self, k: int, z: np.ndarray, angle: np.ndarray) -> np.ndarray:
+        """The radial correction (metres, float64) that pass ``k`` takes off at ``z, angle``;
+        zeros for a pass left alone."""
+        coef = self.coefficients[k] if 0 <= k < len(self.coefficients) else np.full(4, np.nan)
+        phi = np.asarray(angle, dtype=np.float64)
+        if not np.isfinite(coef[0]):
+            return np.zeros(phi.shape)
+        zeta = (np.asarray(z, dtype=np.float64) - self.z_centre) / self.z_half
+        return np.cos(phi) * (coef[0] + coef[1] * zeta) + np.sin(phi) * (coef[2] + coef[3] * zeta)
 
     @property
     def registered(self) -> int:
@@ -232,16 +252,20 @@ def passes_from_sequence(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radi
         drop = min(sides, key=lambda k: turns[k])
         del cuts[drop], turns[drop]
     af = angle[judged]
+    # Steps between consecutive surface points on the unrolled surface: a line starts with a
+    # step back across the arc, many ray spacings long.
+    step = _distance(z, angle, radius, judged[:-1], judged[1:])
     bounds = [0, *cuts, n]
     for k in range(1, len(bounds) - 1):
-        bounds[k] = _refine_cut(af, bounds[k - 1], bounds[k], bounds[k + 1], w)
+        bounds[k] = _refine_cut(af, step, bounds[k - 1], bounds[k], bounds[k + 1], w)
         # From the first surface point of the new pass on (the points before it that were
         # not judged stay with the pass before).
         out[judged[bounds[k]]:] += 1
     return out
 
 
-def _refine_cut(angle: np.ndarray, lo: int, cut: int, hi: int, w: int) -> int:
+def _refine_cut(angle: np.ndarray, step: np.ndarray, lo: int, cut: int, hi: int, w: int
+                ) -> int:
     """The end of a pass, within ``2 w`` points of ``cut``, that best splits ``angle``
     between the arcs that the two passes see.
 
@@ -249,7 +273,10 @@ def _refine_cut(angle: np.ndarray, lo: int, cut: int, hi: int, w: int) -> int:
     through; where a sweep runs off the part's end its last lines see a narrower arc, and the
     peak moves. Each pass's arc is its histogram of angles (10-degree bins, one added to
     every bin) away from the cut; the end is where the log-likelihood of the points before it
-    under the first pass and after it under the second is largest.
+    under the first pass and after it under the second is largest, among the starts of lines
+    (``step[j]``, from point ``j`` to ``j + 1``, more than :data:`LINE_JUMP` times its median
+    there) if there are any: a line is measured whole by one pass, and a point where two
+    passes' arcs overlap says little on its own, a whole line much more.
     """
     before = angle[max(lo, cut - 8 * w):max(lo, cut - w)]
     after = angle[min(hi, cut + w):min(hi, cut + 8 * w)]
@@ -265,7 +292,13 @@ def _refine_cut(angle: np.ndarray, lo: int, cut: int, hi: int, w: int) -> int:
     bins = np.clip((np.mod(angle[a:b], 2.0 * math.pi) * (36 / (2.0 * math.pi))).astype(int),
                    0, 35)
     gain = (log_density(before) - log_density(after))[bins]
-    return a + int(np.argmax(np.concatenate([[0.0], np.cumsum(gain)])))
+    score = np.concatenate([[0.0], np.cumsum(gain)])  # score[j]: the pass ends at a + j
+    jumps = step[a - 1:b]
+    with np.errstate(invalid="ignore"):
+        starts = np.flatnonzero(jumps > LINE_JUMP * np.nanmedian(jumps))
+    if starts.size:
+        return a + int(starts[np.argmax(score[starts])])
+    return a + int(np.argmax(score))
 
 
 def _distance(z: np.ndarray, angle: np.ndarray, radius: float, a: np.ndarray, b: np.ndarray
@@ -428,6 +461,7 @@ def register_passes(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radius: f
         return result
     lo, hi = z_range if z_range is not None else (float(np.nanmin(z)), float(np.nanmax(z)))
     mid, half = 0.5 * (lo + hi), max(0.5 * (hi - lo), 1e-6)
+    result.z_centre, result.z_half = mid, half
     band = inlier_band if inlier_band is not None else min(1e-3, 0.1 * radius)
     skipped = []
     for k in range(n_pass):
@@ -479,3 +513,86 @@ def register_passes(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radius: f
                 f"{k} by {1e3 * max_offset[k]:.3f} mm" for k in large[:MAX_NAMED])
             + more + " (more than the arm's error: check the arm's registration)")
     return result
+
+
+def settle_pass_ends(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radius: float,
+                     pass_index: np.ndarray, registration: PassRegistration,
+                     z_range: tuple[float, float] | None = None,
+                     inlier_band: float | None = None) -> int:
+    """Move each end between passes found in the point order to the line start where the
+    points on either side fit their own pass's correction best; ``rho`` (corrected by
+    :func:`register_passes`) and ``pass_index`` are updated in place.
+
+    Where two passes' arcs overlap much, a whole line at a pass's end may sit where both
+    passes see the part, and the angles alone (:func:`passes_from_sequence`) cannot say whose
+    it is. Once both passes are fitted it can: the line's points lie on the cylinder with its
+    own pass's correction and tens of micrometres off with the other's, as far as the two
+    corrections differ there (where they do not, it does not matter whose the line is). Among
+    line starts within :data:`SETTLE_POINTS` surface points of each end, the end goes where the
+    summed loss of the surface points between them is least, each point corrected by the pass
+    of its side; the loss is the absolute residual capped at three times the points' robust
+    scale, so that a damage, off under either correction, weighs the same on both sides.
+
+    Returns the number of points moved to the other pass.
+    """
+    pass_index = np.asarray(pass_index)
+    ends = np.flatnonzero(np.diff(pass_index)) + 1
+    if ends.size == 0 or np.any(np.diff(pass_index) < 0):
+        return 0  # passes not in scan order: nothing to settle
+    z = np.asarray(z).reshape(-1)
+    band = inlier_band if inlier_band is not None else min(1e-3, 0.1 * radius)
+    lo, hi = z_range if z_range is not None else (-np.inf, np.inf)
+    with np.errstate(invalid="ignore"):
+        judged = np.flatnonzero((np.abs(rho - radius) < band + LARGE_OFFSET)
+                                & (z >= lo) & (z <= hi))
+    if judged.size < 3:
+        return 0
+    step = _distance(z, angle, radius, judged[:-1], judged[1:])
+    with np.errstate(invalid="ignore"):
+        starts = np.flatnonzero(step > LINE_JUMP * np.nanmedian(step)) + 1
+    moved = 0
+    for e in ends:
+        before, after = int(pass_index[e - 1]), int(pass_index[e])
+        at = int(np.searchsorted(judged, e))
+        near = starts[(starts > at - SETTLE_POINTS) & (starts < at + SETTLE_POINTS)]
+        cand = np.union1d(near, [at])
+        a, b = int(cand[0]), int(cand[-1])
+        if b <= a:
+            continue
+        rows = judged[a:b]
+        zr, ar = z[rows], angle[rows]
+        # The points as measured, then as each pass would correct them.
+        raw = rho[rows].astype(np.float64) - radius + np.where(
+            rows < e, registration.correction(before, zr, ar),
+            registration.correction(after, zr, ar))
+        res_a = raw - registration.correction(before, zr, ar)
+        res_b = raw - registration.correction(after, zr, ar)
+        scale = 1.4826 * float(np.median(np.abs(np.where(rows < e, res_a, res_b))))
+        cap = 3.0 * max(scale, MIN_SCALE)
+        loss_a, loss_b = np.minimum(np.abs(res_a), cap), np.minimum(np.abs(res_b), cap)
+        # What moving the end to each candidate gains: the points between change sides.
+        prefer_a = np.concatenate([[0.0], np.cumsum(loss_b - loss_a)])
+        gain = prefer_a[cand - a] - prefer_a[at - a]
+        count = np.abs(cand - at)
+        # A stretch whose two corrections differ by less than SETTLE_MIN_GAIN per point is
+        # left where it is: there it does not matter whose it is, and the sum over a long
+        # stretch of what each pass's fit leaves would decide.
+        ok = (count > 0) & (gain >= SETTLE_MIN_GAIN * np.maximum(count, 1))
+        if not ok.any():
+            continue
+        choice = int(cand[ok][np.argmax(gain[ok])])
+        new_end = int(judged[choice])
+        if new_end == e:
+            continue
+        # Every point between the old and the new end (judged or not) changes pass.
+        lo_i, hi_i = min(e, new_end), max(e, new_end)
+        span = slice(lo_i, hi_i)
+        # An end moved later gives the points between to the first pass, earlier to the second.
+        now, was = (before, after) if new_end > e else (after, before)
+        zs, angs = z[span], angle[span]
+        fix = registration.correction(was, zs, angs) - registration.correction(now, zs, angs)
+        rho[span] += fix.astype(rho.dtype)
+        pass_index[span] = now
+        moved += hi_i - lo_i
+    return moved
+
