@@ -92,6 +92,22 @@ def test_a_point_file_in_scan_order_has_its_passes_registered(dented_scan, tmp_p
     assert result.report.ranges, "the dent was not found"
 
 
+def test_a_bag_converted_from_a_point_file_has_its_passes_registered(dented_scan,
+                                                                     tmp_path) -> None:
+    from damage_inspection.detect_file import detect_input
+    from damage_inspection.scan_bags import convert_point_file
+
+    path = tmp_path / "export.xyz"
+    write_point_file(path, dented_scan.points(), units="mm")
+    bag = tmp_path / "export.mcap"
+    convert_point_file(path, bag, units="mm")
+    # The converted lines come at an even 100 lines/s: their stamps have no pauses, one pass.
+    result = detect_input(bag, DetectParams(detector="threshold"))
+    registration = result.slices.registration
+    assert registration.passes_from == "scan order" and registration.registered >= 4
+    assert result.slices.dmap.passes_registered
+
+
 def test_detect_on_a_text_export_with_junk_lines_counts_them(dented_scan, tmp_path) -> None:
     path = tmp_path / "export.xyz"
     write_point_file(path, dented_scan.points(), units="mm")
