@@ -8,6 +8,7 @@ own rigid error of about 20 um, noise 14 um. Per size, the median of ``--repeats
   passes), spread to the points;
 - ``order``: :func:`registration.passes_from_sequence` on the points alone (a point file);
 - ``register``: :func:`registration.register_passes` with those passes (the same either way);
+- ``settle``: :func:`registration.settle_pass_ends`, which ``order`` is followed by;
 
 and how many points ``order`` put in another pass than the stamps did.
 
@@ -27,6 +28,7 @@ from damage_inspection.registration import (
     passes_from_sequence,
     passes_from_stamps,
     register_passes,
+    settle_pass_ends,
 )
 
 RADIUS = 0.0125
@@ -65,18 +67,22 @@ def synthetic_passes(n: int, passes: int = 4, seed: int = 0) -> dict[str, np.nda
 def bench(n: int, repeats: int) -> dict[str, float]:
     scan = synthetic_passes(n)
     z, ang, rho = scan["z"], scan["angle"], scan["rho"]
-    times: dict[str, list[float]] = {"stamps": [], "order": [], "register": []}
+    times: dict[str, list[float]] = {"stamps": [], "order": [], "register": [], "settle": []}
     for _ in range(repeats):
         t0 = time.perf_counter()
         by_stamps = np.repeat(passes_from_stamps(scan["stamps"]), PER_LINE)
         t1 = time.perf_counter()
         by_order = passes_from_sequence(z, ang, rho, RADIUS, (0.0, LENGTH))
         t2 = time.perf_counter()
-        register_passes(z, ang, rho.copy(), RADIUS, by_order, (0.0, LENGTH))
+        moved = rho.copy()
+        reg = register_passes(z, ang, moved, RADIUS, by_order, (0.0, LENGTH))
         t3 = time.perf_counter()
+        settle_pass_ends(z, ang, moved, RADIUS, by_order, reg, (0.0, LENGTH))
+        t4 = time.perf_counter()
         times["stamps"].append(t1 - t0)
         times["order"].append(t2 - t1)
         times["register"].append(t3 - t2)
+        times["settle"].append(t4 - t3)
     out = {k: statistics.median(v) for k, v in times.items()}
     out["points"] = float(z.size)
     out["passes"] = float(by_order.max() + 1)
@@ -90,12 +96,13 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     print(f"{'points':>10} {'passes':>6} {'stamps (s)':>10} {'order (s)':>9} "
-          f"{'register (s)':>12} {'order/register':>14} {'misplaced':>9}")
+          f"{'register (s)':>12} {'settle (s)':>10} {'order+settle / register':>23} "
+          f"{'misplaced':>9}")
     for n in args.sizes:
         r = bench(int(n), args.repeats)
         print(f"{int(r['points']):>10} {int(r['passes']):>6} {r['stamps']:>10.4f} "
-              f"{r['order']:>9.3f} {r['register']:>12.3f} "
-              f"{r['order'] / r['register']:>14.2f} {int(r['misplaced']):>9}")
+              f"{r['order']:>9.3f} {r['register']:>12.3f} {r['settle']:>10.3f} "
+              f"{(r['order'] + r['settle']) / r['register']:>23.2f} {int(r['misplaced']):>9}")
 
 
 if __name__ == "__main__":

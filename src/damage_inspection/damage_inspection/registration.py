@@ -51,8 +51,9 @@ SEQUENCE_MIN_RESULTANT = 0.3
 #: share of the distance between points half the array apart (shuffled or voxel-ordered
 #: points have both about equal).
 SEQUENCE_ORDER_RATIO = 0.1
-#: Pairs of points the order test looks at.
+#: Pairs of points the order test looks at, and surface points the jumps are looked for on.
 ORDER_SAMPLE = 5000
+SEQUENCE_SAMPLE = 400_000
 #: A laser line starts where the step between consecutive points is this many times their
 #: median step (the jump back across the arc; ``pointfiles.group_into_lines`` uses the same).
 LINE_JUMP = 8.0
@@ -225,21 +226,28 @@ def passes_from_sequence(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radi
     with np.errstate(invalid="ignore"):
         if not np.nanmedian(near) < SEQUENCE_ORDER_RATIO * np.nanmedian(far):
             return out
-    u = np.exp(1j * angle[judged].astype(np.float64))
+    # The jumps are found on every q-th surface point (a window's mean direction needs no
+    # more), the ends then placed at full resolution near each (_refine_cut).
+    q = max(1, n // SEQUENCE_SAMPLE)
+    ws = max(1, w // q)
+    u = np.exp(1j * angle[judged[::q]].astype(np.float64))
     u[~np.isfinite(u)] = 0.0
-    c = np.zeros(n + 1, dtype=np.complex128)
+    ns = u.size
+    c = np.zeros(ns + 1, dtype=np.complex128)
     np.cumsum(u, out=c[1:])
     del u
-    # The turn on a coarse grid finds the jumps, then at every point near each for its peak.
-    stride = max(1, w // 64)
-    grid = np.arange(w, n - w + 1, stride)
-    hot = np.concatenate([[0], (_turn(c, grid, w) > SEQUENCE_JUMP).astype(np.int8), [0]])
+    # The turn on a coarse grid finds the jumps, then at every sampled point near each for
+    # its peak.
+    stride = max(1, ws // 64)
+    grid = np.arange(ws, ns - ws + 1, stride)
+    hot = np.concatenate([[0], (_turn(c, grid, ws) > SEQUENCE_JUMP).astype(np.int8), [0]])
     edges = np.flatnonzero(np.diff(hot))
     cuts, turns = [], []
     for a, b in zip(edges[::2], edges[1::2], strict=True):
-        fine = np.arange(max(w, int(grid[a]) - stride), min(n - w, int(grid[b - 1]) + stride) + 1)
-        turn = _turn(c, fine, w)
-        cuts.append(int(fine[np.argmax(turn)]))
+        fine = np.arange(max(ws, int(grid[a]) - stride),
+                         min(ns - ws, int(grid[b - 1]) + stride) + 1)
+        turn = _turn(c, fine, ws)
+        cuts.append(q * int(fine[np.argmax(turn)]))
         turns.append(float(turn.max()))
     # A pass holds at least two windows of surface points: where the sweep runs off an end
     # of the part few surface points are left, and their windows turn without a new pass.
@@ -251,35 +259,33 @@ def passes_from_sequence(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radi
         sides = [k for k in (short - 1, short) if 0 <= k < len(cuts)]
         drop = min(sides, key=lambda k: turns[k])
         del cuts[drop], turns[drop]
-    af = angle[judged]
-    # Steps between consecutive surface points on the unrolled surface: a line starts with a
-    # step back across the arc, many ray spacings long.
-    step = _distance(z, angle, radius, judged[:-1], judged[1:])
     bounds = [0, *cuts, n]
     for k in range(1, len(bounds) - 1):
-        bounds[k] = _refine_cut(af, step, bounds[k - 1], bounds[k], bounds[k + 1], w)
+        bounds[k] = _refine_cut(z, angle, radius, judged, bounds[k - 1], bounds[k],
+                                bounds[k + 1], w)
         # From the first surface point of the new pass on (the points before it that were
         # not judged stay with the pass before).
         out[judged[bounds[k]]:] += 1
     return out
 
 
-def _refine_cut(angle: np.ndarray, step: np.ndarray, lo: int, cut: int, hi: int, w: int
-                ) -> int:
-    """The end of a pass, within ``2 w`` points of ``cut``, that best splits ``angle``
-    between the arcs that the two passes see.
+def _refine_cut(z: np.ndarray, angle: np.ndarray, radius: float, judged: np.ndarray, lo: int,
+                cut: int, hi: int, w: int) -> int:
+    """The end of a pass (a position in ``judged``, the surface points) within ``2 w`` points
+    of ``cut`` that best splits their angles between the arcs that the two passes see.
 
     The turn peaks where the windows hold one pass each only where both are alike all
     through; where a sweep runs off the part's end its last lines see a narrower arc, and the
     peak moves. Each pass's arc is its histogram of angles (10-degree bins, one added to
     every bin) away from the cut; the end is where the log-likelihood of the points before it
     under the first pass and after it under the second is largest, among the starts of lines
-    (``step[j]``, from point ``j`` to ``j + 1``, more than :data:`LINE_JUMP` times its median
-    there) if there are any: a line is measured whole by one pass, and a point where two
-    passes' arcs overlap says little on its own, a whole line much more.
+    (a step on the unrolled surface from the point before more than :data:`LINE_JUMP` times
+    the median step there: the jump back across the arc) if there are any: a line is
+    measured whole by one pass, and a point where two passes' arcs overlap says little on its
+    own, a whole line much more.
     """
-    before = angle[max(lo, cut - 8 * w):max(lo, cut - w)]
-    after = angle[min(hi, cut + w):min(hi, cut + 8 * w)]
+    before = angle[judged[max(lo, cut - 8 * w):max(lo, cut - w)]]
+    after = angle[judged[min(hi, cut + w):min(hi, cut + 8 * w)]]
     if before.size < w // 2 or after.size < w // 2:
         return cut
     edges = np.linspace(0.0, 2.0 * math.pi, 37)
@@ -289,11 +295,12 @@ def _refine_cut(angle: np.ndarray, step: np.ndarray, lo: int, cut: int, hi: int,
         return np.log(h / h.sum())
 
     a, b = max(lo + 1, cut - 2 * w), min(hi - 1, cut + 2 * w)
-    bins = np.clip((np.mod(angle[a:b], 2.0 * math.pi) * (36 / (2.0 * math.pi))).astype(int),
-                   0, 35)
+    rows = judged[a - 1:b]
+    bins = np.clip((np.mod(angle[rows[1:]], 2.0 * math.pi) * (36 / (2.0 * math.pi)))
+                   .astype(int), 0, 35)
     gain = (log_density(before) - log_density(after))[bins]
     score = np.concatenate([[0.0], np.cumsum(gain)])  # score[j]: the pass ends at a + j
-    jumps = step[a - 1:b]
+    jumps = _distance(z, angle, radius, rows[:-1], rows[1:])  # jumps[j]: into a + j
     with np.errstate(invalid="ignore"):
         starts = np.flatnonzero(jumps > LINE_JUMP * np.nanmedian(jumps))
     if starts.size:
@@ -547,14 +554,16 @@ def settle_pass_ends(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radius: 
                                 & (z >= lo) & (z <= hi))
     if judged.size < 3:
         return 0
-    step = _distance(z, angle, radius, judged[:-1], judged[1:])
-    with np.errstate(invalid="ignore"):
-        starts = np.flatnonzero(step > LINE_JUMP * np.nanmedian(step)) + 1
     moved = 0
     for e in ends:
         before, after = int(pass_index[e - 1]), int(pass_index[e])
         at = int(np.searchsorted(judged, e))
-        near = starts[(starts > at - SETTLE_POINTS) & (starts < at + SETTLE_POINTS)]
+        # Line starts near the end: a step back across the arc from the point before.
+        first = max(1, at - SETTLE_POINTS + 1)
+        rows = judged[first - 1:min(judged.size, at + SETTLE_POINTS)]
+        step = _distance(z, angle, radius, rows[:-1], rows[1:])
+        with np.errstate(invalid="ignore"):
+            near = first + np.flatnonzero(step > LINE_JUMP * np.nanmedian(step))
         cand = np.union1d(near, [at])
         a, b = int(cand[0]), int(cand[-1])
         if b <= a:
