@@ -322,6 +322,26 @@ def test_an_end_between_passes_corrected_alike_is_left_where_it_is() -> None:
                             (0.0, LENGTH)) == 0
 
 
+def test_a_scan_s_passes_come_from_its_stamps_else_from_its_point_order() -> None:
+    from damage_inspection.registration import register_scan
+
+    offsets = [(3e-5, 0.0, 0.0, 0.0), (0.0, 0.0, -3e-5, 0.0)]
+    z, ang, rho, ids = _two_offset_passes(offsets)
+    by_stamps = register_scan(z, ang, rho.copy(), RADIUS, ids, (0.0, LENGTH))
+    assert by_stamps.passes_from == "stamps" and by_stamps.registered == 2
+    for one_pass in (None, np.zeros_like(ids)):  # no stamps; stamps without pauses
+        moved = rho.copy()
+        by_order = register_scan(z, ang, moved, RADIUS, one_pass, (0.0, LENGTH))
+        assert by_order.passes_from == "scan order" and by_order.registered == 2
+        np.testing.assert_allclose(by_order.coefficients, np.array(offsets), atol=1e-6)
+        assert np.max(np.abs(moved - RADIUS)) < 2e-5
+    # Shuffled points without stamps say nothing of their passes: left alone.
+    shuffle = np.random.default_rng(4).permutation(ids.size)
+    kept = rho[shuffle].copy()
+    assert register_scan(z[shuffle], ang[shuffle], kept, RADIUS, None, (0.0, LENGTH)) is None
+    np.testing.assert_array_equal(kept, rho[shuffle])
+
+
 def test_passes_from_nearly_one_azimuth_stay_one() -> None:
     z, ang, _ = _swept_passes([40.0, 55.0])
     assert not passes_from_sequence(z, ang, np.full(z.size, RADIUS), RADIUS).any()

@@ -36,12 +36,7 @@ from damage_inspection.fitting import (
 )
 from damage_inspection.frames import PartFrame
 from damage_inspection.ranges import extract_ranges
-from damage_inspection.registration import (
-    PassRegistration,
-    passes_from_sequence,
-    register_passes,
-    settle_pass_ends,
-)
+from damage_inspection.registration import PassRegistration, register_scan
 from damage_inspection.report import DamageRange, DamageReportData, PartEstimate
 from damage_inspection.slicing import DeviationMap, build_deviation_map
 from damage_inspection.threshold_detector import threshold_detect
@@ -225,9 +220,9 @@ def slice_stage(points: np.ndarray, part: PartEstimate, params: DetectParams,
     ``cylindrical``: the points' ``(z, angle, rho)`` in ``part``'s frame when the caller has
     them (:func:`seat_stage`); they may be overwritten. ``point_pass``: the pass of each
     point; with ``params.register_passes`` each pass is first moved onto the cylinder
-    (:func:`registration.register_passes`: the arm places every pass with its own error).
-    Where ``point_pass`` is None or names one pass only (stamps without pauses), the passes
-    are looked for in the point order (:func:`registration.passes_from_sequence`).
+    (:func:`registration.register_scan`: the arm places every pass with its own error; where
+    ``point_pass`` is None or names one pass only, the passes are looked for in the point
+    order).
     """
     frame = PartFrame(np.asarray(part.axis_origin), np.asarray(part.axis_direction))
     if cylindrical is None:
@@ -240,18 +235,10 @@ def slice_stage(points: np.ndarray, part: PartEstimate, params: DetectParams,
     z_lo = max(0.0, z_lo)
     z_hi = min(part.length, z_hi) if z_hi > z_lo else part.length
     registration = None
-    passes_from = "stamps"
-    if params.register_passes and (point_pass is None or _one_value(point_pass)):
-        found = passes_from_sequence(z, ang, rho, part.radius, (z_lo, z_hi))
-        if found.size and found[-1] > 0:
-            point_pass, passes_from = found, "scan order"
-    if params.register_passes and point_pass is not None:
+    if params.register_passes:
         if not rho.flags.writeable:
             rho = rho.copy()
-        registration = register_passes(z, ang, rho, part.radius, point_pass, (z_lo, z_hi))
-        registration.passes_from = passes_from
-        if passes_from == "scan order":
-            settle_pass_ends(z, ang, rho, part.radius, point_pass, registration, (z_lo, z_hi))
+        registration = register_scan(z, ang, rho, part.radius, point_pass, (z_lo, z_hi))
     dmap = build_deviation_map(
         None, frame, part.radius, slice_pitch=params.slice_pitch,
         angle_bins=params.angle_bins or None, z_range=(0.0, z_hi), cylindrical=(z, ang, rho),
@@ -263,11 +250,6 @@ def slice_stage(points: np.ndarray, part: PartEstimate, params: DetectParams,
     warnings = list(registration.warnings if registration is not None else []) + dmap.warnings
     return SliceStage(dmap=dmap, features=features, warnings=warnings, end_face_points=faces,
                       registration=registration)
-
-
-def _one_value(values: np.ndarray) -> bool:
-    values = np.asarray(values)
-    return values.size == 0 or bool(values.min() == values.max())
 
 
 def classify_stage(stage: SliceStage, params: DetectParams) -> Classification:

@@ -537,19 +537,23 @@ def settle_pass_ends(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radius: 
     corrections differ there (where they do not, it does not matter whose the line is). Among
     line starts within :data:`SETTLE_POINTS` surface points of each end, the end goes where the
     summed loss of the surface points between them is least, each point corrected by the pass
-    of its side; the loss is the absolute residual capped at three times the points' robust
-    scale, so that a damage, off under either correction, weighs the same on both sides.
+    of its side, if moving it there gains at least :data:`SETTLE_MIN_GAIN` per point moved;
+    the loss is the absolute residual capped at three times the points' robust scale, so that
+    a damage, off under either correction, weighs the same on both sides.
 
     Returns the number of points moved to the other pass.
     """
     pass_index = np.asarray(pass_index)
-    ends = np.flatnonzero(np.diff(pass_index)) + 1
-    if ends.size == 0 or np.any(np.diff(pass_index) < 0):
-        return 0  # passes not in scan order: nothing to settle
+    change = np.diff(pass_index)
+    if not change.any() or np.any(change < 0):
+        return 0  # one pass, or passes not in scan order: nothing to settle
+    ends = np.flatnonzero(change) + 1
     z = np.asarray(z).reshape(-1)
     band = inlier_band if inlier_band is not None else min(1e-3, 0.1 * radius)
     lo, hi = z_range if z_range is not None else (-np.inf, np.inf)
     with np.errstate(invalid="ignore"):
+        # The band of register_passes, widened by the most a pass is moved unremarked: rho
+        # is corrected already.
         judged = np.flatnonzero((np.abs(rho - radius) < band + LARGE_OFFSET)
                                 & (z >= lo) & (z <= hi))
     if judged.size < 3:
@@ -604,4 +608,42 @@ def settle_pass_ends(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radius: 
         pass_index[span] = now
         moved += hi_i - lo_i
     return moved
+
+
+def register_scan(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radius: float,
+                  pass_index: np.ndarray | None, z_range: tuple[float, float] | None = None
+                  ) -> PassRegistration | None:
+    """Register a scan's passes to the cylinder, telling them apart as the input allows.
+
+    ``pass_index`` from the line stamps (:func:`passes_from_stamps`) names the passes when it
+    names two or more. When it is None or names one pass (no stamps, or stamps without
+    pauses: a point file, a bag converted from one), the passes are looked for in the point
+    order (:func:`passes_from_sequence`), and after the fit each end between them is settled
+    (:func:`settle_pass_ends`). ``rho`` is corrected in place (:func:`register_passes`).
+
+    Returns
+    -------
+    PassRegistration or None
+        None when nothing says which pass a point is in (no stamps and no pass found in the
+        order: one pass, shuffled points). ``passes_from`` says what told them apart.
+    """
+    from_order = pass_index is None or _one_value(pass_index)
+    if from_order:
+        found = passes_from_sequence(z, angle, rho, radius, z_range)
+        if found.size and found[-1] > 0:
+            pass_index = found
+        elif pass_index is None:
+            return None
+        else:
+            from_order = False  # the stamps' one pass (left alone, as one pass always is)
+    registration = register_passes(z, angle, rho, radius, pass_index, z_range)
+    if from_order:
+        registration.passes_from = "scan order"
+        settle_pass_ends(z, angle, rho, radius, pass_index, registration, z_range)
+    return registration
+
+
+def _one_value(values: np.ndarray) -> bool:
+    values = np.asarray(values)
+    return values.size == 0 or bool(values.min() == values.max())
 
