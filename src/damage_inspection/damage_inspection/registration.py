@@ -11,8 +11,9 @@ Passes are told apart by the operator's pauses: a gap between consecutive laser 
 longer than the line period (:func:`passes_from_stamps`). Input without stamps (a point file,
 a bag converted from one) but still in scan order is cut where the side of the part that the
 scanner faces jumps (:func:`passes_from_sequence`): every pass sees the part from its own
-azimuth. A rigid motion of a pass moves its
-points radially by (to first order in the small rotation)
+azimuth; once the passes are fitted, each end is settled where the lines on either side fit
+their own pass's correction (:func:`settle_pass_ends`). :func:`register_scan` chooses. A
+rigid motion of a pass moves its points radially by (to first order in the small rotation)
 
     delta(phi, z) = (a + b zeta) cos(phi) + (c + d zeta) sin(phi),
 
