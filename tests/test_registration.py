@@ -17,6 +17,8 @@ from damage_inspection.registration import (
     passes_from_sequence,
     passes_from_stamps,
     register_passes,
+    register_scan,
+    settle_pass_ends,
 )
 from damage_inspection.scan_assembly import ScanAssembler
 
@@ -290,8 +292,6 @@ def _two_offset_passes(offsets: list[tuple[float, float, float, float]], lines: 
 
 
 def test_a_line_put_in_the_wrong_pass_is_given_back_to_its_own() -> None:
-    from damage_inspection.registration import settle_pass_ends
-
     z, ang, rho, ids = _two_offset_passes([(3e-5, 0.0, 0.0, 0.0), (0.0, 0.0, -3e-5, 0.0)])
     true_end = int(np.flatnonzero(np.diff(ids))[0]) + 1
     # The first line of the second pass sits where both passes see the part: put it in the
@@ -309,8 +309,6 @@ def test_a_line_put_in_the_wrong_pass_is_given_back_to_its_own() -> None:
 
 
 def test_an_end_between_passes_corrected_alike_is_left_where_it_is() -> None:
-    from damage_inspection.registration import settle_pass_ends
-
     z, ang, rho, ids = _two_offset_passes([(2e-5, 0.0, 0.0, 0.0)] * 2)
     found = ids.copy()
     found[int(np.flatnonzero(np.diff(ids))[0]) + 1:][:200] = 0
@@ -323,8 +321,6 @@ def test_an_end_between_passes_corrected_alike_is_left_where_it_is() -> None:
 
 
 def test_a_scan_s_passes_come_from_its_stamps_else_from_its_point_order() -> None:
-    from damage_inspection.registration import register_scan
-
     offsets = [(3e-5, 0.0, 0.0, 0.0), (0.0, 0.0, -3e-5, 0.0)]
     z, ang, rho, ids = _two_offset_passes(offsets)
     by_stamps = register_scan(z, ang, rho.copy(), RADIUS, ids, (0.0, LENGTH))
