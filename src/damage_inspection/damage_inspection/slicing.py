@@ -91,9 +91,9 @@ class DeviationMap:
         Points that went into the map.
     passes_registered : bool
         The arm's pass-to-pass offsets are out of the map: its passes (two or more, told apart
-        by the pauses between lines) were registered to the cylinder (:mod:`registration`).
-        False when that is not known (no line stamps, stamps without pauses) or registration
-        was off; the range stage then keeps a higher floor
+        by the pauses between lines or by the point order) were registered to the cylinder
+        (:mod:`registration`). False when they could not be told apart (shuffled or decimated
+        points, one pass) or registration was off; the range stage then keeps a higher floor
         (:data:`ranges.UNREGISTERED_INSIDE_MIN_TOLERANCE`).
     """
 
