@@ -94,7 +94,8 @@ def _add_detect(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--angle-bins", type=int, default=0, help="samples per slice (0: auto)")
     p.add_argument("--no-pass-registration", dest="register_passes", action="store_false",
                    help="leave each pass where the arm put it (default: moved onto the fitted "
-                        "cylinder, passes told apart by the pauses between lines)")
+                        "cylinder, passes told apart by the pauses between lines, or by the "
+                        "point order in a point file)")
     p.add_argument("--detector", choices=("auto", "lstm", "threshold"), default="auto")
     p.add_argument("--model", default=None, help="LSTM weights (default: the shipped model)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sample-consensus stages")
