@@ -164,6 +164,42 @@ def test_suite_replays_the_validation_part_and_reports_its_damage(
     assert all(code is not None for code in codes.values())
 
 
+def test_a_point_file_s_passes_are_registered_from_the_point_order_in_the_suite(
+    child_env, tmp_path: Path
+) -> None:
+    """The validation part exported as a point file and converted back: even line stamps,
+    no pauses. The slicer tells its passes apart by the point order and the damage reads as
+    from the recorded bag."""
+    from damage_inspection.pointfiles import write_point_file
+    from damage_inspection.scan_bags import convert_point_file, feed_bag_to_assembler
+
+    scan, _ = feed_bag_to_assembler(BAGS / "validation_part.mcap")
+    xyz = tmp_path / "exported.xyz"
+    write_point_file(xyz, scan.points, units="mm")
+    bag = tmp_path / "exported.mcap"
+    convert_point_file(xyz, bag, units="mm")
+    truth = read_report_json(BAGS / "validation_part.truth.json")
+    launcher, tap = start_suite(
+        child_env, {"scan_replayer": {"bag_path": str(bag), "rate": 0.0}}, tmp_path)
+    try:
+        reports = receive_reports(lambda rs: any(r.scan_id == "exported" for r in rs), 90)
+        wait_for(lambda: "passes (from the scan order) registered to the cylinder"
+                 in tap.text("slicer_cwt"), 10, "the slicer's registration log")
+        restarts = launcher.restarts()
+    finally:
+        launcher.stop()
+    assert restarts == dict.fromkeys(restarts, 0)
+    report = next((r for r in reports if r.scan_id == "exported"), None)
+    assert report is not None, (tmp_path / "suite.log").read_text()
+    for want in truth.ranges:
+        hits = [r for r in report.ranges
+                if overlaps(r.z_start, r.z_end, want.z_start, want.z_end)
+                and r.kind == want.kind]
+        assert hits, f"damage {want.id} at z {want.z_start * 1e3:.2f} mm not reported"
+        best = max(hits, key=lambda r: r.max_depth)
+        assert best.max_depth == pytest.approx(want.max_depth, abs=15e-6 + 0.1 * want.max_depth)
+
+
 def test_killed_cleaner_is_restarted_and_the_report_says_what_was_lost(
     child_env, tmp_path: Path
 ) -> None:
