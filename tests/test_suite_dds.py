@@ -84,6 +84,14 @@ def overlaps(a0: float, a1: float, b0: float, b1: float) -> bool:
     return a0 <= b1 and b0 <= a1
 
 
+def deepest_over(report: Any, want: Any) -> Any:
+    """The deepest reported range of ``want``'s kind over its z interval (asserts one)."""
+    hits = [r for r in report.ranges
+            if overlaps(r.z_start, r.z_end, want.z_start, want.z_end) and r.kind == want.kind]
+    assert hits, f"damage {want.id} at z {want.z_start * 1e3:.2f} mm not reported"
+    return max(hits, key=lambda r: r.max_depth)
+
+
 def test_suite_replays_the_validation_part_and_reports_its_damage(
     child_env, tmp_path: Path
 ) -> None:
@@ -121,11 +129,7 @@ def test_suite_replays_the_validation_part_and_reports_its_damage(
     assert report.slice_count == len(report.slice_damage_probability) > 600
     # Every true damage is found where it is, with its depth.
     for want in truth.ranges:
-        hits = [r for r in report.ranges
-                if overlaps(r.z_start, r.z_end, want.z_start, want.z_end)
-                and r.kind == want.kind]
-        assert hits, f"damage {want.id} at z {want.z_start * 1e3:.2f} mm not reported"
-        best = max(hits, key=lambda r: r.max_depth)
+        best = deepest_over(report, want)
         assert abs(best.z_start - want.z_start) <= 2.5e-4
         assert abs(best.z_end - want.z_end) <= 2.5e-4
         assert best.max_depth == pytest.approx(want.max_depth, abs=15e-6 + 0.1 * want.max_depth)
@@ -192,11 +196,7 @@ def test_a_point_file_s_passes_are_registered_from_the_point_order_in_the_suite(
     report = next((r for r in reports if r.scan_id == "exported"), None)
     assert report is not None, (tmp_path / "suite.log").read_text()
     for want in truth.ranges:
-        hits = [r for r in report.ranges
-                if overlaps(r.z_start, r.z_end, want.z_start, want.z_end)
-                and r.kind == want.kind]
-        assert hits, f"damage {want.id} at z {want.z_start * 1e3:.2f} mm not reported"
-        best = max(hits, key=lambda r: r.max_depth)
+        best = deepest_over(report, want)
         assert best.max_depth == pytest.approx(want.max_depth, abs=15e-6 + 0.1 * want.max_depth)
 
 
