@@ -338,6 +338,27 @@ def test_a_scan_s_passes_come_from_its_stamps_else_from_its_point_order() -> Non
     np.testing.assert_array_equal(kept, rho[shuffle])
 
 
+def test_a_pass_that_sweeps_around_the_part_stays_one_and_loses_its_offset() -> None:
+    # A hand-held pass need not keep one azimuth: this one turns all the way round the part
+    # as it climbs it (7 degrees per window), then a second pass comes down from one side.
+    rng = np.random.default_rng(0)
+    zs, angs, rhos, ids = [], [], [], []
+    for k, (a, c) in enumerate([(3e-5, -2e-5), (-2e-5, 1e-5)]):
+        for j in range(400):
+            azimuth = 2.0 * math.pi * j / 400 if k == 0 else 1.0
+            ang = np.mod(azimuth + np.linspace(-1.2, 1.2, 200), 2.0 * math.pi)
+            zs.append(np.full(200, LENGTH * (j if k == 0 else 400 - j) / 400))
+            angs.append(ang)
+            rhos.append(RADIUS + a * np.cos(ang) + c * np.sin(ang) + rng.normal(0, 3e-6, 200))
+            ids.append(np.full(200, k))
+    z, ang, rho, ids = (np.concatenate(v) for v in (zs, angs, rhos, ids))
+    np.testing.assert_array_equal(
+        passes_from_sequence(z, ang, rho, RADIUS, (0.0, LENGTH)), ids)
+    reg = register_scan(z, ang, rho, RADIUS, None, (0.0, LENGTH))
+    assert reg.passes_from == "scan order" and reg.registered == 2
+    assert np.max(np.abs(rho - RADIUS)) < 5 * 3e-6  # the noise alone is left
+
+
 def test_passes_from_nearly_one_azimuth_stay_one() -> None:
     z, ang, _ = _swept_passes([40.0, 55.0])
     assert not passes_from_sequence(z, ang, np.full(z.size, RADIUS), RADIUS).any()
