@@ -311,9 +311,11 @@ def _refine_cut(z: np.ndarray, angle: np.ndarray, radius: float, judged: np.ndar
 
 def _distance(z: np.ndarray, angle: np.ndarray, radius: float, a: np.ndarray, b: np.ndarray
               ) -> np.ndarray:
-    """Distance on the unrolled surface between points ``a`` and ``b`` (index arrays)."""
-    turn = np.angle(np.exp(1j * (angle[b].astype(np.float64) - angle[a])))
-    return np.hypot(z[b].astype(np.float64) - z[a], radius * turn)
+    """Distance on the unrolled surface between points ``a`` and ``b`` (index arrays); NaN
+    where either is not finite."""
+    with np.errstate(invalid="ignore"):
+        turn = np.angle(np.exp(1j * (angle[b].astype(np.float64) - angle[a])))
+        return np.hypot(z[b].astype(np.float64) - z[a], radius * turn)
 
 
 def _turn(c: np.ndarray, at: np.ndarray, w: int) -> np.ndarray:
