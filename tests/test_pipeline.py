@@ -13,6 +13,7 @@ import pytest
 from damage_inspection.damage_shapes import make_damage
 from damage_inspection.pipeline import DetectParams, detect_points
 from damage_inspection.pointfiles import write_point_file
+from damage_inspection.registration import UNTOLD_PASSES
 from damage_inspection.simulator import PartSpec, ScanSpec, simulate_scan
 
 
@@ -87,8 +88,9 @@ def test_a_point_file_in_scan_order_has_its_passes_registered(dented_scan, tmp_p
     write_point_file(shuffled, points[np.random.default_rng(0).permutation(len(points))],
                      units="mm")
     result = detect_input(shuffled, DetectParams(detector="threshold"))
-    assert result.slices.registration is None
+    assert result.slices.registration.registered == 0
     assert not result.slices.dmap.passes_registered
+    assert UNTOLD_PASSES in result.report.warnings
     assert result.report.ranges, "the dent was not found"
 
 

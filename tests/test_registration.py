@@ -14,6 +14,7 @@ from damage_inspection.registration import (
     MIN_PASS_POINTS,
     PASS_FIELD,
     SEQUENCE_WINDOW_MIN,
+    UNTOLD_PASSES,
     passes_from_sequence,
     passes_from_stamps,
     register_passes,
@@ -334,7 +335,9 @@ def test_a_scan_s_passes_come_from_its_stamps_else_from_its_point_order() -> Non
     # Shuffled points without stamps say nothing of their passes: left alone.
     shuffle = np.random.default_rng(4).permutation(ids.size)
     kept = rho[shuffle].copy()
-    assert register_scan(z[shuffle], ang[shuffle], kept, RADIUS, None, (0.0, LENGTH)) is None
+    untold = register_scan(z[shuffle], ang[shuffle], kept, RADIUS, None, (0.0, LENGTH))
+    assert untold.registered == 0 and not untold.offsets_removed
+    assert untold.warnings == [UNTOLD_PASSES]
     np.testing.assert_array_equal(kept, rho[shuffle])
 
 
@@ -377,6 +380,24 @@ def test_points_out_of_scan_order_give_one_pass() -> None:
     assert 0 < kept.shape[0] < z.size
     assert not passes_from_sequence(kept[:, 2], np.arctan2(kept[:, 1], kept[:, 0]),
                                     np.hypot(kept[:, 0], kept[:, 1]), RADIUS).any()
+
+
+def test_points_sorted_in_space_give_one_pass() -> None:
+    from damage_inspection.simulator import SURFACE, PartSpec, ScanSpec, simulate_scan
+
+    # An export ordered by voxel: neighbours in the file are near (it passes the order test),
+    # and the side the points face jumps from cell to cell, but no run of points crosses the
+    # part as a laser line does.
+    part = PartSpec(radius=0.011, length=0.04)
+    sim = simulate_scan(part, scan=ScanSpec(target_points=100_000), rng=6)
+    xyz = sim.points()[sim.point_labels() == SURFACE].astype(np.float64)
+    z, ang, rho = sim.frame.to_cylindrical(xyz)
+    assert passes_from_sequence(z, ang, rho, part.radius, (0.0, part.length)).max() >= 3
+    for voxel in (1e-3, 5e-3):
+        cells = np.lexsort(tuple(np.floor(xyz[:, k] / voxel) for k in (2, 1, 0)))
+        found = passes_from_sequence(z[cells], ang[cells], rho[cells], part.radius,
+                                     (0.0, part.length))
+        assert not found.any(), voxel
 
 
 def test_rings_all_round_the_part_give_one_pass() -> None:

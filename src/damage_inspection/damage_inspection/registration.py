@@ -55,6 +55,17 @@ SEQUENCE_ORDER_RATIO = 0.1
 #: Pairs of points the order test looks at, and surface points the jumps are looked for on.
 ORDER_SAMPLE = 5000
 SEQUENCE_SAMPLE = 400_000
+#: In scan order the points run along laser lines, each across much of the side facing the
+#: scanner: the median run between line starts spans at least this arc (radians) or this
+#: length (metres) of the surface (measured: 30-150 degrees, 30 mm and more). Points sorted in
+#: space (an export ordered by voxel) run a few millimetres within a cell: their jumps
+#: between cells are no passes.
+SEQUENCE_MIN_LINE_ARC = math.radians(40.0)
+SEQUENCE_MIN_LINE_LENGTH = 10e-3
+#: Consecutive surface points the line test looks at, and the most passes a scan in scan
+#: order is taken to have (more: the order is not of passes).
+LINE_SAMPLE = 20_000
+SEQUENCE_MAX_PASSES = 16
 #: A laser line starts where the step between consecutive points is this many times their
 #: median step (the jump back across the arc; ``pointfiles.group_into_lines`` uses the same).
 LINE_JUMP = 8.0
@@ -84,6 +95,11 @@ _TUKEY_C = 4.685
 _ITERATIONS = 8
 #: Share of the points in registered passes for a map to count as registered.
 REGISTERED_SHARE = 0.9
+#: The warning of a scan whose passes nothing told apart (:func:`register_scan`).
+UNTOLD_PASSES = ("passes not registered to the cylinder: neither pauses in the line stamps nor "
+                 "the point order tell them apart; if the scan has several passes, the arm's "
+                 "offsets between them stay in the map, and the range stage keeps its higher "
+                 "floor inside damaged slices")
 #: Passes named at most in one warning.
 MAX_NAMED = 5
 #: Pass index of points whose pass is not known (they are not moved).
@@ -204,7 +220,9 @@ def passes_from_sequence(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radi
     Returns
     -------
     (N,) int32, 0 for the first pass. All zeros when the order says nothing: fewer than two
-    windows of points, points not in scan order (:data:`SEQUENCE_ORDER_RATIO`), or no jump.
+    windows of points, points not in scan order (:data:`SEQUENCE_ORDER_RATIO`), points that
+    do not run along laser lines (:func:`_runs_like_lines`: sorted in space), more than
+    :data:`SEQUENCE_MAX_PASSES` passes, or no jump.
     """
     angle = np.asarray(angle).reshape(-1)
     out = np.zeros(angle.size, dtype=np.int32)
@@ -227,6 +245,8 @@ def passes_from_sequence(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radi
     with np.errstate(invalid="ignore"):
         if not np.nanmedian(near) < SEQUENCE_ORDER_RATIO * np.nanmedian(far):
             return out
+    if not _runs_like_lines(z, angle, radius, judged):
+        return out
     # The jumps are found on every q-th surface point (a window's mean direction needs no
     # more), the ends then placed at full resolution near each (_refine_cut).
     q = max(1, n // SEQUENCE_SAMPLE)
@@ -260,6 +280,8 @@ def passes_from_sequence(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radi
         sides = [k for k in (short - 1, short) if 0 <= k < len(cuts)]
         drop = min(sides, key=lambda k: turns[k])
         del cuts[drop], turns[drop]
+    if len(cuts) + 1 > SEQUENCE_MAX_PASSES:
+        return out
     bounds = [0, *cuts, n]
     for k in range(1, len(bounds) - 1):
         bounds[k] = _refine_cut(z, angle, radius, judged, bounds[k - 1], bounds[k],
@@ -268,6 +290,29 @@ def passes_from_sequence(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radi
         # not judged stay with the pass before).
         out[judged[bounds[k]]:] += 1
     return out
+
+
+def _runs_like_lines(z: np.ndarray, angle: np.ndarray, radius: float, judged: np.ndarray
+                     ) -> bool:
+    """Whether the surface points ``judged`` run along laser lines: the median run between
+    line starts (a step over :data:`LINE_JUMP` times the median) spans at least
+    :data:`SEQUENCE_MIN_LINE_ARC` or :data:`SEQUENCE_MIN_LINE_LENGTH`, over
+    :data:`LINE_SAMPLE` consecutive points from the middle of the scan."""
+    mid = judged.size // 2
+    rows = judged[max(0, mid - LINE_SAMPLE // 2):mid + LINE_SAMPLE // 2]
+    step = _distance(z, angle, radius, rows[:-1], rows[1:])
+    with np.errstate(invalid="ignore"):
+        starts = np.flatnonzero(step > LINE_JUMP * np.nanmedian(step)) + 1
+    bounds = np.concatenate([[0], starts, [rows.size]])
+    spans = []
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        if b - a >= 3:
+            run = np.unwrap(angle[rows[a:b]].astype(np.float64))
+            spans.append(float(np.nanmax(run) - np.nanmin(run)))
+    if not spans:
+        return False
+    span = float(np.median(spans))
+    return span >= SEQUENCE_MIN_LINE_ARC or radius * span >= SEQUENCE_MIN_LINE_LENGTH
 
 
 def _refine_cut(z: np.ndarray, angle: np.ndarray, radius: float, judged: np.ndarray, lo: int,
@@ -615,7 +660,7 @@ def settle_pass_ends(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radius: 
 
 def register_scan(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radius: float,
                   pass_index: np.ndarray | None, z_range: tuple[float, float] | None = None
-                  ) -> PassRegistration | None:
+                  ) -> PassRegistration:
     """Register a scan's passes to the cylinder, telling them apart as the input allows.
 
     ``pass_index`` from the line stamps (:func:`passes_from_stamps`) names the passes when it
@@ -626,19 +671,20 @@ def register_scan(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radius: flo
 
     Returns
     -------
-    PassRegistration or None
-        None when nothing says which pass a point is in (no stamps and no pass found in the
-        order: one pass, shuffled points). ``passes_from`` says what told them apart.
+    PassRegistration
+        ``passes_from`` says what told the passes apart. When nothing did (no pauses in the
+        stamps and none found in the order: one pass, or points shuffled or sorted in space)
+        no pass is moved and ``warnings`` says so: several passes' offsets stay in the map.
     """
     from_order = pass_index is None or _one_value(pass_index)
     if from_order:
         found = passes_from_sequence(z, angle, rho, radius, z_range)
-        if found.size and found[-1] > 0:
-            pass_index = found
-        elif pass_index is None:
-            return None
-        else:
-            from_order = False  # the stamps' one pass (left alone, as one pass always is)
+        if not (found.size and found[-1] > 0):
+            one = PassRegistration(np.full((1, 4), np.nan), np.zeros(1),
+                                   np.array([np.asarray(z).size]), passes_from="")
+            one.warnings.append(UNTOLD_PASSES)
+            return one
+        pass_index = found
     registration = register_passes(z, angle, rho, radius, pass_index, z_range)
     if from_order:
         registration.passes_from = "scan order"
