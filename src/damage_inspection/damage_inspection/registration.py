@@ -56,11 +56,11 @@ SEQUENCE_ORDER_RATIO = 0.1
 ORDER_SAMPLE = 5000
 SEQUENCE_SAMPLE = 400_000
 #: In scan order the points run along laser lines, each across much of the side facing the
-#: scanner: the median run between line starts spans at least this arc (radians) or this
-#: length (metres) of the surface (measured: 30-150 degrees, 30 mm and more). Points sorted in
-#: space (an export ordered by voxel) run a few millimetres within a cell: their jumps
-#: between cells are no passes.
-SEQUENCE_MIN_LINE_ARC = math.radians(40.0)
+#: scanner: the median run of the angle one way spans at least this arc (radians) or this
+#: length (metres) of the surface (simulated scans: 100-147 degrees, 14 mm and more). Points
+#: sorted in space (an export ordered by voxel) run through one cell (at most 39 degrees and
+#: 4 mm for 1-5 mm cells): their jumps between cells are no passes.
+SEQUENCE_MIN_LINE_ARC = math.radians(60.0)
 SEQUENCE_MIN_LINE_LENGTH = 10e-3
 #: Consecutive surface points the line test looks at, and the most passes a scan in scan
 #: order is taken to have (more: the order is not of passes).
@@ -294,24 +294,27 @@ def passes_from_sequence(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radi
 
 def _runs_like_lines(z: np.ndarray, angle: np.ndarray, radius: float, judged: np.ndarray
                      ) -> bool:
-    """Whether the surface points ``judged`` run along laser lines: the median run between
-    line starts (a step over :data:`LINE_JUMP` times the median) spans at least
-    :data:`SEQUENCE_MIN_LINE_ARC` or :data:`SEQUENCE_MIN_LINE_LENGTH`, over
-    :data:`LINE_SAMPLE` consecutive points from the middle of the scan."""
+    """Whether the surface points ``judged`` run along laser lines.
+
+    Along a line the angle moves one way, ray after ray, across the side facing the scanner;
+    the next line starts with a jump back. So over :data:`LINE_SAMPLE` consecutive points from
+    the middle of the scan, the runs of one sign of the angle step (3 points or more) must
+    span, in the median, :data:`SEQUENCE_MIN_LINE_ARC` or :data:`SEQUENCE_MIN_LINE_LENGTH`
+    of the surface. (Steps by length do not cut lines reliably: near the silhouette the rays
+    land far apart.) Points sorted by voxel run, in scan order, only through one cell.
+    """
     mid = judged.size // 2
     rows = judged[max(0, mid - LINE_SAMPLE // 2):mid + LINE_SAMPLE // 2]
-    step = _distance(z, angle, radius, rows[:-1], rows[1:])
     with np.errstate(invalid="ignore"):
-        starts = np.flatnonzero(step > LINE_JUMP * np.nanmedian(step)) + 1
-    bounds = np.concatenate([[0], starts, [rows.size]])
-    spans = []
-    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-        if b - a >= 3:
-            run = np.unwrap(angle[rows[a:b]].astype(np.float64))
-            spans.append(float(np.nanmax(run) - np.nanmin(run)))
-    if not spans:
+        step = np.angle(np.exp(1j * np.diff(angle[rows].astype(np.float64))))
+    step = step[np.isfinite(step)]
+    bounds = np.concatenate([[0], np.flatnonzero(np.diff(np.sign(step)) != 0) + 1,
+                             [step.size]])
+    long_enough = np.diff(bounds) >= 3
+    if not long_enough.any():
         return False
-    span = float(np.median(spans))
+    sums = np.add.reduceat(step, bounds[:-1]) if step.size else np.zeros(0)
+    span = float(np.median(np.abs(sums[long_enough])))
     return span >= SEQUENCE_MIN_LINE_ARC or radius * span >= SEQUENCE_MIN_LINE_LENGTH
 
 
