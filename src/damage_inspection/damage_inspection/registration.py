@@ -115,8 +115,9 @@ class PassRegistration:
     ``coefficients`` (P, 4): ``a, b, c, d`` of each pass in metres (NaN: pass left alone);
     ``max_offset`` (P,): the largest radial correction of the pass's points, metres;
     ``points`` (P,): points per pass; ``warnings``: passes left alone or corrected by much;
-    ``passes_from``: what told the passes apart, ``"stamps"`` (the operator's pauses) or
-    ``"scan order"`` (:func:`passes_from_sequence`); ``z_centre``, ``z_half``: the axial
+    ``passes_from``: what told the passes apart, ``"stamps"`` (the operator's pauses),
+    ``"scan order"`` (:func:`passes_from_sequence`) or ``""`` (nothing: :func:`register_scan`
+    left the scan as one pass); ``z_centre``, ``z_half``: the axial
     position and half length that ``zeta`` is normalised by, metres.
     """
 
