@@ -350,12 +350,24 @@ def _refine_cut(z: np.ndarray, angle: np.ndarray, radius: float, judged: np.ndar
                    .astype(int), 0, 35)
     gain = (log_density(before) - log_density(after))[bins]
     score = np.concatenate([[0.0], np.cumsum(gain)])  # score[j]: the pass ends at a + j
-    jumps = _distance(z, angle, radius, rows[:-1], rows[1:])  # jumps[j]: into a + j
-    with np.errstate(invalid="ignore"):
-        starts = np.flatnonzero(jumps > LINE_JUMP * np.nanmedian(jumps))
+    starts = _line_starts(z, angle, radius, rows) - 1  # j: a line starts at a + j
     if starts.size:
         return a + int(starts[np.argmax(score[starts])])
     return a + int(np.argmax(score))
+
+
+def _line_starts(z: np.ndarray, angle: np.ndarray, radius: float, rows: np.ndarray
+                 ) -> np.ndarray:
+    """Positions ``j`` (1 .. ``len(rows) - 1``) where a laser line starts at point
+    ``rows[j]``: a step on the unrolled surface from ``rows[j - 1]`` of more than
+    :data:`LINE_JUMP` times the median step over ``rows`` (the jump back across the arc).
+
+    Near the silhouette, where rays land far apart, a line may be cut more than once: that
+    only adds candidate ends, it does not lose the true one.
+    """
+    step = _distance(z, angle, radius, rows[:-1], rows[1:])
+    with np.errstate(invalid="ignore"):
+        return np.flatnonzero(step > LINE_JUMP * np.nanmedian(step)) + 1
 
 
 def _distance(z: np.ndarray, angle: np.ndarray, radius: float, a: np.ndarray, b: np.ndarray
@@ -614,12 +626,10 @@ def settle_pass_ends(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radius: 
     for e in ends:
         before, after = int(pass_index[e - 1]), int(pass_index[e])
         at = int(np.searchsorted(judged, e))
-        # Line starts near the end: a step back across the arc from the point before.
         first = max(1, at - SETTLE_POINTS + 1)
-        rows = judged[first - 1:min(judged.size, at + SETTLE_POINTS)]
-        step = _distance(z, angle, radius, rows[:-1], rows[1:])
-        with np.errstate(invalid="ignore"):
-            near = first + np.flatnonzero(step > LINE_JUMP * np.nanmedian(step))
+        # Line starts near the end (rows[k] is the surface point at first - 1 + k).
+        near = first - 1 + _line_starts(z, angle, radius,
+                                        judged[first - 1:min(judged.size, at + SETTLE_POINTS)])
         cand = np.union1d(near, [at])
         a, b = int(cand[0]), int(cand[-1])
         if b <= a:
