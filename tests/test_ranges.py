@@ -572,3 +572,50 @@ def test_a_groove_narrower_than_a_bin_is_said_to_read_shallow():
     (rng,) = extract_ranges(m, prob, warnings=warnings)
     assert rng.max_depth == pytest.approx(groove.depth, abs=15e-6 + 0.1 * groove.depth)
     assert not any("lower bound" in w for w in warnings)
+
+
+def test_a_fallback_range_takes_the_angle_where_the_damaged_slices_stand_out_row_after_row():
+    # A sparse scan (one bin in four measured) across a narrow groove: lines 0.6 mm apart each
+    # leave one deep measured bin on it, too far apart for a region or a chain. Elsewhere in
+    # the same slices one wild bin (an outlier the cleaning missed) is ten times deeper. The
+    # classifier marks the slices; the fallback range must take the groove's angle, and must
+    # not be reported at the outlier's.
+    rng = np.random.default_rng(7)
+    sigma = 5e-6
+    residual = rng.normal(0.0, sigma, (600, 360))
+    residual[rng.random(residual.shape) > 0.25] = np.nan
+    groove_rows = np.arange(100, 400, 12)
+    residual[groove_rows, 130] = -15 * sigma
+    residual[250, 222] = -300 * sigma
+    m = map_from_residual(residual, sigma)
+    prob = np.zeros(m.n_slices)
+    prob[100:400] = 1.0
+    warnings: list[str] = []
+    ranges = extract_ranges(m, prob, warnings=warnings)
+    assert any("no out-of-tolerance region" in w for w in warnings), warnings
+    (fallback,) = ranges
+    step = TWO_PI / 360
+    groove = 130.5 * step
+    inside = (groove - fallback.angle_start) % TWO_PI <= (
+        fallback.angle_end - fallback.angle_start) % TWO_PI
+    assert inside, (math.degrees(fallback.angle_start), math.degrees(fallback.angle_end))
+    assert fallback.max_depth < 30 * sigma  # the groove's depth, not the outlier's
+    assert (fallback.slice_start, fallback.slice_end) == (100, 399)
+
+
+def test_a_fallback_range_over_one_deep_bin_keeps_its_angle():
+    # Nothing stands out row after row: the one deep bin is what the classifier saw, and the
+    # fallback range is reported there (noise above 3 sigmas adds next to nothing elsewhere).
+    rng = np.random.default_rng(8)
+    sigma = 5e-6
+    residual = rng.normal(0.0, sigma, (600, 360))
+    residual[rng.random(residual.shape) > 0.25] = np.nan
+    residual[250, 40] = 40 * sigma
+    m = map_from_residual(residual, sigma)
+    prob = np.zeros(m.n_slices)
+    prob[230:270] = 1.0
+    (fallback,) = extract_ranges(m, prob)
+    assert fallback.kind == report.BUMP
+    assert math.floor(fallback.angle_start / (TWO_PI / 360)) <= 40
+    assert math.ceil(fallback.angle_end / (TWO_PI / 360)) >= 41
+    assert fallback.max_depth == pytest.approx(40 * sigma, rel=0.05)

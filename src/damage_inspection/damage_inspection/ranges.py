@@ -72,6 +72,11 @@ UNREGISTERED_INSIDE_MIN_TOLERANCE = 60e-6
 #: A damaged run with no region under it is reported only if its largest deviation is at least
 #: this many map sigmas (the largest of a few hundred noise bins is about 3.5 sigma).
 FALLBACK_MIN_SIGMA = 5.0
+#: A fallback range grows from the columns where the damaged slices' measured bins stand out
+#: most: each bin adds what it stands above this many map sigmas (:func:`_fallback_seed`)...
+FALLBACK_SEED_SIGMA = 3.0
+#: ...capped at this many, so that one wild bin weighs no more than one bin of a damage.
+FALLBACK_SEED_CAP = 4.0
 #: Same-sign regions this close (metres on the surface) with damaged slices between them are
 #: one damage (see :func:`_merge_fragments`).
 MERGE_GAP = 1e-3
@@ -378,7 +383,7 @@ def _extract(dmap: DeviationMap, prob: np.ndarray, damaged: np.ndarray,
             f"slices {a + row0}-{b + row0} (z {dmap.z_edges[a] * 1e3:.3f}-"
             f"{dmap.z_edges[b + 1] * 1e3:.3f} mm) "
             "are labelled damaged but no out-of-tolerance region lies there; reported with the "
-            "classifier's z interval and the angles of the largest deviation")
+            "classifier's z interval and the angles where the deviation stands out most along them")
         out.append(rng)
     if edge_slices:
         warn.append(f"{edge_slices} slices labelled damaged just beyond reported ranges show no "
@@ -691,9 +696,7 @@ def _fallback_range(dmap: DeviationMap, residual: np.ndarray, a: int, b: int, pr
             kind=report.DENT, z_start=float(dmap.z_edges[a]), z_end=float(dmap.z_edges[b + 1]),
             angle_start=0.0, angle_end=_TWO_PI, slice_start=a, slice_end=b,
             confidence=float(np.mean(prob[a:b + 1])))
-    mag = np.where(finite, np.abs(block), 0.0)
-    i, j = np.unravel_index(int(np.argmax(mag)), mag.shape)
-    sign = -1 if block[i, j] < 0 else 1
+    i, j, sign = _fallback_seed(dmap, block, a, b)
     with np.errstate(invalid="ignore"):
         grown, _ = label_wrapped(sign * block > low)
     lab = grown[i, j]
@@ -713,6 +716,49 @@ def _fallback_range(dmap: DeviationMap, residual: np.ndarray, a: int, b: int, pr
         mean_depth=float(vals.mean()),
         area=float(vals.size * dmap.bin_area), volume=float(vals.sum() * dmap.bin_area),
         slice_start=a, slice_end=b, confidence=float(np.mean(prob[a:b + 1])))
+
+
+def _fallback_seed(dmap: DeviationMap, block: np.ndarray, a: int, b: int
+                   ) -> tuple[int, int, int]:
+    """The bin a fallback range of slices ``a..b`` (``block`` their residual) grows from, and
+    its sign.
+
+    The largest single deviation of the rows is an outlier as often as damage: a damage too
+    sparse for a region (a groove crossed by a few lines, one measured bin each) still stands
+    out at the same angle row after row. Each measured bin adds what it stands above
+    :data:`FALLBACK_SEED_SIGMA` map sigmas, capped at :data:`FALLBACK_SEED_CAP` (noise adds
+    about nothing, one wild bin no more than a damage's bin), summed per sign over a column and
+    its neighbours along the rows, among the columns that hold a deviation of
+    :data:`FALLBACK_MIN_SIGMA` (the least a fallback range is reported for); the seed is the
+    largest deviation of that sign within the columns of most evidence. Without any such
+    column it is the largest deviation of the rows.
+    """
+    finite = np.isfinite(block)
+    mag = np.where(finite, np.abs(block), 0.0)
+    i, j = np.unravel_index(int(np.argmax(mag)), mag.shape)
+    sigma = dmap.map_sigma
+    if math.isfinite(sigma) and sigma > 0:
+        measured = finite & np.asarray(dmap.observed[a:b + 1], bool)
+        with np.errstate(invalid="ignore"):
+            norm = np.where(measured, block / np.float32(sigma), 0.0)
+        best, pick = 0.0, None
+        for sign in (1, -1):
+            gain = np.clip(sign * norm - FALLBACK_SEED_SIGMA, 0.0, FALLBACK_SEED_CAP).sum(axis=0)
+            gain = gain + np.roll(gain, 1) + np.roll(gain, -1)
+            # Only columns holding a deviation a fallback range may be reported for (else an
+            # arm's offset summed over the rows could outweigh the one deep bin of a pit).
+            tall = (np.where(finite, sign * block, 0.0) >= FALLBACK_MIN_SIGMA * sigma).any(axis=0)
+            gain = np.where(tall | np.roll(tall, 1) | np.roll(tall, -1), gain, 0.0)
+            c = int(np.argmax(gain))
+            if gain[c] > best:
+                best, pick = float(gain[c]), (sign, c)
+        if pick is not None:
+            sign, c = pick
+            cols = np.zeros(block.shape[1], bool)
+            cols[[c - 1, c, (c + 1) % block.shape[1]]] = True
+            cand = np.where(finite & cols[None, :], sign * block, -np.inf)
+            i, j = np.unravel_index(int(np.argmax(cand)), cand.shape)
+    return int(i), int(j), -1 if block[i, j] < 0 else 1
 
 
 def _merge_fragments(labels: np.ndarray, signs: np.ndarray, hit: np.ndarray, damaged: np.ndarray,
