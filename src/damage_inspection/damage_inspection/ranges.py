@@ -383,7 +383,8 @@ def _extract(dmap: DeviationMap, prob: np.ndarray, damaged: np.ndarray,
             f"slices {a + row0}-{b + row0} (z {dmap.z_edges[a] * 1e3:.3f}-"
             f"{dmap.z_edges[b + 1] * 1e3:.3f} mm) "
             "are labelled damaged but no out-of-tolerance region lies there; reported with the "
-            "classifier's z interval and the angles where the deviation stands out most along them")
+            "classifier's z interval and the angles where the deviation stands out most along "
+            "them")
         out.append(rng)
     if edge_slices:
         warn.append(f"{edge_slices} slices labelled damaged just beyond reported ranges show no "
