@@ -52,6 +52,66 @@ def test_visible_extent_of_a_dent_is_where_its_rim_leaves_the_noise():
     assert vis_flat[1] == pytest.approx(seen.ranges[0].z_end, abs=3e-5)
 
 
+def _scanned(shapes, z, angle):
+    """A simulated scan of ``shapes`` whose surface points lie at ``(z, angle)`` (true depth)."""
+    from damage_inspection.damage_shapes import combined_deviation
+    from damage_inspection.frames import PartFrame
+    from damage_inspection.simulator import SURFACE
+
+    sim, seen = _sim_and_seen(*shapes)
+    frame = PartFrame(np.array([0.1, -0.2, 0.05]), np.array([0.0, 0.6, 0.8]))
+    rho = RADIUS + combined_deviation(shapes, z, angle, RADIUS)
+    pts = frame.from_cylindrical(z, angle, rho)
+    sim.frame = frame
+    sim.points = lambda: pts
+    sim.point_labels = lambda: np.full(len(pts), SURFACE, np.uint8)
+    return sim, seen
+
+
+def _grid(sigma):
+    return SimpleNamespace(z_edges=np.arange(801) * 5e-5, angle_bins=360, map_sigma=sigma)
+
+
+def test_evidence_extent_is_the_visible_extent_where_points_cover_the_damage():
+    dent = make_damage("dent", z_center=20e-3, angle_center=1.0, width=3e-3, height=4e-3,
+                       depth=2e-4)
+    rng = np.random.default_rng(0)
+    z, angle = rng.uniform(0, 40e-3, 2_000_000), rng.uniform(0, 2 * math.pi, 2_000_000)
+    sim, seen = _scanned([dent], z, angle)
+    sigma = 10e-6
+    (vis,) = evaluation.visible_z_intervals(sim, seen, sigma)
+    (ev,) = evaluation.evidence_z_intervals(sim, seen, _grid(sigma), 3.0)
+    # Bins hold the mean over their area, a little less than the deepest point: within a slice
+    # or two of the visible extent, inside the exact support.
+    assert abs(ev[0] - vis[0]) <= 1e-4 and abs(ev[1] - vis[1]) <= 1e-4
+    assert seen.ranges[0].z_start <= ev[0] < ev[1] <= seen.ranges[0].z_end
+    # Deeper than the damage: no evidence.
+    assert evaluation.evidence_z_intervals(sim, seen, _grid(sigma), 25.0) == [None]
+
+
+def test_evidence_extent_stops_where_no_point_lies_on_the_damage():
+    # The lower half of a dent is in shadow, and a narrow groove lies between the rays (every
+    # point 0.5 degrees of angle or more off its centre line, 87 um at this radius, beyond
+    # its 40 um half width): both stand out of the noise (visible), but the scan shows only
+    # the dent's upper half and nothing of the groove.
+    dent = make_damage("dent", z_center=20e-3, angle_center=1.0, width=3e-3, height=4e-3,
+                       depth=2e-4)
+    groove = make_damage("scratch", z_center=10e-3, angle_center=4.0, length=6e-3,
+                         width=8e-5, depth=1e-4, direction=math.pi / 2)
+    rng = np.random.default_rng(1)
+    z, angle = rng.uniform(0, 40e-3, 1_500_000), rng.uniform(0, 2 * math.pi, 1_500_000)
+    shadow = (z < 20e-3) & (np.abs(angle - 1.0) < 0.2)
+    between = np.abs(angle - 4.0) < math.radians(0.5)
+    keep = ~shadow & ~between
+    sim, seen = _scanned([dent, groove], z[keep], angle[keep])
+    sigma = 10e-6
+    vis = evaluation.visible_z_intervals(sim, seen, sigma)
+    ev = evaluation.evidence_z_intervals(sim, seen, _grid(sigma), 3.0)
+    assert vis[0][0] < 19e-3 and vis[1] is not None
+    assert ev[0][0] >= 20e-3 - 5e-5 and ev[0][1] == pytest.approx(vis[0][1], abs=1e-4)
+    assert ev[1] is None
+
+
 def test_visible_errors_score_the_matched_ranges_against_the_visible_extent():
     dent = make_damage("dent", z_center=20e-3, angle_center=1.0, width=3e-3, height=4e-3,
                        depth=2e-4)
@@ -75,12 +135,20 @@ def test_evaluate_prints_both_detectors_and_the_diagnostic():
     text, raw = evaluation.evaluate(2, seed=0, thesis=False)
     assert "| slice F1 |" in text and "against the visible extent" in text
     assert "marking exactly the visible extents" in text
+    assert "where the scan's points show it" in text
     assert set(raw["random"]) == set(evaluation.DETECTORS)
     (undamaged, damaged) = raw["cases"]
     assert not undamaged.truth and undamaged.visible == []
     assert len(damaged.visible) == len(damaged.truth) > 0
     for v, t in zip(damaged.visible, damaged.truth, strict=True):
         assert v is None or t.z_start <= v[0] <= v[1] <= t.z_end
+    assert set(damaged.evidence) == set(evaluation.EVIDENCE_SIGMAS)
+    for k, extents in damaged.evidence.items():
+        assert len(extents) == len(damaged.truth)
+        assert damaged.evidence_oracle[k].confusion["tp"] >= 0
+        for e, t in zip(extents, damaged.truth, strict=True):
+            # Slice faces: within a slice of the exact support.
+            assert e is None or t.z_start - 5e-5 <= e[0] < e[1] <= t.z_end + 5e-5
 
 
 def test_recall_beside_the_arm_error_counts_what_stands_out_of_both_errors():

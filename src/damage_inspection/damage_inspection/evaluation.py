@@ -45,6 +45,9 @@ FAINT_SIGMA = 4.0
 #: sigmas (a diagnostic of the boundary errors: see :func:`visible_z_intervals`).
 VISIBLE_SIGMA = 3.0
 
+#: Levels (map sigmas) of the evidence oracle (:func:`evidence_z_intervals`) the report shows.
+EVIDENCE_SIGMAS = (1.0, 3.0)
+
 #: The thesis's figures (DESIGN.md section 4; thesis Tables 6.1-6.5, 6.2.5, 8.1).
 THESIS = {
     "slice_accuracy": "73-98 % (one network 60-75 %)",
@@ -70,6 +73,10 @@ class CaseResult:
     registration_sigma: float = 0.0
     #: Slice scores of marking exactly the visible extents (:func:`visible_slices`).
     visible_oracle: ScanMetrics | None = None
+    #: Per level of :data:`EVIDENCE_SIGMAS`, the evidence extents (:func:`evidence_z_intervals`)
+    #: of the true damages and the slice scores of marking them.
+    evidence: dict[float, list[tuple[float, float] | None]] = field(default_factory=dict)
+    evidence_oracle: dict[float, ScanMetrics] = field(default_factory=dict)
 
 
 def visible_z_intervals(sim: Any, seen: Any, sigma: float, pitch: float = 5e-5,
@@ -117,6 +124,71 @@ def visible_z_intervals(sim: Any, seen: Any, sigma: float, pitch: float = 5e-5,
         above = np.flatnonzero(dev > level)
         out.append((float(z[above[0]]), float(z[above[-1]])) if above.size else None)
     return out
+
+
+def evidence_z_intervals(sim: Any, seen: Any, dmap: Any, k_sigma: float
+                         ) -> list[tuple[float, float] | None]:
+    """Per seen damage, the slices from the first to the last where the scan's points show it.
+
+    The visible extent (:func:`visible_z_intervals`) asks where the damage stands out of the
+    noise, not whether any point landed there: a narrow groove crossed by sparse lines, or a
+    stretch in a deep gouge's shadow, is visible by that rule but unmeasured. Here a slice
+    shows a damage when some bin of the map's grid holds surface points whose mean *true*
+    deviation from that damage is deeper than ``k_sigma`` map sigmas (what the bin's value
+    would say without noise); the extent runs from the first such slice's lower face to the
+    last one's upper face, gaps between included. Marking these extents is an oracle that
+    knows the truth but claims only what the scan's points support: its slice F1 and boundary
+    errors against the exact support say how far the data reaches, at ``k_sigma = 1`` (a level
+    at which one bin in six is noise) generously.
+
+    Parameters
+    ----------
+    sim : simulator.SimulatedScan
+    seen : training.SeenTruth
+    dmap : slicing.DeviationMap
+        Gives the grid (``z_edges``, ``angle_bins``) and ``map_sigma``.
+    k_sigma : float
+
+    Returns
+    -------
+    list, one per ``seen.ranges``: ``(z_start, z_end)`` metres, or None where no bin shows it.
+    """
+    from damage_inspection.simulator import SURFACE
+
+    z_edges = np.asarray(dmap.z_edges, dtype=np.float64)
+    n, n_ang = z_edges.size - 1, int(dmap.angle_bins)
+    out: list[tuple[float, float] | None] = [None] * len(seen.ranges)
+    if n < 1 or n_ang < 1 or not seen.ranges:
+        return out
+    pts = sim.points()[sim.point_labels() == SURFACE]
+    z, ang, _ = sim.frame.to_cylindrical(pts.astype(np.float64))
+    row = np.searchsorted(z_edges, z, side="right") - 1
+    inside = (row >= 0) & (row < n)
+    row, z, ang = row[inside], z[inside], ang[inside]
+    col = (np.floor(np.mod(ang, 2.0 * math.pi) / (2.0 * math.pi) * n_ang).astype(np.int64)
+           % n_ang)
+    cell = row * n_ang + col
+    count = np.bincount(cell, minlength=n * n_ang)
+    level = k_sigma * max(float(dmap.map_sigma), 0.0)
+    radius = float(sim.part.radius)
+    for k, idx in enumerate(seen.index):
+        dev = sim.part.damages[idx].deviation(z, ang, radius)
+        mean = np.bincount(cell, weights=dev, minlength=n * n_ang) / np.maximum(count, 1)
+        rows = np.flatnonzero((np.abs(mean) > level).reshape(n, n_ang).any(axis=1))
+        if rows.size:
+            out[k] = (float(z_edges[rows[0]]), float(z_edges[rows[-1] + 1]))
+    return out
+
+
+def evidence_z_errors(cases: Sequence[CaseResult], k_sigma: float) -> np.ndarray:
+    """|start - true start| and |end - true end| of the evidence extents at ``k_sigma``,
+    metres (damages without evidence left out)."""
+    errs: list[float] = []
+    for c in cases:
+        for t, e in zip(c.truth, c.evidence.get(k_sigma, []), strict=False):
+            if e is not None:
+                errs += [abs(e[0] - t.z_start), abs(e[1] - t.z_end)]
+    return np.asarray(errs, dtype=np.float64)
 
 
 def visible_slices(z_edges: np.ndarray, visible: Sequence[tuple[float, float] | None]
@@ -173,6 +245,9 @@ def score_simulation(sim: Any, name: str, noise_sigma: float, model_path: str = 
     visible = visible_z_intervals(sim, seen, dmap.map_sigma)
     labels = slice_labels(dmap.z_edges, truth).astype(bool)
     oracle = scan_metrics(visible_slices(dmap.z_edges, visible), labels, [], truth, unseen)
+    evidence = {k: evidence_z_intervals(sim, seen, dmap, k) for k in EVIDENCE_SIGMAS}
+    evidence_oracle = {k: scan_metrics(visible_slices(dmap.z_edges, e), labels, [], truth,
+                                       unseen) for k, e in evidence.items()}
     # Slices where only damages no deeper than FAINT_SIGMA noise sigmas lie: scored apart.
     strong = slice_labels(dmap.z_edges, [t for t in truth
                                          if t.max_depth > FAINT_SIGMA * noise_sigma])
@@ -191,7 +266,8 @@ def score_simulation(sim: Any, name: str, noise_sigma: float, model_path: str = 
     return CaseResult(name, noise_sigma, out,
                       {"lstm": lstm_ranges, "threshold": list(res.report.ranges)}, truth,
                       {"pipeline": t_pipe, "lstm": t_lstm}, list(res.report.warnings), visible,
-                      float(sim.info.get("registration_sigma", 0.0)), oracle)
+                      float(sim.info.get("registration_sigma", 0.0)), oracle, evidence,
+                      evidence_oracle)
 
 
 def random_suite(n_scans: int, seed: int = 0, model_path: str = "",
@@ -317,6 +393,17 @@ def summary_table(cases: Sequence[CaseResult]) -> str:
         lines.append("| slice F1 of marking exactly the visible extents (true deviation > "
                      f"{VISIBLE_SIGMA:g} map sigma; the same for both): diagnostic | {f1} | "
                      f"{f1} | |")
+    for k in EVIDENCE_SIGMAS:
+        sub = [c.evidence_oracle[k] for c in cases if k in c.evidence_oracle]
+        if not sub:
+            continue
+        f1 = _fmt(summarise(sub)["slice_f1"], True)
+        err = evidence_z_errors(cases, k)
+        p95 = _fmt(float(np.percentile(err, 95)) * 1e3) if err.size else "-"
+        lines.append(f"| slice F1 / z boundary error 95th pct (mm) of marking each damage from "
+                     f"the first to the last slice where the scan's points show it (a bin's "
+                     f"true mean deviation > {k:g} map sigma; the same for both): diagnostic | "
+                     f"{f1} / {p95} | {f1} / {p95} | |")
     vis = {d: visible_z_errors(cases, d) for d in DETECTORS}
     for q, name in ((50, "median"), (95, "95th pct")):
         cells = [_fmt(float(np.percentile(vis[d], q)) * 1e3) if vis[d].size else "-"
