@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -619,3 +620,27 @@ def test_a_fallback_range_over_one_deep_bin_keeps_its_angle():
     assert math.floor(fallback.angle_start / (TWO_PI / 360)) <= 40
     assert math.ceil(fallback.angle_end / (TWO_PI / 360)) >= 41
     assert fallback.max_depth == pytest.approx(40 * sigma, rel=0.05)
+
+
+def test_a_pit_on_one_line_of_a_sparse_scan_keeps_its_depth():
+    # Lines 0.2 mm apart: every fourth slice measured, the three between interpolated along z.
+    # A pit crossed by one line is one measured bin; the interpolated bins beside it repeat
+    # the way down to it, not a measurement of it, and must not make it read shallow.
+    rng = np.random.default_rng(9)
+    sigma = 5e-6
+    n = 400
+    measured_rows = np.arange(0, n, 4)
+    lines = rng.normal(0.0, sigma, (measured_rows.size, 360))
+    lines[50, 100] = -3e-4  # row 200
+    residual = np.empty((n, 360))
+    for c in range(360):
+        residual[:, c] = np.interp(np.arange(n), measured_rows, lines[:, c])
+    m = map_from_residual(residual, sigma)
+    observed = np.zeros((n, 360), bool)
+    observed[measured_rows] = True
+    m = dataclasses.replace(m, observed=observed, counts=observed.astype(np.int32))
+    prob = np.zeros(n)
+    prob[196:205] = 1.0
+    (pit,) = extract_ranges(m, prob)
+    assert pit.kind == report.DENT
+    assert abs(pit.max_depth - 3e-4) <= 15e-6 + 0.1 * 3e-4

@@ -349,7 +349,7 @@ def _extract(dmap: DeviationMap, prob: np.ndarray, damaged: np.ndarray,
         labels, hit = _join_lines(labels, signs, hit, damaged, dmap)
     out: list[report.DamageRange] = []
     covered = np.zeros(dmap.n_slices, bool)
-    peak = _peak_map(residual)
+    peak = _peak_map(residual, dmap.observed)
     sigma = dmap.map_sigma if math.isfinite(dmap.map_sigma) and dmap.map_sigma > 0 else tol
     boxes = ndimage.find_objects(labels, max_label=n_reg) if n_reg else []
     norm = residual / np.float32(sigma) if refine_boundaries and hit.any() else None
@@ -590,14 +590,16 @@ def _split_by_sign(mask: np.ndarray, residual: np.ndarray) -> tuple[np.ndarray, 
     return labels, (np.concatenate(signs) if signs else np.zeros(0, np.int8))
 
 
-def _peak_map(residual: np.ndarray) -> np.ndarray:
+def _peak_map(residual: np.ndarray, observed: np.ndarray) -> np.ndarray:
     """(2, n_slices, n_angles) residual averaged over 3 bins along z and along the angle.
 
     The deepest point of a range is read from these (the larger of the two at each bin): a
     3-bin mean cuts the noise of the maximum by sqrt(3) while a narrow scratch keeps its depth
-    along its own direction. NaN bins do not count in the means.
+    along its own direction. Only measured bins (``observed``) count in the means: an
+    interpolated bin beside a pit crossed by one line repeats the pit's shallower neighbours,
+    and with it the pit read 20-50 % shallow. NaN where none of the three is measured.
     """
-    finite = np.isfinite(residual)
+    finite = np.isfinite(residual) & np.asarray(observed, bool)
     v = np.where(finite, residual, 0.0).astype(np.float64)
     w = finite.astype(np.float64)
     out = np.empty((2,) + residual.shape)
@@ -658,7 +660,10 @@ def _region_range(dmap: DeviationMap, residual: np.ndarray, peak: np.ndarray,
     rows = box[0]
     sub = labels[rows] == lab  # full width: a wrapped region spans the seam
     vals = np.abs(residual[rows][sub]).astype(np.float64)
-    deepest = float(np.nanmax(sign * peak[:, rows][:, sub]))
+    at = sign * peak[:, rows][:, sub]
+    # A region of interpolated bins alone (none measured) has no peak: its largest bin stands.
+    deepest = float(np.nanmax(at)) if np.isfinite(at).any() else float(
+        np.nanmax(sign * residual[rows][sub]))
     deepest = _averaged_depth(dmap, residual, rows, sub, sign, deepest)
     r0, r1 = rows.start, rows.stop - 1
     cols_occ = sub.any(axis=0)
@@ -704,8 +709,8 @@ def _fallback_range(dmap: DeviationMap, residual: np.ndarray, a: int, b: int, pr
     region = grown == lab if lab > 0 else np.zeros_like(finite)
     region[i, j] = True
     vals = np.abs(block[region]).astype(np.float64)
-    with np.errstate(invalid="ignore"):
-        deepest = float(np.nanmax(sign * peak[:, region]))
+    at = sign * peak[:, region]
+    deepest = float(np.nanmax(at)) if np.isfinite(at).any() else math.nan
     c0, c1 = _circular_interval(region.any(axis=0))
     step = dmap.angle_step
     full = bool(region.any(axis=0).all())
