@@ -644,3 +644,37 @@ def test_a_pit_on_one_line_of_a_sparse_scan_keeps_its_depth():
     (pit,) = extract_ranges(m, prob)
     assert pit.kind == report.DENT
     assert abs(pit.max_depth - 3e-4) <= 15e-6 + 0.1 * 3e-4
+
+
+@pytest.mark.parametrize("groove_col", [200, 56])
+def test_damaged_slices_running_on_beyond_a_region_are_a_damage_of_their_own_elsewhere(
+        groove_col):
+    # A dent (a region) ends at slice 160; the classifier's damaged slices run on to 400 along
+    # a groove too sparse for a region (one deep bin every 0.6 mm). At other angles the groove
+    # is a damage of its own and gets a fallback range; at the dent's angles it is taken for
+    # the dent's own boundary, and the dent's range stands alone.
+    rng = np.random.default_rng(10)
+    sigma = 5e-6
+    residual = rng.normal(0.0, sigma, (600, 360))
+    zz, cc = np.mgrid[100:161, 45:66]
+    u = 1 - ((zz - 130) / 30.5) ** 2 - ((cc - 55) / 10.5) ** 2
+    residual[100:161, 45:66] -= 40 * sigma * np.sqrt(np.clip(u, 0, None))
+    groove_rows = np.arange(172, 400, 12)
+    residual[groove_rows, groove_col] = -15 * sigma
+    m = map_from_residual(residual, sigma)
+    prob = np.zeros(m.n_slices)
+    prob[100:400] = 1.0
+    warnings: list[str] = []
+    ranges = extract_ranges(m, prob, warnings=warnings)
+    dent = ranges[0]
+    assert 95 <= dent.slice_start <= 105 and 155 <= dent.slice_end <= 165
+    if groove_col == 56:
+        assert len(ranges) == 1, ranges
+        assert any("just beyond reported ranges" in w for w in warnings), warnings
+        return
+    assert len(ranges) == 2, ranges
+    groove = ranges[1]
+    assert dent.slice_end < groove.slice_start <= dent.slice_end + 8
+    assert groove.slice_end == 399
+    step = TWO_PI / 360
+    assert groove.angle_start <= (groove_col + 0.5) * step <= groove.angle_end

@@ -77,6 +77,10 @@ FALLBACK_MIN_SIGMA = 5.0
 FALLBACK_SEED_SIGMA = 3.0
 #: ...capped at this many, so that one wild bin weighs no more than one bin of a damage.
 FALLBACK_SEED_CAP = 4.0
+#: Damaged slices running on beyond a region's end are a damage of their own only where at
+#: least this many measured bins stand :data:`FALLBACK_SEED_SIGMA` out at the fallback's angle
+#: (one wild bin is an outlier as often as not).
+FALLBACK_MIN_BINS = 2
 #: Same-sign regions this close (metres on the surface) with damaged slices between them are
 #: one damage (see :func:`_merge_fragments`).
 MERGE_GAP = 1e-3
@@ -369,12 +373,25 @@ def _extract(dmap: DeviationMap, prob: np.ndarray, damaged: np.ndarray,
     significant = FALLBACK_MIN_SIGMA * sigma
     edge_slices = quiet_slices = 0
     for a, b in _runs(damaged & ~covered):
-        # Only the parts of a damaged run that no region explains.
-        if _touches(covered, a, b, EDGE_SLICES):
-            # The classifier's boundary a few slices off a region's: the map's boundary stands.
+        # Only the parts of a damaged run that no region explains. Its first and last
+        # EDGE_SLICES beside a region are the classifier's boundary a few slices off the
+        # region's: the map's boundary stands. Beyond them may lie a damage of its own (a
+        # groove running on from where a gouge ends), if it is not at the region's angles.
+        lo_edge, hi_edge = _edge_rows(covered, a, b, EDGE_SLICES)
+        if lo_edge + hi_edge > b - a:
             edge_slices += b - a + 1
             continue
-        rng = _fallback_range(dmap, residual, a, b, prob, low[a:b + 1], peak[:, a:b + 1])
+        rng, support = _fallback_range(dmap, residual, a + lo_edge, b - hi_edge, prob,
+                                       low[a + lo_edge:b - hi_edge + 1],
+                                       peak[:, a + lo_edge:b - hi_edge + 1])
+        if (lo_edge or hi_edge) and (support < FALLBACK_MIN_BINS or any(
+                _angles_meet(rng, r) for r in out
+                if r.slice_start - EDGE_SLICES <= b and r.slice_end + EDGE_SLICES >= a)):
+            # The region's own damage where the classifier reaches further, or one wild bin.
+            edge_slices += b - a + 1
+            continue
+        edge_slices += lo_edge + hi_edge
+        a, b = a + lo_edge, b - hi_edge
         if rng.max_depth < significant:
             # Nothing beyond the noise there: reporting it would be reporting noise as damage.
             quiet_slices += b - a + 1
@@ -682,15 +699,35 @@ def _region_range(dmap: DeviationMap, residual: np.ndarray, peak: np.ndarray,
         slice_start=int(r0), slice_end=int(r1), confidence=float(np.mean(prob[r0:r1 + 1])))
 
 
-def _touches(covered: np.ndarray, a: int, b: int, reach: int) -> bool:
-    """Whether slices ``a..b`` lie within ``reach`` slices of a covered slice."""
-    lo, hi = max(0, a - reach), min(covered.size, b + reach + 1)
-    return bool(covered[lo:a].any() or covered[b + 1:hi].any())
+def _angles_meet(r1: report.DamageRange, r2: report.DamageRange,
+                 margin: float = math.radians(10.0)) -> bool:
+    """Whether the angle intervals of two ranges overlap once widened by ``margin``."""
+    def arc(r: report.DamageRange) -> tuple[float, float]:
+        width = (r.angle_end - r.angle_start) % _TWO_PI or _TWO_PI
+        return r.angle_start - margin, width + 2 * margin
+    (s1, w1), (s2, w2) = arc(r1), arc(r2)
+    if w1 >= _TWO_PI or w2 >= _TWO_PI:
+        return True
+    return (s2 - s1) % _TWO_PI < w1 or (s1 - s2) % _TWO_PI < w2
+
+
+def _edge_rows(covered: np.ndarray, a: int, b: int, reach: int) -> tuple[int, int]:
+    """Of the uncovered slices ``a..b``, how many at the start and how many at the end lie
+    within ``reach`` slices of a covered slice beyond that end (together at most all)."""
+    n = b - a + 1
+    lo = max(0, a - reach)
+    before = np.flatnonzero(covered[lo:a])
+    after = np.flatnonzero(covered[b + 1:b + 1 + reach])
+    # A covered slice c before the run reaches slices a..c + reach; one after it, d - reach..b.
+    first = min(int(before[-1]) + lo + reach - a + 1, n) if before.size else 0
+    last = reach - int(after[0]) if after.size else 0
+    return first, min(last, n - first)
 
 
 def _fallback_range(dmap: DeviationMap, residual: np.ndarray, a: int, b: int, prob: np.ndarray,
-                    low: np.ndarray, peak: np.ndarray) -> report.DamageRange:
-    """A range for damaged slices ``a..b`` that no region explains.
+                    low: np.ndarray, peak: np.ndarray) -> tuple[report.DamageRange, int]:
+    """A range for damaged slices ``a..b`` that no region explains, and how many measured
+    bins support it (:func:`_fallback_seed`).
 
     ``peak`` is :func:`_peak_map` over those slices: the depth is read from it, as for regions,
     so the maximum is not the noisiest single bin.
@@ -701,8 +738,8 @@ def _fallback_range(dmap: DeviationMap, residual: np.ndarray, a: int, b: int, pr
         return report.DamageRange(
             kind=report.DENT, z_start=float(dmap.z_edges[a]), z_end=float(dmap.z_edges[b + 1]),
             angle_start=0.0, angle_end=_TWO_PI, slice_start=a, slice_end=b,
-            confidence=float(np.mean(prob[a:b + 1])))
-    i, j, sign = _fallback_seed(dmap, block, a, b)
+            confidence=float(np.mean(prob[a:b + 1]))), 0
+    i, j, sign, support = _fallback_seed(dmap, block, a, b)
     with np.errstate(invalid="ignore"):
         grown, _ = label_wrapped(sign * block > low)
     lab = grown[i, j]
@@ -721,11 +758,11 @@ def _fallback_range(dmap: DeviationMap, residual: np.ndarray, a: int, b: int, pr
         max_depth=max(deepest, 0.0) if math.isfinite(deepest) else float(vals.max()),
         mean_depth=float(vals.mean()),
         area=float(vals.size * dmap.bin_area), volume=float(vals.sum() * dmap.bin_area),
-        slice_start=a, slice_end=b, confidence=float(np.mean(prob[a:b + 1])))
+        slice_start=a, slice_end=b, confidence=float(np.mean(prob[a:b + 1]))), support
 
 
 def _fallback_seed(dmap: DeviationMap, block: np.ndarray, a: int, b: int
-                   ) -> tuple[int, int, int]:
+                   ) -> tuple[int, int, int, int]:
     """The bin a fallback range of slices ``a..b`` (``block`` their residual) grows from, and
     its sign.
 
@@ -747,7 +784,7 @@ def _fallback_seed(dmap: DeviationMap, block: np.ndarray, a: int, b: int
         measured = finite & np.asarray(dmap.observed[a:b + 1], bool)
         with np.errstate(invalid="ignore"):
             norm = np.where(measured, block / np.float32(sigma), 0.0)
-        best, pick = 0.0, None
+        best, pick, support = 0.0, None, 0
         for sign in (1, -1):
             gain = np.clip(sign * norm - FALLBACK_SEED_SIGMA, 0.0, FALLBACK_SEED_CAP).sum(axis=0)
             gain = gain + np.roll(gain, 1) + np.roll(gain, -1)
@@ -764,7 +801,8 @@ def _fallback_seed(dmap: DeviationMap, block: np.ndarray, a: int, b: int
             cols[[c - 1, c, (c + 1) % block.shape[1]]] = True
             cand = np.where(finite & cols[None, :], sign * block, -np.inf)
             i, j = np.unravel_index(int(np.argmax(cand)), cand.shape)
-    return int(i), int(j), -1 if block[i, j] < 0 else 1
+            support = int(np.count_nonzero(sign * norm[:, cols] > FALLBACK_SEED_SIGMA))
+    return int(i), int(j), -1 if block[i, j] < 0 else 1, support
 
 
 def _merge_fragments(labels: np.ndarray, signs: np.ndarray, hit: np.ndarray, damaged: np.ndarray,
