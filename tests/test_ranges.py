@@ -646,13 +646,14 @@ def test_a_pit_on_one_line_of_a_sparse_scan_keeps_its_depth():
     assert abs(pit.max_depth - 3e-4) <= 15e-6 + 0.1 * 3e-4
 
 
-@pytest.mark.parametrize("groove_col", [200, 56])
+@pytest.mark.parametrize(("groove_col", "registered"), [(200, True), (56, True), (200, False)])
 def test_damaged_slices_running_on_beyond_a_region_are_a_damage_of_their_own_elsewhere(
-        groove_col):
+        groove_col, registered):
     # A dent (a region) ends at slice 160; the classifier's damaged slices run on to 400 along
     # a groove too sparse for a region (one deep bin every 0.6 mm). At other angles the groove
     # is a damage of its own and gets a fallback range; at the dent's angles it is taken for
-    # the dent's own boundary, and the dent's range stands alone.
+    # the dent's own boundary, and the dent's range stands alone. So it is on a map whose
+    # passes were not registered: there seams between passes make such lines along z.
     rng = np.random.default_rng(10)
     sigma = 5e-6
     residual = rng.normal(0.0, sigma, (600, 360))
@@ -662,13 +663,14 @@ def test_damaged_slices_running_on_beyond_a_region_are_a_damage_of_their_own_els
     groove_rows = np.arange(172, 400, 12)
     residual[groove_rows, groove_col] = -15 * sigma
     m = map_from_residual(residual, sigma)
+    m.passes_registered = registered
     prob = np.zeros(m.n_slices)
     prob[100:400] = 1.0
     warnings: list[str] = []
     ranges = extract_ranges(m, prob, warnings=warnings)
     dent = ranges[0]
     assert 95 <= dent.slice_start <= 105 and 155 <= dent.slice_end <= 165
-    if groove_col == 56:
+    if groove_col == 56 or not registered:
         assert len(ranges) == 1, ranges
         assert any("just beyond reported ranges" in w for w in warnings), warnings
         return

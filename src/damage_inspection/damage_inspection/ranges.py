@@ -376,8 +376,13 @@ def _extract(dmap: DeviationMap, prob: np.ndarray, damaged: np.ndarray,
         # Only the parts of a damaged run that no region explains. Its first and last
         # EDGE_SLICES beside a region are the classifier's boundary a few slices off the
         # region's: the map's boundary stands. Beyond them may lie a damage of its own (a
-        # groove running on from where a gouge ends), if it is not at the region's angles.
+        # groove running on from where a gouge ends), if it is not at the region's angles
+        # and the passes were registered.
         lo_edge, hi_edge = _edge_rows(covered, a, b, EDGE_SLICES)
+        if (lo_edge or hi_edge) and not dmap.passes_registered:
+            # The arm's pass offsets leave seams along z, lines a run beside a region would
+            # take for a groove of its own (6 and 2 more false ranges on two 60-scan suites).
+            lo_edge = b - a + 1
         if lo_edge + hi_edge > b - a:
             edge_slices += b - a + 1
             continue
