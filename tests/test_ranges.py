@@ -680,3 +680,17 @@ def test_damaged_slices_running_on_beyond_a_region_are_a_damage_of_their_own_els
     assert groove.slice_end == 399
     step = TWO_PI / 360
     assert groove.angle_start <= (groove_col + 0.5) * step <= groove.angle_end
+
+
+def test_a_fallback_range_on_a_map_without_a_noise_figure_takes_the_largest_bin():
+    # No map sigma (a noise-free synthetic map): no evidence to weigh, the largest bin stands.
+    residual = np.zeros((200, 360))
+    residual[99:102, 30] = -1e-4  # too small for a region
+    m = map_from_residual(residual, 0.0)
+    m.map_sigma = math.nan
+    prob = np.zeros(m.n_slices)
+    prob[90:110] = 1.0
+    ranges = extract_ranges(m, prob, tolerance=1e-5)
+    assert len(ranges) == 1
+    step = TWO_PI / 360
+    assert ranges[0].angle_start <= 30.5 * step <= ranges[0].angle_end

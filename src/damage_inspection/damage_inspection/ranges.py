@@ -379,17 +379,17 @@ def _extract(dmap: DeviationMap, prob: np.ndarray, damaged: np.ndarray,
         # groove running on from where a gouge ends), if it is not at the region's angles
         # and the passes were registered.
         lo_edge, hi_edge = _edge_rows(covered, a, b, EDGE_SLICES)
-        if (lo_edge or hi_edge) and not dmap.passes_registered:
-            # The arm's pass offsets leave seams along z, lines a run beside a region would
-            # take for a groove of its own (6 and 2 more false ranges on two 60-scan suites).
-            lo_edge = b - a + 1
-        if lo_edge + hi_edge > b - a:
+        beside = bool(lo_edge or hi_edge)
+        # Without registration the arm's pass offsets leave seams along z, lines a run beside
+        # a region would take for a groove of its own (6 and 2 more false ranges on two
+        # 60-scan suites).
+        if beside and (lo_edge + hi_edge > b - a or not dmap.passes_registered):
             edge_slices += b - a + 1
             continue
         rng, support = _fallback_range(dmap, residual, a + lo_edge, b - hi_edge, prob,
                                        low[a + lo_edge:b - hi_edge + 1],
                                        peak[:, a + lo_edge:b - hi_edge + 1])
-        if (lo_edge or hi_edge) and (support < FALLBACK_MIN_BINS or any(
+        if beside and (support < FALLBACK_MIN_BINS or any(
                 _angles_meet(rng, r) for r in out
                 if r.slice_start - EDGE_SLICES <= b and r.slice_end + EDGE_SLICES >= a)):
             # The region's own damage where the classifier reaches further, or one wild bin.
@@ -734,8 +734,8 @@ def _fallback_range(dmap: DeviationMap, residual: np.ndarray, a: int, b: int, pr
     """A range for damaged slices ``a..b`` that no region explains, and how many measured
     bins support it (:func:`_fallback_seed`).
 
-    ``peak`` is :func:`_peak_map` over those slices: the depth is read from it, as for regions,
-    so the maximum is not the noisiest single bin.
+    ``peak`` is :func:`_peak_map` over those slices: the depth is read from it, as for regions
+    (where none of the region's bins is measured, from its largest bin).
     """
     block = residual[a:b + 1]
     finite = np.isfinite(block)
@@ -768,8 +768,8 @@ def _fallback_range(dmap: DeviationMap, residual: np.ndarray, a: int, b: int, pr
 
 def _fallback_seed(dmap: DeviationMap, block: np.ndarray, a: int, b: int
                    ) -> tuple[int, int, int, int]:
-    """The bin a fallback range of slices ``a..b`` (``block`` their residual) grows from, and
-    its sign.
+    """The bin ``(i, j)`` a fallback range of slices ``a..b`` (``block`` their residual) grows
+    from, its sign, and how many measured bins of its columns stand out with it.
 
     The largest single deviation of the rows is an outlier as often as damage: a damage too
     sparse for a region (a groove crossed by a few lines, one measured bin each) still stands
@@ -784,12 +784,13 @@ def _fallback_seed(dmap: DeviationMap, block: np.ndarray, a: int, b: int
     finite = np.isfinite(block)
     mag = np.where(finite, np.abs(block), 0.0)
     i, j = np.unravel_index(int(np.argmax(mag)), mag.shape)
+    support = 0
     sigma = dmap.map_sigma
     if math.isfinite(sigma) and sigma > 0:
         measured = finite & np.asarray(dmap.observed[a:b + 1], bool)
         with np.errstate(invalid="ignore"):
             norm = np.where(measured, block / np.float32(sigma), 0.0)
-        best, pick, support = 0.0, None, 0
+        best, pick = 0.0, None
         for sign in (1, -1):
             gain = np.clip(sign * norm - FALLBACK_SEED_SIGMA, 0.0, FALLBACK_SEED_CAP).sum(axis=0)
             gain = gain + np.roll(gain, 1) + np.roll(gain, -1)
