@@ -126,7 +126,44 @@ def visible_z_intervals(sim: Any, seen: Any, sigma: float, pitch: float = 5e-5,
     return out
 
 
-def evidence_z_intervals(sim: Any, seen: Any, dmap: Any, k_sigma: float
+def evidence_depths(sim: Any, seen: Any, dmap: Any) -> list[np.ndarray]:
+    """Per seen damage, the (n_slices,) deepest mean *true* deviation (metres, magnitude) of
+    the map-grid bins its scan's surface points fall in: what each slice's points show of it
+    (see :func:`evidence_z_intervals`).
+
+    Parameters
+    ----------
+    sim : simulator.SimulatedScan
+    seen : training.SeenTruth
+    dmap : slicing.DeviationMap
+        Gives the grid (``z_edges``, ``angle_bins``).
+    """
+    from damage_inspection.simulator import SURFACE
+
+    z_edges = np.asarray(dmap.z_edges, dtype=np.float64)
+    n, n_ang = z_edges.size - 1, int(dmap.angle_bins)
+    if n < 1 or n_ang < 1 or not seen.ranges:
+        return [np.zeros(max(n, 0)) for _ in seen.ranges]
+    pts = sim.points()[sim.point_labels() == SURFACE]
+    z, ang, _ = sim.frame.to_cylindrical(pts.astype(np.float64))
+    row = np.searchsorted(z_edges, z, side="right") - 1
+    inside = (row >= 0) & (row < n)
+    row, z, ang = row[inside], z[inside], ang[inside]
+    col = (np.floor(np.mod(ang, 2.0 * math.pi) / (2.0 * math.pi) * n_ang).astype(np.int64)
+           % n_ang)
+    cell = row * n_ang + col
+    count = np.maximum(np.bincount(cell, minlength=n * n_ang), 1)
+    radius = float(sim.part.radius)
+    out = []
+    for idx in seen.index:
+        dev = sim.part.damages[idx].deviation(z, ang, radius)
+        mean = np.bincount(cell, weights=dev, minlength=n * n_ang) / count
+        out.append(np.abs(mean).reshape(n, n_ang).max(axis=1))
+    return out
+
+
+def evidence_z_intervals(sim: Any, seen: Any, dmap: Any, k_sigma: float,
+                         depths: list[np.ndarray] | None = None
                          ) -> list[tuple[float, float] | None]:
     """Per seen damage, the slices from the first to the last where the scan's points show it.
 
@@ -148,35 +185,22 @@ def evidence_z_intervals(sim: Any, seen: Any, dmap: Any, k_sigma: float
     dmap : slicing.DeviationMap
         Gives the grid (``z_edges``, ``angle_bins``) and ``map_sigma``.
     k_sigma : float
+    depths : list of (n_slices,) arrays, optional
+        :func:`evidence_depths` of the same scan, when several levels are asked for.
 
     Returns
     -------
     list, one per ``seen.ranges``: ``(z_start, z_end)`` metres, or None where no bin shows it.
     """
-    from damage_inspection.simulator import SURFACE
-
     z_edges = np.asarray(dmap.z_edges, dtype=np.float64)
-    n, n_ang = z_edges.size - 1, int(dmap.angle_bins)
-    out: list[tuple[float, float] | None] = [None] * len(seen.ranges)
-    if n < 1 or n_ang < 1 or not seen.ranges:
-        return out
-    pts = sim.points()[sim.point_labels() == SURFACE]
-    z, ang, _ = sim.frame.to_cylindrical(pts.astype(np.float64))
-    row = np.searchsorted(z_edges, z, side="right") - 1
-    inside = (row >= 0) & (row < n)
-    row, z, ang = row[inside], z[inside], ang[inside]
-    col = (np.floor(np.mod(ang, 2.0 * math.pi) / (2.0 * math.pi) * n_ang).astype(np.int64)
-           % n_ang)
-    cell = row * n_ang + col
-    count = np.bincount(cell, minlength=n * n_ang)
+    if depths is None:
+        depths = evidence_depths(sim, seen, dmap)
     level = k_sigma * max(float(dmap.map_sigma), 0.0)
-    radius = float(sim.part.radius)
-    for k, idx in enumerate(seen.index):
-        dev = sim.part.damages[idx].deviation(z, ang, radius)
-        mean = np.bincount(cell, weights=dev, minlength=n * n_ang) / np.maximum(count, 1)
-        rows = np.flatnonzero((np.abs(mean) > level).reshape(n, n_ang).any(axis=1))
-        if rows.size:
-            out[k] = (float(z_edges[rows[0]]), float(z_edges[rows[-1] + 1]))
+    out: list[tuple[float, float] | None] = []
+    for deepest in depths:
+        rows = np.flatnonzero(deepest > level)
+        out.append((float(z_edges[rows[0]]), float(z_edges[rows[-1] + 1])) if rows.size
+                   else None)
     return out
 
 
@@ -245,7 +269,8 @@ def score_simulation(sim: Any, name: str, noise_sigma: float, model_path: str = 
     visible = visible_z_intervals(sim, seen, dmap.map_sigma)
     labels = slice_labels(dmap.z_edges, truth).astype(bool)
     oracle = scan_metrics(visible_slices(dmap.z_edges, visible), labels, [], truth, unseen)
-    evidence = {k: evidence_z_intervals(sim, seen, dmap, k) for k in EVIDENCE_SIGMAS}
+    depths = evidence_depths(sim, seen, dmap)
+    evidence = {k: evidence_z_intervals(sim, seen, dmap, k, depths) for k in EVIDENCE_SIGMAS}
     evidence_oracle = {k: scan_metrics(visible_slices(dmap.z_edges, e), labels, [], truth,
                                        unseen) for k, e in evidence.items()}
     # Slices where only damages no deeper than FAINT_SIGMA noise sigmas lie: scored apart.

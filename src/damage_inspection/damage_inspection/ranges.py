@@ -45,6 +45,7 @@ from scipy import ndimage
 from scipy.cluster.hierarchy import DisjointSet
 
 from . import report
+from .metrics import angle_overlap
 from .slicing import DeviationMap
 from .threshold_detector import (
     MIN_CORE_BINS,
@@ -706,14 +707,15 @@ def _region_range(dmap: DeviationMap, residual: np.ndarray, peak: np.ndarray,
 
 def _angles_meet(r1: report.DamageRange, r2: report.DamageRange,
                  margin: float = math.radians(10.0)) -> bool:
-    """Whether the angle intervals of two ranges overlap once widened by ``margin``."""
-    def arc(r: report.DamageRange) -> tuple[float, float]:
+    """Whether the angle intervals of two ranges overlap once each is widened by ``margin``
+    (a range with equal ends is taken all the way round)."""
+    widened = []
+    for r in (r1, r2):
         width = (r.angle_end - r.angle_start) % _TWO_PI or _TWO_PI
-        return r.angle_start - margin, width + 2 * margin
-    (s1, w1), (s2, w2) = arc(r1), arc(r2)
-    if w1 >= _TWO_PI or w2 >= _TWO_PI:
-        return True
-    return (s2 - s1) % _TWO_PI < w1 or (s1 - s2) % _TWO_PI < w2
+        if width + 2 * margin >= _TWO_PI:
+            return True
+        widened.append((r.angle_start - margin, r.angle_end + margin))
+    return angle_overlap(widened[0], widened[1]) > 0
 
 
 def _edge_rows(covered: np.ndarray, a: int, b: int, reach: int) -> tuple[int, int]:
@@ -797,14 +799,15 @@ def _fallback_seed(dmap: DeviationMap, block: np.ndarray, a: int, b: int
             # Only columns holding a deviation a fallback range may be reported for (else an
             # arm's offset summed over the rows could outweigh the one deep bin of a pit).
             tall = (np.where(finite, sign * block, 0.0) >= FALLBACK_MIN_SIGMA * sigma).any(axis=0)
-            gain = np.where(tall | np.roll(tall, 1) | np.roll(tall, -1), gain, 0.0)
+            gain = np.where(_widen(tall), gain, 0.0)
             c = int(np.argmax(gain))
             if gain[c] > best:
                 best, pick = float(gain[c]), (sign, c)
         if pick is not None:
             sign, c = pick
             cols = np.zeros(block.shape[1], bool)
-            cols[[c - 1, c, (c + 1) % block.shape[1]]] = True
+            cols[c] = True
+            cols = _widen(cols)
             cand = np.where(finite & cols[None, :], sign * block, -np.inf)
             i, j = np.unravel_index(int(np.argmax(cand)), cand.shape)
             support = int(np.count_nonzero(sign * norm[:, cols] > FALLBACK_SEED_SIGMA))
