@@ -48,4 +48,6 @@ damage_publisher:
   ros__parameters:
     slice_pitch: 0.00005
     probability_threshold: 0.5
+    evidence_gate: true        # a range only where the points show it above the scan's noise
+    evidence_alpha: 0.01       # false-discovery rate of that test over a scan's ranges
     pending_scans: 4

@@ -98,6 +98,12 @@ def _add_detect(sub: argparse._SubParsersAction) -> None:
                         "point order in a point file)")
     p.add_argument("--detector", choices=("auto", "lstm", "threshold"), default="auto")
     p.add_argument("--model", default=None, help="LSTM weights (default: the shipped model)")
+    p.add_argument("--no-evidence-gate", dest="evidence_gate", action="store_false",
+                   help="report every range the damaged slices give, also those the points "
+                        "do not show above the scan's own noise (default: left out, counted "
+                        "in the warnings)")
+    p.add_argument("--evidence-alpha", type=float, default=0.01,
+                   help="false-discovery rate of the evidence test over a scan's ranges")
     p.add_argument("--seed", type=int, default=0, help="seed of the sample-consensus stages")
 
     def run(args: argparse.Namespace) -> int:

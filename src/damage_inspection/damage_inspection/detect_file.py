@@ -64,6 +64,8 @@ def detect_command(args: Any) -> int:
         # A model named on the command line is meant to be used: a bad file is an error.
         detector="lstm" if args.model and args.detector == "auto" else args.detector,
         model_path=args.model or "",
+        evidence_gate=args.evidence_gate,
+        evidence_alpha=args.evidence_alpha,
         seed=args.seed,
     )
     params.validate()

@@ -3,7 +3,7 @@
 Every scan goes through the real pipeline once (clean, fit, slice: :func:`pipeline.detect_points`
 with the threshold detector); its slices are then classified twice, by the threshold detector
 (the pipeline's own result) and by the LSTM (:func:`classifier.classify_slices` then
-:func:`ranges.extract_ranges`, as ``classify_stage``/``ranges_stage`` do for detector "lstm"),
+:func:`pipeline.map_ranges`, as ``classify_stage``/``ranges_stage`` do for detector "lstm"),
 and both are scored against the exact truth with :mod:`metrics`.
 
 Seeds: the random suite uses ``EVAL_SEED_BASE + 100_000 * seed + i``; training uses
@@ -247,8 +247,7 @@ def score_simulation(sim: Any, name: str, noise_sigma: float, model_path: str = 
     (``ScanMetrics.n_unseen``), neither missed nor false alarms when something overlaps them.
     """
     from damage_inspection.classifier import classify_slices
-    from damage_inspection.pipeline import DetectParams
-    from damage_inspection.ranges import extract_ranges
+    from damage_inspection.pipeline import DetectParams, map_ranges
 
     if scan_input not in SCAN_INPUTS:
         raise ValueError(f"scan_input must be one of {SCAN_INPUTS}, got {scan_input!r}")
@@ -279,7 +278,7 @@ def score_simulation(sim: Any, name: str, noise_sigma: float, model_path: str = 
     faint = labels & ~strong.astype(bool)
     t1 = time.perf_counter()
     prob = classify_slices(dmap, res.slices.features, model_path)
-    lstm_ranges = extract_ranges(dmap, prob, threshold=params.probability_threshold)
+    lstm_ranges = map_ranges(dmap, prob, params)
     t_lstm = time.perf_counter() - t1
     thr_prob = res.classification.probability
     out = {

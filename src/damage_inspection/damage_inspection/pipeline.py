@@ -38,6 +38,12 @@ from damage_inspection.frames import PartFrame
 from damage_inspection.ranges import extract_ranges
 from damage_inspection.registration import PassRegistration, register_scan
 from damage_inspection.report import DamageRange, DamageReportData, PartEstimate
+from damage_inspection.significance import (
+    DEFAULT_ALPHA,
+    UNREGISTERED_MIN_EFFECT,
+    fdr_keep,
+    range_evidence,
+)
 from damage_inspection.slicing import DeviationMap, build_deviation_map
 from damage_inspection.threshold_detector import threshold_detect
 from damage_inspection.wavelets import slice_features
@@ -71,6 +77,11 @@ class DetectParams:
         A slice is damaged when its probability is at least this.
     k_sigma : float > 0
         Threshold detector tolerance in units of the map's noise.
+    evidence_gate : bool
+        Report a range only where the points show it above the scan's own noise
+        (:mod:`significance`); False reports every range the classifier's slices give.
+    evidence_alpha : float in (0, 0.5]
+        False-discovery rate of the evidence test over a scan's ranges.
     seed : int
         Seed of the sample-consensus stages, for reproducible reports.
     """
@@ -84,6 +95,8 @@ class DetectParams:
     model_path: str = ""
     probability_threshold: float = 0.5
     k_sigma: float = 4.0
+    evidence_gate: bool = True
+    evidence_alpha: float = DEFAULT_ALPHA
     seed: int = 0
 
     def validate(self) -> None:
@@ -101,6 +114,8 @@ class DetectParams:
                              f"got {self.probability_threshold}")
         if not (math.isfinite(self.k_sigma) and self.k_sigma > 0):
             raise ValueError(f"k_sigma must be > 0, got {self.k_sigma}")
+        if not 0.0 < self.evidence_alpha <= 0.5:
+            raise ValueError(f"evidence_alpha must be in (0, 0.5], got {self.evidence_alpha}")
 
     def with_(self, **changes: Any) -> DetectParams:
         """A copy with some fields changed."""
@@ -302,10 +317,42 @@ def ranges_stage(
     node path, where only the probabilities travel, gives the same ranges as ``detect``.
     What could not be turned into a range is said in ``warnings``.
     """
-    return extract_ranges(
-        stage.dmap, labels.probability, threshold=params.probability_threshold,
-        warnings=warnings,
-    )
+    return map_ranges(stage.dmap, labels.probability, params, warnings)
+
+
+def map_ranges(dmap: DeviationMap, probability: np.ndarray, params: DetectParams,
+               warnings: list[str] | None = None) -> list[DamageRange]:
+    """The ranges of a map's damaged slices that the points show (``params.evidence_gate``).
+
+    Each candidate range (:func:`ranges.extract_ranges`) is tested against the scan's own
+    noise (:func:`significance.range_evidence`), the false-discovery rate held at
+    ``params.evidence_alpha`` over the scan (:func:`significance.fdr_keep`); those that fail
+    are left out and counted in ``warnings``. A kept range's confidence is at most one minus
+    its p-value: the classifier's mean probability cannot vouch for more than the points do.
+    """
+    notes = warnings if warnings is not None else []
+    found = extract_ranges(dmap, probability, threshold=params.probability_threshold,
+                           warnings=notes)
+    if not params.evidence_gate or not found:
+        return found
+    min_effect = 0.0 if dmap.passes_registered else UNREGISTERED_MIN_EFFECT
+    evidence = fdr_keep(range_evidence(dmap, found, seed=params.seed),
+                        alpha=params.evidence_alpha, min_effect=min_effect)
+    kept = []
+    for rng, ev in zip(found, evidence, strict=True):
+        if ev.kept:
+            kept.append(replace(rng, id=len(kept),
+                                confidence=float(min(rng.confidence, 1.0 - ev.p_value))))
+    dropped = [(r, ev) for r, ev in zip(found, evidence, strict=True) if not ev.kept]
+    if dropped:
+        shown = "; ".join(
+            f"z {r.z_start * 1e3:.2f}-{r.z_end * 1e3:.2f} mm at "
+            f"{math.degrees(r.angle_start):.0f} deg: {ev.reason}" for r, ev in dropped[:3])
+        more = f" (and {len(dropped) - 3} more)" if len(dropped) > 3 else ""
+        notes.append(f"{len(dropped)} of {len(found)} candidate ranges not reported: the points "
+                     f"do not show them above this scan's own noise at FDR "
+                     f"{params.evidence_alpha:g} ({shown}{more})")
+    return kept
 
 
 def build_report(

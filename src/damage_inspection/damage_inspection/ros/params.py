@@ -95,6 +95,10 @@ def declare_detect_params(node: Node, clean: bool = False) -> Any:
                                       0.01, 0.99),
         k_sigma=declare(node, "k_sigma", d.k_sigma, "threshold detector tolerance, in units "
                         "of the map noise", 0.5, 50.0),
+        evidence_gate=declare(node, "evidence_gate", d.evidence_gate, "report a range only "
+                              "where the points show it above the scan's own noise"),
+        evidence_alpha=declare(node, "evidence_alpha", d.evidence_alpha, "false-discovery "
+                               "rate of that test over a scan's ranges", 1e-6, 0.5),
         seed=declare(node, "seed", d.seed, "seed of the sample-consensus stages", 0, 2**31 - 1),
     )
     params.validate()

@@ -1,0 +1,366 @@
+"""Region-level evidence for a damage range, with the noise and its correlation measured from
+the scan itself, and the false-discovery rate controlled over the scan's ranges.
+
+Why: the classifier and the region finder say *where* a damage could be; whether the points
+there show one is a question of statistics that must hold for any scanner. A range is kept only
+if the deviation inside it is unlikely under the scan's own noise, searched over every place
+on the map a region of that size could have been found.
+
+The test (a scan statistic, Kulldorff 1997, with an empirical null):
+
+1. **The statistic.** For a range with the box ``B`` of ``h`` slices by ``w`` angle bins around
+   it, ``T(B)`` is the mean of ``sign * residual`` over the measured bins of ``B`` whose value
+   lies in the upper ``TOP_FRACTION`` of the box (a trimmed mean from the top: a scratch
+   across a wide box is not diluted by the intact surface beside it), where ``sign`` is -1 for
+   a dent and +1 for a bump. The same statistic is taken on both sides of the test, so the
+   selection of the top bins is accounted for.
+2. **The null, from the map.** ``T`` is computed on :data:`NULL_BOXES` boxes of the same size
+   at random places on the same map (at least half their bins measured). Their median and
+   ``1.4826 * MAD`` give the location and scale that noise alone gives a box of that size on
+   this scan: the per-point noise, the point density, the correlation between neighbouring
+   bins (the scanner's line profile, pass-registration offsets, form error left by the fit)
+   all enter without being modelled. Damage covers a small share of the map, and the median
+   and MAD ignore it. ``z = (T - median) / scale``.
+3. **The search.** The region finder looked everywhere; the chance that noise makes some box of
+   that size reach ``z`` is ``1 - (1 - p)^N`` (Sidak) with ``p = P(N(0,1) > z)`` and ``N`` the
+   number of disjoint boxes of that size the map's measured bins hold. That is the range's
+   p-value.
+4. **The false-discovery rate.** The ranges of one scan are kept by Benjamini-Hochberg at
+   level ``alpha`` (:data:`DEFAULT_ALPHA`): the expected share of kept ranges that are noise is
+   at most ``alpha``. With one candidate on a clean scan this is a per-scan false-alarm rate
+   of ``alpha``.
+5. **Enough points.** A range whose box holds fewer than ``min_points`` points or
+   ``min_bins`` measured bins in its top fraction is not claimed (there is not enough to test).
+
+Error rates: under the null (a box of noise anywhere on the scan) a range passes with
+probability at most ``alpha`` per scan, whatever the noise level or density, to the extent that
+the tail of the box means is Gaussian; :data:`Z_FLOOR` keeps a floor under ``z`` for heavy-
+tailed maps. What the test cannot see: a damage smaller than a bin and sampled by no point,
+and a damage so wide that it is a large share of the map (it then raises the null's scale).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+from .report import BUMP, DamageRange
+from .slicing import DeviationMap
+
+#: Expected share of false ranges among the kept ones (Benjamini-Hochberg level).
+DEFAULT_ALPHA = 0.01
+#: Shares of a box's measured bins, from the top, that its statistic averages (each tried,
+#: the p-value corrected for the number tried): a wide damage fills a quarter of its box, a
+#: thin scratch across a wide box a few per cent.
+TOP_FRACTIONS = (0.25, 0.05)
+#: A range this certain in the first round is kept out of the second round's null.
+STRONG_P = 1e-9
+#: Random boxes of each size that make the null.
+NULL_BOXES = 300
+#: Least effect on a map whose passes were not registered, metres: the arm's volumetric
+#: error (RS4: 40 um), what one pass's offset can raise a whole area by.
+UNREGISTERED_MIN_EFFECT = 40e-6
+#: A larger box is read on a sub-grid of about this many bins (speed; same on both sides).
+MAX_BOX_BINS = 512
+#: Least points, and measured bins, in a range's top fraction for it to be tested at all.
+MIN_POINTS = 8
+MIN_BINS = 3
+#: Least z a range needs whatever its p-value (heavy tails of real maps).
+Z_FLOOR = 3.0
+#: Least number of disjoint boxes of its size the map must hold for a box to be tested as a
+#: whole; a larger range is tested by the best box of the largest testable size inside it.
+MIN_SEARCH_BOXES = 64
+#: Scale floor, metres: float32 round-off of a radius; a noise-free map's scale is zero.
+SCALE_FLOOR = 1e-8
+#: The null's scale is at least its upper tail at this quantile over the Gaussian's.
+TAIL_QUANTILE = 0.95
+TAIL_Z = 1.6449
+_MAD_TO_SIGMA = 1.4826
+_TWO_PI = 2.0 * math.pi
+
+
+@dataclass(frozen=True)
+class RangeEvidence:
+    """What the points say about one range.
+
+    Attributes
+    ----------
+    z : float
+        The range's statistic in units of the null's scale (NaN: not testable).
+    p_value : float
+        Chance that noise alone makes some box of this size on this map reach ``z``.
+    n_points, n_bins : int
+        Points and measured bins in the range's top fraction.
+    null_scale : float
+        Scale of the statistic under the null, metres.
+    search_boxes : int
+        Disjoint boxes of this size on the map (the search the p-value corrects for).
+    effect : float
+        The statistic above the null's median, metres: how far the range's top bins stand out
+        of what a box of its size holds elsewhere on the map.
+    kept : bool
+        Passed the Benjamini-Hochberg step and the point count.
+    reason : str
+        Why not, when not kept.
+    """
+
+    z: float
+    p_value: float
+    n_points: int
+    n_bins: int
+    null_scale: float
+    search_boxes: int
+    effect: float = math.nan
+    kept: bool = False
+    reason: str = ""
+
+
+def _columns(dmap: DeviationMap, rng: DamageRange) -> np.ndarray:
+    """Angle-bin indices a range's angular interval covers (wrapping through 0)."""
+    n = dmap.angle_bins
+    step = dmap.angle_step
+    width = (rng.angle_end - rng.angle_start) % _TWO_PI
+    if width == 0.0 or rng.angle_end - rng.angle_start >= _TWO_PI - 1e-12:
+        return np.arange(n)
+    first = int(math.floor(rng.angle_start / step + 1e-9))
+    count = max(1, int(math.ceil(width / step - 1e-9)))
+    return (first + np.arange(count)) % n
+
+
+def _top_means(signed: np.ndarray, observed: np.ndarray, counts: np.ndarray,
+               r0: np.ndarray, c0: np.ndarray, h: int, w: int, fraction: float,
+               cols: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The statistic of many ``h`` x ``w`` boxes at once: for the box at rows ``r0..r0+h``
+    and columns ``c0..c0+w`` (wrapping in angle; with ``cols``, the columns ``cols[c0..]``),
+    the mean of the top ``ceil(fraction * m)`` of its ``m`` measured values.
+
+    A box of more than :data:`MAX_BOX_BINS` bins is read at a fixed random subset of them
+    (the same for every box of that size, so the range and its null stay one procedure; random
+    rather than a regular sub-grid, which could miss every measured row of a sparse scan).
+
+    Returns ``(stat, points, bins, share)``, one entry a box: the statistic (NaN where
+    ``m = 0``), the points and bins it averages, and the share of the bins read that are
+    measured.
+    """
+    n_cols = signed.shape[1]
+    dr, dc = np.divmod(np.arange(h * w), w)
+    if h * w > MAX_BOX_BINS:
+        pick = np.sort(np.random.default_rng(h * 100_003 + w).choice(h * w, MAX_BOX_BINS,
+                                                                      replace=False))
+        dr, dc = dr[pick], dc[pick]
+    rr = r0[:, None] + dr[None, :]
+    cc = c0[:, None] + dc[None, :]
+    cc = cols[cc] if cols is not None else cc % n_cols
+    n_read = dr.size
+    vals = signed[rr, cc]
+    obs = observed[rr, cc]
+    cnt = counts[rr, cc]
+    vals = np.where(obs, vals, -np.inf)
+    m = obs.sum(axis=1)
+    k = np.minimum(np.maximum(1, np.ceil(fraction * m).astype(np.int64)), n_read)
+    order = np.argsort(-vals, axis=1, kind="stable")
+    top = np.take_along_axis(vals, order, axis=1)
+    top_cnt = np.take_along_axis(cnt, order, axis=1)
+    sums = np.cumsum(np.where(np.isfinite(top), top, 0.0), axis=1, dtype=np.float64)
+    pts = np.cumsum(top_cnt, axis=1)
+    at = np.arange(r0.size)
+    seen = m > 0
+    stat = np.where(seen, sums[at, k - 1] / k, np.nan)
+    return (stat, np.where(seen, pts[at, k - 1], 0), np.where(seen, np.minimum(k, m), 0),
+            m / n_read)
+
+
+def _need(h: int, w: int, measured_share: float) -> float:
+    """Least share of measured bins a box of ``h`` x ``w`` must hold to be compared: a quarter
+    of the map's share (sparse maps measure one slice in a few), and at least one bin."""
+    return max(1.0 / (h * w), 0.25 * measured_share)
+
+
+def _null(signed: np.ndarray, observed: np.ndarray, counts: np.ndarray, h: int, w: int,
+          rng: np.random.Generator, fraction: float, boxes: int, need: float) -> np.ndarray:
+    """The statistic of up to ``boxes`` random ``h`` x ``w`` boxes, each with at least the
+    share ``need`` of its bins measured."""
+    n_rows, n_cols = signed.shape
+    h = min(h, n_rows)
+    w = min(w, n_cols)
+    r0 = rng.integers(0, n_rows - h + 1, size=2 * boxes)
+    c0 = rng.integers(0, n_cols, size=2 * boxes)
+    stat, _, _, share = _top_means(signed, observed, counts, r0, c0, h, w, fraction)
+    ok = (share >= need) & np.isfinite(stat)
+    return stat[ok][:boxes]
+
+
+def _testable_size(h: int, w: int, measured: int, min_search: int) -> tuple[int, int]:
+    """The box size a range of ``h`` x ``w`` bins is tested at: itself, or shrunk alike in
+    both directions until the map holds ``min_search`` disjoint boxes of it; each side then
+    rounded down to a step of a geometric series (ratio about 1.4), so that ranges of about
+    one size share one null."""
+    if h * w * min_search > measured:
+        f = math.sqrt(max(measured, 1) / (min_search * h * w))
+        h, w = max(1, int(h * f)), max(1, int(w * f))
+    return _floor_step(h), _floor_step(w)
+
+
+def _floor_step(n: int) -> int:
+    """The largest of 1, 2, 3, 4, 5, 7, 10, 14, 20, ... (ratio sqrt 2) not above ``n``."""
+    if n <= 4:
+        return n
+    k = math.floor(2.0 * math.log2(n / 5.0) + 1e-9)
+    step = int(round(5.0 * 2.0 ** (k / 2.0)))
+    return min(n, step)
+
+
+def _best_sub_box(signed: np.ndarray, observed: np.ndarray, counts: np.ndarray, rows: slice,
+                  cols: np.ndarray, bh: int, bw: int, fraction: float, need: float
+                  ) -> tuple[float, int, int]:
+    """The largest statistic of a ``bh`` x ``bw`` box inside the range's box (steps of half a
+    box), with its points and bins; ``(nan, 0, 0)`` when no box has the share ``need`` of its
+    bins measured (a box as large as the range is taken with whatever it holds)."""
+    h, w = rows.stop - rows.start, cols.size
+    bh, bw = min(bh, h), min(bw, w)
+    r0 = np.arange(rows.start, rows.stop - bh + 1, max(1, bh // 2))
+    c0 = np.arange(0, w - bw + 1, max(1, bw // 2))
+    r0, c0 = (a.ravel() for a in np.meshgrid(r0, c0, indexing="ij"))
+    stat, pts, bins, share = _top_means(signed, observed, counts, r0, c0, bh, bw, fraction,
+                                        cols)
+    whole = bh >= h and bw >= w
+    ok = np.isfinite(stat) & ((share >= need) | whole)
+    if not ok.any():
+        return math.nan, 0, 0
+    best = int(np.flatnonzero(ok)[np.argmax(stat[ok])])
+    return float(stat[best]), int(pts[best]), int(bins[best])
+
+
+def _null_location_scale(null: np.ndarray) -> tuple[float, float]:
+    """Median and scale of the null's statistics: the MAD, or the upper tail where that is
+    heavier than a Gaussian's (offsets between passes, form error: a share of the map raised
+    together); NaN when too few boxes could be drawn."""
+    if null.size < 20:
+        return math.nan, math.nan
+    med = float(np.median(null))
+    scale = max(_MAD_TO_SIGMA * float(np.median(np.abs(null - med))),
+                (float(np.quantile(null, TAIL_QUANTILE)) - med) / TAIL_Z)
+    return med, max(scale, SCALE_FLOOR)
+
+
+def range_evidence(
+    dmap: DeviationMap, ranges: list[DamageRange], *, seed: int = 0,
+    top_fractions: tuple[float, ...] = TOP_FRACTIONS, null_boxes: int = NULL_BOXES,
+    min_points: int = MIN_POINTS, min_bins: int = MIN_BINS,
+    min_search: int = MIN_SEARCH_BOXES,
+) -> list[RangeEvidence]:
+    """The evidence (z, p-value, support) of each range on ``dmap`` (module docstring).
+
+    Two rounds: the second draws its null boxes away from the ranges the first found beyond
+    doubt (p below :data:`STRONG_P`), so that a large damage does not raise the null of the
+    others. The p-values are not yet corrected over the ranges: :func:`fdr_keep` does that.
+    """
+    residual = dmap.residual
+    observed = dmap.observed & np.isfinite(residual)
+    measured = int(observed.sum())
+    share = measured / max(int(np.isfinite(residual).sum()), 1)
+    boxes = [(slice(int(r.slice_start), int(r.slice_end) + 1), _columns(dmap, r))
+             for r in ranges]
+    first = _evidence_round(dmap, ranges, boxes, observed, observed, measured, share, seed,
+                            top_fractions, null_boxes, min_points, min_bins, min_search)
+    strong = [i for i, ev in enumerate(first) if ev.p_value < STRONG_P]
+    if not strong:
+        return first
+    null_observed = observed.copy()
+    for i in strong:
+        rows, cols = boxes[i]
+        null_observed[rows, cols] = False
+    return _evidence_round(dmap, ranges, boxes, observed, null_observed, measured, share, seed,
+                           top_fractions, null_boxes, min_points, min_bins, min_search)
+
+
+def _evidence_round(dmap: DeviationMap, ranges: list[DamageRange],
+                    boxes: list[tuple[slice, np.ndarray]], observed: np.ndarray,
+                    null_observed: np.ndarray, measured: int, share: float, seed: int,
+                    top_fractions: tuple[float, ...], null_boxes: int, min_points: int,
+                    min_bins: int, min_search: int) -> list[RangeEvidence]:
+    """One round of :func:`range_evidence`, the null drawn from ``null_observed``'s bins."""
+    residual = dmap.residual
+    gen = np.random.default_rng(seed)
+    nulls: dict[tuple[int, int, int, float], tuple[float, float]] = {}
+    out: list[RangeEvidence] = []
+    for rng, (rows, cols) in zip(ranges, boxes, strict=True):
+        sign = 1 if rng.kind == BUMP else -1
+        signed = sign * residual
+        bh, bw = _testable_size(rows.stop - rows.start, cols.size, measured, min_search)
+        search = max(1, measured // (bh * bw))
+        need = _need(bh, bw, share)
+        best: RangeEvidence | None = None
+        for fraction in top_fractions:
+            stat, n_points, n_bins = _best_sub_box(signed, observed, dmap.counts, rows, cols,
+                                                   bh, bw, fraction, need)
+            if not math.isfinite(stat):
+                continue
+            key = (bh, bw, sign, fraction)
+            if key not in nulls:
+                null = _null(signed, null_observed, dmap.counts, bh, bw, gen, fraction,
+                             null_boxes, need)
+                nulls[key] = _null_location_scale(null)
+            med, scale = nulls[key]
+            if not math.isfinite(scale):
+                continue
+            z = (stat - med) / scale
+            # The scale is estimated from about ``search`` independent boxes: a t tail with
+            # that many degrees of freedom, then the search over the map (Sidak) and over the
+            # fractions (Bonferroni), without cancellation.
+            p_box = float(stats.t.sf(z, df=max(search - 1, 2)))
+            p_value = float(-np.expm1(search * np.log1p(-min(p_box, 1.0 - 1e-16))))
+            p_value = min(1.0, p_value * len(top_fractions))
+            if best is None or p_value < best.p_value:
+                best = RangeEvidence(float(z), p_value, n_points, n_bins, scale, search,
+                                     float(stat - med))
+        if best is None:
+            out.append(RangeEvidence(math.nan, 1.0, 0, 0, math.nan, search,
+                                     reason="too few measured bins under it, or elsewhere "
+                                            "on the map, to compare"))
+            continue
+        if best.n_points < min_points or best.n_bins < min_bins:
+            best = RangeEvidence(best.z, best.p_value, best.n_points, best.n_bins,
+                                 best.null_scale, search, best.effect,
+                                 reason=f"{best.n_points} points in {best.n_bins} bins: too "
+                                        "few to test")
+        out.append(best)
+    return out
+
+
+def fdr_keep(evidence: list[RangeEvidence], alpha: float = DEFAULT_ALPHA,
+             z_floor: float = Z_FLOOR, min_effect: float = 0.0) -> list[RangeEvidence]:
+    """Benjamini-Hochberg at level ``alpha`` over the ranges of one scan.
+
+    Ranges with too few points, below ``z_floor``, or standing out by less than
+    ``min_effect`` metres (on a map whose passes were not registered, the arm's offsets
+    between passes raise whole areas by that much: :data:`UNREGISTERED_MIN_EFFECT`) are not
+    kept whatever their p-value.
+    """
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"alpha must be in (0, 1), got {alpha}")
+    if not (math.isfinite(min_effect) and min_effect >= 0.0):
+        raise ValueError(f"min_effect must be a finite number >= 0 m, got {min_effect}")
+    m = len(evidence)
+    order = sorted(range(m), key=lambda i: evidence[i].p_value)
+    passed = 0
+    for rank, i in enumerate(order, start=1):
+        if evidence[i].p_value <= alpha * rank / m:
+            passed = rank
+    keep = set(order[:passed])
+    out = []
+    for i, ev in enumerate(evidence):
+        reason = ev.reason
+        if not reason and not (math.isfinite(ev.z) and ev.z >= z_floor):
+            reason = f"z {ev.z:.1f} below {z_floor:g}"
+        if not reason and not ev.effect >= min_effect:
+            reason = (f"stands out by {ev.effect * 1e6:.0f} um, less than the "
+                      f"{min_effect * 1e6:.0f} um the passes' offsets can make")
+        if not reason and i not in keep:
+            reason = f"p {ev.p_value:.2g} not significant at FDR {alpha:g}"
+        out.append(dataclasses.replace(ev, kept=not reason, reason=reason))
+    return out
