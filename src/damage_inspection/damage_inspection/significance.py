@@ -79,6 +79,14 @@ SCALE_FLOOR = 1e-8
 #: The null's scale is at least its upper tail at this quantile over the Gaussian's.
 TAIL_QUANTILE = 0.95
 TAIL_Z = 1.6449
+#: Beyond the quantile TAIL_START of the null, its tail is modelled as exponential, with
+#: the rate the spacing of the quantiles TAIL_FROM and TAIL_START gives (a Gaussian null:
+#: 0.58 of its sigma, 0.3 the least taken).
+TAIL_START = 0.95
+TAIL_FROM = 0.8
+TAIL_LEAST_EXCESS = 0.3
+#: Least boxes a null needs.
+MIN_NULL_BOXES = 50
 _MAD_TO_SIGMA = 1.4826
 _TWO_PI = 2.0 * math.pi
 
@@ -235,16 +243,41 @@ def _best_sub_box(signed: np.ndarray, observed: np.ndarray, counts: np.ndarray, 
     return float(stat[best]), int(pts[best]), int(bins[best])
 
 
-def _null_location_scale(null: np.ndarray) -> tuple[float, float]:
-    """Median and scale of the null's statistics: the MAD, or the upper tail where that is
-    heavier than a Gaussian's (offsets between passes, form error: a share of the map raised
-    together); NaN when too few boxes could be drawn."""
-    if null.size < 20:
-        return math.nan, math.nan
+@dataclass(frozen=True)
+class _Null:
+    """The null of one box size: location and scale of its body, and its exponential tail."""
+
+    median: float
+    scale: float
+    tail_start: float
+    tail_mean_excess: float
+
+    def p_value(self, stat: float) -> float:
+        """Chance that one box of noise reaches ``stat``: beyond the null's
+        :data:`TAIL_START` quantile an exponential tail (the generalized Pareto tail of a
+        maximum-type statistic, shape 0, its mean excess measured from the null's own tail
+        boxes), heavier than a Gaussian's; inside it, the Gaussian of the body."""
+        if stat > self.tail_start:
+            tail = 1.0 - TAIL_START
+            return tail * math.exp(-(stat - self.tail_start) / self.tail_mean_excess)
+        return float(stats.norm.sf((stat - self.median) / self.scale))
+
+
+def _null_of(null: np.ndarray) -> _Null | None:
+    """The null's body and tail from the statistics of its boxes; None when too few boxes
+    could be drawn. The scale is the MAD, or the upper tail where that is heavier than a
+    Gaussian's (offsets between passes, form error: a share of the map raised together)."""
+    if null.size < MIN_NULL_BOXES:
+        return None
     med = float(np.median(null))
     scale = max(_MAD_TO_SIGMA * float(np.median(np.abs(null - med))),
-                (float(np.quantile(null, TAIL_QUANTILE)) - med) / TAIL_Z)
-    return med, max(scale, SCALE_FLOOR)
+                (float(np.quantile(null, TAIL_QUANTILE)) - med) / TAIL_Z, SCALE_FLOOR)
+    # The exponential tail's rate from the spacing of two upper quantiles, not from the very
+    # top: boxes over a damage (up to a twentieth of them) do not move it.
+    lo, start = (float(q) for q in np.quantile(null, (TAIL_FROM, TAIL_START)))
+    mean_excess = max((start - lo) / math.log((1.0 - TAIL_FROM) / (1.0 - TAIL_START)),
+                      TAIL_LEAST_EXCESS * scale)
+    return _Null(med, scale, start, mean_excess)
 
 
 def range_evidence(
@@ -286,7 +319,7 @@ def _evidence_round(dmap: DeviationMap, ranges: list[DamageRange],
     """One round of :func:`range_evidence`, the null drawn from ``null_observed``'s bins."""
     residual = dmap.residual
     gen = np.random.default_rng(seed)
-    nulls: dict[tuple[int, int, int, float], tuple[float, float]] = {}
+    nulls: dict[tuple[int, int, int, float], _Null | None] = {}
     out: list[RangeEvidence] = []
     for rng, (rows, cols) in zip(ranges, boxes, strict=True):
         sign = 1 if rng.kind == BUMP else -1
@@ -304,20 +337,19 @@ def _evidence_round(dmap: DeviationMap, ranges: list[DamageRange],
             if key not in nulls:
                 null = _null(signed, null_observed, dmap.counts, bh, bw, gen, fraction,
                              null_boxes, need)
-                nulls[key] = _null_location_scale(null)
-            med, scale = nulls[key]
-            if not math.isfinite(scale):
+                nulls[key] = _null_of(null)
+            model = nulls[key]
+            if model is None:
                 continue
-            z = (stat - med) / scale
-            # The scale is estimated from about ``search`` independent boxes: a t tail with
-            # that many degrees of freedom, then the search over the map (Sidak) and over the
-            # fractions (Bonferroni), without cancellation.
-            p_box = float(stats.t.sf(z, df=max(search - 1, 2)))
+            z = (stat - model.median) / model.scale
+            # The search over the map (Sidak) and over the fractions (Bonferroni), without
+            # cancellation.
+            p_box = model.p_value(stat)
             p_value = float(-np.expm1(search * np.log1p(-min(p_box, 1.0 - 1e-16))))
             p_value = min(1.0, p_value * len(top_fractions))
             if best is None or p_value < best.p_value:
-                best = RangeEvidence(float(z), p_value, n_points, n_bins, scale, search,
-                                     float(stat - med))
+                best = RangeEvidence(float(z), p_value, n_points, n_bins, model.scale,
+                                     search, float(stat - model.median))
         if best is None:
             out.append(RangeEvidence(math.nan, 1.0, 0, 0, math.nan, search,
                                      reason="too few measured bins under it, or elsewhere "
