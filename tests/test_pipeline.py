@@ -159,3 +159,19 @@ def test_a_model_file_that_is_not_ours_is_refused_in_one_line(tmp_path: Path) ->
     assert result.returncode == 2, result.stderr
     lines = [ln for ln in result.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "model.pt" in lines[0] and "Traceback" not in result.stderr
+
+
+def test_detect_takes_the_evidence_options(tmp_path: Path) -> None:
+    """``--evidence-alpha`` out of (0, 0.5] is refused in one line; ``--no-evidence-gate``
+    reports every candidate, the gated run no more of them."""
+    bag = str(Path(__file__).parents[1] / "bags" / "validation_part.mcap")
+    bad = run_cli("detect", bag, "--report", str(tmp_path / "bad.json"),
+                  "--evidence-alpha", "0.9")
+    assert bad.returncode == 2 and "evidence_alpha" in bad.stderr
+    counts = {}
+    for name, extra in (("gated", ()), ("ungated", ("--no-evidence-gate",))):
+        out = tmp_path / f"{name}.json"
+        result = run_cli("detect", bag, "--report", str(out), "--detector", "threshold", *extra)
+        assert result.returncode == 0, result.stderr
+        counts[name] = len(json.loads(out.read_text())["ranges"])
+    assert counts["gated"] == 2 and counts["ungated"] >= counts["gated"]

@@ -102,8 +102,9 @@ def _add_detect(sub: argparse._SubParsersAction) -> None:
                    help="report every range the damaged slices give, also those the points "
                         "do not show above the scan's own noise (default: left out, counted "
                         "in the warnings)")
-    p.add_argument("--evidence-alpha", type=float, default=0.01,
-                   help="false-discovery rate of the evidence test over a scan's ranges")
+    p.add_argument("--evidence-alpha", type=float, default=None,
+                   help="false-discovery rate of the evidence test over a scan's ranges "
+                        "(default: DetectParams.evidence_alpha, 0.01)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sample-consensus stages")
 
     def run(args: argparse.Namespace) -> int:

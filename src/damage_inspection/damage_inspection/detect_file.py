@@ -65,9 +65,10 @@ def detect_command(args: Any) -> int:
         detector="lstm" if args.model and args.detector == "auto" else args.detector,
         model_path=args.model or "",
         evidence_gate=args.evidence_gate,
-        evidence_alpha=args.evidence_alpha,
         seed=args.seed,
     )
+    if args.evidence_alpha is not None:
+        params = params.with_(evidence_alpha=args.evidence_alpha)
     params.validate()
     result = detect_input(args.input, params, units=args.units)
     report = result.report

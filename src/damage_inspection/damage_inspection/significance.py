@@ -9,34 +9,40 @@ on the map a region of that size could have been found.
 The test (a scan statistic, Kulldorff 1997, with an empirical null):
 
 1. **The statistic.** For a range with the box ``B`` of ``h`` slices by ``w`` angle bins around
-   it, ``T(B)`` is the mean of ``sign * residual`` over the measured bins of ``B`` whose value
-   lies in the upper ``TOP_FRACTION`` of the box (a trimmed mean from the top: a scratch
-   across a wide box is not diluted by the intact surface beside it), where ``sign`` is -1 for
-   a dent and +1 for a bump. The same statistic is taken on both sides of the test, so the
-   selection of the top bins is accounted for.
+   it, ``T(B)`` is the mean of ``sign * residual`` over the top ``f`` of the measured bins of
+   ``B``, for ``f`` in :data:`TOP_FRACTIONS` (25 % and 5 %: a wide damage fills a quarter of
+   its box, a thin scratch across a wide box a few per cent), where ``sign`` is -1 for a dent
+   and +1 for a bump. A box larger than a :data:`MIN_SEARCH_BOXES`-th of the map's measured
+   bins is tested by its best sub-box of that size. The same statistic is taken on both sides
+   of the test, so the selection of the top bins is accounted for.
 2. **The null, from the map.** ``T`` is computed on :data:`NULL_BOXES` boxes of the same size
-   at random places on the same map (at least half their bins measured). Their median and
-   ``1.4826 * MAD`` give the location and scale that noise alone gives a box of that size on
-   this scan: the per-point noise, the point density, the correlation between neighbouring
-   bins (the scanner's line profile, pass-registration offsets, form error left by the fit)
-   all enter without being modelled. Damage covers a small share of the map, and the median
-   and MAD ignore it. ``z = (T - median) / scale``.
+   at random places on the same map. The per-point noise, the point density and the
+   correlation between neighbouring bins (the scanner's line profile, pass-registration
+   offsets, form error left by the fit) all enter without being modelled. The null's body is
+   Gaussian: its median, and the larger of ``1.4826 * MAD`` and its 95th percentile's spread,
+   give ``z = (T - median) / scale``. Beyond its 95th percentile its tail is exponential, with
+   the rate the spacing of its 80th and 95th percentiles gives (the tail of a maximum-type
+   statistic, heavier than a Gaussian's; boxes over a damage, up to a twentieth of the null,
+   do not move it). A second round draws the null away from the ranges the first round found
+   beyond doubt (:data:`STRONG_P`), so that a large damage does not raise the others' null.
 3. **The search.** The region finder looked everywhere; the chance that noise makes some box of
-   that size reach ``z`` is ``1 - (1 - p)^N`` (Sidak) with ``p = P(N(0,1) > z)`` and ``N`` the
-   number of disjoint boxes of that size the map's measured bins hold. That is the range's
-   p-value.
+   that size reach ``T`` is ``1 - (1 - p)^N`` (Sidak), with ``p`` the null's tail at ``T`` and
+   ``N`` the number of disjoint boxes of that size the map's measured bins hold, times the
+   number of fractions tried (Bonferroni). That is the range's p-value.
 4. **The false-discovery rate.** The ranges of one scan are kept by Benjamini-Hochberg at
    level ``alpha`` (:data:`DEFAULT_ALPHA`): the expected share of kept ranges that are noise is
    at most ``alpha``. With one candidate on a clean scan this is a per-scan false-alarm rate
    of ``alpha``.
-5. **Enough points.** A range whose box holds fewer than ``min_points`` points or
-   ``min_bins`` measured bins in its top fraction is not claimed (there is not enough to test).
+5. **Enough points, enough effect.** A range whose top bins hold fewer than ``min_points``
+   points or ``min_bins`` measured bins is not claimed (there is not enough to test), nor one
+   below :data:`Z_FLOOR`, nor, on a map whose passes were not registered, one standing out by
+   less than :data:`UNREGISTERED_MIN_EFFECT`.
 
-Error rates: under the null (a box of noise anywhere on the scan) a range passes with
-probability at most ``alpha`` per scan, whatever the noise level or density, to the extent that
-the tail of the box means is Gaussian; :data:`Z_FLOOR` keeps a floor under ``z`` for heavy-
-tailed maps. What the test cannot see: a damage smaller than a bin and sampled by no point,
-and a damage so wide that it is a large share of the map (it then raises the null's scale).
+Error rates: under the null a range passes with probability at most ``alpha`` per scan,
+whatever the noise level or density, to the extent that the null's tail is as modelled. What
+the test cannot see: a damage sampled by no point; a damage covering a large share of the map
+(it is then the map's structure); deviations of the points that are real but not damage
+(outlier clusters that survived the cleaning), which pass as damage would.
 """
 
 from __future__ import annotations
@@ -49,7 +55,7 @@ import numpy as np
 from scipy import stats
 
 from .report import BUMP, DamageRange
-from .slicing import DeviationMap
+from .slicing import _MAD_TO_SIGMA, DeviationMap
 
 #: Expected share of false ranges among the kept ones (Benjamini-Hochberg level).
 DEFAULT_ALPHA = 0.01
@@ -64,7 +70,8 @@ NULL_BOXES = 300
 #: Least effect on a map whose passes were not registered, metres: the arm's volumetric
 #: error (RS4: 40 um), what one pass's offset can raise a whole area by.
 UNREGISTERED_MIN_EFFECT = 40e-6
-#: A larger box is read on a sub-grid of about this many bins (speed; same on both sides).
+#: A larger box is read at a fixed random subset of this many of its bins (speed; the same
+#: subset for the range and its null).
 MAX_BOX_BINS = 512
 #: Least points, and measured bins, in a range's top fraction for it to be tested at all.
 MIN_POINTS = 8
@@ -87,7 +94,6 @@ TAIL_FROM = 0.8
 TAIL_LEAST_EXCESS = 0.3
 #: Least boxes a null needs.
 MIN_NULL_BOXES = 50
-_MAD_TO_SIGMA = 1.4826
 _TWO_PI = 2.0 * math.pi
 
 
@@ -280,6 +286,28 @@ def _null_of(null: np.ndarray) -> _Null | None:
     return _Null(med, scale, start, mean_excess)
 
 
+@dataclass(frozen=True)
+class _Settings:
+    """How :func:`range_evidence` tests (its keyword arguments)."""
+
+    top_fractions: tuple[float, ...]
+    null_boxes: int
+    min_points: int
+    min_bins: int
+    min_search: int
+
+
+@dataclass
+class _MapData:
+    """What every round reads of the map, computed once."""
+
+    signed: dict[int, np.ndarray]  # sign (-1 dent, +1 bump) -> sign * residual
+    observed: np.ndarray
+    counts: np.ndarray
+    measured: int
+    share: float  # measured share of the finite bins
+
+
 def range_evidence(
     dmap: DeviationMap, ranges: list[DamageRange], *, seed: int = 0,
     top_fractions: tuple[float, ...] = TOP_FRACTIONS, null_boxes: int = NULL_BOXES,
@@ -292,14 +320,15 @@ def range_evidence(
     doubt (p below :data:`STRONG_P`), so that a large damage does not raise the null of the
     others. The p-values are not yet corrected over the ranges: :func:`fdr_keep` does that.
     """
+    settings = _Settings(top_fractions, null_boxes, min_points, min_bins, min_search)
     residual = dmap.residual
     observed = dmap.observed & np.isfinite(residual)
     measured = int(observed.sum())
     share = measured / max(int(np.isfinite(residual).sum()), 1)
+    data = _MapData({-1: -residual, 1: residual}, observed, dmap.counts, measured, share)
     boxes = [(slice(int(r.slice_start), int(r.slice_end) + 1), _columns(dmap, r))
              for r in ranges]
-    first = _evidence_round(dmap, ranges, boxes, observed, observed, measured, share, seed,
-                            top_fractions, null_boxes, min_points, min_bins, min_search)
+    first = _evidence_round(data, ranges, boxes, observed, seed, settings)
     strong = [i for i, ev in enumerate(first) if ev.p_value < STRONG_P]
     if not strong:
         return first
@@ -307,59 +336,53 @@ def range_evidence(
     for i in strong:
         rows, cols = boxes[i]
         null_observed[rows, cols] = False
-    return _evidence_round(dmap, ranges, boxes, observed, null_observed, measured, share, seed,
-                           top_fractions, null_boxes, min_points, min_bins, min_search)
+    return _evidence_round(data, ranges, boxes, null_observed, seed, settings)
 
 
-def _evidence_round(dmap: DeviationMap, ranges: list[DamageRange],
-                    boxes: list[tuple[slice, np.ndarray]], observed: np.ndarray,
-                    null_observed: np.ndarray, measured: int, share: float, seed: int,
-                    top_fractions: tuple[float, ...], null_boxes: int, min_points: int,
-                    min_bins: int, min_search: int) -> list[RangeEvidence]:
+def _evidence_round(data: _MapData, ranges: list[DamageRange],
+                    boxes: list[tuple[slice, np.ndarray]], null_observed: np.ndarray,
+                    seed: int, settings: _Settings) -> list[RangeEvidence]:
     """One round of :func:`range_evidence`, the null drawn from ``null_observed``'s bins."""
-    residual = dmap.residual
     gen = np.random.default_rng(seed)
     nulls: dict[tuple[int, int, int, float], _Null | None] = {}
+    fractions = settings.top_fractions
     out: list[RangeEvidence] = []
     for rng, (rows, cols) in zip(ranges, boxes, strict=True):
         sign = 1 if rng.kind == BUMP else -1
-        signed = sign * residual
-        bh, bw = _testable_size(rows.stop - rows.start, cols.size, measured, min_search)
-        search = max(1, measured // (bh * bw))
-        need = _need(bh, bw, share)
+        signed = data.signed[sign]
+        bh, bw = _testable_size(rows.stop - rows.start, cols.size, data.measured,
+                                settings.min_search)
+        search = max(1, data.measured // (bh * bw))
+        need = _need(bh, bw, data.share)
         best: RangeEvidence | None = None
-        for fraction in top_fractions:
-            stat, n_points, n_bins = _best_sub_box(signed, observed, dmap.counts, rows, cols,
-                                                   bh, bw, fraction, need)
+        for fraction in fractions:
+            stat, n_points, n_bins = _best_sub_box(signed, data.observed, data.counts, rows,
+                                                   cols, bh, bw, fraction, need)
             if not math.isfinite(stat):
                 continue
             key = (bh, bw, sign, fraction)
             if key not in nulls:
-                null = _null(signed, null_observed, dmap.counts, bh, bw, gen, fraction,
-                             null_boxes, need)
-                nulls[key] = _null_of(null)
+                nulls[key] = _null_of(_null(signed, null_observed, data.counts, bh, bw, gen,
+                                            fraction, settings.null_boxes, need))
             model = nulls[key]
             if model is None:
                 continue
-            z = (stat - model.median) / model.scale
             # The search over the map (Sidak) and over the fractions (Bonferroni), without
             # cancellation.
             p_box = model.p_value(stat)
             p_value = float(-np.expm1(search * np.log1p(-min(p_box, 1.0 - 1e-16))))
-            p_value = min(1.0, p_value * len(top_fractions))
+            p_value = min(1.0, p_value * len(fractions))
             if best is None or p_value < best.p_value:
-                best = RangeEvidence(float(z), p_value, n_points, n_bins, model.scale,
-                                     search, float(stat - model.median))
+                best = RangeEvidence(float((stat - model.median) / model.scale), p_value,
+                                     n_points, n_bins, model.scale, search,
+                                     float(stat - model.median))
         if best is None:
-            out.append(RangeEvidence(math.nan, 1.0, 0, 0, math.nan, search,
-                                     reason="too few measured bins under it, or elsewhere "
-                                            "on the map, to compare"))
-            continue
-        if best.n_points < min_points or best.n_bins < min_bins:
-            best = RangeEvidence(best.z, best.p_value, best.n_points, best.n_bins,
-                                 best.null_scale, search, best.effect,
-                                 reason=f"{best.n_points} points in {best.n_bins} bins: too "
-                                        "few to test")
+            best = RangeEvidence(math.nan, 1.0, 0, 0, math.nan, search,
+                                 reason="too few measured bins under it, or elsewhere on the "
+                                        "map, to compare")
+        elif best.n_points < settings.min_points or best.n_bins < settings.min_bins:
+            best = dataclasses.replace(
+                best, reason=f"{best.n_points} points in {best.n_bins} bins: too few to test")
         out.append(best)
     return out
 
