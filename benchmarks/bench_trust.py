@@ -2,10 +2,10 @@
 
 Three sets, each detector beside the others in the same run, on the same deviation maps:
 
-- ``dev``: the foreign scans of ``../shared/foreign_scans`` (an independent scanner model: its
-  own noise, density, pass pattern without pauses, a table tilted with the part) with their
-  truth, when that folder is present (a user's clone does not have it: the set is skipped and
-  the table says so);
+- ``dev``: scans from another scanner model (``--dev DIR``: its ``NAME.mcap`` bags, each with
+  ``NAME.truth.json`` giving ``axis_direction``, ``axis_origin_mm`` and ``damages`` with
+  ``kind``, ``z_start_mm``, ``z_end_mm``, ``angle_start_deg``, ``angle_end_deg``); without it
+  the set is skipped and the output says so;
 - ``bags``: the bundled bags with their truth (``bags/*.truth.json``);
 - ``held-out``: simulated scans from generator settings training never used (noise 50-65 um
   where training stops at 50, 0.4-0.9 M points where it stops at 0.3 M, passes without
@@ -20,7 +20,7 @@ Figures per set and detector (the dev set's scorer's definitions): slice precisi
 F1 of the slices the reported ranges cover; ranges reported and matched; false ranges on clean
 scans; z boundary and angle error p95 of the matched ranges.
 
-    .venv/bin/python benchmarks/bench_trust.py [--held-out 9] [--seed 0]
+    .venv/bin/python benchmarks/bench_trust.py [--dev DIR] [--held-out 9] [--seed 0]
 """
 
 from __future__ import annotations
@@ -46,7 +46,6 @@ from damage_inspection.simulator import simulate_scan
 from damage_inspection.training import DataSpec, detect_simulated, random_scan_case, seen_truth
 
 ROOT = Path(__file__).resolve().parents[1]
-FOREIGN = ROOT.parent / "shared" / "foreign_scans"
 DETECTORS = ("lstm", "lstm-ungated", "threshold")
 #: Generator settings training never used (training: noise 5-50 um, 0.1-0.3 M points).
 HELD_OUT = DataSpec(noise_sigma=(50e-6, 65e-6), target_points=(400_000, 900_000),
@@ -210,6 +209,8 @@ def _summary(rows: list[dict], det: str) -> dict[str, float]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--dev", type=Path, default=None,
+                    help="folder of another scanner's bags with their NAME.truth.json")
     ap.add_argument("--held-out", type=int, default=9, help="simulated held-out scans")
     ap.add_argument("--seed", type=int, default=0, help="seed of the held-out scans")
     ap.add_argument("--no-bags", action="store_true", help="skip the bundled bags")
@@ -217,11 +218,12 @@ def main(argv: list[str] | None = None) -> int:
     params = DetectParams()
     sets: dict[str, list[dict]] = {}
     t0 = time.perf_counter()
-    if FOREIGN.is_dir():
-        print("dev set (foreign scans):", flush=True)
-        sets["dev"] = _file_set(sorted(FOREIGN.glob("*.mcap")), _foreign_truth, params)
+    if args.dev is not None and args.dev.is_dir():
+        print(f"dev set ({args.dev}):", flush=True)
+        sets["dev"] = _file_set(sorted(args.dev.glob("*.mcap")), _foreign_truth, params)
     else:
-        print(f"dev set skipped: {FOREIGN} is not here (a clone without ../shared)")
+        print("dev set skipped: no --dev folder of another scanner's scans given"
+              + (f" ({args.dev} is not a folder)" if args.dev is not None else ""))
     if not args.no_bags:
         print("bundled bags:", flush=True)
         sets["bags"] = _file_set(sorted((ROOT / "bags").glob("*.mcap")), _bag_truth, params)
