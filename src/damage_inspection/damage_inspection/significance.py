@@ -16,7 +16,8 @@ The test (a scan statistic, Kulldorff 1997, with an empirical null):
    bins is tested by its best sub-box of that size. The same statistic is taken on both sides
    of the test, so the selection of the top bins is accounted for.
 2. **The null, from the map.** ``T`` is computed on :data:`NULL_BOXES` boxes of the same size
-   at random places on the same map. The per-point noise, the point density and the
+   at random places on the same map, less those that meet the range's own box (the range is
+   compared with the rest of the map). The per-point noise, the point density and the
    correlation between neighbouring bins (the scanner's line profile, pass-registration
    offsets, form error left by the fit) all enter without being modelled. The null's body is
    Gaussian: its median, and the larger of ``1.4826 * MAD`` and its 95th percentile's spread,
@@ -24,7 +25,7 @@ The test (a scan statistic, Kulldorff 1997, with an empirical null):
    the rate the spacing of its 80th and 95th percentiles gives (the tail of a maximum-type
    statistic, heavier than a Gaussian's; boxes over a damage, up to a twentieth of the null,
    do not move it). A second round draws the null away from the ranges the first round found
-   beyond doubt (:data:`STRONG_P`), so that a large damage does not raise the others' null.
+   significant, so that one damage does not raise the others' null.
 3. **The search.** The region finder looked everywhere; the chance that noise makes some box of
    that size reach ``T`` is ``1 - (1 - p)^N`` (Sidak), with ``p`` the null's tail at ``T`` and
    ``N`` the number of disjoint boxes of that size the map's measured bins hold, times the
@@ -33,8 +34,9 @@ The test (a scan statistic, Kulldorff 1997, with an empirical null):
    level ``alpha`` (:data:`DEFAULT_ALPHA`): the expected share of kept ranges that are noise is
    at most ``alpha``. With one candidate on a clean scan this is a per-scan false-alarm rate
    of ``alpha``.
-5. **Enough points, enough effect.** A range whose top bins hold fewer than ``min_points``
-   points or ``min_bins`` measured bins is not claimed (there is not enough to test), nor one
+5. **Enough points, enough effect.** A range whose box holds fewer than ``min_points``
+   points in ``min_bins`` measured bins standing out by :data:`SUPPORT_SIGMA` map sigmas is
+   not claimed (there is not enough to test), nor one
    below :data:`Z_FLOOR`, nor, on a map whose passes were not registered, one standing out by
    less than :data:`UNREGISTERED_MIN_EFFECT`.
 
@@ -63,8 +65,6 @@ DEFAULT_ALPHA = 0.01
 #: the p-value corrected for the number tried): a wide damage fills a quarter of its box, a
 #: thin scratch across a wide box a few per cent.
 TOP_FRACTIONS = (0.25, 0.05)
-#: A range this certain in the first round is kept out of the second round's null.
-STRONG_P = 1e-9
 #: Random boxes of each size that make the null.
 NULL_BOXES = 300
 #: Least effect on a map whose passes were not registered, metres: the arm's volumetric
@@ -73,9 +73,11 @@ UNREGISTERED_MIN_EFFECT = 40e-6
 #: A larger box is read at a fixed random subset of this many of its bins (speed; the same
 #: subset for the range and its null).
 MAX_BOX_BINS = 512
-#: Least points, and measured bins, in a range's top fraction for it to be tested at all.
-MIN_POINTS = 8
+#: Least points, and measured bins, of a range's box standing out by SUPPORT_SIGMA map
+#: sigmas for it to be claimed at all.
+MIN_POINTS = 5
 MIN_BINS = 3
+SUPPORT_SIGMA = 3.0
 #: Least z a range needs whatever its p-value (heavy tails of real maps).
 Z_FLOOR = 3.0
 #: Least number of disjoint boxes of its size the map must hold for a box to be tested as a
@@ -108,7 +110,8 @@ class RangeEvidence:
     p_value : float
         Chance that noise alone makes some box of this size on this map reach ``z``.
     n_points, n_bins : int
-        Points and measured bins in the range's top fraction.
+        Points and measured bins of the range's box that stand out by :data:`SUPPORT_SIGMA`
+        map sigmas: what the claim rests on.
     null_scale : float
         Scale of the statistic under the null, metres.
     search_boxes : int
@@ -145,9 +148,9 @@ def _columns(dmap: DeviationMap, rng: DamageRange) -> np.ndarray:
     return (first + np.arange(count)) % n
 
 
-def _top_means(signed: np.ndarray, observed: np.ndarray, counts: np.ndarray,
+def _top_means(signed: np.ndarray, observed: np.ndarray,
                r0: np.ndarray, c0: np.ndarray, h: int, w: int, fraction: float,
-               cols: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+               cols: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The statistic of many ``h`` x ``w`` boxes at once: for the box at rows ``r0..r0+h``
     and columns ``c0..c0+w`` (wrapping in angle; with ``cols``, the columns ``cols[c0..]``),
     the mean of the top ``ceil(fraction * m)`` of its ``m`` measured values.
@@ -156,9 +159,8 @@ def _top_means(signed: np.ndarray, observed: np.ndarray, counts: np.ndarray,
     (the same for every box of that size, so the range and its null stay one procedure; random
     rather than a regular sub-grid, which could miss every measured row of a sparse scan).
 
-    Returns ``(stat, points, bins, share)``, one entry a box: the statistic (NaN where
-    ``m = 0``), the points and bins it averages, and the share of the bins read that are
-    measured.
+    Returns ``(stat, share)``, one entry a box: the statistic (NaN where ``m = 0``) and the
+    share of the bins read that are measured.
     """
     n_cols = signed.shape[1]
     dr, dc = np.divmod(np.arange(h * w), w)
@@ -170,22 +172,14 @@ def _top_means(signed: np.ndarray, observed: np.ndarray, counts: np.ndarray,
     cc = c0[:, None] + dc[None, :]
     cc = cols[cc] if cols is not None else cc % n_cols
     n_read = dr.size
-    vals = signed[rr, cc]
     obs = observed[rr, cc]
-    cnt = counts[rr, cc]
-    vals = np.where(obs, vals, -np.inf)
+    vals = np.where(obs, signed[rr, cc], -np.inf)
     m = obs.sum(axis=1)
     k = np.minimum(np.maximum(1, np.ceil(fraction * m).astype(np.int64)), n_read)
-    order = np.argsort(-vals, axis=1, kind="stable")
-    top = np.take_along_axis(vals, order, axis=1)
-    top_cnt = np.take_along_axis(cnt, order, axis=1)
+    top = -np.sort(-vals, axis=1)
     sums = np.cumsum(np.where(np.isfinite(top), top, 0.0), axis=1, dtype=np.float64)
-    pts = np.cumsum(top_cnt, axis=1)
-    at = np.arange(r0.size)
-    seen = m > 0
-    stat = np.where(seen, sums[at, k - 1] / k, np.nan)
-    return (stat, np.where(seen, pts[at, k - 1], 0), np.where(seen, np.minimum(k, m), 0),
-            m / n_read)
+    stat = np.where(m > 0, sums[np.arange(r0.size), k - 1] / k, np.nan)
+    return stat, m / n_read
 
 
 def _need(h: int, w: int, measured_share: float) -> float:
@@ -194,18 +188,30 @@ def _need(h: int, w: int, measured_share: float) -> float:
     return max(1.0 / (h * w), 0.25 * measured_share)
 
 
-def _null(signed: np.ndarray, observed: np.ndarray, counts: np.ndarray, h: int, w: int,
-          rng: np.random.Generator, fraction: float, boxes: int, need: float) -> np.ndarray:
+def _null(signed: np.ndarray, observed: np.ndarray, h: int, w: int,
+          rng: np.random.Generator, fraction: float, boxes: int, need: float
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The statistic of up to ``boxes`` random ``h`` x ``w`` boxes, each with at least the
-    share ``need`` of its bins measured."""
+    share ``need`` of its bins measured, with each box's first row and column."""
     n_rows, n_cols = signed.shape
     h = min(h, n_rows)
     w = min(w, n_cols)
     r0 = rng.integers(0, n_rows - h + 1, size=2 * boxes)
     c0 = rng.integers(0, n_cols, size=2 * boxes)
-    stat, _, _, share = _top_means(signed, observed, counts, r0, c0, h, w, fraction)
-    ok = (share >= need) & np.isfinite(stat)
-    return stat[ok][:boxes]
+    stat, share = _top_means(signed, observed, r0, c0, h, w, fraction)
+    ok = np.flatnonzero((share >= need) & np.isfinite(stat))[:boxes]
+    return stat[ok], r0[ok], c0[ok]
+
+
+def _outside(r0: np.ndarray, c0: np.ndarray, h: int, w: int, rows: slice, cols: np.ndarray,
+             n_cols: int) -> np.ndarray:
+    """Which of the ``h`` x ``w`` boxes at ``(r0, c0)`` do not meet the range's box: the range
+    is compared with the rest of the map, not with itself."""
+    in_rows = (r0 < rows.stop) & (r0 + h > rows.start)
+    mine = np.zeros(n_cols, bool)
+    mine[cols] = True
+    in_cols = mine[(c0[:, None] + np.arange(w)[None, :]) % n_cols].any(axis=1)
+    return ~(in_rows & in_cols)
 
 
 def _testable_size(h: int, w: int, measured: int, min_search: int) -> tuple[int, int]:
@@ -228,25 +234,29 @@ def _floor_step(n: int) -> int:
     return min(n, step)
 
 
-def _best_sub_box(signed: np.ndarray, observed: np.ndarray, counts: np.ndarray, rows: slice,
-                  cols: np.ndarray, bh: int, bw: int, fraction: float, need: float
-                  ) -> tuple[float, int, int]:
+def _best_sub_box(signed: np.ndarray, observed: np.ndarray, rows: slice, cols: np.ndarray,
+                  bh: int, bw: int, fraction: float, need: float) -> float:
     """The largest statistic of a ``bh`` x ``bw`` box inside the range's box (steps of half a
-    box), with its points and bins; ``(nan, 0, 0)`` when no box has the share ``need`` of its
-    bins measured (a box as large as the range is taken with whatever it holds)."""
+    box); NaN when no box has the share ``need`` of its bins measured (a box as large as the
+    range is taken with whatever it holds)."""
     h, w = rows.stop - rows.start, cols.size
     bh, bw = min(bh, h), min(bw, w)
     r0 = np.arange(rows.start, rows.stop - bh + 1, max(1, bh // 2))
     c0 = np.arange(0, w - bw + 1, max(1, bw // 2))
     r0, c0 = (a.ravel() for a in np.meshgrid(r0, c0, indexing="ij"))
-    stat, pts, bins, share = _top_means(signed, observed, counts, r0, c0, bh, bw, fraction,
-                                        cols)
-    whole = bh >= h and bw >= w
-    ok = np.isfinite(stat) & ((share >= need) | whole)
-    if not ok.any():
-        return math.nan, 0, 0
-    best = int(np.flatnonzero(ok)[np.argmax(stat[ok])])
-    return float(stat[best]), int(pts[best]), int(bins[best])
+    stat, share = _top_means(signed, observed, r0, c0, bh, bw, fraction, cols)
+    ok = np.isfinite(stat) & ((share >= need) | (bh >= h and bw >= w))
+    return float(np.max(stat[ok])) if ok.any() else math.nan
+
+
+def _support(data: _MapData, sign: int, rows: slice, cols: np.ndarray) -> tuple[int, int]:
+    """Points and measured bins of the range's box that stand out by :data:`SUPPORT_SIGMA`
+    map sigmas (any amount on a noise-free map): what the claim rests on."""
+    block = data.signed[sign][rows][:, cols]
+    level = SUPPORT_SIGMA * data.map_sigma if data.map_sigma > 0 else SCALE_FLOOR
+    with np.errstate(invalid="ignore"):
+        out = data.observed[rows][:, cols] & (block >= level)
+    return int(data.counts[rows][:, cols][out].sum()), int(out.sum())
 
 
 @dataclass(frozen=True)
@@ -306,30 +316,34 @@ class _MapData:
     counts: np.ndarray
     measured: int
     share: float  # measured share of the finite bins
+    map_sigma: float  # noise of a bin's value, metres (0 or NaN: unknown)
 
 
 def range_evidence(
     dmap: DeviationMap, ranges: list[DamageRange], *, seed: int = 0,
     top_fractions: tuple[float, ...] = TOP_FRACTIONS, null_boxes: int = NULL_BOXES,
     min_points: int = MIN_POINTS, min_bins: int = MIN_BINS,
-    min_search: int = MIN_SEARCH_BOXES,
+    min_search: int = MIN_SEARCH_BOXES, strong_p: float = DEFAULT_ALPHA,
 ) -> list[RangeEvidence]:
     """The evidence (z, p-value, support) of each range on ``dmap`` (module docstring).
 
-    Two rounds: the second draws its null boxes away from the ranges the first found beyond
-    doubt (p below :data:`STRONG_P`), so that a large damage does not raise the null of the
-    others. The p-values are not yet corrected over the ranges: :func:`fdr_keep` does that.
+    Two rounds: the second draws its null boxes away from the ranges the first found
+    significant (p below ``strong_p``, at most the FDR level), so that one damage does not
+    raise the null of the others. The p-values are not yet corrected over the ranges:
+    :func:`fdr_keep` does that.
     """
     settings = _Settings(top_fractions, null_boxes, min_points, min_bins, min_search)
     residual = dmap.residual
     observed = dmap.observed & np.isfinite(residual)
     measured = int(observed.sum())
     share = measured / max(int(np.isfinite(residual).sum()), 1)
-    data = _MapData({-1: -residual, 1: residual}, observed, dmap.counts, measured, share)
+    map_sigma = float(dmap.map_sigma) if math.isfinite(dmap.map_sigma) else 0.0
+    data = _MapData({-1: -residual, 1: residual}, observed, dmap.counts, measured, share,
+                    map_sigma)
     boxes = [(slice(int(r.slice_start), int(r.slice_end) + 1), _columns(dmap, r))
              for r in ranges]
     first = _evidence_round(data, ranges, boxes, observed, seed, settings)
-    strong = [i for i, ev in enumerate(first) if ev.p_value < STRONG_P]
+    strong = [i for i, ev in enumerate(first) if ev.p_value < strong_p]
     if not strong:
         return first
     null_observed = observed.copy()
@@ -344,8 +358,9 @@ def _evidence_round(data: _MapData, ranges: list[DamageRange],
                     seed: int, settings: _Settings) -> list[RangeEvidence]:
     """One round of :func:`range_evidence`, the null drawn from ``null_observed``'s bins."""
     gen = np.random.default_rng(seed)
-    nulls: dict[tuple[int, int, int, float], _Null | None] = {}
+    nulls: dict[tuple[int, int, int, float], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
     fractions = settings.top_fractions
+    n_cols = null_observed.shape[1]
     out: list[RangeEvidence] = []
     for rng, (rows, cols) in zip(ranges, boxes, strict=True):
         sign = 1 if rng.kind == BUMP else -1
@@ -354,17 +369,18 @@ def _evidence_round(data: _MapData, ranges: list[DamageRange],
                                 settings.min_search)
         search = max(1, data.measured // (bh * bw))
         need = _need(bh, bw, data.share)
+        n_points, n_bins = _support(data, sign, rows, cols)
         best: RangeEvidence | None = None
         for fraction in fractions:
-            stat, n_points, n_bins = _best_sub_box(signed, data.observed, data.counts, rows,
-                                                   cols, bh, bw, fraction, need)
+            stat = _best_sub_box(signed, data.observed, rows, cols, bh, bw, fraction, need)
             if not math.isfinite(stat):
                 continue
             key = (bh, bw, sign, fraction)
             if key not in nulls:
-                nulls[key] = _null_of(_null(signed, null_observed, data.counts, bh, bw, gen,
-                                            fraction, settings.null_boxes, need))
-            model = nulls[key]
+                nulls[key] = _null(signed, null_observed, bh, bw, gen, fraction,
+                                   settings.null_boxes, need)
+            null, r0, c0 = nulls[key]
+            model = _null_of(null[_outside(r0, c0, bh, bw, rows, cols, n_cols)])
             if model is None:
                 continue
             # The search over the map (Sidak) and over the fractions (Bonferroni), without
@@ -377,12 +393,12 @@ def _evidence_round(data: _MapData, ranges: list[DamageRange],
                                      n_points, n_bins, model.scale, search,
                                      float(stat - model.median))
         if best is None:
-            best = RangeEvidence(math.nan, 1.0, 0, 0, math.nan, search,
+            best = RangeEvidence(math.nan, 1.0, n_points, n_bins, math.nan, search,
                                  reason="too few measured bins under it, or elsewhere on the "
                                         "map, to compare")
-        elif best.n_points < settings.min_points or best.n_bins < settings.min_bins:
+        elif n_points < settings.min_points or n_bins < settings.min_bins:
             best = dataclasses.replace(
-                best, reason=f"{best.n_points} points in {best.n_bins} bins: too few to test")
+                best, reason=f"{n_points} points in {n_bins} bins stand out: too few to test")
         out.append(best)
     return out
 
