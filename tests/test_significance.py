@@ -173,3 +173,29 @@ def test_same_seed_same_evidence():
     a = sg.range_evidence(dmap, ranges, seed=3)
     b = sg.range_evidence(dmap, ranges, seed=3)
     assert [dataclasses.astuple(x) for x in a] == [dataclasses.astuple(x) for x in b]
+
+
+def test_a_large_damage_does_not_hide_itself_or_another():
+    """Two deep gouges, each over a tenth of the map: neither raises the other's null, nor
+    its own (the null leaves out the boxes that meet the range tested)."""
+    res = _noise(20e-6, 12, corr_bins=1.5)
+    res[40:200, 100:260] -= 800e-6
+    res[240:380, 450:600] -= 600e-6
+    dmap = map_from_residual(res, 20e-6)
+    ranges = _everything_damaged(dmap)
+    kept = _kept(dmap, ranges)
+    assert len(kept) >= 2 and all(ev.effect > 300e-6 for ev in kept)
+
+
+def test_a_sparse_scan_keeps_a_deep_narrow_gouge():
+    """One slice in eight measured (lines 0.4 mm apart): a 900 um gouge crossed by a few lines
+    is claimed on the points that show it."""
+    res = _noise(30e-6, 13)
+    res[np.arange(SHAPE[0]) % 8 != 0] = np.nan
+    res[100:140, 300:306] -= 900e-6
+    dmap = map_from_residual(res, 30e-6)
+    rng = report.DamageRange(kind=report.DENT, z_start=100 * 5e-5, z_end=140 * 5e-5,
+                             angle_start=math.radians(150.0), angle_end=math.radians(153.0),
+                             slice_start=100, slice_end=139)
+    (ev,) = sg.fdr_keep(sg.range_evidence(dmap, [rng]))
+    assert ev.kept and ev.n_points >= sg.MIN_POINTS, ev

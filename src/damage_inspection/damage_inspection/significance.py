@@ -25,7 +25,7 @@ The test (a scan statistic, Kulldorff 1997, with an empirical null):
    the rate the spacing of its 80th and 95th percentiles gives (the tail of a maximum-type
    statistic, heavier than a Gaussian's; boxes over a damage, up to a twentieth of the null,
    do not move it). A second round draws the null away from the ranges the first round found
-   significant, so that one damage does not raise the others' null.
+   significant or far beyond the noise, so that one damage does not raise the others' null.
 3. **The search.** The region finder looked everywhere; the chance that noise makes some box of
    that size reach ``T`` is ``1 - (1 - p)^N`` (Sidak), with ``p`` the null's tail at ``T`` and
    ``N`` the number of disjoint boxes of that size the map's measured bins hold, times the
@@ -70,6 +70,10 @@ NULL_BOXES = 300
 #: Least effect on a map whose passes were not registered, metres: the arm's volumetric
 #: error (RS4: 40 um), what one pass's offset can raise a whole area by.
 UNREGISTERED_MIN_EFFECT = 40e-6
+#: A range standing out by this many map sigmas, and by OBVIOUS_EFFECT metres (the arm's
+#: volumetric error), is left out of the second round's null whatever its p-value.
+OBVIOUS_SIGMA = 10.0
+OBVIOUS_EFFECT = 40e-6
 #: A larger box is read at a fixed random subset of this many of its bins (speed; the same
 #: subset for the range and its null).
 MAX_BOX_BINS = 512
@@ -315,7 +319,7 @@ class _MapData:
     observed: np.ndarray
     counts: np.ndarray
     measured: int
-    share: float  # measured share of the finite bins
+    share: float  # measured share of the map's bins
     map_sigma: float  # noise of a bin's value, metres (0 or NaN: unknown)
 
 
@@ -328,22 +332,25 @@ def range_evidence(
     """The evidence (z, p-value, support) of each range on ``dmap`` (module docstring).
 
     Two rounds: the second draws its null boxes away from the ranges the first found
-    significant (p below ``strong_p``, at most the FDR level), so that one damage does not
-    raise the null of the others. The p-values are not yet corrected over the ranges:
+    significant (p below ``strong_p``, at most the FDR level) or that stand out beyond what
+    noise and the arm make (:data:`OBVIOUS_SIGMA` map sigmas and :data:`OBVIOUS_EFFECT`), so
+    that one damage does not raise the null of the others: two large gouges, each a tenth of
+    the map, would otherwise hide each other. The p-values are not yet corrected over the ranges:
     :func:`fdr_keep` does that.
     """
     settings = _Settings(top_fractions, null_boxes, min_points, min_bins, min_search)
     residual = dmap.residual
     observed = dmap.observed & np.isfinite(residual)
     measured = int(observed.sum())
-    share = measured / max(int(np.isfinite(residual).sum()), 1)
+    share = measured / max(residual.size, 1)
     map_sigma = float(dmap.map_sigma) if math.isfinite(dmap.map_sigma) else 0.0
     data = _MapData({-1: -residual, 1: residual}, observed, dmap.counts, measured, share,
                     map_sigma)
     boxes = [(slice(int(r.slice_start), int(r.slice_end) + 1), _columns(dmap, r))
              for r in ranges]
     first = _evidence_round(data, ranges, boxes, observed, seed, settings)
-    strong = [i for i, ev in enumerate(first) if ev.p_value < strong_p]
+    obvious = max(OBVIOUS_SIGMA * map_sigma, OBVIOUS_EFFECT)
+    strong = [i for i, ev in enumerate(first) if ev.p_value < strong_p or ev.effect >= obvious]
     if not strong:
         return first
     null_observed = observed.copy()
