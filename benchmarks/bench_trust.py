@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from damage_inspection.detect_file import detect_input
+from damage_inspection.metrics import angle_error, angle_overlap
 from damage_inspection.pipeline import (
     Classification,
     DetectParams,
@@ -63,19 +64,8 @@ class Truth:
     a1: float
 
 
-def _arcs(a0: float, a1: float) -> list[tuple[float, float]]:
-    a0, a1 = a0 % 360.0, a1 % 360.0
-    if math.isclose(a0, a1):
-        return [(0.0, 360.0)]
-    return [(a0, a1)] if a0 < a1 else [(a0, 360.0), (0.0, a1)]
-
-
-def _overlap(a: tuple[float, float], b: tuple[float, float]) -> float:
-    return sum(max(0.0, min(x1, y1) - max(x0, y0)) for x0, x1 in _arcs(*a) for y0, y1 in _arcs(*b))
-
-
-def _angle_diff(a: float, b: float) -> float:
-    return abs((a - b + 180.0) % 360.0 - 180.0)
+def _deg_error(a: float, b: float) -> float:
+    return math.degrees(angle_error(math.radians(a), math.radians(b)))
 
 
 def score(truth: list[Truth], ranges: list[dict], pitch_mm: float, n_slices: int) -> dict:
@@ -92,7 +82,9 @@ def score(truth: list[Truth], ranges: list[dict], pitch_mm: float, n_slices: int
     for i, t in enumerate(truth):
         for j, r in enumerate(ranges):
             dz = min(t.z1, r["z_end_mm"]) - max(t.z0, r["z_start_mm"])
-            da = _overlap((t.a0, t.a1), (r["angle_start_deg"], r["angle_end_deg"]))
+            da = angle_overlap((math.radians(t.a0), math.radians(t.a1)),
+                               (math.radians(r["angle_start_deg"]),
+                                math.radians(r["angle_end_deg"])))
             if dz > 0 and da > 0:
                 pairs.append((dz * da, i, j))
     used_t: set[int] = set()
@@ -106,7 +98,7 @@ def score(truth: list[Truth], ranges: list[dict], pitch_mm: float, n_slices: int
         used_r.add(j)
         t, r = truth[i], ranges[j]
         z_err += [abs(r["z_start_mm"] - t.z0), abs(r["z_end_mm"] - t.z1)]
-        a_err += [_angle_diff(r["angle_start_deg"], t.a0), _angle_diff(r["angle_end_deg"], t.a1)]
+        a_err += [_deg_error(r["angle_start_deg"], t.a0), _deg_error(r["angle_end_deg"], t.a1)]
     return dict(tp=int((t_lab & p_lab).sum()), fp=int((~t_lab & p_lab).sum()),
                 fn=int((t_lab & ~p_lab).sum()), n_true=len(truth), n_det=len(ranges),
                 matched=len(used_t), clean_false=len(ranges) if not truth else 0,
