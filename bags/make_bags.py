@@ -37,9 +37,9 @@ from pathlib import Path
 
 import numpy as np
 
-from damage_inspection import damage_shapes as ds
-from damage_inspection import scan_bags
-from damage_inspection import simulator as sim
+from damage_inspection.io import scan_bags
+from damage_inspection.sim import damage_shapes as ds
+from damage_inspection.sim import simulator as sim
 
 HERE = Path(__file__).resolve().parent
 _MM = 1e-3

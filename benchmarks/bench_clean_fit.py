@@ -25,7 +25,7 @@ import time
 
 import numpy as np
 
-from damage_inspection.cleaning import (
+from damage_inspection.clean.cleaning import (
     clean_line_mask,
     clean_lines,
     clean_scan,
@@ -34,7 +34,7 @@ from damage_inspection.cleaning import (
     remove_duplicates,
     remove_outliers,
 )
-from damage_inspection.fitting import fit_cylinder
+from damage_inspection.geometry.fitting import fit_cylinder
 
 
 def make_scan(n: int, seed: int = 0) -> np.ndarray:
@@ -156,8 +156,8 @@ def main() -> None:
 
 def bench_lines(n: int, repeats: int) -> None:
     """Per-line cleaning, line by line and batched, on a simulated scan of about ``n``."""
-    from damage_inspection.damage_shapes import make_damage
-    from damage_inspection.simulator import PartSpec, ScanSpec, simulate_scan
+    from damage_inspection.sim.damage_shapes import make_damage
+    from damage_inspection.sim.simulator import PartSpec, ScanSpec, simulate_scan
 
     part = PartSpec(radius=0.0125, length=0.035, damages=[
         make_damage("dent", z_center=0.0197, angle_center=1.57, width=4e-3, height=2.4e-3,

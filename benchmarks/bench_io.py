@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from damage_inspection.bagio import BagWriter, bag_summary, read_bag
-from damage_inspection.pointcloud import cloud_to_xyz, xyz_to_cloud
-from damage_inspection.pointfiles import read_point_file, write_point_file
+from damage_inspection.io.bagio import BagWriter, bag_summary, read_bag
+from damage_inspection.io.pointcloud import cloud_to_xyz, xyz_to_cloud
+from damage_inspection.io.pointfiles import read_point_file, write_point_file
 
 
 def _open3d():

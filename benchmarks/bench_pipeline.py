@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from damage_inspection.ros_env import ensure_ament_prefix, isolate_this_process
+from damage_inspection.ros.env import ensure_ament_prefix, isolate_this_process
 
 REPO = Path(__file__).resolve().parents[1]
 RS4_POINTS_PER_S = 752_000
@@ -42,9 +42,9 @@ RS4_POINTS_PER_S = 752_000
 
 def make_bag(path: Path, target_points: int, seed: int = 0) -> int:
     """Simulate a damaged cylinder scan of about ``target_points`` into ``path``."""
-    from damage_inspection.damage_shapes import make_damage
-    from damage_inspection.scan_bags import write_scan_bag
-    from damage_inspection.simulator import PartSpec, ScanSpec, simulate_scan
+    from damage_inspection.io.scan_bags import write_scan_bag
+    from damage_inspection.sim.damage_shapes import make_damage
+    from damage_inspection.sim.simulator import PartSpec, ScanSpec, simulate_scan
 
     part = PartSpec(radius=0.0125, length=0.035, damages=[
         make_damage("dent", z_center=0.0197, angle_center=1.57, width=4e-3, height=2.4e-3,
@@ -56,8 +56,8 @@ def make_bag(path: Path, target_points: int, seed: int = 0) -> int:
 
 def make_full_rate_bag(path: Path, lines: int = 1000) -> int:
     """The RS4 at its limit: ``lines`` lines of 7,520 points, 100 lines/s (752 k points/s)."""
-    from damage_inspection.bagio import BagWriter
-    from damage_inspection.pointcloud import xyz_to_cloud
+    from damage_inspection.io.bagio import BagWriter
+    from damage_inspection.io.pointcloud import xyz_to_cloud
 
     x = np.linspace(-0.0575, 0.0575, 7520, dtype=np.float32)
     with BagWriter(path) as writer:
@@ -74,7 +74,7 @@ def bench_replay(bag: Path, rate: float, env: dict[str, str]) -> dict[str, float
     from rclpy.node import Node
     from sensor_msgs.msg import PointCloud2
 
-    from damage_inspection.bagio import bag_summary
+    from damage_inspection.io.bagio import bag_summary
     from damage_inspection.ros.qos import SCAN_LINES, TOPIC_SCAN_LINES
 
     expected = bag_summary(bag).topics[TOPIC_SCAN_LINES].count
@@ -120,7 +120,7 @@ def bench_latency(bag: Path, env: dict[str, str], rate: float) -> dict[str, floa
     from rclpy.node import Node
     from sensor_msgs.msg import PointCloud2
 
-    from damage_inspection.launcher import (
+    from damage_inspection.ros.launcher import (
         Launcher,
         default_node_table,
         default_params_file,
@@ -174,7 +174,7 @@ def bench_detect(bag: Path, work: Path, src: str = "installed") -> dict[str, flo
     shares with this (large) benchmark process, and reported the same 1.6 GB for every size.
     """
     out = work / "r.json"
-    code = ("import sys, time; from damage_inspection.cli import main; "
+    code = ("import sys, time; from damage_inspection.cli.main import main; "
             "t = time.perf_counter(); c = time.process_time(); "
             "rc = main(['detect', sys.argv[1], '--report', sys.argv[2]]); "
             "print('WALL', time.perf_counter() - t); print('CPU', time.process_time() - c); "

@@ -24,9 +24,9 @@ import time
 
 import numpy as np
 
-from damage_inspection.registration import (
+from damage_inspection.clean.scan_assembly import passes_from_stamps
+from damage_inspection.geometry.registration import (
     passes_from_sequence,
-    passes_from_stamps,
     register_passes,
     settle_pass_ends,
 )

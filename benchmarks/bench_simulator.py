@@ -11,8 +11,8 @@ import argparse
 import statistics
 import time
 
-from damage_inspection import damage_shapes as ds
-from damage_inspection import simulator as sim
+from damage_inspection.sim import damage_shapes as ds
+from damage_inspection.sim import simulator as sim
 
 
 def _part() -> sim.PartSpec:

@@ -14,11 +14,11 @@ import time
 
 import numpy as np
 
-from damage_inspection.frames import PartFrame
-from damage_inspection.ranges import extract_ranges
-from damage_inspection.slicing import build_deviation_map
-from damage_inspection.threshold_detector import threshold_detect
-from damage_inspection.wavelets import slice_features
+from damage_inspection.detect.ranges import extract_ranges
+from damage_inspection.detect.slicing import build_deviation_map
+from damage_inspection.detect.threshold_detector import threshold_detect
+from damage_inspection.detect.wavelets import slice_features
+from damage_inspection.geometry.frames import PartFrame
 
 RADIUS = 0.0125
 LENGTH = 0.035

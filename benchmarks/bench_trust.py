@@ -12,7 +12,7 @@ Three sets, each detector beside the others in the same run, on the same deviati
   pauses, 25 um of registration error per axis), a third of them undamaged.
 
 Detectors: ``lstm`` (the shipped pipeline: LSTM slices, ranges kept only where the points show
-them, :mod:`damage_inspection.significance`), ``lstm-ungated`` (the same slices, every
+them, :mod:`damage_inspection.detect.significance`), ``lstm-ungated`` (the same slices, every
 candidate range reported) and ``threshold`` (the classical deviation-map detector, gated as
 the pipeline gates it).
 
@@ -34,17 +34,22 @@ from pathlib import Path
 
 import numpy as np
 
-from damage_inspection.detect_file import detect_input
-from damage_inspection.metrics import angle_error, angle_overlap
+from damage_inspection.cli.detect_file import detect_input
+from damage_inspection.core.metrics import angle_error, angle_overlap
+from damage_inspection.core.report import report_from_json
+from damage_inspection.learn.training import (
+    DataSpec,
+    detect_simulated,
+    random_scan_case,
+    seen_truth,
+)
 from damage_inspection.pipeline import (
     Classification,
     DetectParams,
     classify_stage,
     map_ranges,
 )
-from damage_inspection.report import report_from_json
-from damage_inspection.simulator import simulate_scan
-from damage_inspection.training import DataSpec, detect_simulated, random_scan_case, seen_truth
+from damage_inspection.sim.simulator import simulate_scan
 
 ROOT = Path(__file__).resolve().parents[1]
 DETECTORS = ("lstm", "lstm-ungated", "threshold")

@@ -1,5 +1,5 @@
 # The node table of the suite: one entry per process. Read by the rclpy-only launcher
-# (damage_inspection.launcher, `damage-inspect launch`) and by damage_inspection.launch.py
+# (damage_inspection.ros.launcher, `damage-inspect launch`) and by damage_inspection.launch.py
 # (launch_ros, for stock ROS 2 installs). Parameters come from params.yaml beside this file.
 nodes:
   - name: scan_replayer

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from damage_inspection.ros_env import ensure_ament_prefix, isolate_this_process
+from damage_inspection.ros.env import ensure_ament_prefix, isolate_this_process
 
 REPO = Path(__file__).resolve().parents[1]
 

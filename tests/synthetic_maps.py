@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from damage_inspection.slicing import DeviationMap
+from damage_inspection.detect.slicing import DeviationMap
 
 
 def map_from_residual(residual: np.ndarray, sigma: float) -> DeviationMap:

@@ -1,4 +1,4 @@
-"""Tests of damage_inspection.bagio: rosbag2-compatible MCAP writing and reading."""
+"""Tests of damage_inspection.io.bagio: rosbag2-compatible MCAP writing and reading."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from rclpy.serialization import serialize_message
 from std_msgs.msg import Header, String
 from visualization_msgs.msg import Marker, MarkerArray
 
-from damage_inspection.bagio import (
+from damage_inspection.io.bagio import (
     BagError,
     BagWriter,
     TopicQos,
@@ -26,7 +26,7 @@ from damage_inspection.bagio import (
     read_bag,
     type_hash,
 )
-from damage_inspection.pointcloud import xyz_to_cloud
+from damage_inspection.io.pointcloud import xyz_to_cloud
 
 T0 = 1_700_000_000_000_000_000
 

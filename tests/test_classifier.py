@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from damage_inspection import classifier
-from damage_inspection.classifier import (
+from damage_inspection.core.metrics import match_ranges
+from damage_inspection.detect import classifier
+from damage_inspection.detect.classifier import (
     DEFAULT_MODEL,
     ModelConfig,
     ModelError,
@@ -20,8 +21,7 @@ from damage_inspection.classifier import (
     slice_profiles,
     slice_scalars,
 )
-from damage_inspection.metrics import match_ranges
-from damage_inspection.wavelets import FEATURE_NAMES, slice_features
+from damage_inspection.detect.wavelets import FEATURE_NAMES, slice_features
 from tests.synthetic_maps import map_from_residual
 
 torch.set_num_threads(2)
@@ -283,9 +283,9 @@ def test_an_ensemble_averages_its_members_and_round_trips(tmp_path):
 
 
 def test_shipped_model_finds_a_dent_in_the_pipeline():
-    from damage_inspection.damage_shapes import make_damage
     from damage_inspection.pipeline import DetectParams, detect_points
-    from damage_inspection.simulator import PartSpec, ScanSpec, simulate_scan
+    from damage_inspection.sim.damage_shapes import make_damage
+    from damage_inspection.sim.simulator import PartSpec, ScanSpec, simulate_scan
 
     part = PartSpec(8e-3, 16e-3, [make_damage("dent", z_center=8e-3, angle_center=2.0,
                                               width=3e-3, height=2e-3, depth=2.5e-4)])

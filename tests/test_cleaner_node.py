@@ -33,8 +33,8 @@ def _run_scan(start_process, scan_id: str, n_lines: int, before_marker: int,
     from rclpy.node import Node
     from sensor_msgs.msg import PointCloud2
 
-    from damage_inspection.messages import header
-    from damage_inspection.pointcloud import xyz_to_cloud
+    from damage_inspection.io.messages import header
+    from damage_inspection.io.pointcloud import xyz_to_cloud
     from damage_inspection.ros.qos import (
         SCAN_LINES,
         SCAN_STATUS,
@@ -133,8 +133,8 @@ def test_a_scan_whose_cleaning_fails_still_reaches_the_fitter(monkeypatch) -> No
     from sensor_msgs.msg import PointCloud2
 
     import damage_inspection.nodes.cleaner as cleaner_node
-    from damage_inspection.messages import header
-    from damage_inspection.pointcloud import xyz_to_cloud
+    from damage_inspection.io.messages import header
+    from damage_inspection.io.pointcloud import xyz_to_cloud
     from damage_inspection.ros.qos import (
         SCAN_LINES,
         SCAN_STATUS,

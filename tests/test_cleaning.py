@@ -1,4 +1,4 @@
-"""Tests of damage_inspection.cleaning: per-line and whole-scan cleaning."""
+"""Tests of damage_inspection.clean.cleaning: per-line and whole-scan cleaning."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from damage_inspection.cleaning import (
+from damage_inspection.clean.cleaning import (
     REASONS,
     CleanParams,
     LineCleanStats,
@@ -20,7 +20,7 @@ from damage_inspection.cleaning import (
     remove_outliers,
     table_mask,
 )
-from damage_inspection.fitting import fit_cylinder
+from damage_inspection.geometry.fitting import fit_cylinder
 
 GOOD, NAN, SPIKE, FRAGMENT = 0, 1, 2, 3
 PART, TABLE, OVERLAP, OUTLIER, BELOW, CLUSTER, CAP = range(7)
@@ -421,7 +421,7 @@ def test_decimate_keeps_the_surface():
 def test_running_median_of_five_matches_ndimage(n, ties):
     from scipy import ndimage
 
-    from damage_inspection.cleaning import _running_median
+    from damage_inspection.clean.cleaning import _running_median
 
     rng = np.random.default_rng(n)
     for _ in range(20):
@@ -432,7 +432,7 @@ def test_running_median_of_five_matches_ndimage(n, ties):
 
 
 def test_sorted_unique_is_numpys_unique():
-    from damage_inspection.cleaning import _sorted_unique
+    from damage_inspection.clean.cleaning import _sorted_unique
 
     rng = np.random.default_rng(3)
     for values in (rng.integers(0, 1000, 5000), rng.integers(-5, 5, 7), np.zeros(0, np.int64),

@@ -7,14 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from damage_inspection import damage_shapes as ds
-from damage_inspection import simulator as sim
-from damage_inspection.cleaning import (
+from damage_inspection.clean.cleaning import (
     LineBatchStats,
     LineCleanStats,
     clean_line_mask,
     clean_lines,
 )
+from damage_inspection.sim import damage_shapes as ds
+from damage_inspection.sim import simulator as sim
 
 STAT_FIELDS = ("input_count", "non_finite", "spikes", "fragments", "ghosts", "kept", "spacing",
                "noise")

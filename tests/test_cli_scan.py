@@ -11,14 +11,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from damage_inspection.cli import main
-from damage_inspection.scan_bags import read_scan_lines
+from damage_inspection.cli.main import main
+from damage_inspection.io.scan_bags import read_scan_lines
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _cli(*args: str | Path, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "damage_inspection.cli", *map(str, args)],
+    return subprocess.run([sys.executable, "-m", "damage_inspection.cli.main", *map(str, args)],
                           capture_output=True, text=True, cwd=cwd, timeout=60)
 
 

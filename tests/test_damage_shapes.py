@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from damage_inspection import damage_shapes as ds
-from damage_inspection import report
+from damage_inspection.core import report
+from damage_inspection.sim import damage_shapes as ds
 
 R = 12.5e-3
 L = 35e-3

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from damage_inspection.report import (
+from damage_inspection.core.report import (
     BUMP,
     DENT,
     DamageRange,
@@ -75,7 +75,7 @@ def test_report_reaches_a_subscriber_in_another_process(start_process, tmp_path:
     # The JSON keeps 4-5 significant decimals in mm; compare with what was written.
     expected = read_report_json(path)
     start_process(
-        [sys.executable, "-m", "damage_inspection.cli", "publish-report", path,
+        [sys.executable, "-m", "damage_inspection.cli.main", "publish-report", path,
          "--frame-id", "aacmm_base"],
         "publisher",
     )
@@ -141,7 +141,7 @@ def test_late_cam_planner_still_receives_the_latched_report(
     expected = sample_report()
     path = write_report_json(expected, tmp_path / "sample.report.json")
     publisher = start_process(
-        [sys.executable, "-m", "damage_inspection.cli", "publish-report", path], "publisher"
+        [sys.executable, "-m", "damage_inspection.cli.main", "publish-report", path], "publisher"
     )
     # Let the publisher come up and publish before the planner exists.
     wait_for(

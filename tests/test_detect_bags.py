@@ -21,10 +21,10 @@ from pathlib import Path
 
 import pytest
 
-from damage_inspection.detect_file import detect_input
-from damage_inspection.metrics import angle_error, match_ranges
+from damage_inspection.cli.detect_file import detect_input
+from damage_inspection.core.metrics import angle_error, match_ranges
+from damage_inspection.core.report import read_report_json
 from damage_inspection.pipeline import DetectParams
-from damage_inspection.report import read_report_json
 
 BAGS = Path(__file__).resolve().parent.parent / "bags"
 #: Truth ids the threshold detector is not required to find, per bag (see the docstring).

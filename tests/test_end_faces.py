@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from damage_inspection.end_faces import end_face_mask, seat_on_table
+from damage_inspection.geometry.end_faces import end_face_mask, seat_on_table
 
 
 def test_origin_moves_down_onto_the_table_when_the_part_stands_on_it() -> None:

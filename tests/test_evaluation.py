@@ -9,10 +9,10 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from damage_inspection import evaluation
-from damage_inspection.damage_shapes import make_damage
-from damage_inspection.metrics import scan_metrics
-from damage_inspection.simulator import PartSpec
+from damage_inspection.core.metrics import scan_metrics
+from damage_inspection.learn import evaluation
+from damage_inspection.sim.damage_shapes import make_damage
+from damage_inspection.sim.simulator import PartSpec
 
 RADIUS = 10e-3
 
@@ -54,9 +54,9 @@ def test_visible_extent_of_a_dent_is_where_its_rim_leaves_the_noise():
 
 def _scanned(shapes, z, angle):
     """A simulated scan of ``shapes`` whose surface points lie at ``(z, angle)`` (true depth)."""
-    from damage_inspection.damage_shapes import combined_deviation
-    from damage_inspection.frames import PartFrame
-    from damage_inspection.simulator import SURFACE
+    from damage_inspection.geometry.frames import PartFrame
+    from damage_inspection.sim.damage_shapes import combined_deviation
+    from damage_inspection.sim.simulator import SURFACE
 
     sim, seen = _sim_and_seen(*shapes)
     frame = PartFrame(np.array([0.1, -0.2, 0.05]), np.array([0.0, 0.6, 0.8]))

@@ -11,9 +11,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from damage_inspection.fitting import FIT_SAMPLE_POINTS, fit_cylinder
+from damage_inspection.geometry.fitting import FIT_SAMPLE_POINTS, fit_cylinder
 from damage_inspection.pipeline import DetectParams, clean_stage, fit_stage, seat_stage
-from damage_inspection.simulator import PartSpec, ScanSpec, simulate_scan
+from damage_inspection.sim.simulator import PartSpec, ScanSpec, simulate_scan
 
 pytestmark = pytest.mark.dds
 
@@ -37,8 +37,8 @@ def scan():
 def _stride_msg(points: np.ndarray, scan_id: str) -> Any:
     from damage_inspection_msgs.msg import CleanedScan
 
-    from damage_inspection.messages import header
-    from damage_inspection.pointcloud import xyz_to_cloud
+    from damage_inspection.io.messages import header
+    from damage_inspection.io.pointcloud import xyz_to_cloud
 
     stamp = time.time_ns()
     return CleanedScan(header=header("aacmm_base", stamp), scan_id=scan_id,
@@ -51,7 +51,7 @@ def test_fitter_fits_the_stride_as_detect_does(start_process, scan) -> None:
     from damage_inspection_msgs.msg import CleanedScan, InspectedPart
     from rclpy.node import Node
 
-    from damage_inspection.messages import estimate_from_msg
+    from damage_inspection.io.messages import estimate_from_msg
     from damage_inspection.ros.qos import STAGE, TOPIC_FIT_SAMPLE, TOPIC_PART
 
     stride, cleaned = scan

@@ -1,4 +1,4 @@
-"""Tests of damage_inspection.fitting: MSAC cylinder detection and robust refinement."""
+"""Tests of damage_inspection.geometry.fitting: MSAC cylinder detection and robust refinement."""
 
 from __future__ import annotations
 
@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from damage_inspection.fitting import (
+from damage_inspection.core.report import PartEstimate
+from damage_inspection.geometry.fitting import (
     CylinderFit,
     FailedFit,
     estimate_cylinder,
@@ -15,8 +16,7 @@ from damage_inspection.fitting import (
     fit_cylinder,
     fit_sample,
 )
-from damage_inspection.frames import PartFrame, canonical_axis
-from damage_inspection.report import PartEstimate
+from damage_inspection.geometry.frames import PartFrame, canonical_axis
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -340,7 +340,7 @@ def test_face_points_count_only_on_a_face_normal_to_the_axis():
 
 @pytest.mark.parametrize(("n", "m"), [(10, 50), (1000, 200), (5_000_000, 100_000)])
 def test_subsample_is_the_sorted_distinct_draws(n, m):
-    from damage_inspection.fitting import _subsample
+    from damage_inspection.geometry.fitting import _subsample
 
     got = _subsample(n, m, np.random.default_rng(3))
     draws = np.random.default_rng(3).integers(0, n, m) if n > m else np.arange(n)
@@ -364,7 +364,7 @@ def test_float32_cloud_far_from_the_origin_fits_as_float64():
 
 
 def test_refinement_jacobian_matches_finite_differences():
-    from damage_inspection.fitting import _CylinderModel
+    from damage_inspection.geometry.fitting import _CylinderModel
 
     rng = np.random.default_rng(0)
     theta, z = rng.uniform(0, 6, 5000), rng.uniform(0, 0.03, 5000)

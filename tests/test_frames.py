@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from damage_inspection.frames import PartFrame, angle_basis, canonical_axis
+from damage_inspection.geometry.frames import PartFrame, angle_basis, canonical_axis
 
 
 @pytest.mark.parametrize(

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from damage_inspection.launcher import default_node_table, default_params_file, load_node_table
+from damage_inspection.ros.launcher import default_node_table, default_params_file, load_node_table
 
 LAUNCH_FILE = Path(__file__).resolve().parents[1] / "launch_scripts/damage_inspection.launch.py"
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from damage_inspection.metrics import (
+from damage_inspection.core.metrics import (
     accuracy_f1,
     angle_error,
     angle_overlap,
@@ -16,7 +16,7 @@ from damage_inspection.metrics import (
     slice_confusion,
     summarise,
 )
-from damage_inspection.report import DamageRange
+from damage_inspection.core.report import DamageRange
 
 DEG = math.pi / 180
 

@@ -22,7 +22,7 @@ def test_messages_from_before_the_process_started_are_history() -> None:
     from damage_inspection_msgs.msg import SliceLabels
     from rclpy.node import Node
 
-    from damage_inspection.messages import header
+    from damage_inspection.io.messages import header
 
     rclpy.init()
     node = Node("test_history_filter")

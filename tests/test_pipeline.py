@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from damage_inspection.damage_shapes import make_damage
+from damage_inspection.geometry.registration import UNTOLD_PASSES
+from damage_inspection.io.pointfiles import write_point_file
 from damage_inspection.pipeline import DetectParams, detect_points
-from damage_inspection.pointfiles import write_point_file
-from damage_inspection.registration import UNTOLD_PASSES
-from damage_inspection.simulator import PartSpec, ScanSpec, simulate_scan
+from damage_inspection.sim.damage_shapes import make_damage
+from damage_inspection.sim.simulator import PartSpec, ScanSpec, simulate_scan
 
 
 @pytest.fixture(scope="module")
@@ -68,12 +68,12 @@ def test_impossible_parameters_are_refused_by_name(change, message) -> None:
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "damage_inspection.cli", *args],
+    return subprocess.run([sys.executable, "-m", "damage_inspection.cli.main", *args],
                           capture_output=True, text=True, timeout=300)
 
 
 def test_a_point_file_in_scan_order_has_its_passes_registered(dented_scan, tmp_path) -> None:
-    from damage_inspection.detect_file import detect_input
+    from damage_inspection.cli.detect_file import detect_input
 
     points = dented_scan.points()
     path = tmp_path / "export.xyz"
@@ -96,8 +96,8 @@ def test_a_point_file_in_scan_order_has_its_passes_registered(dented_scan, tmp_p
 
 def test_a_bag_converted_from_a_point_file_has_its_passes_registered(dented_scan,
                                                                      tmp_path) -> None:
-    from damage_inspection.detect_file import detect_input
-    from damage_inspection.scan_bags import convert_point_file
+    from damage_inspection.cli.detect_file import detect_input
+    from damage_inspection.io.scan_bags import convert_point_file
 
     path = tmp_path / "export.xyz"
     write_point_file(path, dented_scan.points(), units="mm")

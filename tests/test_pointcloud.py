@@ -1,4 +1,4 @@
-"""Tests of damage_inspection.pointcloud: PointCloud2 <-> numpy, validation, zero copy."""
+"""Tests of damage_inspection.io.pointcloud: PointCloud2 <-> numpy, validation, zero copy."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import PointCloud2, PointField
 
-from damage_inspection.pointcloud import (
+from damage_inspection.io.pointcloud import (
     MalformedCloudError,
     cloud_to_xyz,
     xyz_to_cloud,

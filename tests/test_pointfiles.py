@@ -1,4 +1,4 @@
-"""Tests of damage_inspection.pointfiles: readers, writers, junk handling, errors, lines."""
+"""Tests of damage_inspection.io.pointfiles: readers, writers, junk handling, errors, lines."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from damage_inspection import pointfiles as pf
-from damage_inspection.pointfiles import (
+from damage_inspection.io import pointfiles as pf
+from damage_inspection.io.pointfiles import (
     PointFileError,
     group_into_lines,
     lzf_decompress,

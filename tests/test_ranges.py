@@ -8,11 +8,11 @@ import math
 import numpy as np
 import pytest
 
-from damage_inspection import report
-from damage_inspection.frames import PartFrame
-from damage_inspection.ranges import _rim_offset, extract_ranges
-from damage_inspection.slicing import build_deviation_map
-from damage_inspection.threshold_detector import threshold_detect
+from damage_inspection.core import report
+from damage_inspection.detect.ranges import _rim_offset, extract_ranges
+from damage_inspection.detect.slicing import build_deviation_map
+from damage_inspection.detect.threshold_detector import threshold_detect
+from damage_inspection.geometry.frames import PartFrame
 from tests.synthetic_maps import map_from_residual
 
 R = 0.0125
@@ -465,7 +465,7 @@ def _cap_map(depth, half, sigma, seed, n=300, n_ang=360):
 
 
 def test_depth_of_a_wide_dent_is_averaged_not_its_deepest_noise(monkeypatch):
-    import damage_inspection.ranges as ranges_mod
+    import damage_inspection.detect.ranges as ranges_mod
 
     depth, sigma = 2.5e-4, 3e-5
     averaged, peak = [], []
@@ -498,7 +498,7 @@ def test_depth_of_a_narrow_deep_pit_keeps_its_peak():
 
 
 def test_work_on_the_band_of_damaged_rows_gives_the_whole_maps_result(monkeypatch):
-    import damage_inspection.ranges as ranges_mod
+    import damage_inspection.detect.ranges as ranges_mod
 
     n = 1200
     # A dent in the middle of a long map, and a long bump that starts far below the damaged

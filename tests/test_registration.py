@@ -7,21 +7,20 @@ import math
 import numpy as np
 import pytest
 
-from damage_inspection.cleaning import CleanParams, clean_scan
-from damage_inspection.pointcloud import cloud_field, xyz_to_cloud
-from damage_inspection.registration import (
+from damage_inspection.clean.cleaning import CleanParams, clean_scan
+from damage_inspection.clean.scan_assembly import ScanAssembler, passes_from_stamps
+from damage_inspection.geometry.registration import (
     LARGE_OFFSET,
     MIN_PASS_POINTS,
     PASS_FIELD,
     SEQUENCE_WINDOW_MIN,
     UNTOLD_PASSES,
     passes_from_sequence,
-    passes_from_stamps,
     register_passes,
     register_scan,
     settle_pass_ends,
 )
-from damage_inspection.scan_assembly import ScanAssembler
+from damage_inspection.io.pointcloud import cloud_field, xyz_to_cloud
 
 RADIUS, LENGTH = 0.012, 0.04
 
@@ -213,9 +212,9 @@ def test_the_pass_field_travels_in_the_cleaned_cloud() -> None:
 def test_a_bag_s_passes_come_from_its_line_stamps_and_are_registered() -> None:
     from pathlib import Path
 
-    from damage_inspection.detect_file import detect_input
+    from damage_inspection.cli.detect_file import detect_input
+    from damage_inspection.io.scan_bags import feed_bag_to_assembler
     from damage_inspection.pipeline import DetectParams
-    from damage_inspection.scan_bags import feed_bag_to_assembler
 
     bag = Path(__file__).resolve().parent.parent / "bags" / "validation_part.mcap"
     scan, _ = feed_bag_to_assembler(bag)
@@ -258,7 +257,7 @@ def test_passes_without_stamps_are_told_apart_by_the_point_order() -> None:
 
 
 def test_a_simulated_scan_s_passes_end_within_a_few_points_of_its_stamps_pauses() -> None:
-    from damage_inspection.simulator import SURFACE, PartSpec, ScanSpec, simulate_scan
+    from damage_inspection.sim.simulator import SURFACE, PartSpec, ScanSpec, simulate_scan
 
     # Six passes (60 degrees apart), whose sweeps run over the end faces: there the turn's
     # peak drifts, and the split between the passes' arcs puts the ends back.
@@ -368,7 +367,7 @@ def test_passes_from_nearly_one_azimuth_stay_one() -> None:
 
 
 def test_points_out_of_scan_order_give_one_pass() -> None:
-    from damage_inspection.cleaning import decimate
+    from damage_inspection.clean.cleaning import decimate
 
     z, ang, _ = _swept_passes([10.0, 100.0, 200.0, 290.0])
     shuffle = np.random.default_rng(1).permutation(z.size)
@@ -383,7 +382,7 @@ def test_points_out_of_scan_order_give_one_pass() -> None:
 
 
 def test_points_sorted_in_space_give_one_pass() -> None:
-    from damage_inspection.simulator import SURFACE, PartSpec, ScanSpec, simulate_scan
+    from damage_inspection.sim.simulator import SURFACE, PartSpec, ScanSpec, simulate_scan
 
     # An export ordered by voxel: neighbours in the file are near (it passes the order test),
     # and the side the points face jumps from cell to cell, but no run of points crosses the
@@ -421,10 +420,10 @@ def test_too_few_points_for_two_windows_give_one_pass(n: int) -> None:
 
 
 def test_registration_takes_the_arm_s_error_out_of_the_map() -> None:
-    from damage_inspection.damage_shapes import make_damage
+    from damage_inspection.learn.training import detect_simulated
     from damage_inspection.pipeline import DetectParams
-    from damage_inspection.simulator import PartSpec, ScanSpec, simulate_scan
-    from damage_inspection.training import detect_simulated
+    from damage_inspection.sim.damage_shapes import make_damage
+    from damage_inspection.sim.simulator import PartSpec, ScanSpec, simulate_scan
 
     part = PartSpec(radius=0.015, length=0.03, damages=[
         make_damage("dent", z_center=0.015, angle_center=1.0, width=4e-3, height=4e-3,
@@ -506,7 +505,7 @@ def test_offsets_count_as_removed_when_most_points_are_in_registered_passes() ->
     reg = register_passes(z[keep], ang[keep], rho[keep], RADIUS, ids[keep], (0.0, LENGTH))
     assert reg.registered == 2 and reg.offsets_removed
     # Most points in passes left alone: the offsets are still in the map.
-    from damage_inspection.registration import PassRegistration
+    from damage_inspection.geometry.registration import PassRegistration
 
     coef = np.full((3, 4), np.nan)
     coef[0] = 0.0

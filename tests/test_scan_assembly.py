@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from damage_inspection.scan_assembly import ScanAssembler
+from damage_inspection.clean.scan_assembly import ScanAssembler
 
 
 def line(n: int = 200, seed: int = 0) -> np.ndarray:
@@ -180,7 +180,7 @@ def test_add_lines_is_add_line_on_each_line(clean_lines: bool) -> None:
 
 
 def test_point_store_joins_blocks_and_frees_them(monkeypatch: pytest.MonkeyPatch) -> None:
-    from damage_inspection.scan_assembly import PointStore
+    from damage_inspection.clean.scan_assembly import PointStore
 
     monkeypatch.setattr(PointStore, "BLOCK", 100)
     store = PointStore()

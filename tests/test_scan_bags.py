@@ -1,4 +1,4 @@
-"""Tests of damage_inspection.scan_bags: scan bags written, read back two ways, cut and bundled."""
+"""Tests of damage_inspection.io.scan_bags: scan bags written, read back two ways, cut, bundled."""
 
 from __future__ import annotations
 
@@ -10,13 +10,11 @@ import numpy as np
 import pytest
 from mcap_ros2.reader import read_ros2_messages
 
-from damage_inspection import damage_shapes as ds
-from damage_inspection import report
-from damage_inspection import simulator as sim
-from damage_inspection.bagio import BagError, BagWriter, bag_summary
-from damage_inspection.pointcloud import xyz_to_cloud
-from damage_inspection.scan_assembly import ScanAssembler
-from damage_inspection.scan_bags import (
+from damage_inspection.clean.scan_assembly import ScanAssembler
+from damage_inspection.core import report
+from damage_inspection.io.bagio import BagError, BagWriter, bag_summary
+from damage_inspection.io.pointcloud import xyz_to_cloud
+from damage_inspection.io.scan_bags import (
     DEFAULT_START_NS,
     KINDS,
     TOPIC_SCAN_LINES,
@@ -31,6 +29,8 @@ from damage_inspection.scan_bags import (
     truth_json_path,
     write_scan_bag,
 )
+from damage_inspection.sim import damage_shapes as ds
+from damage_inspection.sim import simulator as sim
 
 REPO = Path(__file__).resolve().parents[1]
 BAGS = REPO / "bags"
@@ -363,7 +363,7 @@ def test_bundled_bags_hold_what_the_readme_says() -> None:
 
 def _marked_bag(path: Path, scans: list[tuple[str, int, int]]) -> None:
     """Scans as (scan_id, lines written, lines announced by COMPLETED), 20 points a line."""
-    from damage_inspection.scan_bags import _status_msg
+    from damage_inspection.io.scan_bags import _status_msg
 
     rng = np.random.default_rng(0)
     t = 1000
@@ -406,7 +406,7 @@ def test_feed_bag_cleans_lines_in_batches_as_one_by_one(
 ) -> None:
     # The bag's lines go through ScanAssembler.add_lines in batches (150 points: most lines
     # alone, some too long for the batch); the result is add_line's on each line in turn.
-    from damage_inspection import scan_bags
+    from damage_inspection.io import scan_bags
 
     if batch is not None:
         monkeypatch.setattr(scan_bags, "LINE_BATCH_POINTS", batch)
@@ -437,7 +437,7 @@ def test_point_cloud_cdr_reader_matches_rclpy() -> None:
     from rclpy.serialization import deserialize_message, serialize_message
     from sensor_msgs.msg import PointCloud2, PointField
 
-    from damage_inspection.scan_bags import _cloud_from_cdr
+    from damage_inspection.io.scan_bags import _cloud_from_cdr
 
     rng = np.random.default_rng(3)
     plain = xyz_to_cloud(rng.normal(size=(7, 3)).astype(np.float32), "aacmm_base", 12345)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from damage_inspection.scan_join import ScanJoiner
+from damage_inspection.ros.scan_join import ScanJoiner
 
 
 def test_halves_pair_in_either_order_and_only_with_their_own_scan() -> None:

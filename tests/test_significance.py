@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from damage_inspection import report
-from damage_inspection import significance as sg
+from damage_inspection.core import report
+from damage_inspection.detect import significance as sg
+from damage_inspection.detect.ranges import extract_ranges
 from damage_inspection.pipeline import DetectParams, map_ranges
-from damage_inspection.ranges import extract_ranges
 from tests.synthetic_maps import map_from_residual
 
 SHAPE = (400, 720)  # 20 mm x 360 deg at 0.05 mm and 0.5 deg, R 12.5 mm

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from damage_inspection import damage_shapes as ds
-from damage_inspection import report
-from damage_inspection import simulator as sim
+from damage_inspection.core import report
+from damage_inspection.sim import damage_shapes as ds
+from damage_inspection.sim import simulator as sim
 
 R = 12.5e-3
 L = 35e-3

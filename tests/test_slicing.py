@@ -7,14 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from damage_inspection.frames import PartFrame
-from damage_inspection.slicing import (
+from damage_inspection.detect.slicing import (
     MIN_ANGLE_BINS,
     _binned_median,
     auto_angle_bins,
     build_deviation_map,
     fill_gaps,
 )
+from damage_inspection.geometry.frames import PartFrame
 
 R = 0.0125
 L = 0.02

@@ -7,8 +7,8 @@ import array
 import numpy as np
 import pytest
 
+from damage_inspection.detect.slicing import DeviationMap
 from damage_inspection.ros.stage_msgs import dmap_from_msg, dmap_to_fields, msg_array
-from damage_inspection.slicing import DeviationMap
 
 
 def _dmap(n_slices: int = 7, n_angles: int = 360, seed: int = 0) -> DeviationMap:

@@ -19,13 +19,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from damage_inspection.launcher import (
+from damage_inspection.core.report import read_report_json
+from damage_inspection.ros.launcher import (
     Launcher,
     default_node_table,
     default_params_file,
     load_node_table,
 )
-from damage_inspection.report import read_report_json
 from tests.conftest import wait_for
 
 pytestmark = [pytest.mark.dds, pytest.mark.slow]
@@ -112,7 +112,7 @@ def test_suite_replays_the_validation_part_and_reports_its_damage(
                  "the slicer's registration log")
         # The latched markers, read the way a user would (`topics echo` joins late).
         echo = subprocess.run(
-            [sys.executable, "-m", "damage_inspection.cli", "topics", "echo",
+            [sys.executable, "-m", "damage_inspection.cli.main", "topics", "echo",
              "/inspection/damage_markers", "--count", "1", "--timeout", "20", "--full"],
             env=child_env, capture_output=True, text=True, timeout=60)
     finally:
@@ -174,8 +174,8 @@ def test_a_point_file_s_passes_are_registered_from_the_point_order_in_the_suite(
     """The validation part exported as a point file and converted back: even line stamps,
     no pauses. The slicer tells its passes apart by the point order and the damage reads as
     from the recorded bag."""
-    from damage_inspection.pointfiles import write_point_file
-    from damage_inspection.scan_bags import convert_point_file, feed_bag_to_assembler
+    from damage_inspection.io.pointfiles import write_point_file
+    from damage_inspection.io.scan_bags import convert_point_file, feed_bag_to_assembler
 
     scan, _ = feed_bag_to_assembler(BAGS / "validation_part.mcap")
     xyz = tmp_path / "exported.xyz"
@@ -238,14 +238,14 @@ def test_malformed_lines_are_counted_and_reported(child_env, tmp_path: Path) -> 
     from rclpy.node import Node
     from sensor_msgs.msg import PointCloud2, PointField
 
-    from damage_inspection.pointcloud import xyz_to_cloud
+    from damage_inspection.io.pointcloud import xyz_to_cloud
     from damage_inspection.ros.qos import (
         SCAN_LINES,
         SCAN_STATUS,
         TOPIC_SCAN_LINES,
         TOPIC_SCAN_STATUS,
     )
-    from damage_inspection.simulator import PartSpec, ScanSpec, simulate_scan
+    from damage_inspection.sim.simulator import PartSpec, ScanSpec, simulate_scan
 
     scan = simulate_scan(PartSpec(radius=0.008, length=0.02), scan=ScanSpec(target_points=60_000),
                          rng=5)
@@ -299,8 +299,8 @@ def test_a_converted_point_file_without_a_cylinder_gives_a_report_saying_so(
     The plate is written 1000x too large (metres taken for millimetres, a common export
     mistake): 40 m across. Whatever the stages make of it, the suite must report on it.
     """
-    from damage_inspection.pointfiles import write_point_file
-    from damage_inspection.scan_bags import convert_point_file
+    from damage_inspection.io.pointfiles import write_point_file
+    from damage_inspection.io.scan_bags import convert_point_file
 
     rng = np.random.default_rng(8)
     x, y = np.meshgrid(np.linspace(0, 40, 300), np.linspace(0, 30, 200))
@@ -309,12 +309,12 @@ def test_a_converted_point_file_without_a_cylinder_gives_a_report_saying_so(
     write_point_file(xyz, plate, units="mm")  # plate is in mm, written as if metres
     bag = tmp_path / "plate.mcap"
     convert_point_file(xyz, bag, units="mm")
-    from damage_inspection.bagio import read_bag
+    from damage_inspection.io.bagio import read_bag
 
     # convert writes markers; strip them to test the replayer's synthesis.
     assert any(t == "/aacmm/scan_status" for t, _, _ in read_bag(bag))
     stripped = tmp_path / "plate_nomarkers.mcap"
-    from damage_inspection.bagio import BagWriter
+    from damage_inspection.io.bagio import BagWriter
 
     with BagWriter(stripped) as writer:
         for topic, msg, stamp in read_bag(bag):

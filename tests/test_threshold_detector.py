@@ -7,14 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from damage_inspection.frames import PartFrame
-from damage_inspection.slicing import build_deviation_map
-from damage_inspection.threshold_detector import (
+from damage_inspection.detect.slicing import build_deviation_map
+from damage_inspection.detect.threshold_detector import (
     MIN_TOLERANCE,
     hysteresis_regions,
     label_wrapped,
     threshold_detect,
 )
+from damage_inspection.geometry.frames import PartFrame
 
 R = 0.0125
 L = 0.02

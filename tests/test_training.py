@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from damage_inspection import classifier, training
-from damage_inspection.report import DamageRange
+from damage_inspection.core.report import DamageRange
+from damage_inspection.detect import classifier
+from damage_inspection.learn import training
 
 
 def test_slice_labels_overlap_rule():
@@ -115,7 +116,7 @@ def test_training_lowers_the_loss():
 
 
 def test_cli_refuses_bad_arguments(capsys):
-    from damage_inspection.cli import main
+    from damage_inspection.cli.main import main
 
     assert main(["evaluate", "--scans", "0"]) == 2
     assert "--scans must be >= 1" in capsys.readouterr().err
@@ -128,8 +129,8 @@ def test_cli_refuses_bad_arguments(capsys):
 
 
 def _one_dent_scan(angle_deg, seed=3, target_points=120_000):
-    from damage_inspection.damage_shapes import make_damage
-    from damage_inspection.simulator import PartSpec, ScanSpec, simulate_scan
+    from damage_inspection.sim.damage_shapes import make_damage
+    from damage_inspection.sim.simulator import PartSpec, ScanSpec, simulate_scan
 
     dent = make_damage("dent", z_center=10e-3, angle_center=np.radians(angle_deg),
                        width=3e-3, height=3e-3, depth=3e-4)
@@ -150,7 +151,7 @@ def test_seen_truth_keeps_a_scanned_damage_whole():
 
 
 def test_seen_truth_drops_a_damage_no_point_lies_on():
-    from damage_inspection.simulator import SURFACE
+    from damage_inspection.sim.simulator import SURFACE
 
     sim = _one_dent_scan(90.0)
     # Remove every surface point on the dent, as an occluded side would.
@@ -164,7 +165,7 @@ def test_seen_truth_drops_a_damage_no_point_lies_on():
 
 
 def test_seen_truth_cuts_back_an_unscanned_part():
-    from damage_inspection.simulator import SURFACE
+    from damage_inspection.sim.simulator import SURFACE
 
     sim = _one_dent_scan(90.0)
     dent, = sim.part.damages
@@ -179,9 +180,9 @@ def test_seen_truth_cuts_back_an_unscanned_part():
 
 
 def test_detect_simulated_cleans_line_by_line():
-    from damage_inspection.cleaning import clean_line
+    from damage_inspection.clean.cleaning import clean_line
     from damage_inspection.pipeline import DetectParams, detect_points
-    from damage_inspection.simulator import simulate_ordered_grid
+    from damage_inspection.sim.simulator import simulate_ordered_grid
 
     sim = _one_dent_scan(90.0, target_points=60_000)
     params = DetectParams(detector="threshold", seed=1)
@@ -234,7 +235,7 @@ def test_calibration_moves_the_boundary_into_the_weights():
 def test_train_command_end_to_end(tmp_path, capsys):
     import json
 
-    from damage_inspection.cli import main
+    from damage_inspection.cli.main import main
 
     out = tmp_path / "m.pt"
     assert main(["train", "--scans", "2", "--low-noise-scans", "1", "--epochs", "1",
@@ -294,7 +295,7 @@ def test_train_command_end_to_end(tmp_path, capsys):
 
 
 def test_points_that_measure_the_rim_do_not_sample_the_damage():
-    from damage_inspection.simulator import SURFACE
+    from damage_inspection.sim.simulator import SURFACE
 
     sim = _one_dent_scan(90.0)
     dent, = sim.part.damages

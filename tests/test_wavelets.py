@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import pywt
 
-from damage_inspection.wavelets import (
+from damage_inspection.detect.wavelets import (
     FEATURE_NAMES,
     fine_scale_energy,
     noise_energy,
@@ -288,7 +288,7 @@ def _rel_err(new: np.ndarray, ref: np.ndarray) -> float:
 @pytest.mark.parametrize("periodic", [True, False])
 @pytest.mark.parametrize("shape", [(1, 1), (2, 3), (6, 40), (50, 70), (120, 360)])
 def test_fill_nan_lines_equals_the_frozen_one(periodic, shape):
-    from damage_inspection.wavelets import _fill_nan_lines
+    from damage_inspection.detect.wavelets import _fill_nan_lines
 
     rng = np.random.default_rng(shape[0] * 7 + shape[1])
     a = rng.normal(0.0, 1.0, shape) + np.arange(shape[1]) * 0.1

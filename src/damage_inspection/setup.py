@@ -37,6 +37,6 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [f"{name} = {target}" for name, target in NODES.items()]
-        + ["damage-inspect = damage_inspection.cli:main"],
+        + ["damage-inspect = damage_inspection.cli.main:main"],
     },
 )

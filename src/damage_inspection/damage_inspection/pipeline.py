@@ -18,15 +18,26 @@ from typing import Any
 
 import numpy as np
 
-from damage_inspection.cleaning import (
+from damage_inspection.clean.cleaning import (
     CleanParams,
     CleanResult,
     PlaneFit,
     clean_scan,
     clipped_band,
 )
-from damage_inspection.end_faces import end_face_mask, seated_fit
-from damage_inspection.fitting import (
+from damage_inspection.core.report import DamageRange, DamageReportData, PartEstimate
+from damage_inspection.detect.ranges import extract_ranges
+from damage_inspection.detect.significance import (
+    DEFAULT_ALPHA,
+    UNREGISTERED_MIN_EFFECT,
+    fdr_keep,
+    range_evidence,
+)
+from damage_inspection.detect.slicing import DeviationMap, build_deviation_map
+from damage_inspection.detect.threshold_detector import threshold_detect
+from damage_inspection.detect.wavelets import slice_features
+from damage_inspection.geometry.end_faces import end_face_mask, seated_fit
+from damage_inspection.geometry.fitting import (
     CylinderEstimate,
     CylinderFit,
     FailedFit,
@@ -34,19 +45,8 @@ from damage_inspection.fitting import (
     finish_cylinder,
     fit_sample,
 )
-from damage_inspection.frames import PartFrame
-from damage_inspection.ranges import extract_ranges
-from damage_inspection.registration import PassRegistration, register_scan
-from damage_inspection.report import DamageRange, DamageReportData, PartEstimate
-from damage_inspection.significance import (
-    DEFAULT_ALPHA,
-    UNREGISTERED_MIN_EFFECT,
-    fdr_keep,
-    range_evidence,
-)
-from damage_inspection.slicing import DeviationMap, build_deviation_map
-from damage_inspection.threshold_detector import threshold_detect
-from damage_inspection.wavelets import slice_features
+from damage_inspection.geometry.frames import PartFrame
+from damage_inspection.geometry.registration import PassRegistration, register_scan
 
 DETECTORS = ("auto", "lstm", "threshold")
 
@@ -275,7 +275,7 @@ def classify_stage(stage: SliceStage, params: DetectParams) -> Classification:
     """
     warnings: list[str] = []
     if params.detector in ("auto", "lstm"):
-        from damage_inspection.classifier import ModelError, classify_slices
+        from damage_inspection.detect.classifier import ModelError, classify_slices
 
         try:
             probability = classify_slices(stage.dmap, stage.features, params.model_path)
@@ -298,7 +298,7 @@ def preload_classifier(params: DetectParams) -> str | None:
     """
     if params.detector not in ("auto", "lstm"):
         return None
-    from damage_inspection.classifier import ModelError, cached_model
+    from damage_inspection.detect.classifier import ModelError, cached_model
 
     try:
         cached_model(params.model_path)

@@ -13,8 +13,8 @@ from pathlib import Path
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 
-from damage_inspection.messages import report_from_msg
-from damage_inspection.report import KIND_NAMES, write_report_json
+from damage_inspection.core.report import KIND_NAMES, write_report_json
+from damage_inspection.io.messages import report_from_msg
 from damage_inspection.ros.node_main import run_node
 from damage_inspection.ros.qos import DAMAGE_REPORT, TOPIC_DAMAGE_REPORT
 

@@ -20,11 +20,12 @@ from typing import Any
 import numpy as np
 from rclpy.node import Node
 
-from damage_inspection.cleaning import CleanResult
-from damage_inspection.messages import header, stamp_to_ns
+from damage_inspection.clean.cleaning import CleanResult
+from damage_inspection.clean.scan_assembly import AssembledScan, ScanAssembler
+from damage_inspection.geometry.registration import PASS_FIELD
+from damage_inspection.io.messages import header, stamp_to_ns
+from damage_inspection.io.pointcloud import MalformedCloudError, cloud_to_xyz, xyz_to_cloud
 from damage_inspection.pipeline import clean_stage, table_band
-from damage_inspection.pointcloud import MalformedCloudError, cloud_to_xyz, xyz_to_cloud
-from damage_inspection.registration import PASS_FIELD
 from damage_inspection.ros.node_main import run_node, stage_failure
 from damage_inspection.ros.params import declare, declare_detect_params
 from damage_inspection.ros.qos import (
@@ -37,7 +38,6 @@ from damage_inspection.ros.qos import (
     TOPIC_SCAN_STATUS,
 )
 from damage_inspection.ros.stage_msgs import timing_fields
-from damage_inspection.scan_assembly import AssembledScan, ScanAssembler
 
 _STATE_NAMES = {0: "STARTED", 1: "COMPLETED", 2: "ABORTED"}
 

@@ -16,10 +16,10 @@ from typing import Any
 import numpy as np
 from rclpy.node import Node
 
-from damage_inspection.marker_geometry import range_label_point, range_outline
-from damage_inspection.messages import header, part_from_msg, report_to_msg
+from damage_inspection.core.report import BUMP, KIND_NAMES, DamageReportData
+from damage_inspection.io.messages import header, part_from_msg, report_to_msg
 from damage_inspection.pipeline import Classification, SliceStage, build_report, ranges_stage
-from damage_inspection.report import BUMP, KIND_NAMES, DamageReportData
+from damage_inspection.ros.marker_geometry import range_label_point, range_outline
 from damage_inspection.ros.node_main import HistoryFilter, run_node, stage_failure
 from damage_inspection.ros.params import declare, declare_detect_params
 from damage_inspection.ros.qos import (
@@ -31,8 +31,8 @@ from damage_inspection.ros.qos import (
     TOPIC_LABELS,
     TOPIC_SLICES,
 )
+from damage_inspection.ros.scan_join import ScanJoiner
 from damage_inspection.ros.stage_msgs import dmap_from_msg, timing_from
-from damage_inspection.scan_join import ScanJoiner
 
 
 class DamagePublisher(Node):

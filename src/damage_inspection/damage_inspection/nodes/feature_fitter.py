@@ -17,9 +17,9 @@ from typing import Any
 
 from rclpy.node import Node
 
-from damage_inspection.messages import estimate_to_fields, header
+from damage_inspection.io.messages import estimate_to_fields, header
+from damage_inspection.io.pointcloud import cloud_to_xyz
 from damage_inspection.pipeline import fit_stage
-from damage_inspection.pointcloud import cloud_to_xyz
 from damage_inspection.ros.node_main import HistoryFilter, run_node, stage_failure
 from damage_inspection.ros.params import declare_detect_params
 from damage_inspection.ros.qos import STAGE, TOPIC_FIT_SAMPLE, TOPIC_PART

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 from rclpy.node import Node
 
-from damage_inspection.messages import header
+from damage_inspection.io.messages import header
 from damage_inspection.pipeline import SliceStage, classify_stage, preload_classifier
 from damage_inspection.ros.node_main import HistoryFilter, run_node, stage_failure
 from damage_inspection.ros.params import declare_detect_params

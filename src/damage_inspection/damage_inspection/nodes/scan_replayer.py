@@ -18,8 +18,8 @@ from typing import Any
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 
-from damage_inspection.bagio import BagError, read_bag
-from damage_inspection.messages import header
+from damage_inspection.io.bagio import BagError, read_bag
+from damage_inspection.io.messages import header
 from damage_inspection.ros.node_main import run_node
 from damage_inspection.ros.params import declare
 from damage_inspection.ros.qos import (

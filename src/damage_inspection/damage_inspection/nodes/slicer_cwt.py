@@ -16,15 +16,15 @@ from typing import Any
 
 from rclpy.node import Node
 
-from damage_inspection.messages import estimate_from_msg, header, part_to_msg, table_from_msg
+from damage_inspection.geometry.registration import PASS_FIELD
+from damage_inspection.io.messages import estimate_from_msg, header, part_to_msg, table_from_msg
+from damage_inspection.io.pointcloud import cloud_field, cloud_to_xyz
 from damage_inspection.pipeline import part_estimate, seat_stage, slice_stage
-from damage_inspection.pointcloud import cloud_field, cloud_to_xyz
-from damage_inspection.registration import PASS_FIELD
 from damage_inspection.ros.node_main import HistoryFilter, run_node, stage_failure
 from damage_inspection.ros.params import declare, declare_detect_params
 from damage_inspection.ros.qos import STAGE, TOPIC_CLEANED, TOPIC_PART, TOPIC_SLICES
+from damage_inspection.ros.scan_join import ScanJoiner
 from damage_inspection.ros.stage_msgs import dmap_to_fields, timing_fields, timing_from
-from damage_inspection.scan_join import ScanJoiner
 
 
 class SlicerCwt(Node):

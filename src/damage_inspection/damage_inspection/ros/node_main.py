@@ -11,7 +11,7 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
-from damage_inspection.ros_env import ensure_ament_prefix
+from damage_inspection.ros.env import ensure_ament_prefix
 
 
 def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> None:

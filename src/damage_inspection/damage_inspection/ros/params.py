@@ -49,7 +49,7 @@ def declare(
 
 def declare_clean_params(node: Node) -> Any:
     """Declare the whole-scan cleaning parameters; returns a ``CleanParams``."""
-    from damage_inspection.cleaning import CleanParams
+    from damage_inspection.clean.cleaning import CleanParams
 
     d = CleanParams()
     decimate = declare(node, "decimate_voxel", 0.0, "voxel size of the optional decimation that "

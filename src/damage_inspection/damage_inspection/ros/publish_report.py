@@ -13,10 +13,10 @@ from pathlib import Path
 import rclpy
 from rclpy.node import Node
 
-from damage_inspection.messages import report_to_msg
-from damage_inspection.report import read_report_json
+from damage_inspection.core.report import read_report_json
+from damage_inspection.io.messages import report_to_msg
+from damage_inspection.ros.env import ensure_ament_prefix
 from damage_inspection.ros.qos import DAMAGE_REPORT, TOPIC_DAMAGE_REPORT
-from damage_inspection.ros_env import ensure_ament_prefix
 
 
 def publish_report(path: Path, frame_id: str, duration_s: float) -> int:

@@ -15,14 +15,14 @@ import time
 from pathlib import Path
 from typing import Any
 
-from damage_inspection.launcher import (
+from damage_inspection.core.report import format_report, read_report_json, write_report_json
+from damage_inspection.ros.env import ensure_ament_prefix, isolated_environment
+from damage_inspection.ros.launcher import (
     Launcher,
     default_node_table,
     default_params_file,
     load_node_table,
 )
-from damage_inspection.report import format_report, read_report_json, write_report_json
-from damage_inspection.ros_env import ensure_ament_prefix, isolated_environment
 
 REPO = Path(__file__).resolve().parents[4]
 DEFAULT_BAG = REPO / "bags" / "validation_part.mcap"
@@ -36,7 +36,7 @@ def truth_path(bag: Path) -> Path:
 def expected_scan_ids(bag: Path) -> set[str]:
     """Scan ids the replayer will announce for a bag: its recorded STARTED markers, or the
     bag's name (the id the replayer gives synthesised markers)."""
-    from damage_inspection.bagio import read_bag
+    from damage_inspection.io.bagio import read_bag
     from damage_inspection.ros.qos import TOPIC_SCAN_STATUS
 
     ids = {msg.scan_id for _, msg, _ in read_bag(bag, [TOPIC_SCAN_STATUS], strict=False)
@@ -56,7 +56,7 @@ def run_suite(
     bag = Path(bag)
     if not bag.exists():
         raise FileNotFoundError(f"{bag}: no such bag")
-    from damage_inspection.bagio import bag_summary
+    from damage_inspection.io.bagio import bag_summary
 
     summary = bag_summary(bag)  # a bag that is not MCAP fails here, with one line
     name = bag.name.removesuffix(".mcap")
@@ -122,7 +122,7 @@ def run_suite(
 
 
 def _write_outputs(msg: Any, slices: Any, bag: Path, name: str, out_dir: Path) -> int:
-    from damage_inspection.messages import report_from_msg
+    from damage_inspection.io.messages import report_from_msg
 
     report = report_from_msg(msg)
     report.source = report.source or str(bag)
@@ -134,7 +134,7 @@ def _write_outputs(msg: Any, slices: Any, bag: Path, name: str, out_dir: Path) -
     print(format_report(report, truth))
     print(f"report: {report_file}")
     if slices is not None and slices.slice_count:
-        from damage_inspection.plotting import plot_report
+        from damage_inspection.io.plotting import plot_report
         from damage_inspection.ros.stage_msgs import dmap_from_msg
 
         dmap, _ = dmap_from_msg(slices, report.part.radius)

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from damage_inspection.slicing import DeviationMap
+from damage_inspection.detect.slicing import DeviationMap
 
 
 def timing_fields(timing_s: dict[str, float]) -> dict[str, Any]:

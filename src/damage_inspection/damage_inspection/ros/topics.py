@@ -18,8 +18,8 @@ import rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from damage_inspection.messages import msg_to_dict
-from damage_inspection.ros_env import ensure_ament_prefix
+from damage_inspection.io.messages import msg_to_dict
+from damage_inspection.ros.env import ensure_ament_prefix
 
 
 class TopicError(RuntimeError):

@@ -1,0 +1,90 @@
+"""``damage-inspect detect INPUT --report REPORT.json``: the whole pipeline in one process.
+
+INPUT is a rosbag2 MCAP (its ``/aacmm/scan_lines``, assembled and counted exactly as the
+cleaner node does) or a point file (``.xyz .txt .csv .asc .pcd .ply``; ``--units`` gives its
+unit). Same library code as the nodes: ``scan_assembly`` then ``pipeline.detect_points``.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+from damage_inspection.clean.scan_assembly import ScanAssembler
+from damage_inspection.core.report import format_report, read_report_json, write_report_json
+from damage_inspection.io.pointfiles import read_point_file
+from damage_inspection.pipeline import DetectParams, DetectResult, detect_points
+
+POINT_FILE_SUFFIXES = {".xyz", ".txt", ".csv", ".asc", ".pcd", ".ply"}
+
+
+def _hand_over(holder: Any) -> Any:
+    """``holder.points``, with the holder's reference dropped, so that the pipeline, which
+    gets the only reference (``consume=True``), can clean it in place and free it."""
+    points, holder.points = holder.points, None
+    return points
+
+
+def detect_input(
+    path: str | Path, params: DetectParams | None = None, units: str = "mm"
+) -> DetectResult:
+    """Read a bag or a point file and run the pipeline on it."""
+    path = Path(path)
+    params = params or DetectParams()
+    t0 = time.perf_counter()
+    if path.suffix.lower() in POINT_FILE_SUFFIXES:
+        data = read_point_file(path, units=units)
+        warnings = list(data.warnings)
+        if data.skipped_lines:
+            warnings.append(f"{data.skipped_lines} lines of {path.name} were not points and "
+                            "were skipped")
+        timing = {"read": time.perf_counter() - t0}
+        data.fields = {}  # per-point extras (intensity...): not used by detection
+        return detect_points(_hand_over(data), params, scan_id=path.stem, source=str(path),
+                             warnings=warnings, timing_s=timing, consume=True)
+    if path.is_dir() or path.suffix.lower() == ".mcap":
+        from damage_inspection.io.scan_bags import feed_bag_to_assembler
+
+        scan, _info = feed_bag_to_assembler(path, ScanAssembler(clean_lines=params.clean_lines))
+        timing = {"read": time.perf_counter() - t0}
+        return detect_points(_hand_over(scan), params, scan_id=scan.scan_id, source=str(path),
+                             complete=scan.complete, warnings=scan.warnings, timing_s=timing,
+                             consume=True, point_pass=scan.point_pass)
+    raise ValueError(f"{path}: unknown input type {path.suffix!r} (a .mcap bag or one of "
+                     f"{', '.join(sorted(POINT_FILE_SUFFIXES))})")
+
+
+def detect_command(args: Any) -> int:
+    """Entry of the CLI's ``detect`` subcommand."""
+    params = DetectParams(
+        slice_pitch=args.slice_pitch_mm * 1e-3,
+        angle_bins=args.angle_bins,
+        register_passes=args.register_passes,
+        # A model named on the command line is meant to be used: a bad file is an error.
+        detector="lstm" if args.model and args.detector == "auto" else args.detector,
+        model_path=args.model or "",
+        evidence_gate=args.evidence_gate,
+        seed=args.seed,
+    )
+    if args.evidence_alpha is not None:
+        params = params.with_(evidence_alpha=args.evidence_alpha)
+    params.validate()
+    result = detect_input(args.input, params, units=args.units)
+    report = result.report
+    write_report_json(report, args.report)
+    truth = None
+    truth_file = Path(args.input).with_name(Path(args.input).name.removesuffix(".mcap")
+                                            + ".truth.json")
+    if truth_file.is_file():
+        truth = read_report_json(truth_file)
+    print(format_report(report, truth))
+    print(f"report: {args.report}")
+    if args.plot:
+        if result.slices is not None:
+            from damage_inspection.io.plotting import plot_report
+
+            print(f"picture: {plot_report(result.slices.dmap, report, args.plot)}")
+        else:
+            print("picture: none (no deviation map: see the warnings)")
+    return 0

@@ -1,0 +1,179 @@
+"""``damage-inspect``: the offline command line (same library code as the nodes).
+
+Each subcommand's work lives in its own module; this file only parses arguments and turns
+expected failures (bad input files, impossible parameters) into a one-line error and exit
+status 2, with no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from damage_inspection.cli.model import add_ensemble, add_evaluate, add_train
+from damage_inspection.cli.scan import add_convert, add_simulate
+
+#: Exceptions that mean "bad input", answered with one line and exit status 2.
+InputErrors: tuple[type[BaseException], ...] = (ValueError, FileNotFoundError, IsADirectoryError)
+
+
+def _add_topics(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("topics", help="list, echo or measure topics (like `ros2 topic`)")
+    tsub = p.add_subparsers(dest="topics_command", required=True)
+    lst = tsub.add_parser("list", help="topics on this ROS domain with types and counts")
+    lst.add_argument("--wait", type=float, default=2.0, help="discovery time, s")
+    echo = tsub.add_parser("echo", help="print messages of a topic as JSON")
+    echo.add_argument("topic")
+    echo.add_argument("--count", type=int, default=0, help="stop after N messages (0: never)")
+    echo.add_argument("--timeout", type=float, default=0.0, help="stop after S seconds")
+    echo.add_argument("--full", action="store_true", help="print whole arrays")
+    echo.add_argument("--wait", type=float, default=5.0, help="time to find the topic, s")
+    hz = tsub.add_parser("hz", help="print the receive rate of a topic")
+    hz.add_argument("topic")
+    hz.add_argument("--window", type=int, default=100, help="messages averaged")
+    hz.add_argument("--duration", type=float, default=0.0, help="stop after S seconds")
+    hz.add_argument("--wait", type=float, default=5.0, help="time to find the topic, s")
+
+    def run(args: argparse.Namespace) -> int:
+        from damage_inspection.ros.topics import run_topics_command
+
+        return run_topics_command(args)
+
+    p.set_defaults(handler=run)
+
+
+def _add_publish_report(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "publish-report", help="publish a REPORT.json as a latched /inspection/damage_report"
+    )
+    p.add_argument("report", type=Path, help="REPORT.json or SCAN.truth.json")
+    p.add_argument("--frame-id", default="aacmm_base", help="header frame of the message")
+    p.add_argument("--duration", type=float, default=0.0, help="stop after S seconds (0: never)")
+
+    def run(args: argparse.Namespace) -> int:
+        from damage_inspection.ros.publish_report import publish_report
+
+        if not args.report.is_file():
+            raise FileNotFoundError(f"{args.report}: no such file")
+        return publish_report(args.report, args.frame_id, args.duration)
+
+    p.set_defaults(handler=run)
+
+
+def _add_run(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="the main job: the node suite on a bag, report printed")
+    p.add_argument("bag", nargs="?", type=Path, default=None,
+                   help="rosbag2 MCAP scan (default: the bundled bags/validation_part.mcap)")
+    p.add_argument("--rate", type=float, default=1.0,
+                   help="replay speed: 1 = recorded timing, 0 = as fast as the nodes take it")
+    p.add_argument("--out", type=Path, default=Path("out"), help="folder for report and picture")
+    p.add_argument("--timeout", type=float, default=180.0, help="give up after S seconds")
+    p.add_argument("--detector", choices=("auto", "lstm", "threshold"), default=None)
+    p.add_argument("--quiet", action="store_true", help="do not forward the nodes' logs")
+
+    def run(args: argparse.Namespace) -> int:
+        from damage_inspection.ros.run_suite import run_command
+
+        if args.rate < 0:
+            raise ValueError(f"--rate must be >= 0, got {args.rate}")
+        return run_command(args)
+
+    p.set_defaults(handler=run)
+
+
+def _add_detect(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("detect", help="the whole pipeline in one process on a bag or point file")
+    p.add_argument("input", type=Path, help=".mcap bag or .xyz .txt .csv .asc .pcd .ply file")
+    p.add_argument("--report", type=Path, required=True, help="REPORT.json to write")
+    p.add_argument("--plot", type=Path, default=None, help="deviation-map picture (.png)")
+    p.add_argument("--units", choices=("mm", "m", "um", "in"), default="mm",
+                   help="unit of a point file (bags are metres)")
+    p.add_argument("--slice-pitch-mm", type=float, default=0.05, help="slice thickness, mm")
+    p.add_argument("--angle-bins", type=int, default=0, help="samples per slice (0: auto)")
+    p.add_argument("--no-pass-registration", dest="register_passes", action="store_false",
+                   help="leave each pass where the arm put it (default: moved onto the fitted "
+                        "cylinder, passes told apart by the pauses between lines, or by the "
+                        "point order in a point file)")
+    p.add_argument("--detector", choices=("auto", "lstm", "threshold"), default="auto")
+    p.add_argument("--model", default=None, help="LSTM weights (default: the shipped model)")
+    p.add_argument("--no-evidence-gate", dest="evidence_gate", action="store_false",
+                   help="report every range the damaged slices give, also those the points "
+                        "do not show above the scan's own noise (default: left out, counted "
+                        "in the warnings)")
+    p.add_argument("--evidence-alpha", type=float, default=None,
+                   help="false-discovery rate of the evidence test over a scan's ranges "
+                        "(default: DetectParams.evidence_alpha, 0.01)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the sample-consensus stages")
+
+    def run(args: argparse.Namespace) -> int:
+        from damage_inspection.cli.detect_file import detect_command
+
+        if not args.input.exists():
+            raise FileNotFoundError(f"{args.input}: no such file")
+        return detect_command(args)
+
+    p.set_defaults(handler=run)
+
+
+def _add_launch(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("launch", help="start the six nodes (rclpy-only launcher) until Ctrl-C")
+    p.add_argument("--nodes", type=Path, default=None, help="node table (YAML)")
+    p.add_argument("--params", type=Path, default=None, help="ROS 2 parameter file (YAML)")
+
+    def run(args: argparse.Namespace) -> int:
+        from damage_inspection.ros.launcher import main as launch_main
+
+        argv = []
+        if args.nodes:
+            argv += ["--nodes", str(args.nodes)]
+        if args.params:
+            argv += ["--params", str(args.params)]
+        return launch_main(argv)
+
+    p.set_defaults(handler=run)
+
+
+#: Subcommand registrars; each adds its parser and sets ``handler``.
+REGISTRARS: list[Callable[[argparse._SubParsersAction], None]] = [
+    _add_run,
+    _add_detect,
+    _add_launch,
+    _add_topics,
+    _add_publish_report,
+    add_simulate,
+    add_convert,
+    add_train,
+    add_evaluate,
+    add_ensemble,
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``damage-inspect``."""
+    parser = argparse.ArgumentParser(
+        prog="damage-inspect",
+        description="Surface damage detection on laser-scanned cylinders (ROS 2 Jazzy suite).",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    for register in REGISTRARS:
+        register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console entry point; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.handler(args) or 0)
+    except InputErrors as exc:
+        print(f"damage-inspect {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,891 @@
+"""Cylinder detection without a region of interest, and its robust refinement.
+
+The thesis (5.2.1) needed a hand-drawn region of interest before MATLAB's ``pcfitcylinder``
+(MSAC) found the part. Here the cylinder is found in the whole cleaned scan:
+
+1. normals by PCA of small neighbourhoods, on a subsample only (a k-d tree over at most
+   ``pool_size`` points, queried at ``seed_count`` seeds);
+2. MSAC over minimal two-points-with-normals hypotheses: the axis is ``n1 x n2``, the centre
+   where the two normal lines cross in the plane normal to it, the radius the mean distance;
+   hypotheses are scored on a random evaluation subsample. Big flat planes (the end face of a
+   ring or a disc, table left in) are found first and left out of the hypotheses and their
+   scoring: a huge cylinder tangent to a face otherwise outscores a short part's flank;
+3. robust least squares (``scipy.optimize.least_squares``, soft-L1 loss) over the axis direction
+   (2 parameters), the axis position (2) and the radius (1), on a larger subsample, re-selecting
+   the inliers with the refined model a few times, so damage and clutter do not pull the nominal;
+4. residuals of all points, vectorised, in the cloud's own precision (float32 for a scan:
+   :meth:`frames.PartFrame.to_cylindrical`): the inliers, the part frame (:mod:`frames`),
+   length, RMS residual and form error; the inlier share that must reach
+   ``min_inlier_fraction`` counts the flat end faces normal to the axis as part of the part.
+
+Steps 1-3 (:func:`estimate_cylinder`) see at most ``pool_size + refine_size`` points whatever
+the scan's size, drawn from an even stride of the scan (:func:`fit_sample`) in the pipeline;
+step 4 (:func:`finish_cylinder`) is the only pass over every point. The two run apart in the
+node suite: the fitter runs steps 1-3 on the stride the cleaner sends once the table is clipped,
+the slicer step 4 on the cleaned cloud (``pipeline.fit_stage``, ``pipeline.seat_stage``).
+
+Units are metres and radians.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial import cKDTree
+
+from damage_inspection.clean.cleaning import finite_rows
+from damage_inspection.core.report import PartEstimate
+from damage_inspection.geometry.frames import PartFrame, canonical_axis
+
+_MAD_TO_SIGMA = 1.4826
+#: Points the axis is found on at most (:func:`fit_sample`); steps 1-3 subsample it further.
+FIT_SAMPLE_POINTS = 200_000
+
+
+@dataclass(frozen=True)
+class FailedFit:
+    """No cylinder found (falsy). ``reason`` says why, for the log and the report."""
+
+    reason: str
+    point_count: int = 0
+    warnings: tuple[str, ...] = ()
+
+    def __bool__(self) -> bool:
+        return False
+
+
+@dataclass(frozen=True)
+class CylinderEstimate:
+    """Axis, radius and noise of the dominant cylinder, from steps 1-3 (truthy).
+
+    Found on a sample of the scan (:func:`estimate_cylinder`); :func:`finish_cylinder` completes
+    it over every point. Measurement frame, metres.
+    """
+
+    centre: np.ndarray
+    axis: np.ndarray
+    radius: float
+    noise: float
+
+    def __bool__(self) -> bool:
+        return True
+
+
+@dataclass
+class CylinderFit:
+    """A fitted cylinder in the measurement frame (truthy). SI units.
+
+    Attributes
+    ----------
+    origin : (3,) float64
+        Part-frame origin: the point on the axis at the lowest axial coordinate of the inliers.
+    axis : (3,) float64
+        Unit axis, signed per :func:`frames.canonical_axis`.
+    radius, length : float, metres
+        ``length`` is the axial extent (max - min z) of the inliers.
+    rms_residual : float, metres
+        RMS radial residual of the inliers.
+    form_error : float, metres
+        Cylindricity: max minus min radial deviation of the inliers.
+    noise : float, metres
+        Robust (MAD) standard deviation of the radial residuals near the surface.
+    inlier_threshold : float, metres
+        |radial residual| at or below which a point is an inlier.
+    arc_coverage : float, radians
+        Angle around the axis that the inliers cover (2 pi minus the largest empty gap).
+    inlier_count, point_count : int
+    inlier_mask : (N,) bool or None
+        Per input point (None when not requested).
+    warnings : list of str
+    """
+
+    origin: np.ndarray
+    axis: np.ndarray
+    radius: float
+    length: float
+    rms_residual: float
+    form_error: float
+    noise: float
+    inlier_threshold: float
+    arc_coverage: float
+    inlier_count: int
+    point_count: int
+    inlier_mask: np.ndarray | None = None
+    warnings: list[str] = field(default_factory=list)
+
+    def __bool__(self) -> bool:
+        return True
+
+    @property
+    def frame(self) -> PartFrame:
+        return PartFrame(self.origin, self.axis)
+
+    def residuals(self, points: np.ndarray) -> np.ndarray:
+        """(N,) float64 radial deviation ``rho - radius`` (metres, positive outside)."""
+        return _radial_distance(np.asarray(points, dtype=np.float64), self.origin,
+                                self.axis) - self.radius
+
+    def to_part_estimate(self) -> PartEstimate:
+        """The PartGeometry record of :mod:`report`."""
+        return PartEstimate(
+            shape="cylinder",
+            axis_origin=tuple(float(v) for v in self.origin),
+            axis_direction=tuple(float(v) for v in self.axis),
+            radius=float(self.radius),
+            length=float(self.length),
+            rms_residual=float(self.rms_residual),
+            form_error=float(self.form_error),
+            inlier_count=int(self.inlier_count),
+            point_count=int(self.point_count),
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# geometry helpers
+
+
+def _axial_radial(points: np.ndarray, centre: np.ndarray, axis: np.ndarray,
+                  chunk: int = 1 << 16) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) float64 axial coordinate from ``centre`` and (N,) distance to the line
+    ``centre + t * axis`` (unit axis).
+
+    Column arithmetic in chunks (no (N, 3) temporaries, no BLAS call; float32 input is never
+    copied whole); the distance comes from the two components normal to the axis, which
+    does not lose digits as ``sqrt(|v|^2 - t^2)`` does.
+    """
+    n = points.shape[0]
+    e1, e2 = _perpendicular_basis(axis)
+    z = np.empty(n)
+    rho = np.empty(n)
+    for start in range(0, n, chunk):
+        p = points[start:start + chunk]
+        v = [p[:, k].astype(np.float64) - centre[k] for k in range(3)]
+        z[start:start + chunk] = v[0] * axis[0] + v[1] * axis[1] + v[2] * axis[2]
+        x = v[0] * e1[0] + v[1] * e1[1] + v[2] * e1[2]
+        y = v[0] * e2[0] + v[1] * e2[1] + v[2] * e2[2]
+        np.sqrt(x * x + y * y, out=rho[start:start + chunk])  # np.hypot is not vectorised
+    return z, rho
+
+
+def _radial_distance(points: np.ndarray, centre: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """(N,) distance of each point to the line ``centre + t * axis`` (unit axis)."""
+    return _axial_radial(points, centre, axis)[1]
+
+
+def _perpendicular_basis(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(axis, helper)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(axis, e1)
+
+
+def _subsample(n: int, m: int, rng: np.random.Generator) -> np.ndarray:
+    """Sorted distinct indices of ``m`` draws (with replacement) from ``range(n)``: the same
+    as ``np.unique`` of them, which is 4x slower (its hash-based path)."""
+    if n <= m:
+        return np.arange(n)
+    idx = np.sort(rng.integers(0, n, m))
+    first = np.empty(idx.size, dtype=bool)
+    first[0] = True
+    np.not_equal(idx[1:], idx[:-1], out=first[1:])
+    return idx[first]
+
+
+def _pca_normals(pool: np.ndarray, seeds: np.ndarray, k: int
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit normals (S, 3), out-of-plane spread ``sqrt(l0)`` (S,) and surface variation
+    ``l0 / (l0 + l1 + l2)`` (S,) at ``seeds``, from their ``k`` nearest neighbours in ``pool``."""
+    # Sliding-midpoint tree without node compaction: 3-4x faster to build on a scan's pool,
+    # and the k nearest neighbours (an exact search) are the same.
+    tree = cKDTree(pool, balanced_tree=False, compact_nodes=False)
+    _, nn = tree.query(seeds, k=k)
+    nb = pool[nn]
+    nb = nb - nb.mean(axis=1, keepdims=True)
+    cov = np.einsum("sni,snj->sij", nb, nb) / k
+    vals, vecs = np.linalg.eigh(cov)
+    variation = vals[:, 0] / np.maximum(vals.sum(axis=1), 1e-300)
+    return vecs[:, :, 0], np.sqrt(np.maximum(vals[:, 0], 0.0)), variation
+
+
+def _hypotheses(p: np.ndarray, n: np.ndarray, pairs: np.ndarray, min_sin: float,
+                max_radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cylinders through point pairs with normals: centres (K,3), axes (K,3), radii (K,)."""
+    p1, p2 = p[pairs[:, 0]], p[pairs[:, 1]]
+    n1, n2 = n[pairs[:, 0]], n[pairs[:, 1]]
+    axes = np.cross(n1, n2)
+    s = np.linalg.norm(axes, axis=1)
+    ok = s > min_sin
+    p1, p2, n1, n2, axes = p1[ok], p2[ok], n1[ok], n2[ok], axes[ok] / s[ok, None]
+
+    # Project onto the plane normal to the axis; solve p1 + a n1 = p2 + b n2 there.
+    def flat(v: np.ndarray) -> np.ndarray:
+        return v - (v * axes).sum(axis=1, keepdims=True) * axes
+
+    q1, q2, m1, m2 = flat(p1), flat(p2), flat(n1), flat(n2)
+    d = q2 - q1
+    # a m1 - b m2 = d: least squares in 3-D coordinates of the 2-D plane.
+    m11 = (m1 * m1).sum(axis=1)
+    m22 = (m2 * m2).sum(axis=1)
+    m12 = (m1 * m2).sum(axis=1)
+    det = m11 * m22 - m12 * m12
+    good = det > 1e-12
+    d1 = (m1 * d).sum(axis=1)
+    d2 = (m2 * d).sum(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = (d1 * m22 - d2 * m12) / det
+        b = (d1 * m12 - d2 * m11) / det
+    c1 = q1 + a[:, None] * m1
+    c2 = q2 + b[:, None] * m2
+    centres = 0.5 * (c1 + c2)
+    r1 = np.linalg.norm(q1 - centres, axis=1)
+    r2 = np.linalg.norm(q2 - centres, axis=1)
+    radii = 0.5 * (r1 + r2)
+    good &= np.isfinite(radii) & (radii < max_radius) & (radii > 0.0)
+    # The two normal lines must nearly meet (they do exactly on a cylinder).
+    good &= np.linalg.norm(c1 - c2, axis=1) < 0.2 * radii
+    return centres[good], axes[good], radii[good]
+
+
+def _dominant_planes(points: np.ndarray, seeds: np.ndarray, normals: np.ndarray,
+                     threshold: float, noise: float, rng: np.random.Generator,
+                     min_share: float = 0.1, max_planes: int = 2, tries: int = 300
+                     ) -> list[tuple[np.ndarray, float, float]]:
+    """Flat planes that hold at least ``min_share`` of ``points`` (M, 3) each.
+
+    Hypotheses are the seeds' tangent planes (``seeds``, ``normals`` (S, 3)), scored loosely
+    (a PCA normal is a fraction of a degree off, which tilts a 100 mm face by tenths of a mm),
+    the best few polished by least squares on their inliers. A plane counts only when its
+    points scatter about it no more than twice the local ``noise``: a strip along a curved
+    flank spreads across its band. Returns ``(normal (3,), offset, half_width)`` per plane,
+    points within ``half_width`` of ``normal . p = offset`` being its inliers (metres).
+    """
+    planes: list[tuple[np.ndarray, float, float]] = []
+    left = np.ones(points.shape[0], dtype=bool)
+    loose = 10.0 * threshold
+    for _ in range(max_planes):
+        rest = points[left]
+        if rest.shape[0] < max(50, min_share * points.shape[0]):
+            break
+        pick = rng.integers(0, seeds.shape[0], min(tries, seeds.shape[0]))
+        n, off = normals[pick], (normals[pick] * seeds[pick]).sum(axis=1)
+        score = rest[:: max(1, rest.shape[0] // 1000)]
+        d = score @ n.T - off
+        cost = np.minimum(d * d, loose * loose).sum(axis=0)
+        found = None
+        for j in np.argsort(cost)[:3]:
+            normal, offset, band = n[j], float(off[j]), loose
+            sigma = math.inf
+            for _ in range(5):
+                inl = rest[np.abs(rest @ normal - offset) < band]
+                if inl.shape[0] < 10:
+                    break
+                centre = inl.mean(axis=0)
+                normal = np.linalg.svd(inl - centre, full_matrices=False)[2][2]
+                offset = float(normal @ centre)
+                d = inl @ normal - offset
+                sigma = _MAD_TO_SIGMA * float(np.median(np.abs(d)))
+                band = max(threshold, 4.0 * sigma)
+            count = int(np.count_nonzero(np.abs(rest @ normal - offset) < band))
+            if sigma <= 2.0 * noise + 1e-12 and (found is None or count > found[0]):
+                found = (count, normal, offset, band)
+        if found is None or found[0] < min_share * points.shape[0]:
+            break
+        _, normal, offset, band = found
+        planes.append((normal, offset, band))
+        left &= np.abs(points @ normal - offset) >= band
+    return planes
+
+
+def _off_planes(points: np.ndarray, planes: list[tuple[np.ndarray, float, float]]
+                ) -> np.ndarray:
+    """(M,) bool: True where a point lies on none of ``planes`` (see _dominant_planes)."""
+    keep = np.ones(points.shape[0], dtype=bool)
+    for normal, offset, band in planes:
+        keep &= np.abs(points @ normal - offset) >= band
+    return keep
+
+
+def _msac_costs(points: np.ndarray, centres: np.ndarray, axes: np.ndarray,
+                radii: np.ndarray, threshold: float) -> np.ndarray:
+    """(K,) MSAC cost of each hypothesis on ``points`` (M, 3), with matrix products."""
+    sq = (points * points).sum(axis=1)[:, None]
+    along = points @ axes.T - (centres * axes).sum(axis=1)[None, :]
+    d2 = sq - 2.0 * points @ centres.T + (centres * centres).sum(axis=1)[None, :] - along**2
+    res = np.sqrt(np.maximum(d2, 0.0)) - radii[None, :]
+    return np.minimum(res * res, threshold * threshold).sum(axis=0)
+
+
+def _chunked_costs(points: np.ndarray, centres: np.ndarray, axes: np.ndarray,
+                   radii: np.ndarray, threshold: float) -> np.ndarray:
+    costs = np.empty(radii.size)
+    step = max(1, 2_000_000 // max(points.shape[0], 1))
+    for s in range(0, radii.size, step):
+        costs[s:s + step] = _msac_costs(points, centres[s:s + step], axes[s:s + step],
+                                        radii[s:s + step], threshold)
+    return costs
+
+
+def _arc_coverage(angles: np.ndarray, bins: int = 360, min_share: float = 0.05) -> float:
+    """Angle (rad) covered by ``angles``: 2 pi minus the largest circular run of bins holding
+    less than ``min_share`` of the median occupied bin."""
+    if angles.size == 0:
+        return 0.0
+    hist = np.bincount((np.mod(angles, 2 * np.pi) / (2 * np.pi) * bins).astype(np.int64)
+                       % bins, minlength=bins)
+    # Bins far thinner than the typical one hold stray points, not surface.
+    thin = hist < min_share * float(np.median(hist[hist > 0]))
+    empty = np.concatenate([thin, thin])
+    if not empty.any():
+        return 2 * np.pi
+    if empty.all():
+        return 0.0
+    # Longest run of True in the doubled (circular) sequence.
+    edges = np.diff(np.concatenate(([0], empty.astype(np.int8), [0])))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    gap = min(int((ends - starts).max()), bins)
+    return 2 * np.pi * (bins - gap) / bins
+
+
+def _main_run(z: np.ndarray, bins: int = 400, min_share: float = 0.02, max_gap: int = 4
+              ) -> tuple[float, float]:
+    """Axial extent of the bulk of ``z``: the widest stretch of histogram bins holding at least
+    ``min_share`` of the median occupied bin, bridging up to ``max_gap`` thin bins (so a few
+    stray points beyond the part's ends do not stretch its length)."""
+    lo, hi = float(z.min()), float(z.max())
+    if hi <= lo:
+        return lo, hi
+    hist, edges = np.histogram(z, bins=bins, range=(lo, hi))
+    thr = min_share * float(np.median(hist[hist > 0]))
+    full = hist >= thr
+    # Close gaps of up to max_gap bins between full bins.
+    idx = np.flatnonzero(full)
+    if idx.size == 0:
+        return lo, hi
+    breaks = np.flatnonzero(np.diff(idx) > max_gap + 1)
+    run_starts = np.concatenate(([idx[0]], idx[breaks + 1]))
+    run_ends = np.concatenate((idx[breaks], [idx[-1]]))
+    weights = np.array([hist[s:e + 1].sum() for s, e in zip(run_starts, run_ends, strict=True)])
+    j = int(np.argmax(weights))
+    return float(edges[run_starts[j]]), float(edges[run_ends[j] + 1])
+
+
+def _end_face_count(z: np.ndarray, rho: np.ndarray, radius: float, z_lo: float, z_hi: float,
+                    tolerance: float, max_tilt: float = math.radians(2.0),
+                    min_points: int = 50) -> int:
+    """Number of points on the flat end faces of a fitted cylinder.
+
+    A face is a plane nearly normal to the axis (tilted at most ``max_tilt``) at either end of
+    the lateral inliers' run ``[z_lo, z_hi]``, inside the rim (``rho < radius - tolerance``,
+    so no lateral inlier counts twice). ``z, rho`` (N,) are the points' axial coordinate and
+    distance to the axis, ``tolerance`` the inlier threshold (metres). A short wide part (ring,
+    flange, disc) shows more face than flank: its face points are part, not clutter.
+    """
+    reach = max(1e-3, 0.05 * (z_hi - z_lo))
+    # The interior points near either end, once: the rest is work on that small subset.
+    inside = rho < radius - tolerance
+    inside &= (np.abs(z - z_lo) <= reach) | (np.abs(z - z_hi) <= reach)
+    z_near = z[inside]
+    count = 0
+    for end in (z_lo, z_hi):
+        near = np.abs(z_near - end) <= reach
+        n_near = int(np.count_nonzero(near))
+        if n_near < min_points:
+            continue
+        zn = z_near[near]
+        dev = np.abs(zn - np.median(zn))
+        # The face's own thickness (noise, a squareness error, passes registered apart), from
+        # the points' spread about its median.
+        half = max(tolerance, 3.0 * _MAD_TO_SIGMA * float(np.median(dev)))
+        if half > tolerance + radius * math.tan(max_tilt):
+            continue  # a thick slab or a cone, not a face
+        on_face = int(np.count_nonzero(dev <= half))
+        # A face is flat: most interior points near the end lie in its slab.
+        if on_face >= 0.5 * n_near:
+            count += on_face
+    return count
+
+
+# --------------------------------------------------------------------------------------------
+# refinement
+
+
+class _CylinderModel:
+    """Residuals ``dist(p, axis) - r`` and their Jacobian, in units of the initial radius.
+
+    Parameters ``x``: axis = normalise(a0 + x0 e1 + x1 e2), centre = c0 + x2 e1 + x3 e2
+    (e1, e2 normal to the initial axis a0), radius = x4; ``x = (0, 0, 0, 0, 1)`` is the start.
+    """
+
+    def __init__(self, points: np.ndarray, centre: np.ndarray, axis: np.ndarray,
+                 radius: float) -> None:
+        self.axis0, self.centre0, self.scale = axis, centre, radius
+        self.e1, self.e2 = _perpendicular_basis(axis)
+        # Columns, not an (N, 3) array: the residuals and the Jacobian are then plain vector
+        # arithmetic (no BLAS call, no (N, 3) temporaries).
+        self.cols = [(points[:, k].astype(np.float64) - centre[k]) / radius for k in range(3)]
+        self._cache: tuple[bytes, tuple] | None = None
+
+    def unpack(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        raw = self.axis0 + x[0] * self.e1 + x[1] * self.e2
+        return raw / np.linalg.norm(raw), x[2] * self.e1 + x[3] * self.e2, float(x[4])
+
+    def to_world(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        a, c, r = self.unpack(x)
+        return self.centre0 + c * self.scale, a, r * self.scale
+
+    def _radial(self, x: np.ndarray) -> tuple:
+        """Axial coordinate t, radial vector w (3 columns) and its length at ``x`` (the last
+        evaluation is kept: scipy asks for the Jacobian at the point it just evaluated)."""
+        key = np.asarray(x, dtype=np.float64).tobytes()
+        if self._cache is not None and self._cache[0] == key:
+            return self._cache[1]
+        a, c, _ = self.unpack(x)
+        v = [self.cols[k] - c[k] for k in range(3)]
+        t = v[0] * a[0] + v[1] * a[1] + v[2] * a[2]
+        w = [v[k] - t * a[k] for k in range(3)]
+        dist = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+        self._cache = (key, (a, t, w, dist))
+        return self._cache[1]
+
+    def fun(self, x: np.ndarray) -> np.ndarray:
+        return self._radial(x)[3] - float(x[4])
+
+    def jac(self, x: np.ndarray) -> np.ndarray:
+        a, t, w, dist = self._radial(x)
+        inv = -1.0 / np.maximum(dist, 1e-12)
+        norm = np.linalg.norm(self.axis0 + x[0] * self.e1 + x[1] * self.e2)
+        out = np.empty((t.shape[0], 5))
+        # d(dist)/d(centre offset along e_k) = -u . e_k, u = w / |w| the radial unit vector.
+        for j, e in ((2, self.e1), (3, self.e2)):
+            col = np.multiply(w[0], e[0], out=out[:, j])
+            col += w[1] * e[1]
+            col += w[2] * e[2]
+            col *= inv
+        # d(dist)/d(a) = -t u for a unit a, chained through the normalisation
+        # a = normalise(a0 + x0 e1 + x1 e2): u . (e_k - (e_k . a) a) / norm = (u . e_k) / norm
+        # since u is normal to a, so these columns are the two above times t / norm.
+        scale = t / norm
+        np.multiply(out[:, 2], scale, out=out[:, 0])
+        np.multiply(out[:, 3], scale, out=out[:, 1])
+        out[:, 4] = -1.0
+        return out
+
+
+_X0 = np.array([0.0, 0.0, 0.0, 0.0, 1.0])
+
+
+def _irls(points: np.ndarray, centre: np.ndarray, axis: np.ndarray, radius: float,
+          f_scale: float, iterations: int = 6) -> tuple[np.ndarray, np.ndarray, float]:
+    """A few Gauss-Newton steps with soft-L1 weights: cheap (5 x 5 solves) and good enough for
+    the intermediate rounds; the final polish is :func:`_refine`."""
+    model = _CylinderModel(points, centre, axis, radius)
+    x = _X0.copy()
+    f2 = (f_scale / radius) ** 2
+    for _ in range(iterations):
+        r = model.fun(x)
+        j = model.jac(x)
+        w = 1.0 / np.sqrt(1.0 + r * r / f2)
+        jw = j * w[:, None]
+        try:
+            dx = np.linalg.solve(jw.T @ j, -(jw.T @ r))
+        except np.linalg.LinAlgError:
+            break
+        x = x + dx
+        # 1e-8 radii (0.1 nm on a 12.5 mm part): the steps shrink ~3x per iteration, and the
+        # winner is polished by _refine anyway.
+        if np.abs(dx).max() < 1e-8:
+            break
+    return model.to_world(x)
+
+
+def _refine(points: np.ndarray, centre: np.ndarray, axis: np.ndarray, radius: float,
+            f_scale: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Robust least squares (scipy, soft-L1 loss, analytic Jacobian) of a cylinder."""
+    model = _CylinderModel(points, centre, axis, radius)
+    sol = least_squares(model.fun, _X0, jac=model.jac, loss="soft_l1",
+                        f_scale=f_scale / radius, method="trf", x_scale="jac", max_nfev=30)
+    return model.to_world(sol.x)
+
+
+# --------------------------------------------------------------------------------------------
+# public
+
+
+def fit_cylinder(
+    points: np.ndarray,
+    rng: np.random.Generator | int | None = None,
+    *,
+    threshold: float | None = None,
+    min_points: int = 30,
+    min_inlier_fraction: float = 0.25,
+    min_arc: float = math.radians(30.0),
+    max_radius: float | None = None,
+    inlier_sigma: float = 3.0,
+    max_noise_ratio: float = 5.0,
+    pool_size: int = 100_000,
+    seed_count: int = 2_000,
+    neighbours: int = 16,
+    hypotheses: int = 1_500,
+    eval_size: int = 4_000,
+    refine_size: int = 60_000,
+    return_mask: bool = True,
+) -> CylinderFit | FailedFit:
+    """Find the dominant cylinder in a point cloud and fit it robustly.
+
+    :func:`estimate_cylinder` (steps 1-3), then :func:`finish_cylinder` (step 4). A caller
+    that has a sample of the scan before the whole of it (a node) may run the two apart, the
+    first on :func:`fit_sample`.
+
+    Parameters
+    ----------
+    points : (N, 3) float, metres; non-finite rows are ignored
+    rng : numpy Generator, seed or None
+    threshold : float > 0 or None, metres
+        MSAC inlier distance; None: 3 times the noise estimated from the normals' PCA.
+    min_points : int >= 10
+        Fewer finite points give ``FailedFit("too few points ...")``.
+    min_inlier_fraction : float in (0, 1]
+        Least share of the points the cylinder must explain (a plane or a sphere does not):
+        its lateral inliers plus the points on its flat end faces (planes normal to the axis at
+        the ends of the inliers, inside the rim), which outnumber the lateral surface on a
+        short wide part.
+    min_arc : float in (0, 2 pi], radians
+        Least angle around the axis the inliers must cover (a flat patch fits any huge cylinder).
+    max_radius : float > 0 or None, metres
+        Hypotheses with larger radii are ignored; None: the diagonal of the cloud's box.
+    inlier_sigma : float > 0
+        Final inliers: |radial residual| <= inlier_sigma * noise.
+    max_noise_ratio : float > 1
+        The radial residual spread about the fit may exceed the local noise (out-of-plane spread
+        of the small neighbourhoods) at most this many times: a sphere or a free-form surface
+        fits some cylinder, but only loosely.
+    pool_size, seed_count, neighbours, hypotheses, eval_size, refine_size : int
+        Subsample sizes: k-d tree pool for normals, seeds with normals, neighbours per normal,
+        MSAC hypotheses, points scoring each hypothesis, points of the refinement.
+    return_mask : bool
+        Keep the (N,) inlier mask in the result.
+
+    Returns
+    -------
+    CylinderFit, or FailedFit (falsy) with the reason when no cylinder is found.
+    """
+    estimate = estimate_cylinder(
+        points, rng, threshold=threshold, min_points=min_points, max_radius=max_radius,
+        inlier_sigma=inlier_sigma, max_noise_ratio=max_noise_ratio, pool_size=pool_size,
+        seed_count=seed_count, neighbours=neighbours, hypotheses=hypotheses,
+        eval_size=eval_size, refine_size=refine_size)
+    if not estimate:
+        return estimate
+    return finish_cylinder(estimate, points, min_inlier_fraction=min_inlier_fraction,
+                           min_arc=min_arc, inlier_sigma=inlier_sigma,
+                           return_mask=return_mask)
+
+
+def fit_sample(points: np.ndarray, max_points: int = FIT_SAMPLE_POINTS) -> np.ndarray:
+    """The rows of a scan that the axis is found on: an even stride of at most ``max_points``.
+
+    A view (no copy). Scan order is line by line, so a stride keeps every line. The cleaner
+    sends it to the fitter mid-cleaning; ``detect`` takes the same rows.
+    """
+    if max_points < 1:
+        raise ValueError(f"max_points must be >= 1, got {max_points}")
+    n = np.asarray(points).shape[0]
+    return points[:: max(1, -(-n // max_points))]
+
+
+def estimate_cylinder(
+    points: np.ndarray,
+    rng: np.random.Generator | int | None = None,
+    *,
+    threshold: float | None = None,
+    min_points: int = 30,
+    max_radius: float | None = None,
+    inlier_sigma: float = 3.0,
+    max_noise_ratio: float = 5.0,
+    pool_size: int = 100_000,
+    seed_count: int = 2_000,
+    neighbours: int = 16,
+    hypotheses: int = 1_500,
+    eval_size: int = 4_000,
+    refine_size: int = 60_000,
+) -> CylinderEstimate | FailedFit:
+    """Steps 1-3 of the module docstring: the axis, radius and noise of the dominant cylinder.
+
+    Parameters as :func:`fit_cylinder`; every step works on subsamples of ``points``, so a
+    sample of the scan (:func:`fit_sample`) gives the axis as well as the whole scan does.
+
+    Returns
+    -------
+    CylinderEstimate, or FailedFit (falsy) with the reason.
+    """
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {pts.shape}")
+    if threshold is not None and not (np.isfinite(threshold) and threshold > 0):
+        raise ValueError(f"threshold must be > 0 m or None, got {threshold}")
+    if min_points < 10:
+        raise ValueError(f"min_points must be >= 10, got {min_points}")
+    if max_radius is not None and not (np.isfinite(max_radius) and max_radius > 0):
+        raise ValueError(f"max_radius must be > 0 m or None, got {max_radius}")
+    if not inlier_sigma > 0:
+        raise ValueError(f"inlier_sigma must be > 0, got {inlier_sigma}")
+    if not max_noise_ratio > 1:
+        raise ValueError(f"max_noise_ratio must be > 1, got {max_noise_ratio}")
+    for name, value, least in (("pool_size", pool_size, 100), ("seed_count", seed_count, 10),
+                               ("neighbours", neighbours, 5), ("hypotheses", hypotheses, 1),
+                               ("eval_size", eval_size, 50), ("refine_size", refine_size, 50)):
+        if value < least:
+            raise ValueError(f"{name} must be >= {least}, got {value}")
+    gen = np.random.default_rng(rng)
+
+    n_total = pts.shape[0]
+    if not np.issubdtype(pts.dtype, np.floating):
+        pts = pts.astype(np.float64)
+    finite = finite_rows(pts)
+    n_finite = int(np.count_nonzero(finite))
+    if n_finite < min_points:
+        return FailedFit(f"too few points: {n_finite} finite, need {min_points}", n_total)
+    finite_idx = np.flatnonzero(finite) if n_finite < n_total else None
+
+    def take(idx: np.ndarray) -> np.ndarray:
+        rows = idx if finite_idx is None else finite_idx[idx]
+        return pts[rows].astype(np.float64)
+
+    pool = take(_subsample(n_finite, pool_size, gen))
+    centroid = pool.mean(axis=0)
+    pool -= centroid
+    # Per column: a reduction over axis 0 of an (N, 3) array is 15x slower in numpy.
+    diag = float(np.linalg.norm([np.ptp(pool[:, k]) for k in range(3)]))
+    if diag <= 0.0:
+        return FailedFit("all points coincide", n_total)
+    r_max = max_radius if max_radius is not None else diag
+
+    k = min(neighbours, pool.shape[0])
+    seeds = pool[_subsample(pool.shape[0], seed_count, gen)]
+    normals, spread, _ = _pca_normals(pool, seeds, k)
+    noise0 = float(np.median(spread)) * math.sqrt(k / max(k - 3, 1))
+    t = threshold if threshold is not None else max(3.0 * noise0, 1e-9 * diag)
+
+    evaluation = pool[_subsample(pool.shape[0], eval_size, gen)]
+    # Big flat planes (the end face of a ring or a disc, a table left in) are no cylinder, but
+    # a huge cylinder tangent to one explains a strip of it: on a short wide part that strip
+    # outscores the flank, whose pairs are then also a small share of all pairs. The planes'
+    # points are left out of the hypotheses and of their scoring (unless nearly nothing else
+    # is left: then the scan is a plane, and the checks below say so).
+    planes = _dominant_planes(evaluation, seeds, normals, t, noise0, gen)
+    if planes:
+        seeds_off = _off_planes(seeds, planes)
+        eval_off = _off_planes(evaluation, planes)
+        if min(np.count_nonzero(seeds_off) / seeds.shape[0],
+               np.count_nonzero(eval_off) / evaluation.shape[0]) >= 0.05:
+            seeds, normals, evaluation = seeds[seeds_off], normals[seeds_off], \
+                evaluation[eval_off]
+        else:
+            planes = []
+
+    # MSAC over two-points-with-normals hypotheses.
+    pairs = gen.integers(0, seeds.shape[0], size=(hypotheses, 2))
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+    centres, axes, radii = _hypotheses(seeds, normals, pairs, math.sin(math.radians(5.0)),
+                                       r_max)
+    if radii.size == 0:
+        return FailedFit("no cylinder hypothesis: the normals are (nearly) parallel, "
+                         "the points look like a plane", n_total)
+    # Score every hypothesis on a small evaluation sample, the best few on a larger one.
+    # A stride, not a prefix: the subsample is sorted, so its first rows are the first laser
+    # lines in scan order (one end face, say), not a random share of the part.
+    screen = evaluation[:: max(1, evaluation.shape[0] // max(50, eval_size // 8))]
+    costs = _chunked_costs(screen, centres, axes, radii, t)
+    top = np.argsort(costs)[: max(3, min(radii.size, 64))]
+    costs = _chunked_costs(evaluation, centres[top], axes[top], radii[top], t)
+    top = top[np.argsort(costs)]
+
+    refine_pts = take(_subsample(n_finite, refine_size, gen)) - centroid
+    # The candidates compete on about 15 000 of them (a stride of a random subset is random).
+    small = refine_pts[:: max(1, refine_pts.shape[0] // 15_000)]
+    if planes:
+        small = small[_off_planes(small, planes)]
+    best = None
+    for j in top[:3]:
+        centre, axis, radius = centres[j], axes[j], float(radii[j])
+        band, sigma = 2.0 * t, t / 3.0
+        for _ in range(4):
+            res = _radial_distance(small, centre, axis) - radius
+            sel = np.abs(res) < band
+            if np.count_nonzero(sel) < 10:
+                break
+            centre, axis, radius = _irls(small[sel], centre, axis, radius, sigma)
+            res = _radial_distance(small, centre, axis) - radius
+            near = res[np.abs(res) < band]
+            if near.size < 10:
+                break
+            sigma = max(_MAD_TO_SIGMA * float(np.median(np.abs(near - np.median(near)))),
+                        1e-9 * diag)
+            band = 4.0 * sigma
+        if not (np.isfinite(radius) and 0 < radius < r_max):
+            continue
+        res = _radial_distance(small, centre, axis) - radius
+        inl_share = float(np.mean(np.abs(res) <= inlier_sigma * sigma))
+        # Rank by inlier share; among equals, the tighter fit.
+        key = (round(inl_share, 2), -sigma)
+        if best is None or key > best[0]:
+            best = (key, centre, axis, radius, sigma)
+    if best is None:
+        return FailedFit("no cylinder hypothesis survived refinement", n_total)
+    _, centre, axis, radius, sigma = best
+    # Final robust least squares (soft-L1) on the points near the surface.
+    res = _radial_distance(refine_pts, centre, axis) - radius
+    sel = np.abs(res) < 4.0 * sigma
+    if np.count_nonzero(sel) >= 10:
+        centre, axis, radius = _refine(refine_pts[sel], centre, axis, radius, f_scale=sigma)
+        res = _radial_distance(refine_pts, centre, axis) - radius
+        near = res[np.abs(res) < 4.0 * sigma]
+        if near.size >= 10:
+            sigma = max(_MAD_TO_SIGMA * float(np.median(np.abs(near - np.median(near)))),
+                        1e-9 * diag)
+
+    # Noise-free data has noise0 == 0: compare against the same numerical floor as sigma.
+    noise_floor = max(noise0, 1e-9 * diag)
+    if sigma > max_noise_ratio * noise_floor:
+        return FailedFit(
+            f"no cylinder: the best candidate (radius {radius * 1e3:.3f} mm) leaves residuals "
+            f"of {sigma * 1e6:.1f} um, {sigma / noise_floor:.1f} times the local noise "
+            f"({noise0 * 1e6:.1f} um)",
+            n_total,
+        )
+
+    return CylinderEstimate(centre=centre + centroid, axis=canonical_axis(axis),
+                            radius=float(radius), noise=float(sigma))
+
+
+def finish_cylinder(
+    estimate: CylinderEstimate,
+    points: np.ndarray,
+    *,
+    min_inlier_fraction: float = 0.25,
+    min_arc: float = math.radians(30.0),
+    inlier_sigma: float = 3.0,
+    return_mask: bool = True,
+    cylindrical: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> CylinderFit | FailedFit:
+    """Step 4 of the module docstring over every point of the scan: the fit, or why not.
+
+    Parameters as :func:`fit_cylinder`; ``estimate`` from :func:`estimate_cylinder`, on a
+    stride of these points or of the same scan before its whole-scan cleaning.
+    ``cylindrical``: ``(z, angle, rho)`` of every row of ``points`` in
+    ``PartFrame(estimate.centre, estimate.axis)`` when the caller has them (the slicer needs
+    them anyway): then ``points`` is not read again. NaN rows are no inliers.
+    """
+    if not 0.0 < min_inlier_fraction <= 1.0:
+        raise ValueError(f"min_inlier_fraction must be in (0, 1], got {min_inlier_fraction}")
+    if not 0.0 < min_arc <= 2 * np.pi:
+        raise ValueError(f"min_arc must be in (0, 2*pi] rad, got {min_arc}")
+    if not inlier_sigma > 0:
+        raise ValueError(f"inlier_sigma must be > 0, got {inlier_sigma}")
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {pts.shape}")
+    if not np.issubdtype(pts.dtype, np.floating):
+        pts = pts.astype(np.float64)
+    n_total = pts.shape[0]
+    centre, axis, radius = estimate.centre, estimate.axis, estimate.radius
+    sigma = estimate.noise
+    if cylindrical is None:
+        finite = finite_rows(pts)
+        n_finite = int(np.count_nonzero(finite))
+        finite_idx = np.flatnonzero(finite) if n_finite < n_total else None
+        all_pts = pts if finite_idx is None else pts[finite_idx]
+        # Residuals of all points, in the cloud's own precision (float32 for a scan: a few nm
+        # of round-off on coordinates relative to the axis, half the time of float64).
+        z_all, ang_all, rho_all = PartFrame(centre, axis).to_cylindrical(
+            all_pts, dtype=None, angle=False)
+    else:
+        z_all, ang_all, rho_all = cylindrical
+        if not z_all.shape == ang_all.shape == rho_all.shape == (n_total,):
+            raise ValueError(f"cylindrical must be three arrays of shape ({n_total},)")
+        finite_idx = None
+        n_finite = int(np.count_nonzero(np.isfinite(rho_all)))
+    if n_finite == 0:
+        return FailedFit("too few points: 0 finite", n_total)
+    thr = inlier_sigma * sigma
+    res_all, inl, z_in, (z_lo, z_hi) = _inlier_run(z_all, rho_all, radius, thr)
+    # Part frame per frames.py: the origin moves to the lowest axial coordinate of the inliers.
+    frame = PartFrame(centre, axis)
+    if z_in.size:
+        frame = PartFrame(frame.origin + float(z_in.min()) * axis, axis)
+    # The inliers' spread around the axis, on a stride of them (the angle does not depend on
+    # where along the axis the origin is).
+    inl_rows = np.flatnonzero(inl)[:: max(1, z_in.size // 50_000)]
+    if ang_all is not None:
+        angles = ang_all[inl_rows]
+    else:
+        angles = frame.to_cylindrical(all_pts[inl_rows])[1] if inl_rows.size else np.zeros(0)
+    n_inl = int(np.count_nonzero(inl))
+    warnings: list[str] = []
+    # The end faces are part of the part: a ring or a disc shows more face than flank.
+    # Counted on a stride of the points (a share needs no more), scaled back.
+    step = max(1, z_all.size // 500_000)
+    n_face = step * _end_face_count(z_all[::step], rho_all[::step], radius, z_lo, z_hi,
+                                    thr) if z_in.size else 0
+    share = (n_inl + n_face) / n_finite
+    if share < min_inlier_fraction:
+        return FailedFit(
+            f"no cylinder: the best candidate (radius {radius * 1e3:.3f} mm) explains only "
+            f"{100 * share:.1f} % of the points (lateral surface and end faces), "
+            f"need {100 * min_inlier_fraction:.0f} %",
+            n_total,
+        )
+    coverage = _arc_coverage(angles)
+    if coverage < min_arc:
+        return FailedFit(
+            f"no cylinder: the inliers cover {math.degrees(coverage):.1f} deg around the axis, "
+            f"need {math.degrees(min_arc):.0f} deg (a flat or nearly flat patch)",
+            n_total,
+        )
+    if coverage < math.radians(90.0):
+        warnings.append(f"the inliers cover only {math.degrees(coverage):.0f} deg around the "
+                        "axis: radius and axis are less certain")
+    if share < 0.5:
+        warnings.append(f"the cylinder explains only {100 * share:.0f} % of the points "
+                        f"({100 * n_inl / n_finite:.0f} % lateral surface)")
+
+    res_in = res_all[inl]
+    mask = None
+    if return_mask:
+        mask = np.zeros(n_total, dtype=bool)
+        if finite_idx is None:
+            mask[:] = inl
+        else:
+            mask[finite_idx[inl]] = True
+    return CylinderFit(
+        origin=frame.origin,
+        axis=frame.axis,
+        radius=float(radius),
+        length=float(z_in.max() - z_in.min()),
+        rms_residual=float(np.sqrt(np.mean(np.square(res_in), dtype=np.float64))),
+        form_error=float(res_in.max() - res_in.min()),
+        noise=float(sigma),
+        inlier_threshold=float(thr),
+        arc_coverage=float(coverage),
+        inlier_count=n_inl,
+        point_count=int(n_total),
+        inlier_mask=mask,
+        warnings=warnings,
+    )
+
+
+def _inlier_run(z: np.ndarray, rho: np.ndarray, radius: float, threshold: float
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[float, float]]:
+    """Radial residuals, the inlier mask (within ``threshold`` and in the main axial run), the
+    inliers' z and the run's ends, from cylindrical coordinates about the fitted axis."""
+    res = rho - rho.dtype.type(radius)
+    inl = np.abs(res) <= threshold
+    z_in = z[inl]
+    z_lo, z_hi = _main_run(z_in) if z_in.size else (0.0, 0.0)
+    in_run = (z_in >= z_lo) & (z_in <= z_hi)
+    inl[np.flatnonzero(inl)[~in_run]] = False
+    return res, inl, z_in[in_run], (z_lo, z_hi)
+

@@ -1,0 +1,2 @@
+"""Training the slice classifier on simulated scans (:mod:`.training`) and evaluating the whole
+detector on held-out simulated scans (:mod:`.evaluation`)."""

@@ -1,0 +1,51 @@
+"""Geometry of the visualisation markers (ROS-free): range outlines on the nominal surface."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from damage_inspection.core.report import DamageRange, PartEstimate
+from damage_inspection.geometry.frames import PartFrame
+
+
+def part_frame(part: PartEstimate) -> PartFrame:
+    """The part frame of an estimate."""
+    return PartFrame(np.asarray(part.axis_origin), np.asarray(part.axis_direction))
+
+
+def range_outline(part: PartEstimate, rng: DamageRange, samples: int = 24,
+                  lift: float = 2e-4) -> np.ndarray:
+    """Closed outline of a range on the nominal surface, lifted slightly off it.
+
+    Parameters
+    ----------
+    part : PartEstimate (SI)
+    rng : DamageRange (SI; ``angle_end < angle_start`` wraps through 0)
+    samples : int >= 2
+        Points along each angular edge.
+    lift : float
+        Radial offset so the outline is not hidden inside the surface, metres.
+
+    Returns
+    -------
+    (2 * samples + 1, 3) float64, measurement frame, metres; first point repeated last.
+    """
+    if samples < 2:
+        raise ValueError(f"samples must be >= 2, got {samples}")
+    span = (rng.angle_end - rng.angle_start) % (2.0 * np.pi)
+    angles = rng.angle_start + np.linspace(0.0, span, samples)
+    rho = np.full(samples, part.radius + lift)
+    frame = part_frame(part)
+    lower = frame.from_cylindrical(np.full(samples, rng.z_start), angles, rho)
+    upper = frame.from_cylindrical(np.full(samples, rng.z_end), angles[::-1], rho)
+    return np.vstack([lower, upper, lower[:1]])
+
+
+def range_label_point(part: PartEstimate, rng: DamageRange, lift: float = 2e-3) -> np.ndarray:
+    """Where a range's text label goes: off the surface at the range's centre, (3,) metres."""
+    span = (rng.angle_end - rng.angle_start) % (2.0 * np.pi)
+    mid_angle = rng.angle_start + 0.5 * span
+    frame = part_frame(part)
+    return frame.from_cylindrical(
+        np.array([0.5 * (rng.z_start + rng.z_end)]), np.array([mid_angle]),
+        np.array([part.radius + lift]))[0]
