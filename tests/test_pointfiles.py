@@ -10,7 +10,9 @@ import pytest
 
 from damage_inspection.io import pointfiles as pf
 from damage_inspection.io.pointfiles import (
+    RETURN_WINDOW,
     PointFileError,
+    cut_into_lines,
     group_into_lines,
     lzf_decompress,
     read_point_file,
@@ -343,8 +345,41 @@ def test_group_into_lines_tiny(n: int) -> None:
 @pytest.mark.parametrize(
     ("kwargs", "name"),
     [({"max_points": 0}, "max_points"), ({"jump_factor": 1.0}, "jump_factor"),
-     ({"order_ratio": 0.0}, "order_ratio")],
+     ({"order_ratio": 0.0}, "order_ratio"), ({"return_window": -1}, "return_window")],
 )  # fmt: skip
-def test_group_into_lines_validates(kwargs: dict, name: str) -> None:
+def test_cut_into_lines_validates(kwargs: dict, name: str) -> None:
     with pytest.raises(ValueError, match=name):
-        group_into_lines(np.zeros((5, 3)), **kwargs)
+        cut_into_lines(np.zeros((5, 3)), **kwargs)
+
+
+@pytest.mark.parametrize("run", [1, 3, RETURN_WINDOW])
+def test_a_run_off_the_surface_stays_inside_its_line(run: int) -> None:
+    """Ghost returns along the ray (here 2 mm above the line) are cut out of nothing: the
+    per-line cleaning must see them between their neighbours to remove them."""
+    pts = _scan_lines(6, 400, np.random.default_rng(2))
+    ghost_rows = 3 * 400 + 150 + np.arange(run)
+    pts[ghost_rows, 2] += 2e-3
+    cuts = cut_into_lines(pts)
+    assert cuts.scan_order
+    np.testing.assert_array_equal(cuts.starts, np.arange(6) * 400)
+
+
+def test_a_ghost_run_longer_than_the_window_is_cut_out_and_extra_points_too() -> None:
+    pts = _scan_lines(4, 400, np.random.default_rng(3))
+    # A second layer that replaces no surface point: the line goes on from where it left.
+    layer = pts[1 * 400 + 100: 1 * 400 + 100 + 2 * RETURN_WINDOW].copy()
+    layer[:, 2] += 2e-3
+    with_layer = np.insert(pts, 1 * 400 + 100, layer, axis=0)
+    starts = cut_into_lines(with_layer).starts.tolist()
+    # Longer than the window: cut out as its own piece, the lines themselves still found.
+    assert starts[:2] == [0, 400] and 500 in starts and 500 + layer.shape[0] in starts
+    inserted = np.insert(pts, 2 * 400 + 30, pts[2 * 400 + 30] + [0, 0, 2e-3], axis=0)
+    assert cut_into_lines(inserted).starts.tolist() == [0, 400, 800, 1201]
+
+
+def test_cut_into_lines_says_whether_the_file_runs_along_lines() -> None:
+    rng = np.random.default_rng(4)
+    pts = _scan_lines(10, 500, rng)
+    assert cut_into_lines(pts).scan_order
+    assert not cut_into_lines(rng.permutation(pts)).scan_order
+    assert not cut_into_lines(np.zeros((0, 3))).scan_order

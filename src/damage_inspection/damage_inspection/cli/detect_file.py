@@ -2,7 +2,8 @@
 
 INPUT is a rosbag2 MCAP (its ``/aacmm/scan_lines``, assembled and counted exactly as the
 cleaner node does) or a point file (``.xyz .txt .csv .asc .pcd .ply``; ``--units`` gives its
-unit). Same library code as the nodes: ``scan_assembly`` then ``pipeline.detect_points``.
+unit; in scan order it is cut into laser lines and cleaned line by line like a bag). Same
+library code as the nodes: ``scan_assembly`` then ``pipeline.detect_points``.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from typing import Any
 
 from damage_inspection.clean.scan_assembly import ScanAssembler
 from damage_inspection.core.report import format_report, read_report_json, write_report_json
-from damage_inspection.io.pointfiles import read_point_file
+from damage_inspection.io.pointfiles import cut_into_lines, read_point_file
 from damage_inspection.pipeline import DetectParams, DetectResult, detect_points
 
 POINT_FILE_SUFFIXES = {".xyz", ".txt", ".csv", ".asc", ".pcd", ".ply"}
@@ -39,8 +40,22 @@ def detect_input(
         if data.skipped_lines:
             warnings.append(f"{data.skipped_lines} lines of {path.name} were not points and "
                             "were skipped")
-        timing = {"read": time.perf_counter() - t0}
         data.fields = {}  # per-point extras (intensity...): not used by detection
+        cuts = cut_into_lines(data.points)
+        if cuts.scan_order and params.clean_lines:
+            # In scan order the file's points are laser lines: cleaned one by one as a bag's
+            # lines are, so that a point file scores as the bag of the same points.
+            assembler = ScanAssembler(clean_lines=True)
+            assembler.start(path.stem)
+            assembler.add_lines(_hand_over(data), cuts.starts)
+            scan = assembler.finish()
+            warnings += [w for w in scan.warnings if not w.startswith("no end marker")]
+            data = scan
+        elif data.points.shape[0] and params.clean_lines:
+            warnings.append(f"the points of {path.name} are not in scan order: no laser lines "
+                            "to clean one by one (ghost returns and spikes are left to the "
+                            "whole-scan outlier removal)")
+        timing = {"read": time.perf_counter() - t0}
         return detect_points(_hand_over(data), params, scan_id=path.stem, source=str(path),
                              warnings=warnings, timing_s=timing, consume=True)
     if path.is_dir() or path.suffix.lower() == ".mcap":

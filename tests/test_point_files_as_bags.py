@@ -1,0 +1,73 @@
+"""A point file scores as the bag of the same points.
+
+The bundled validation part's raw laser lines (ghost returns, spikes and all), written in
+every point-file format ``detect`` reads, give the bag's ranges: the same count, each boundary
+within one slice and 1 degree, each depth within 5 um. The file has no line messages, so the
+points are cut into laser lines by their order and cleaned line by line, as the cleaner node
+cleans the bag's lines; without that the ghost returns read as deep bumps.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from damage_inspection.cli.detect_file import detect_input
+from damage_inspection.core.metrics import angle_error
+from damage_inspection.io.pointfiles import write_point_file
+from damage_inspection.io.scan_bags import read_scan_lines
+from damage_inspection.pipeline import DetectParams
+
+BAG = Path(__file__).resolve().parent.parent / "bags" / "validation_part.mcap"
+SLICE = DetectParams().slice_pitch
+FORMATS = [
+    ("xyz", {}),
+    ("csv", {}),
+    ("pcd", {"encoding": "ascii"}),
+    ("pcd", {"encoding": "binary"}),
+    ("pcd", {"encoding": "binary_compressed"}),
+    ("ply", {"encoding": "ascii"}),
+    ("ply", {"encoding": "binary"}),
+    ("ply", {"encoding": "binary_big_endian"}),
+]
+
+
+@pytest.fixture(scope="module")
+def bag_ranges():
+    ranges = detect_input(BAG).report.ranges
+    assert len(ranges) == 2, "the validation part's bag must give its two dents"
+    return sorted(ranges, key=lambda r: r.z_start)
+
+
+@pytest.fixture(scope="module")
+def raw_points() -> np.ndarray:
+    return np.concatenate(read_scan_lines(BAG).lines).astype(np.float64)
+
+
+@pytest.mark.parametrize(("suffix", "options"), FORMATS,
+                         ids=[f"{s}-{o.get('encoding', 'text')}" for s, o in FORMATS])
+def test_a_point_file_gives_the_ranges_of_its_bag(suffix, options, bag_ranges, raw_points,
+                                                  tmp_path) -> None:
+    path = write_point_file(tmp_path / f"validation_part.{suffix}", raw_points, units="mm",
+                            **options)
+    result = detect_input(path, DetectParams())
+    ranges = sorted(result.report.ranges, key=lambda r: r.z_start)
+    assert len(ranges) == len(bag_ranges), [(r.z_start, r.max_depth) for r in ranges]
+    for got, want in zip(ranges, bag_ranges, strict=True):
+        assert got.kind == want.kind
+        assert abs(got.z_start - want.z_start) <= SLICE + 1e-9
+        assert abs(got.z_end - want.z_end) <= SLICE + 1e-9
+        assert angle_error(got.angle_start, want.angle_start) <= math.radians(1.0)
+        assert angle_error(got.angle_end, want.angle_end) <= math.radians(1.0)
+        assert abs(got.max_depth - want.max_depth) <= 5e-6
+
+
+def test_a_shuffled_point_file_says_it_could_not_be_cleaned_line_by_line(raw_points,
+                                                                         tmp_path) -> None:
+    shuffled = raw_points[np.random.default_rng(0).permutation(raw_points.shape[0])]
+    path = write_point_file(tmp_path / "shuffled.pcd", shuffled, units="mm")
+    warnings = detect_input(path, DetectParams(detector="threshold")).report.warnings
+    assert any("not in scan order" in w for w in warnings), warnings
