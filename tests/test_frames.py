@@ -1,4 +1,4 @@
-"""The part frame of DESIGN.md section 2: axis sign, angle 0, handedness, origin."""
+"""The part frame (docs/CONTRACT.md, Part frame): axis sign, angle 0, handedness, origin."""
 
 from __future__ import annotations
 

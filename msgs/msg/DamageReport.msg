@@ -9,7 +9,7 @@ DamageRange[] ranges
 # False when the scan arrived incomplete (lines lost, aborted): warnings say what was lost.
 bool complete
 string[] warnings
-# --- beyond the minimum of DESIGN.md ---
+# --- beyond the minimum of docs/CONTRACT.md, Messages (DamageReport) ---
 # Which classifier labelled the slices ("lstm", "threshold").
 string detector
 # Damage probability of every slice, slice 0 at z = 0.

@@ -1,4 +1,5 @@
-"""Detection metrics of DESIGN.md section 4 (slices, ranges, boundaries, depths, false alarms).
+"""Detection metrics of docs/CONTRACT.md, Evaluation metrics (slices, ranges, boundaries,
+depths, false alarms).
 
 All inputs are SI (metres, radians); the summaries report millimetres and degrees, as the
 evaluation table does. A detected range *matches* a true damage when their z intervals and
@@ -167,8 +168,8 @@ def scan_metrics(pred_slices: np.ndarray, true_slices: np.ndarray,
         keep = ~np.asarray(ignore_slices, dtype=bool)
         m.confusion_marked = slice_confusion(np.asarray(pred_slices, bool)[keep],
                                              np.asarray(true_slices, bool)[keep])
-    # Recall counts every true damage some detection overlaps (DESIGN.md section 4); the
-    # boundary and depth errors come from the one-to-one best matches.
+    # Recall counts every true damage some detection overlaps (docs/CONTRACT.md, Evaluation
+    # metrics); the boundary and depth errors come from the one-to-one best matches.
     matched_t = {j for j, t in enumerate(truth) if any(_overlaps(d, t) for d in detected)}
     for i, j in matches:
         d, t = detected[i], truth[j]

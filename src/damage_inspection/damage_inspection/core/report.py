@@ -1,9 +1,9 @@
 """ROS-free records of a part estimate, damage ranges and a damage report.
 
 All fields are SI (metres, radians), as in the messages. :func:`report_to_json` and
-:func:`report_from_json` give the human-facing form of DESIGN.md section 2 (millimetres and
-degrees, the unit in each key's name). The simulator writes ground truth with the same records,
-so truth and detections compare field by field.
+:func:`report_from_json` give the human-facing form of docs/CONTRACT.md, Report (millimetres
+and degrees, the unit in each key's name). The simulator writes ground truth with the same
+records, so truth and detections compare field by field.
 """
 
 from __future__ import annotations
@@ -160,7 +160,7 @@ def part_from_json(data: dict[str, Any]) -> PartEstimate:
 
 
 def report_to_json(report: DamageReportData) -> dict[str, Any]:
-    """The REPORT.json document of DESIGN.md section 2."""
+    """The REPORT.json document of docs/CONTRACT.md, Report."""
     out: dict[str, Any] = {
         "scan_id": report.scan_id,
         "source": report.source,

@@ -1,4 +1,4 @@
-"""The part frame of DESIGN.md section 2: how ``z`` and the angle of a point are defined.
+"""The part frame (docs/CONTRACT.md, Part frame): how ``z`` and the angle of a point are defined.
 
 Every stage that speaks of "where on the part" (simulator ground truth, slicer, ranges, report)
 goes through this module, so that the definition lives in one place.

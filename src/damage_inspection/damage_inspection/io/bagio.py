@@ -236,7 +236,7 @@ class TopicQos:
         )  # fmt: skip
 
 
-#: The QoS of the external contract's topics (DESIGN.md section 2); others get TopicQos().
+#: The QoS of the external contract's topics (docs/CONTRACT.md, Topics); others get TopicQos().
 DEFAULT_QOS: dict[str, TopicQos] = {
     "/aacmm/scan_lines": TopicQos(history="keep_all", depth=0),
     "/aacmm/scan_status": TopicQos(durability="transient_local"),

@@ -40,7 +40,7 @@ SUFFIXES = TEXT_SUFFIXES + (".pcd", ".ply")
 
 #: Text is parsed in blocks of about this many bytes (bounds the memory of the pre-pass).
 _TEXT_BLOCK_BYTES = 32 * 1024 * 1024
-#: Laser-line length of the RS4 scanner (DESIGN.md section 3): the longest line we make.
+#: Laser-line length of the RS4 scanner (docs/CONTRACT.md, Scan stream): the longest line we make.
 MAX_LINE_POINTS = 7520
 #: Longest run of points off the surface (ghost returns, spikes) kept inside its line when a
 #: point file is cut into lines: the per-line cleaning must see it among its neighbours.

@@ -1,6 +1,6 @@
 """Scan bags: simulated scans and point files to rosbag2 MCAP, and scan bags back to lines.
 
-A scan bag holds what the scanner driver would publish (DESIGN.md section 2):
+A scan bag holds what the scanner driver would publish (docs/CONTRACT.md, Scan bags):
 
 - ``/aacmm/scan_status`` ``ScanStatus`` STARTED (``lines_sent = points_sent = 0``);
 - ``/aacmm/scan_lines`` one ``sensor_msgs/PointCloud2`` per laser line (fields x y z FLOAT32,

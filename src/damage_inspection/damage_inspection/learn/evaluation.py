@@ -48,7 +48,7 @@ VISIBLE_SIGMA = 3.0
 #: Levels (map sigmas) of the evidence oracle (:func:`evidence_z_intervals`) the report shows.
 EVIDENCE_SIGMAS = (1.0, 3.0)
 
-#: The thesis's figures (DESIGN.md section 4; thesis Tables 6.1-6.5, 6.2.5, 8.1).
+#: The thesis's figures (docs/CONTRACT.md, Evaluation metrics; thesis Tables 6.1-6.5, 6.2.5, 8.1).
 THESIS = {
     "slice_accuracy": "73-98 % (one network 60-75 %)",
     "boundary_error": "0.05-0.7 mm, up to 2.2 mm; whole regions missed",

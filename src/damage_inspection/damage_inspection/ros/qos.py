@@ -1,4 +1,4 @@
-"""QoS of every topic of the suite, stated in one place (DESIGN.md section 2)."""
+"""QoS of every topic of the suite, stated in one place (docs/CONTRACT.md, Topics)."""
 
 from __future__ import annotations
 
