@@ -122,7 +122,8 @@ def test_detect_on_a_text_export_with_junk_lines_counts_them(dented_scan, tmp_pa
                      str(tmp_path / "map.png"), "--detector", "threshold")
     assert result.returncode == 0, result.stderr
     report = json.loads(report_path.read_text())
-    assert any("2 lines of export.xyz were not points" in w for w in report["warnings"])
+    assert [w for w in report["warnings"] if "skipped" in w] == [
+        "export.xyz: skipped 2 line(s) that are not x y z numbers"]
     assert report["part"]["radius_mm"] == pytest.approx(10.0, abs=0.02)
     assert report["ranges"], "the dent was not found"
     assert (tmp_path / "map.png").stat().st_size > 10_000

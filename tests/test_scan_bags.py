@@ -252,6 +252,13 @@ def test_truncated_bag_is_accounted_and_aborted(
     assert assembled.scan_id == "demo" and not assembled.complete and info.truncated
     assert assembled.lines_received == len(got.lines)
     assert any("aborted" in w for w in assembled.warnings)
+    # detect's report says why the scan is short: the bag's cut, not only "aborted".
+    from damage_inspection.cli.detect_file import detect_input
+    from damage_inspection.pipeline import DetectParams
+
+    report = detect_input(cut, DetectParams(detector="threshold")).report
+    assert not report.complete
+    assert any("truncated" in w and str(cut) in w for w in report.warnings), report.warnings
 
 
 @pytest.mark.parametrize(("content", "problem"), [

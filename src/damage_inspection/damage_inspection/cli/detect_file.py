@@ -36,10 +36,7 @@ def detect_input(
     t0 = time.perf_counter()
     if path.suffix.lower() in POINT_FILE_SUFFIXES:
         data = read_point_file(path, units=units)
-        warnings = list(data.warnings)
-        if data.skipped_lines:
-            warnings.append(f"{data.skipped_lines} lines of {path.name} were not points and "
-                            "were skipped")
+        warnings = list(data.warnings)  # skipped junk lines and non-finite points among them
         data.fields = {}  # per-point extras (intensity...): not used by detection
         cuts = cut_into_lines(data.points)
         if cuts.scan_order and params.clean_lines:
@@ -61,10 +58,13 @@ def detect_input(
     if path.is_dir() or path.suffix.lower() == ".mcap":
         from damage_inspection.io.scan_bags import feed_bag_to_assembler
 
-        scan, _info = feed_bag_to_assembler(path, ScanAssembler(clean_lines=params.clean_lines))
+        scan, info = feed_bag_to_assembler(path, ScanAssembler(clean_lines=params.clean_lines))
         timing = {"read": time.perf_counter() - t0}
+        # The bag's own account first (a cut file, other scans in it, unreadable markers),
+        # then the scan's: a report never hides why its scan is what it is.
+        warnings = list(info.warnings) + [w for w in scan.warnings if w not in info.warnings]
         return detect_points(_hand_over(scan), params, scan_id=scan.scan_id, source=str(path),
-                             complete=scan.complete, warnings=scan.warnings, timing_s=timing,
+                             complete=scan.complete, warnings=warnings, timing_s=timing,
                              consume=True, point_pass=scan.point_pass)
     raise ValueError(f"{path}: unknown input type {path.suffix!r} (a .mcap bag or one of "
                      f"{', '.join(sorted(POINT_FILE_SUFFIXES))})")
