@@ -26,6 +26,7 @@ from damage_inspection.clean.cleaning import (
     clipped_band,
 )
 from damage_inspection.core.report import DamageRange, DamageReportData, PartEstimate
+from damage_inspection.detect.domain import domain_warnings, training_domain
 from damage_inspection.detect.ranges import extract_ranges
 from damage_inspection.detect.significance import (
     DEFAULT_ALPHA,
@@ -271,15 +272,20 @@ def classify_stage(stage: SliceStage, params: DetectParams) -> Classification:
     """Per-slice damage probability: the LSTM when asked for ("lstm", "auto"), else threshold.
 
     With "auto", a model file that does not load (not ours, damaged) falls back to the
-    threshold detector and says so in the warnings; with "lstm" it is an error.
+    threshold detector and says so in the warnings; with "lstm" it is an error. A scan outside
+    the LSTM's training domain (its model card's) is said so in the warnings
+    (:func:`domain.domain_warnings`).
     """
     warnings: list[str] = []
     if params.detector in ("auto", "lstm"):
-        from damage_inspection.detect.classifier import ModelError, classify_slices
+        from damage_inspection.detect.classifier import DEFAULT_MODEL, ModelError, classify_slices
 
         try:
             probability = classify_slices(stage.dmap, stage.features, params.model_path)
-            return Classification(np.asarray(probability, np.float32), "lstm")
+            domain = training_domain(params.model_path or DEFAULT_MODEL)
+            return Classification(np.asarray(probability, np.float32), "lstm",
+                                  warnings=domain_warnings(stage.dmap, domain)
+                                  if stage.dmap else [])
         except ModelError as exc:
             if params.detector == "lstm":
                 raise

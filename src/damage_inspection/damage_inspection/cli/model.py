@@ -359,6 +359,36 @@ def ensemble_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def domain_command(args: argparse.Namespace) -> int:
+    """Measure the training domain of a model and write it into the card beside it."""
+    from damage_inspection.learn import training
+
+    card_path = Path(args.model).with_suffix(".json")
+    if not card_path.is_file():
+        raise ValueError(f"{args.model}: no model card beside it ({card_path})")
+    card = json.loads(card_path.read_text())
+    seeds = [TRAIN_SEED_BASE + i for i in range(args.scans)]
+    low = [TRAIN_SEED_BASE + training.LOW_NOISE_SEED_OFFSET + i
+           for i in range(args.low_noise_scans)]
+    card["measured_domain"] = training.measured_domain(seeds, low_noise_seeds=low,
+                                                       progress=training.stderr_progress)
+    card_path.write_text(json.dumps(card, indent=1) + "\n")
+    print(f"card {card_path}: measured domain of {card['measured_domain']['scans']} training "
+          f"scans: {json.dumps(card['measured_domain'])}")
+    return 0
+
+
+def add_domain(sub: argparse._SubParsersAction) -> None:
+    """Register ``damage-inspect domain``."""
+    p = sub.add_parser("domain", help="measure a model's training domain into its card (the "
+                       "report warns on scans outside it)")
+    p.add_argument("model", type=Path, help="model file (.pt, card beside)")
+    p.add_argument("--scans", type=int, default=60, help="training scans to measure")
+    p.add_argument("--low-noise-scans", type=int, default=10,
+                   help="low-noise training scans to measure")
+    p.set_defaults(handler=domain_command)
+
+
 def add_ensemble(sub: argparse._SubParsersAction) -> None:
     """Register ``damage-inspect ensemble``."""
     from damage_inspection.learn.training import DEFAULT_CACHE

@@ -654,3 +654,47 @@ def calibrate_threshold(model: Any, val: list[dict[str, np.ndarray]],
 def stderr_progress(line: str) -> None:
     """Progress on stderr, one line each."""
     print(line, file=sys.stderr, flush=True)
+
+
+def measured_domain(seeds: Sequence[int], spec: DataSpec | None = None,
+                    low_noise_seeds: Sequence[int] = (),
+                    progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """The training domain as the pipeline measures it, for a model card.
+
+    Training scans (``seeds`` drawn from ``spec``, ``low_noise_seeds`` from
+    :data:`LOW_NOISE_SPEC`) are generated as for training and their maps measured the way a
+    scan's map is at detection time (:mod:`domain`): per-point noise (``DeviationMap
+    .noise_sigma``), radius and point density on the surface. The generator's own settings
+    are not the same figures (the map's pooled noise reads below the generator's sigma).
+
+    Returns
+    -------
+    dict
+        ``{"scans": n, "noise_sigma_m": [lo, hi], "radius_m": [lo, hi],
+        "density_per_m2": [lo, hi]}``, the least and greatest over the scans.
+    """
+    from damage_inspection.pipeline import DetectParams
+    from damage_inspection.sim.simulator import simulate_scan
+
+    figures: dict[str, list[float]] = {"noise_sigma_m": [], "radius_m": [],
+                                       "density_per_m2": []}
+    jobs = [(s, spec or DataSpec()) for s in seeds] + [(s, LOW_NOISE_SPEC)
+                                                       for s in low_noise_seeds]
+    for k, (seed, one_spec) in enumerate(jobs):
+        case = random_scan_case(seed, one_spec)
+        sim = simulate_scan(case["part"], scan=case["scan"], rng=seed)
+        res = detect_simulated(sim, DetectParams(detector="threshold", seed=seed))
+        if res.slices is None or not res.slices.dmap:
+            continue
+        dmap = res.slices.dmap
+        area = 2 * math.pi * dmap.radius * dmap.n_slices * dmap.slice_pitch * dmap.coverage
+        for key, value in (("noise_sigma_m", dmap.noise_sigma), ("radius_m", dmap.radius),
+                           ("density_per_m2", dmap.n_points / area if area > 0 else math.nan)):
+            if math.isfinite(value):
+                figures[key].append(float(value))
+        if progress:
+            progress(f"domain {k + 1}/{len(jobs)} scans")
+    out: dict[str, Any] = {"scans": len(figures["radius_m"])}
+    for key, values in figures.items():
+        out[key] = [min(values), max(values)] if values else None
+    return out
