@@ -694,3 +694,47 @@ def test_a_fallback_range_on_a_map_without_a_noise_figure_takes_the_largest_bin(
     assert len(ranges) == 1
     step = TWO_PI / 360
     assert ranges[0].angle_start <= 30.5 * step <= ranges[0].angle_end
+
+
+def test_a_piece_beside_a_region_across_measured_surface_is_not_attached():
+    # The tip crossing of ``_tip_map`` on a dense scan: the rows between it and the dent were
+    # measured and show no damage, so the dent stops where the measured surface says.
+    m = _tip_map(0, gap_rows=8)
+    m.observed = np.isfinite(m.deviation)
+    m.counts = m.observed.astype(np.int32)
+    (rng,) = extract_ranges(m, _damaged(m, 180 * 5e-5, 270 * 5e-5))
+    assert 197 * 5e-5 <= rng.z_start <= 200 * 5e-5
+
+
+def _gouge_with_noise_pieces(seed):
+    """A 0.9 mm gouge over columns 100-115 of rows 200-240 in 10 um noise on a registered
+    map, and two pieces of the noise's own size (55 um: five and a half sigmas, over 3 x 3
+    bins) within the merge gap of it but beyond the hysteresis's reach, one beside it
+    around the axis and one along z beyond its end, in the damaged slices."""
+    rng = np.random.default_rng(seed)
+    res = rng.normal(0, 1e-5, (400, 360))
+    res[200:241, 100:116] = -9e-4
+    res[215:218, 120:123] = -5.5e-5  # 4 columns (0.87 mm of arc) beyond its side
+    res[246:249, 107:110] = -5.5e-5  # 5 rows (0.25 mm) beyond its end
+    m = map_from_residual(res, 1e-5)
+    m.passes_registered = True
+    return m
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_noise_beside_a_deep_damage_does_not_stretch_its_range(seed, monkeypatch):
+    m = _gouge_with_noise_pieces(seed)
+    prob = _damaged(m, 195 * 5e-5, 250 * 5e-5)
+    deep = [r for r in extract_ranges(m, prob) if r.max_depth > 3e-4]
+    assert len(deep) == 1
+    (rng,) = deep
+    step = TWO_PI / 360
+    assert rng.angle_start == pytest.approx(100 * step, abs=1.01 * step)
+    assert rng.angle_end == pytest.approx(116 * step, abs=1.01 * step)
+    assert rng.z_end <= 244 * 5e-5
+    # Joined regardless of depth, the pieces stretch the gouge's range over them.
+    import damage_inspection.detect.ranges as ranges_mod
+
+    monkeypatch.setattr(ranges_mod, "MERGE_DEPTH_RATIO", 0.0)
+    (stretched,) = [r for r in extract_ranges(m, prob) if r.max_depth > 3e-4]
+    assert stretched.angle_end >= 122 * step and stretched.z_end >= 248 * 5e-5

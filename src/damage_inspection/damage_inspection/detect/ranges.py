@@ -85,6 +85,12 @@ FALLBACK_MIN_BINS = 2
 #: Same-sign regions this close (metres on the surface) with damaged slices between them are
 #: one damage (see :func:`_merge_fragments`).
 MERGE_GAP = 1e-3
+#: ... when the shallower of the two is at least this fraction of the deeper one's depth: the
+#: noise beside a deep damage holds pieces of a few map sigmas that would otherwise stretch its
+#: range over them (a 0.6 mm gouge 22 degrees wider than it is on a foreign scan), while the
+#: pieces of one scratch whose depth varies along it stay one (at 0.25, the seed 0 suite's
+#: z boundary p95 went from 1.48 to 1.81 mm).
+MERGE_DEPTH_RATIO = 0.1
 #: Elongated same-sign pieces along one line at most this far apart (metres) with damaged
 #: slices between them are one scratch (see :func:`_join_lines`) ...
 LINE_GAP = 3e-3
@@ -97,6 +103,12 @@ LINE_ASPECT = 2.0
 BAND_MARGIN = 5e-3
 #: ... and rows at a cut edge of that band that no piece of a region may reach.
 BAND_GUARD = 12
+#: A map is sampled sparsely where its measured bins lie more than this many bins apart (median,
+#: along z or around the axis): only there do small pieces form chains or a region's fringe.
+SPARSE_SPACING = 1.5
+#: A small piece joins a region beside it (:func:`_attach_fringe`) only when at most this share
+#: of the bins between them was measured: the gap is the sampling's, not intact surface.
+FRINGE_MEASURED_SHARE = 0.5
 #: Pieces of a sparse scan's damage this close (metres) form one chain (:func:`_add_chains`).
 CHAIN_GAP = 0.5e-3
 #: Largest radius (metres) of the window a wide region's depth is averaged over, and at most
@@ -209,7 +221,8 @@ def extract_ranges(
     chain_gap : float
         On a sparse scan, pieces with too few measured core bins on their own that lie within
         this (metres, >= 0) of each other are one region when together they have enough
-        (:func:`_add_chains`); 0: off. Not used with ``damage_mask``.
+        (:func:`_add_chains`); 0: off. Not used with ``damage_mask``, nor on a map whose
+        measured bins lie at most :data:`SPARSE_SPACING` bins apart.
     attach_fringe : bool
         Small pieces within ``chain_gap`` of one region, in damaged slices (a laser line's
         crossing of a damage's tapering tip), join that region (:func:`_attach_fringe`);
@@ -253,6 +266,10 @@ def extract_ranges(
     damaged = np.nan_to_num(prob, nan=0.0) >= threshold
     if dmap.n_slices == 0 or not damaged.any():
         return []
+    if not _sampled_sparsely(dmap):
+        # Chains and fringes stand for the laser lines a sparse scan did not take; on a dense
+        # one the surface between small pieces was measured, and they are noise.
+        chain_gap = 0.0
     opts = dict(tolerance=tolerance, k_sigma=k_sigma, min_area=min_area, grow_sigma=grow_sigma,
                 min_tolerance=min_tolerance, inside_min_tolerance=inside_min_tolerance,
                 merge_gap=merge_gap, refine_boundaries=refine_boundaries, chain_gap=chain_gap,
@@ -271,6 +288,15 @@ def extract_ranges(
         if found is not None:
             return found
     return _extract(dmap, prob, damaged, damage_mask, warn, 0, (False, False), **opts)
+
+
+def _sampled_sparsely(dmap: DeviationMap) -> bool:
+    """Whether the measured bins lie apart (along z or around the axis) by more than
+    :data:`SPARSE_SPACING` bins, or the map does not say (no effective spacing)."""
+    pitch, step = dmap.effective_pitch, dmap.effective_angle_step
+    if not (math.isfinite(pitch) and math.isfinite(step)):
+        return True
+    return pitch > SPARSE_SPACING * dmap.slice_pitch or step > SPARSE_SPACING * dmap.angle_step
 
 
 def _rows(level: float | np.ndarray, rows: slice) -> float | np.ndarray:
@@ -571,8 +597,12 @@ def _attach_fringe(labels: np.ndarray, chain: np.ndarray, groups: np.ndarray,
     line that crossed a damage's tapering tip measured a core bin or two there, apart from
     the region by the unmeasured rows before the next line, and the damage reaches that line.
     Groups that form chains of their own (not ``dropped``, by group id) are left to
-    :func:`_add_chains`. Returns the relabelled ``labels``.
+    :func:`_add_chains`. A group is given only across bins that were not measured (at most
+    :data:`FRINGE_MEASURED_SHARE` of the bins between it and the region): on a dense scan the
+    measured surface between says the damage stops short of it. Returns the relabelled
+    ``labels``.
     """
+    observed = dmap.observed
     half_r = max(1, math.ceil(0.5 * gap / dmap.slice_pitch))
     # Only the rows within half a gap of the accepted regions can hold a group that reaches them.
     rows = np.flatnonzero(accepted.any(axis=1))
@@ -593,6 +623,13 @@ def _attach_fringe(labels: np.ndarray, chain: np.ndarray, groups: np.ndarray,
         owners = np.unique(labels[lo:hi][_near(groups[lo:hi] == g, gap, dmap)
                                           & accepted[lo:hi]])
         if owners.size != 1:
+            continue
+        # Only across unmeasured bins: where the bins between the piece and the region were
+        # measured, the surface there showed no damage, and the piece is noise beside it.
+        owner = labels[lo:hi] == owners[0]
+        bridge = _near(piece, gap, dmap) & _near(owner, gap, dmap) & ~piece & ~owner
+        if np.count_nonzero(bridge & observed[lo:hi]) > FRINGE_MEASURED_SHARE * max(
+                1, np.count_nonzero(bridge)):
             continue
         out[lo:hi][piece] = owners[0]
     return out
@@ -819,15 +856,17 @@ def _merge_fragments(labels: np.ndarray, signs: np.ndarray, hit: np.ndarray, dam
     """Join the reported same-sign regions that are pieces of one damage.
 
     Two regions are joined when they come within ``gap`` metres of each other on the surface
-    (along z and along the arc, each) and the slices between them, if any, are damaged (at
-    most :data:`EDGE_SLICES` are not): the classifier saw one damage running through the gap.
+    (along z and along the arc, each), the slices between them, if any, are damaged (at most
+    :data:`EDGE_SLICES` are not): the classifier saw one damage running through the gap, and
+    the shallower is at least :data:`MERGE_DEPTH_RATIO` of the deeper one's depth.
     This is what a scratch or gouge needs when stretches of it sink into the noise, its walls
     are occluded or a sparse scan leaves interpolated bins between its pieces; two damages of
     one sign with intact surface between them stay apart unless they are within ``gap``.
 
-    Returns the relabelled ``labels`` (a joined region takes the id of its first piece in z)
-    and the updated ``hit`` flags.
+    Returns the relabelled ``labels`` (a joined region takes the id of its deepest piece) and
+    the updated ``hit`` flags.
     """
+    residual = dmap.residual
     half_r = max(1, math.ceil(0.5 * gap / dmap.slice_pitch))
     half_c = max(1, math.ceil(0.5 * gap / (dmap.radius * dmap.angle_step)))
     labels = labels.copy()
@@ -844,20 +883,33 @@ def _merge_fragments(labels: np.ndarray, signs: np.ndarray, hit: np.ndarray, dam
         near = ndimage.maximum_filter(pad, size=(2 * half_r + 1, 2 * half_c + 1),
                                       mode="constant", cval=False)[:, half_c:half_c + n_ang]
         groups, n = label_wrapped(near)
+        depth = dict(zip(ids.tolist(), ndimage.maximum(
+            np.where(np.isfinite(residual), sign * residual, 0.0), labels, ids), strict=True))
         for k in range(1, n + 1):
             members = np.unique(labels[(groups == k) & mine])
             if members.size < 2:
                 continue
             spans = sorted((int(rows[0]), int(rows[-1]), int(m)) for m in members
                            for rows in [np.flatnonzero((labels == m).any(axis=1))])
-            root, reach = spans[0][2], spans[0][1]
-            for first, last, m in spans[1:]:
-                if np.count_nonzero(~damaged[reach + 1:first]) <= EDGE_SLICES:
-                    labels[labels == m] = root
-                    hit[m] = False
-                    reach = max(reach, last)
+            # Deepest first: each piece joins the deepest piece within the gap that it is
+            # alike with (in depth, and with damaged slices between), or starts one of its own.
+            rows = np.flatnonzero((groups == k).any(axis=1))
+            band = slice(int(rows[0]), int(rows[-1]) + 1)
+            order = sorted(spans, key=lambda s: -depth[s[2]])
+            roots: list[list] = []  # [root id, first row, last row, depth, bins within gap]
+            for first, last, m in order:
+                own = labels[band] == m
+                for root in roots:
+                    lo, hi = sorted(((root[1], root[2]), (first, last)))
+                    if (depth[m] >= MERGE_DEPTH_RATIO * root[3] and (root[4] & own).any()
+                            and np.count_nonzero(~damaged[lo[1] + 1:hi[0]]) <= EDGE_SLICES):
+                        labels[band][own] = root[0]
+                        hit[m] = False
+                        root[1], root[2] = min(root[1], first), max(root[2], last)
+                        root[4] = _near(labels[band] == root[0], 2.0 * gap, dmap)
+                        break
                 else:
-                    root, reach = m, last
+                    roots.append([m, first, last, depth[m], _near(own, 2.0 * gap, dmap)])
     return labels, hit
 
 
@@ -902,12 +954,14 @@ def _join_lines(labels: np.ndarray, signs: np.ndarray, hit: np.ndarray, damaged:
 
     Two pieces join when both are elongated (principal aspect >= :data:`LINE_ASPECT`), the
     line between their centres runs within :data:`LINE_ANGLE` degrees of both their axes, the
-    gap between their ends along it is at most :data:`LINE_GAP`, and the slices between them
-    are damaged (at most :data:`EDGE_SLICES` are not). A scratch crossing a sparse scan, or
+    gap between their ends along it is at most :data:`LINE_GAP`, the slices between them
+    are damaged (at most :data:`EDGE_SLICES` are not) and their depths are alike (as in
+    :func:`_merge_fragments`). A scratch crossing a sparse scan, or
     sinking into the noise over a stretch, leaves such pieces further apart than
     :data:`MERGE_GAP`; two separate damages are rarely both elongated and aligned with each
     other. Returns the relabelled ``labels`` and updated ``hit``.
     """
+    residual = dmap.residual
     labels = labels.copy()
     hit = hit.copy()
     circ = dmap.radius * _TWO_PI
@@ -918,10 +972,14 @@ def _join_lines(labels: np.ndarray, signs: np.ndarray, hit: np.ndarray, damaged:
             continue
         geo = _piece_axes(labels, ids, dmap)
         keys = sorted((k for k in geo if geo[k][3] >= LINE_ASPECT), key=lambda k: geo[k][4])
+        depth = dict(zip(ids.tolist(), ndimage.maximum(
+            np.where(np.isfinite(residual), sign * residual, 0.0), labels, ids), strict=True))
         pieces = DisjointSet(keys)
         for i, a in enumerate(keys):
             ca, xa, la, _, a0, a1 = geo[a]
             for b in keys[i + 1:]:
+                if min(depth[a], depth[b]) < MERGE_DEPTH_RATIO * max(depth[a], depth[b]):
+                    continue
                 cb, xb, lb, _, b0, b1 = geo[b]
                 d = cb - ca
                 d[1] = (d[1] + 0.5 * circ) % circ - 0.5 * circ
