@@ -77,7 +77,8 @@ class DetectParams:
     probability_threshold : float in (0, 1)
         A slice is damaged when its probability is at least this.
     k_sigma : float > 0
-        Threshold detector tolerance in units of the map's noise.
+        Tolerance in units of the map's noise: the threshold detector's, and the core level
+        of the range regions in the damaged slices.
     evidence_gate : bool
         Report a range only where the points show it above the scan's own noise
         (:mod:`significance`); False reports every range the classifier's slices give.
@@ -338,7 +339,7 @@ def map_ranges(dmap: DeviationMap, probability: np.ndarray, params: DetectParams
     """
     notes = warnings if warnings is not None else []
     found = extract_ranges(dmap, probability, threshold=params.probability_threshold,
-                           warnings=notes)
+                           k_sigma=params.k_sigma, warnings=notes)
     if not params.evidence_gate or not found:
         return found
     min_effect = 0.0 if dmap.passes_registered else UNREGISTERED_MIN_EFFECT

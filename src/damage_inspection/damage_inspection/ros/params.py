@@ -93,8 +93,8 @@ def declare_detect_params(node: Node, clean: bool = False) -> Any:
         probability_threshold=declare(node, "probability_threshold", d.probability_threshold,
                                       "a slice is damaged at this probability or more",
                                       0.01, 0.99),
-        k_sigma=declare(node, "k_sigma", d.k_sigma, "threshold detector tolerance, in units "
-                        "of the map noise", 0.5, 50.0),
+        k_sigma=declare(node, "k_sigma", d.k_sigma, "tolerance in units of the map noise "
+                        "(threshold detector; range regions in damaged slices)", 0.5, 50.0),
         evidence_gate=declare(node, "evidence_gate", d.evidence_gate, "report a range only "
                               "where the points show it above the scan's own noise"),
         evidence_alpha=declare(node, "evidence_alpha", d.evidence_alpha, "false-discovery "
