@@ -130,3 +130,41 @@ def test_ignored_slices_get_a_score_apart():
     # Without a mask both scores are the same.
     plain = summarise([scan_metrics(pred, true, [], [])])
     assert plain["slice_f1_marked"] == plain["slice_f1"]
+
+
+def test_reliability_bins_and_expected_calibration_error() -> None:
+    from damage_inspection.core.metrics import reliability
+
+    # 10 ranges at 0.95 (9 real) and 4 at 0.6 (2 real): the first bin is calibrated to
+    # 0.05, the second is 0.1 over-confident.
+    conf = [0.95] * 10 + [0.6] * 4
+    real = [True] * 9 + [False] + [True, True, False, False]
+    bins, ece = reliability(conf, real)
+    assert [(b.lo, b.hi, b.count) for b in bins] == [(0.5, 0.8, 4), (0.95, 0.99, 10)]
+    assert bins[0].share_real == pytest.approx(0.5) and bins[1].share_real == pytest.approx(0.9)
+    assert ece == pytest.approx((4 * 0.1 + 10 * 0.05) / 14)
+    # Confidence 1 falls in the last bin; perfectly calibrated certainty has no error.
+    bins, ece = reliability([1.0, 1.0], [True, True])
+    assert [(b.lo, b.count) for b in bins] == [(0.99, 2)] and ece == 0.0
+    assert math.isnan(reliability([], [])[1])
+    with pytest.raises(ValueError, match="same length"):
+        reliability([0.5], [True, False])
+    with pytest.raises(ValueError, match="increasing"):
+        reliability([0.5], [True], edges=[0.0, 0.0])
+
+
+def test_the_evaluation_counts_a_range_real_when_it_overlaps_a_true_damage() -> None:
+    from damage_inspection.learn.evaluation import CaseResult, calibration, calibration_table
+
+    truth = [rng_(0.010, 0.012, 10, 20)]
+    found = rng_(0.0105, 0.0115, 12, 18)
+    found.confidence = 0.97
+    phantom = rng_(0.020, 0.021, 200, 210)
+    phantom.confidence = 0.97
+    case = CaseResult("s", 1e-5, {}, {"lstm": [found, phantom], "threshold": []}, truth)
+    bins, ece = calibration([case], "lstm")
+    assert [(b.count, b.share_real) for b in bins] == [(2, 0.5)]
+    assert ece == pytest.approx(0.47)
+    table = calibration_table([case])
+    assert "| lstm | 0.95-0.99 | 2 | 0.970 | 0.500 |" in table
+    assert "Expected calibration error: lstm 0.470, threshold -." in table

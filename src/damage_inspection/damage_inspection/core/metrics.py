@@ -102,6 +102,55 @@ def match_ranges(detected: Sequence[DamageRange], truth: Sequence[DamageRange]
     return sorted(matches, key=lambda m: m[1]), covering
 
 
+#: Confidence bins of :func:`reliability` (the last holds confidence 1).
+RELIABILITY_EDGES = (0.0, 0.5, 0.8, 0.9, 0.95, 0.99, 1.0)
+
+
+@dataclass
+class ReliabilityBin:
+    """One bin of a reliability diagram: ranges reported with confidence in ``[lo, hi)``."""
+
+    lo: float
+    hi: float
+    count: int
+    mean_confidence: float
+    share_real: float
+
+
+def reliability(confidence: Sequence[float], real: Sequence[bool],
+                edges: Sequence[float] = RELIABILITY_EDGES
+                ) -> tuple[list[ReliabilityBin], float]:
+    """Reliability diagram and expected calibration error of reported ranges.
+
+    A range reported at confidence ``p`` should be real (overlap a true damage) with frequency
+    ``p``. The ranges are binned by confidence; each bin gives its mean confidence and the
+    share of its ranges that are real, and
+
+        ECE = sum_b (n_b / N) * |share_real_b - mean_confidence_b|.
+
+    Returns ``(bins, ece)``; empty bins are left out; ``ece`` is NaN with no range.
+    """
+    conf = np.asarray(confidence, dtype=np.float64).reshape(-1)
+    ok = np.asarray(real, dtype=bool).reshape(-1)
+    if conf.shape != ok.shape:
+        raise ValueError(f"confidence and real must have the same length, got {conf.size} "
+                         f"and {ok.size}")
+    e = np.asarray(edges, dtype=np.float64)
+    if e.ndim != 1 or e.size < 2 or np.any(np.diff(e) <= 0):
+        raise ValueError("edges must be at least two increasing values")
+    index = np.clip(np.searchsorted(e, conf, side="right") - 1, 0, e.size - 2)
+    bins, ece = [], 0.0
+    for b in range(e.size - 1):
+        sel = index == b
+        n = int(np.count_nonzero(sel))
+        if n == 0:
+            continue
+        mean_c, share = float(conf[sel].mean()), float(ok[sel].mean())
+        bins.append(ReliabilityBin(float(e[b]), float(e[b + 1]), n, mean_c, share))
+        ece += n / conf.size * abs(share - mean_c)
+    return bins, (ece if conf.size else math.nan)
+
+
 def _overlaps(d: DamageRange, t: DamageRange) -> bool:
     if min(d.z_end, t.z_end) < max(d.z_start, t.z_start):
         return False

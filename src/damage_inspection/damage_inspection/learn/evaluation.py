@@ -21,7 +21,13 @@ from typing import Any
 
 import numpy as np
 
-from damage_inspection.core.metrics import ScanMetrics, scan_metrics, summarise
+from damage_inspection.core.metrics import (
+    ScanMetrics,
+    match_ranges,
+    reliability,
+    scan_metrics,
+    summarise,
+)
 from damage_inspection.core.report import DamageRange
 from damage_inspection.learn.training import (
     DataSpec,
@@ -551,6 +557,32 @@ def breakdown_tables(cases: Sequence[CaseResult]) -> str:
     return "\n".join(lines)
 
 
+def calibration(cases: Sequence[CaseResult], det: str) -> tuple[list[Any], float]:
+    """Reliability of ``det``'s reported ranges over the suite (:func:`metrics.reliability`):
+    a range is real when it overlaps a true damage of its scan."""
+    conf, real = [], []
+    for c in cases:
+        _matches, covering = match_ranges(c.detected[det], c.truth)
+        for i, r in enumerate(c.detected[det]):
+            conf.append(r.confidence)
+            real.append(i in covering)
+    return reliability(conf, real)
+
+
+def calibration_table(cases: Sequence[CaseResult]) -> str:
+    """Markdown reliability table of each detector's range confidence, with its ECE."""
+    lines = ["| detector | confidence | ranges | mean confidence | share real |",
+             "| --- | --- | --- | --- | --- |"]
+    eces = []
+    for det in DETECTORS:
+        bins, ece = calibration(cases, det)
+        eces.append(f"{det} {ece:.3f}" if math.isfinite(ece) else f"{det} -")
+        for b in bins:
+            lines.append(f"| {det} | {b.lo:g}-{b.hi:g} | {b.count} | {b.mean_confidence:.3f} | "
+                         f"{b.share_real:.3f} |")
+    return "\n".join(lines + ["", "Expected calibration error: " + ", ".join(eces) + "."])
+
+
 def thesis_table(cases: Sequence[CaseResult]) -> str:
     """Markdown table of the thesis experiments with the thesis's figures beside ours."""
     lines = ["| experiment | detector | slice accuracy | found / true | z boundary errors, mm "
@@ -585,6 +617,9 @@ def evaluate(n_scans: int = 60, seed: int = 0, model_path: str = "", thesis: boo
     parts = [
         "## Random suite (unseen seeds)", "", summary_table(cases), "",
         "### By noise level and damage depth", "", breakdown_tables(cases), "",
+        "### Calibration of the range confidence", "",
+        "A range reported at confidence p should be real (overlap a true damage) with "
+        "frequency p.", "", calibration_table(cases), "",
         f"LSTM classify + ranges per scan: median {1e3 * np.nanmedian(lstm_s):.1f} ms; "
         f"suite {t_suite:.0f} s.",
     ]
