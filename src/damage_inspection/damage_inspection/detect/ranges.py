@@ -883,8 +883,7 @@ def _merge_fragments(labels: np.ndarray, signs: np.ndarray, hit: np.ndarray, dam
         near = ndimage.maximum_filter(pad, size=(2 * half_r + 1, 2 * half_c + 1),
                                       mode="constant", cval=False)[:, half_c:half_c + n_ang]
         groups, n = label_wrapped(near)
-        depth = dict(zip(ids.tolist(), ndimage.maximum(
-            np.where(np.isfinite(residual), sign * residual, 0.0), labels, ids), strict=True))
+        depth = _piece_depths(residual, labels, ids, sign)
         for k in range(1, n + 1):
             members = np.unique(labels[(groups == k) & mine])
             if members.size < 2:
@@ -911,6 +910,13 @@ def _merge_fragments(labels: np.ndarray, signs: np.ndarray, hit: np.ndarray, dam
                 else:
                     roots.append([m, first, last, depth[m], _near(own, 2.0 * gap, dmap)])
     return labels, hit
+
+
+def _piece_depths(residual: np.ndarray, labels: np.ndarray, ids: np.ndarray, sign: int
+                  ) -> dict[int, float]:
+    """Deepest residual (metres, along ``sign``) of each labelled piece in ``ids``."""
+    depths = ndimage.maximum(np.where(np.isfinite(residual), sign * residual, 0.0), labels, ids)
+    return dict(zip(ids.tolist(), np.atleast_1d(depths).tolist(), strict=True))
 
 
 def _piece_axes(labels: np.ndarray, ids: np.ndarray, dmap: DeviationMap
@@ -972,8 +978,7 @@ def _join_lines(labels: np.ndarray, signs: np.ndarray, hit: np.ndarray, damaged:
             continue
         geo = _piece_axes(labels, ids, dmap)
         keys = sorted((k for k in geo if geo[k][3] >= LINE_ASPECT), key=lambda k: geo[k][4])
-        depth = dict(zip(ids.tolist(), ndimage.maximum(
-            np.where(np.isfinite(residual), sign * residual, 0.0), labels, ids), strict=True))
+        depth = _piece_depths(residual, labels, ids, sign)
         pieces = DisjointSet(keys)
         for i, a in enumerate(keys):
             ca, xa, la, _, a0, a1 = geo[a]
