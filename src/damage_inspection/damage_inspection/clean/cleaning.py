@@ -1860,6 +1860,47 @@ def _take_rows(points: np.ndarray, keep: np.ndarray, owned: bool) -> np.ndarray:
     return select_rows(points, keep, points if owned else None)
 
 
+#: A table the scanner-sized threshold misses is looked for again at this many times the scan's
+#: surface noise (:func:`surface_thickness`) ...
+TABLE_NOISE_SIGMAS = 5.0
+#: ... when that is this many times the threshold or more (else the first look stands).
+TABLE_RETRY_FACTOR = 1.5
+#: Points and neighbours of :func:`surface_thickness`.
+_THICKNESS_SAMPLE = 2000
+_THICKNESS_POOL = 50_000
+_THICKNESS_NEIGHBOURS = 12
+
+
+def surface_thickness(points: np.ndarray, rng: np.random.Generator | int | None = None
+                      ) -> float:
+    """Robust scatter of the points about their local surface, metres.
+
+    For a sample of points, the ``k`` nearest neighbours (among a pool of the cloud) are fitted
+    with a plane (PCA); the RMS distance to it is the surface's local thickness there: the
+    sensor's noise, plus curvature across the neighbourhood, which is small where the points
+    are dense against the surface's radius. Returns the median over the sample (NaN for fewer
+    than ``k + 1`` finite points).
+    """
+    from scipy.spatial import cKDTree
+
+    pts = _as_points(points)
+    gen = np.random.default_rng(rng)
+    pool = pts[_subsample_indices(pts.shape[0], _THICKNESS_POOL, gen)].astype(np.float64)
+    pool = pool[np.isfinite(pool).all(axis=1)]
+    k = _THICKNESS_NEIGHBOURS
+    if pool.shape[0] <= k:
+        return math.nan
+    centre = pool.mean(axis=0)
+    pool -= centre
+    probe = pool[_subsample_indices(pool.shape[0], _THICKNESS_SAMPLE, gen)]
+    _, idx = cKDTree(pool).query(probe, k=k)
+    nb = pool[idx]  # (S, k, 3)
+    nb -= nb.mean(axis=1, keepdims=True)
+    cov = np.einsum("skd,ske->sde", nb, nb) / k
+    smallest = np.linalg.eigvalsh(cov)[:, 0]
+    return float(np.sqrt(max(float(np.median(smallest)), 0.0)))
+
+
 def clipped_band(params: CleanParams, plane: PlaneFit) -> float:
     """Half-width of the band clipped about the table: ``table_band``, widened to 6 times the
     table's RMS flatness when that is larger (metres)."""
@@ -1942,6 +1983,24 @@ def clean_scan(
             sample_size=params.sample_size,
             min_inlier_fraction=params.table_min_fraction,
         )
+        if plane is None:
+            # A noisier sensor (stereo, mm-level) puts a table's points farther from its plane
+            # than the scanner-sized threshold: look again at the scan's own surface noise.
+            noise = surface_thickness(pts, gen)
+            if TABLE_NOISE_SIGMAS * noise > TABLE_RETRY_FACTOR * params.table_threshold:
+                plane = find_table_plane(
+                    pts,
+                    gen,
+                    threshold=TABLE_NOISE_SIGMAS * noise,
+                    band=1.5 * TABLE_NOISE_SIGMAS * noise,
+                    sample_size=params.sample_size,
+                    min_inlier_fraction=params.table_min_fraction,
+                )
+                if plane is not None:
+                    result.warnings.append(
+                        f"table plane found at the scan's own surface noise "
+                        f"({noise * 1e3:.3g} mm): the points are noisier than a laser "
+                        "line scanner's")
         result.table = plane
         if plane is None:
             result.warnings.append("no table plane found: nothing clipped below the part")
