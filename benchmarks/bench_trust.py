@@ -9,7 +9,12 @@ Three sets, each detector beside the others in the same run, on the same deviati
 - ``bags``: the bundled bags with their truth (``bags/*.truth.json``);
 - ``held-out``: simulated scans from generator settings training never used (noise 50-65 um
   where training stops at 50, 0.4-0.9 M points where it stops at 0.3 M, passes without
-  pauses, 25 um of registration error per axis), a third of them undamaged.
+  pauses, 25 um of registration error per axis), a third of them undamaged, with training's
+  damages (down to 20 um deep, scratches from 0.08 mm wide);
+- ``other-scanner``: simulated scans as another scanner takes them (0.4-1.3 M points, 4-6
+  passes without pauses, noise 5-50 um, part and table tilted 0-35 degrees), of parts with
+  damages such a scan resolves (dents, gouges, bumps, scratches at least 0.3 mm wide, 0.1-0.8
+  mm deep), a third undamaged.
 
 Detectors: ``lstm`` (the shipped pipeline: LSTM slices, ranges kept only where the points show
 them, :mod:`damage_inspection.detect.significance`), ``lstm-ungated`` (the same slices, every
@@ -20,7 +25,8 @@ Figures per set and detector (the dev set's scorer's definitions): slice precisi
 F1 of the slices the reported ranges cover; ranges reported and matched; false ranges on clean
 scans; z boundary and angle error p95 of the matched ranges.
 
-    .venv/bin/python benchmarks/bench_trust.py [--dev DIR] [--held-out 9] [--seed 0]
+    .venv/bin/python benchmarks/bench_trust.py [--dev DIR] [--held-out 9] [--other-scanner 15]
+        [--seed 0]
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ from damage_inspection.core.report import report_from_json
 from damage_inspection.learn.training import (
     DataSpec,
     detect_simulated,
+    random_damage,
     random_scan_case,
     seen_truth,
 )
@@ -49,7 +56,7 @@ from damage_inspection.pipeline import (
     classify_stage,
     map_ranges,
 )
-from damage_inspection.sim.simulator import simulate_scan
+from damage_inspection.sim.simulator import PartSpec, ScannerSpec, ScanSpec, simulate_scan
 
 ROOT = Path(__file__).resolve().parents[1]
 DETECTORS = ("lstm", "lstm-ungated", "threshold")
@@ -186,6 +193,66 @@ def _held_out_set(n: int, seed: int, params: DetectParams) -> list[dict]:
     return rows
 
 
+def _tilt(tilt_deg: float, azimuth_deg: float) -> np.ndarray:
+    """Rotation tilting the part's axis by ``tilt_deg`` towards ``azimuth_deg`` (Rodrigues)."""
+    t, a = math.radians(tilt_deg), math.radians(azimuth_deg)
+    k = np.array([-math.sin(a), math.cos(a), 0.0])
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(t) * kx + (1 - math.cos(t)) * kx @ kx
+
+
+def _other_scanner_case(i: int, seed: int) -> tuple:
+    """One scan as another scanner takes it (settings training never used: 0.4-1.3 M points,
+    4-6 passes without pauses, the part and its table tilted 0-35 degrees), of a part with
+    damages it can resolve (dents, gouges, bumps, scratches at least 0.3 mm wide; 0.1-0.8 mm
+    deep), a third undamaged."""
+    rng = np.random.default_rng(7_700_000 + 1000 * seed + i)
+    radius = float(np.exp(rng.uniform(math.log(6e-3), math.log(38e-3))))
+    length = float(rng.uniform(12e-3, 30e-3))
+    damages = []
+    for _ in range(0 if i % 3 == 0 else int(rng.integers(1, 4))):
+        for _attempt in range(20):
+            kind = str(rng.choice(["dent", "gouge", "bump", "scratch"]))
+            try:
+                shape = random_damage(kind, radius, length, float(rng.uniform(0.1e-3, 0.8e-3)),
+                                      rng)
+                if kind == "scratch":
+                    width = max(shape.width, 0.3e-3)
+                    shape = dataclasses.replace(shape, width=width,
+                                                depth=min(max(shape.depth, 0.1e-3), width))
+                shape.validate(radius, length)
+            except (ValueError, TypeError):
+                continue
+            damages.append(shape)
+            break
+    spec = ScanSpec(passes=int(rng.integers(4, 7)),
+                    target_points=int(rng.integers(400_000, 1_300_000)),
+                    noise_sigma=float(np.exp(rng.uniform(math.log(5e-6), math.log(50e-6)))),
+                    pause_probability=0.0, registration_sigma=float(rng.uniform(2e-6, 10e-6)),
+                    pose_rotation=_tilt(float(rng.uniform(0, 35)), float(rng.uniform(0, 360))),
+                    pose_translation=np.array([0.4, 0.0, 0.0]) + rng.uniform(-0.1, 0.1, 3),
+                    scan_id=f"other-scanner-{i}")
+    return PartSpec(radius, length, damages), spec
+
+
+def _other_scanner_set(n: int, seed: int, params: DetectParams) -> list[dict]:
+    rows = []
+    for i in range(n):
+        part, spec = _other_scanner_case(i, seed)
+        sim = simulate_scan(part, ScannerSpec(), spec, rng=seed * 1000 + i)
+        result = detect_simulated(sim, params)
+        truth = [Truth("bump" if r.kind else "dent", r.z_start * 1e3, r.z_end * 1e3,
+                       math.degrees(r.angle_start), math.degrees(r.angle_end))
+                 for r in seen_truth(sim).ranges]
+        ranges = _all_detectors(result, params)
+        rows.append({d: score(truth, ranges[d], params.slice_pitch * 1e3,
+                              result.report.slice_count) for d in DETECTORS})
+        print(f"  other scanner {i}: R {part.radius * 1e3:.1f} mm, noise "
+              f"{spec.noise_sigma * 1e6:.0f} um, {sim.n_points:,} points, {len(truth)} true, "
+              + ", ".join(f"{d} {len(ranges[d])}" for d in DETECTORS), flush=True)
+    return rows
+
+
 def _summary(rows: list[dict], det: str) -> dict[str, float]:
     tp = sum(r[det]["tp"] for r in rows)
     fp = sum(r[det]["fp"] for r in rows)
@@ -209,7 +276,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dev", type=Path, default=None,
                     help="folder of another scanner's bags with their NAME.truth.json")
     ap.add_argument("--held-out", type=int, default=9, help="simulated held-out scans")
-    ap.add_argument("--seed", type=int, default=0, help="seed of the held-out scans")
+    ap.add_argument("--other-scanner", type=int, default=15,
+                    help="simulated scans as another scanner takes them, resolvable damages")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the simulated scans")
     ap.add_argument("--no-bags", action="store_true", help="skip the bundled bags")
     args = ap.parse_args(argv)
     params = DetectParams()
@@ -227,6 +296,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.held_out:
         print("held-out simulated scans:", flush=True)
         sets["held-out"] = _held_out_set(args.held_out, args.seed, params)
+    if args.other_scanner:
+        print("other-scanner simulated scans:", flush=True)
+        sets["other-scanner"] = _other_scanner_set(args.other_scanner, args.seed, params)
     print(f"\n({time.perf_counter() - t0:.0f} s)\n")
     head = ("| set | detector | slice precision | recall | F1 | ranges / true / matched "
             "| false ranges on clean scans | z p95 mm | angle p95 deg |")
