@@ -36,6 +36,7 @@ slicer_cwt:
     slice_pitch: 0.00005       # 0.05 mm (thesis 6.2.6)
     angle_bins: 0              # 0: from the arc length, at least 360
     register_passes: true      # each pass moved onto the fitted cylinder before slicing
+    pending_scans: 4           # scans kept while waiting for their cloud or nominal
 
 lstm_classifier:
   ros__parameters:

@@ -1,0 +1,148 @@
+"""One parameter table: what each node declares, its YAML file and the contract agree.
+
+Every node of the node table is built in this process and asked for its parameters (name,
+type, description, range). The parameter file must set each of them (and nothing else), within
+its range and of its type, and docs/CONTRACT.md must list each by name with its default: a
+parameter cannot be added, renamed or re-ranged in one place and forgotten in the others.
+"""
+
+from __future__ import annotations
+
+import importlib
+import re
+from pathlib import Path
+
+import pytest
+import yaml
+
+pytestmark = pytest.mark.dds
+
+ROOT = Path(__file__).resolve().parent.parent
+LAUNCH = ROOT / "launch_scripts"
+CONTRACT = ROOT / "docs" / "CONTRACT.md"
+#: rclpy declares these on every node.
+BUILT_IN = {"use_sim_time", "start_type_description_service"}
+CLASSES = {
+    "scan_replayer": "ScanReplayer", "cleaner": "Cleaner", "feature_fitter": "FeatureFitter",
+    "slicer_cwt": "SlicerCwt", "lstm_classifier": "LstmClassifier",
+    "damage_publisher": "DamagePublisher",
+}
+
+
+@pytest.fixture(scope="module")
+def declared() -> dict[str, dict[str, tuple]]:
+    """``{node: {parameter: (type name, default, description, (lo, hi) or None)}}``."""
+    import rclpy
+    from rcl_interfaces.msg import ParameterType
+
+    type_names = {ParameterType.PARAMETER_BOOL: "bool", ParameterType.PARAMETER_INTEGER: "int",
+                  ParameterType.PARAMETER_DOUBLE: "double",
+                  ParameterType.PARAMETER_STRING: "string"}
+    table: dict[str, dict[str, tuple]] = {}
+    rclpy.init()
+    try:
+        for row in yaml.safe_load((LAUNCH / "nodes.yaml").read_text())["nodes"]:
+            name = row["executable"]
+            module = importlib.import_module(f"damage_inspection.nodes.{name}")
+            node = getattr(module, CLASSES[name])()
+            try:
+                params = {}
+                for pname in node._parameters:  # noqa: SLF001 - the declared set, in order
+                    if pname in BUILT_IN:
+                        continue
+                    desc = node.describe_parameter(pname)
+                    ranges = list(desc.floating_point_range) + list(desc.integer_range)
+                    bounds = (ranges[0].from_value, ranges[0].to_value) if ranges else None
+                    params[pname] = (type_names.get(desc.type, str(desc.type)),
+                                     node.get_parameter(pname).value, desc.description, bounds)
+                table[name] = params
+            finally:
+                node.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+    return table
+
+
+def test_every_parameter_has_a_description_and_numbers_a_range(declared) -> None:
+    missing = [f"{n}.{p}" for n, ps in declared.items() for p, (_t, _d, desc, _b) in ps.items()
+               if not desc.strip()]
+    unranged = [f"{n}.{p}" for n, ps in declared.items() for p, (t, _d, _s, b) in ps.items()
+                if t in ("int", "double") and b is None]
+    assert not missing and not unranged, (missing, unranged)
+
+
+def _pipeline_names() -> set[str]:
+    """The pipeline's parameters (``DetectParams``), which every stage node declares."""
+    import dataclasses
+
+    from damage_inspection.pipeline import DetectParams
+
+    return {f.name for f in dataclasses.fields(DetectParams)}
+
+
+def test_the_parameter_file_sets_every_declared_parameter_and_no_other(declared) -> None:
+    """A node's own parameters are all in its section; a pipeline parameter (declared by every
+    stage node, used by one or two) is set in at least one; nothing undeclared is set."""
+    params = yaml.safe_load((LAUNCH / "params.yaml").read_text())
+    shared = _pipeline_names()
+    problems = []
+    set_anywhere: set[str] = set()
+    for node, table in declared.items():
+        given = params.get(node, {}).get("ros__parameters", {})
+        set_anywhere |= set(given)
+        problems += [f"{node}.{p}: in params.yaml, not declared" for p in given
+                     if p not in table]
+        problems += [f"{node}.{p}: declared, not in params.yaml" for p in table
+                     if p not in given and p not in shared]
+        for p, value in given.items():
+            if p not in table:
+                continue
+            kind, _default, _desc, bounds = table[p]
+            expected = {"bool": bool, "int": int, "double": float, "string": str}.get(kind)
+            if expected is float and isinstance(value, int) and not isinstance(value, bool):
+                problems.append(f"{node}.{p}: {value!r} is an integer, the parameter a double")
+            elif expected is not None and not isinstance(value, expected):
+                problems.append(f"{node}.{p}: {value!r} is not a {kind}")
+            elif bounds and not bounds[0] <= value <= bounds[1]:
+                problems.append(f"{node}.{p}: {value!r} outside {bounds}")
+    declared_shared = {p for table in declared.values() for p in table} & shared
+    problems += [f"{p}: declared by the stage nodes, set in no section of params.yaml"
+                 for p in sorted(declared_shared - set_anywhere)]
+    assert not problems, "\n".join(problems)
+
+
+def _same(cell: str, default: object) -> bool:
+    """Whether a contract table cell states ``default`` (numbers compared as numbers)."""
+    cell = cell.strip("`").strip()
+    if isinstance(default, bool):
+        return cell.lower() == str(default).lower()
+    if isinstance(default, int | float):
+        try:
+            return abs(float(cell.replace(",", "")) - float(default)) <= 1e-12 * max(
+                1.0, abs(float(default)))
+        except ValueError:
+            return False
+    return cell.strip('"') == str(default)
+
+
+def test_the_contract_lists_every_parameter_with_its_default(declared) -> None:
+    text = CONTRACT.read_text()
+    section = text[text.index("## Node parameters"):text.index("## Error behaviour")]
+    rows = {}
+    for line in section.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        names = [c.strip("`") for c in cells if re.fullmatch(r"`[a-z_]+`", c)]
+        if names and len(cells) >= 3:
+            # "| `name` | type | default |" or "| `node` | `name` | type | default |"
+            name = names[-1] if len(names) > 1 and names[0] in declared else names[0]
+            at = cells.index(f"`{name}`")
+            rows.setdefault(name, []).append(cells[at + 2] if at + 2 < len(cells) else "")
+    problems = []
+    for node, table in declared.items():
+        for p, (_kind, default, _desc, _bounds) in table.items():
+            if p not in rows:
+                problems.append(f"{node}.{p}: not in docs/CONTRACT.md's parameter tables")
+                continue
+            if not any(_same(cell, default) for cell in rows[p]):
+                problems.append(f"{node}.{p}: default {default!r}, the contract says {rows[p]}")
+    assert not problems, "\n".join(problems)
