@@ -146,3 +146,17 @@ def test_the_contract_lists_every_parameter_with_its_default(declared) -> None:
             if not any(_same(cell, default) for cell in rows[p]):
                 problems.append(f"{node}.{p}: default {default!r}, the contract says {rows[p]}")
     assert not problems, "\n".join(problems)
+
+
+def test_detect_without_options_runs_the_pipeline_as_the_nodes_do() -> None:
+    """The CLI's defaults are the pipeline's (``DetectParams``), not copies that can drift."""
+    from damage_inspection.cli.detect_file import params_from_args
+    from damage_inspection.cli.main import build_parser
+    from damage_inspection.pipeline import DetectParams
+
+    args = build_parser().parse_args(["detect", "scan.mcap", "--report", "r.json"])
+    assert params_from_args(args) == DetectParams()
+    params = yaml.safe_load((LAUNCH / "params.yaml").read_text())
+    shipped = {k: v for section in params.values() for k, v in section["ros__parameters"].items()}
+    for name in _pipeline_names() & set(shipped):
+        assert shipped[name] == getattr(DetectParams(), name), name

@@ -70,8 +70,8 @@ def detect_input(
                      f"{', '.join(sorted(POINT_FILE_SUFFIXES))})")
 
 
-def detect_command(args: Any) -> int:
-    """Entry of the CLI's ``detect`` subcommand."""
+def params_from_args(args: Any) -> DetectParams:
+    """The pipeline parameters the ``detect`` options give (validated)."""
     params = DetectParams(
         slice_pitch=args.slice_pitch_mm * 1e-3,
         angle_bins=args.angle_bins,
@@ -85,6 +85,12 @@ def detect_command(args: Any) -> int:
     if args.evidence_alpha is not None:
         params = params.with_(evidence_alpha=args.evidence_alpha)
     params.validate()
+    return params
+
+
+def detect_command(args: Any) -> int:
+    """Entry of the CLI's ``detect`` subcommand."""
+    params = params_from_args(args)
     result = detect_input(args.input, params, units=args.units)
     report = result.report
     write_report_json(report, args.report)
