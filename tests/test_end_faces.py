@@ -59,3 +59,43 @@ def test_no_face_on_an_open_tube() -> None:
     mask, counts, (lo, hi) = end_face_mask(z, rho, 0.01, 1e-5)
     assert not mask.any() and counts == {"top_face": 0, "bottom_face": 0}
     assert (lo, hi) == (z.min(), z.max())
+
+
+def _part_on_a_ring_of_table(rng, ring_points: int, tilt_deg: float = 0.0) -> np.ndarray:
+    """Half the flank of a cylinder (R 20 mm, 15 mm tall) standing at the origin, a narrow ring
+    of table around its foot (R 20.5-26 mm; tilted by ``tilt_deg`` about x), 20 um noise."""
+    a = rng.uniform(0, np.pi, 60_000)
+    z = rng.uniform(0, 0.015, a.size)
+    flank = np.column_stack([0.02 * np.cos(a), 0.02 * np.sin(a), z])
+    r = rng.uniform(0.0205, 0.026, ring_points)
+    b = rng.uniform(0, np.pi, ring_points)
+    ring = np.column_stack([r * np.cos(b), r * np.sin(b), np.zeros(ring_points)])
+    t = np.radians(tilt_deg)
+    ring = ring @ np.array([[1, 0, 0], [0, np.cos(t), -np.sin(t)], [0, np.sin(t), np.cos(t)]]).T
+    pts = np.vstack([flank, ring])
+    return pts + rng.normal(0, 2e-5, pts.shape)
+
+
+def test_a_narrow_ring_of_table_is_found_from_the_axis_and_left_out() -> None:
+    from damage_inspection.pipeline import TABLE_FROM_AXIS, DetectParams, fit_stage, seat_stage
+
+    pts = _part_on_a_ring_of_table(np.random.default_rng(0), 600)
+    fit, (z, _ang, rho) = seat_stage(fit_stage(pts, DetectParams()), pts, DetectParams())
+    assert fit.radius == pytest.approx(0.02, abs=2e-5)
+    (said,) = [w for w in fit.warnings if w.startswith(TABLE_FROM_AXIS.split("(")[0])]
+    import re
+
+    assert 570 <= int(re.search(r"\((\d+) points", said).group(1)) <= 600
+    ring = np.arange(60_000, pts.shape[0])
+    assert np.isnan(z[ring]).mean() > 0.99  # the ring's points leave the slices
+    assert np.isfinite(z[:60_000]).mean() > 0.97  # the flank's stay (but for its foot)
+    assert abs(float(fit.origin[2])) < 1e-4  # the origin seated on the table
+
+
+@pytest.mark.parametrize(("ring_points", "tilt_deg"), [(0, 0.0), (40, 0.0), (600, 20.0)])
+def test_no_table_from_the_axis_without_one_normal_to_it(ring_points, tilt_deg) -> None:
+    from damage_inspection.pipeline import TABLE_FROM_AXIS, DetectParams, fit_stage, seat_stage
+
+    pts = _part_on_a_ring_of_table(np.random.default_rng(1), ring_points, tilt_deg)
+    fit, _ = seat_stage(fit_stage(pts, DetectParams()), pts, DetectParams())
+    assert fit and not any(w.startswith(TABLE_FROM_AXIS.split("(")[0]) for w in fit.warnings)

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from damage_inspection.clean.cleaning import (
+    NO_TABLE,
     CleanParams,
     CleanResult,
     PlaneFit,
@@ -37,7 +38,7 @@ from damage_inspection.detect.significance import (
 from damage_inspection.detect.slicing import DeviationMap, build_deviation_map
 from damage_inspection.detect.threshold_detector import threshold_detect
 from damage_inspection.detect.wavelets import slice_features
-from damage_inspection.geometry.end_faces import end_face_mask, seated_fit
+from damage_inspection.geometry.end_faces import end_face_mask, seated_fit, table_below
 from damage_inspection.geometry.fitting import (
     CylinderEstimate,
     CylinderFit,
@@ -211,10 +212,36 @@ def seat_stage(
     fit = finish_cylinder(estimate, points, return_mask=False, cylindrical=(z, ang, rho))
     if not fit:
         return fit, None
-    if table is not None:
+    if table is None and params.clean.find_table:
+        # The cleaner's search found none; with the axis known, look under the part.
+        table = table_below(points, z, ang, rho, fit,
+                            float((fit.origin - estimate.centre) @ estimate.axis))
+        if table is not None:
+            band = clipped_band(params.clean, table)
+            with np.errstate(invalid="ignore"):
+                z[table.height(points) < band] = np.nan  # its points, and all beyond it
+            fit = replace(fit, warnings=[*fit.warnings, TABLE_FROM_AXIS.format(
+                n=table.inlier_count, tilt=math.degrees(math.acos(min(1.0, abs(float(
+                    table.normal @ fit.axis))))), band=band * 1e3)])
+            fit = seated_fit(fit, table, band)
+    elif table is not None:
         fit = seated_fit(fit, table, table_band(params, table))
     z -= z.dtype.type((fit.origin - estimate.centre) @ estimate.axis)
     return fit, (z, ang, rho)
+
+
+#: The warning of a table found under the part once its axis was known (it replaces the
+#: cleaner's :data:`cleaning.NO_TABLE`; :func:`without_no_table`).
+TABLE_FROM_AXIS = ("table plane found under the part from its axis ({n} points, {tilt:.1f} deg "
+                   "from normal to it): its points and the band of {band:.2f} mm about it left "
+                   "out of the slices")
+
+
+def without_no_table(warnings: list[str]) -> list[str]:
+    """``warnings`` without the cleaner's "no table" when a table was found from the axis."""
+    if any(w.startswith(TABLE_FROM_AXIS.split("(")[0]) for w in warnings):
+        return [w for w in warnings if w != NO_TABLE]
+    return warnings
 
 
 def table_band(params: DetectParams, table: PlaneFit) -> float:
@@ -477,6 +504,7 @@ def detect_points(
                               source=source, timing_s=timing)
         return DetectResult(report=report, clean=cleaned, fit=fit)
     notes += fit.warnings
+    notes[:] = without_no_table(notes)
     part = part_estimate(fit)
     stage = slice_stage(cleaned.points, part, params, cylindrical, cleaned.point_pass)
     del cylindrical

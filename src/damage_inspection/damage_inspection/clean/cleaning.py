@@ -1860,6 +1860,9 @@ def _take_rows(points: np.ndarray, keep: np.ndarray, owned: bool) -> np.ndarray:
     return select_rows(points, keep, points if owned else None)
 
 
+#: The cleaner's warning when it found no table (the slicer may still find it from the part's
+#: axis: :func:`end_faces.table_below`, which then takes the warning back).
+NO_TABLE = "no table plane found: nothing clipped below the part"
 #: A table the scanner-sized threshold misses is looked for again at this many times the scan's
 #: surface noise (:func:`surface_thickness`) ...
 TABLE_NOISE_SIGMAS = 5.0
@@ -2003,7 +2006,7 @@ def clean_scan(
                         "line scanner's")
         result.table = plane
         if plane is None:
-            result.warnings.append("no table plane found: nothing clipped below the part")
+            result.warnings.append(NO_TABLE)
         else:
             band = clipped_band(params, plane)
             keep, counts = table_mask(pts, plane, band)

@@ -6,6 +6,10 @@ Two corrections between fitting and slicing (ROS-free):
   millimetre of the part, so the lowest surface point left lies above the part's real bottom.
   When the part stands on the found table (axis within a few degrees of its normal, the plane
   just below the lowest point), the part-frame origin is moved down the axis onto the plane.
+- :func:`table_below`: a table the cleaner's search missed (a narrow ring of it around a large
+  part holds a few percent of the points, fewer than its flank strips) is looked for once the
+  axis is known: points off the lateral surface at the part's bottom, in a plane normal to the
+  axis.
 - :func:`end_face_mask`: a scanner sees the top face (and the bottom, when the part is not on a
   table); its points are not lateral surface, and in the end slices they would read as a deep
   dent all round. Face points are found as the points lying in a plane normal to the axis at
@@ -172,3 +176,65 @@ def seated_fit(fit: CylinderFit, table: PlaneFit, band: float) -> CylinderFit:
     if not seated:
         return fit
     return replace(fit, origin=origin, length=length)
+
+
+#: :func:`table_below`: points this far (metres) of the bottom along the axis are candidates ...
+TABLE_SEARCH_HALF = 1e-3
+#: ... when at least this many lie off the lateral surface there ...
+TABLE_MIN_POINTS = 100
+#: ... around at least this arc of the axis, in a plane within this angle of normal to it.
+TABLE_MIN_ARC_RAD = math.radians(60.0)
+TABLE_MAX_TILT_RAD = math.radians(5.0)
+
+
+def table_below(points: np.ndarray, z: np.ndarray, ang: np.ndarray, rho: np.ndarray,
+                fit: CylinderFit, z_bottom: float) -> PlaneFit | None:
+    """The table under the part, found from its axis; None when there is none.
+
+    Candidates are the points within :data:`TABLE_SEARCH_HALF` of the part's bottom
+    (``z_bottom``, in the same axial coordinate as ``z``) and more than ``max(6 noise, 0.3
+    mm)`` outside the cylinder. A plane is fitted to them (least squares, then again on those
+    within 3 RMS of it); it is the table when at least :data:`TABLE_MIN_POINTS` points lie in it
+    around :data:`TABLE_MIN_ARC_RAD` of the axis, its normal within :data:`TABLE_MAX_TILT_RAD`
+    of the axis, its RMS no more than three times the fit's noise plus 20 um.
+
+    Parameters
+    ----------
+    points : (N, 3) metres, measurement frame
+    z, ang, rho : (N,) the points' cylindrical coordinates about the fitted axis
+    fit : CylinderFit
+    z_bottom : float, metres
+
+    Returns
+    -------
+    PlaneFit with its normal pointing to the part, or None.
+    """
+    gap = max(6.0 * fit.noise, 3e-4)
+    with np.errstate(invalid="ignore"):
+        near = (np.abs(z - z_bottom) < TABLE_SEARCH_HALF) & (rho > fit.radius + gap)
+    rows = np.flatnonzero(near)
+    if rows.size < TABLE_MIN_POINTS:
+        return None
+    p = np.asarray(points[rows], np.float64)
+    keep = np.ones(rows.size, bool)
+    for _ in range(2):
+        centre = p[keep].mean(axis=0)
+        normal = np.linalg.svd(p[keep] - centre, full_matrices=False)[2][-1]
+        dist = (p - centre) @ normal
+        rms = float(np.sqrt(np.mean(dist[keep] ** 2)))
+        keep = np.abs(dist) <= 3.0 * max(rms, 1e-9)
+    if np.count_nonzero(keep) < TABLE_MIN_POINTS:
+        return None
+    axis = np.asarray(fit.axis, np.float64)
+    if abs(float(normal @ axis)) < math.cos(TABLE_MAX_TILT_RAD):
+        return None
+    if rms > 3.0 * fit.noise + 2e-5:
+        return None
+    arc = np.sort(np.asarray(ang[rows][keep], np.float64) % (2 * math.pi))
+    if arc.size < 2 or 2 * math.pi - float(np.max(np.diff(np.append(arc, arc[0] + 2 * math.pi)))
+                                           ) < TABLE_MIN_ARC_RAD:
+        return None
+    if normal @ axis < 0:  # towards the part, which lies up the axis from its bottom
+        normal = -normal
+    return PlaneFit(normal=normal, offset=float(normal @ centre),
+                    inlier_count=int(np.count_nonzero(keep)), rms=rms)

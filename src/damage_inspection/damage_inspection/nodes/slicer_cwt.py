@@ -19,7 +19,7 @@ from rclpy.node import Node
 from damage_inspection.geometry.registration import PASS_FIELD
 from damage_inspection.io.messages import estimate_from_msg, header, part_to_msg, table_from_msg
 from damage_inspection.io.pointcloud import cloud_field, cloud_to_xyz
-from damage_inspection.pipeline import part_estimate, seat_stage, slice_stage
+from damage_inspection.pipeline import part_estimate, seat_stage, slice_stage, without_no_table
 from damage_inspection.ros.node_main import HistoryFilter, run_node, stage_failure
 from damage_inspection.ros.params import declare, declare_detect_params
 from damage_inspection.ros.qos import STAGE, TOPIC_CLEANED, TOPIC_PART, TOPIC_SLICES
@@ -97,7 +97,7 @@ class SlicerCwt(Node):
                 timing["fit"] = timing.get("fit", 0.0) + time.perf_counter() - t0
                 t0 = time.perf_counter()
                 if fit:
-                    warnings += fit.warnings
+                    warnings = without_no_table(warnings + fit.warnings)
                     stage = slice_stage(points, part, params, cylindrical, point_pass)
                     del cylindrical
                     warnings += stage.warnings
