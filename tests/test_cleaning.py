@@ -467,11 +467,13 @@ def test_clean_scan_lends_the_table_clipped_points_once(overwrite):
 
 def test_clean_scan_on_a_cloud_too_wide_for_the_duplicate_grid_warns_and_goes_on():
     # A plate 40 m across (millimetres written as metres): no micrometre grid spans it. The
-    # duplicate step is left out with a warning; the other steps run, nothing is raised.
+    # duplicate step is left out with a warning; the other steps run, nothing is raised. (The
+    # table search is off: at the plate's own noise it would find the plate a table and clip
+    # it all.)
     rng = np.random.default_rng(8)
     x, y = np.meshgrid(np.linspace(0, 40, 300), np.linspace(0, 30, 200))
     plate = np.column_stack([x.ravel(), y.ravel(), rng.normal(0, 0.01, x.size)])
-    result = clean_scan(plate, rng=8)
+    result = clean_scan(plate, CleanParams(find_table=False), rng=8)
     assert any(w.startswith("duplicates not removed: voxel size") for w in result.warnings)
     assert result.counts.get("duplicate", 0) == 0
     assert result.kept_count + result.dropped_count == plate.shape[0]
