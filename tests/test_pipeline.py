@@ -176,3 +176,15 @@ def test_detect_takes_the_evidence_options(tmp_path: Path) -> None:
         assert result.returncode == 0, result.stderr
         counts[name] = len(json.loads(out.read_text())["ranges"])
     assert counts["gated"] == 2 and counts["ungated"] >= counts["gated"]
+
+
+def test_the_report_states_the_pitch_of_its_map_not_of_the_callers_parameters() -> None:
+    from damage_inspection.core.report import PartEstimate
+    from damage_inspection.pipeline import SliceStage, build_report
+    from tests.synthetic_maps import map_from_residual
+
+    dmap = map_from_residual(np.zeros((40, 360)), 1e-5)  # 0.05 mm slices
+    stage = SliceStage(dmap, np.zeros((40, 1)))
+    report = build_report("s", PartEstimate(radius=0.01), DetectParams(slice_pitch=1e-4), stage)
+    assert report.slice_pitch == dmap.slice_pitch == 5e-5 and report.slice_count == 40
+    assert build_report("s", PartEstimate(), DetectParams(slice_pitch=1e-4)).slice_pitch == 1e-4

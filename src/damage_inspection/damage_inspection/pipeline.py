@@ -405,7 +405,8 @@ def build_report(
     return DamageReportData(
         scan_id=scan_id,
         part=part,
-        slice_pitch=params.slice_pitch,
+        # The map's own pitch: in the node suite the slicer's, whatever the publisher's says.
+        slice_pitch=stage.dmap.slice_pitch if stage is not None else params.slice_pitch,
         slice_count=stage.dmap.n_slices if stage is not None else 0,
         ranges=list(ranges or []),
         complete=complete,

@@ -1,0 +1,41 @@
+"""Range outlines for the markers: a range's angular span, a full turn included."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from damage_inspection.core.report import DamageRange, PartEstimate
+from damage_inspection.ros.marker_geometry import angular_span, range_label_point, range_outline
+
+PART = PartEstimate(shape="cylinder", radius=0.01, length=0.03, axis_origin=(0.0, 0.0, 0.0),
+                    axis_direction=(0.0, 0.0, 1.0))
+
+
+def _range(a0: float, a1: float) -> DamageRange:
+    return DamageRange(z_start=0.005, z_end=0.007, angle_start=a0, angle_end=a1)
+
+
+@pytest.mark.parametrize(("a0", "a1", "span"), [
+    (0.2, 0.5, 0.3), (6.0, 0.3, 0.3 + 2 * math.pi - 6.0), (0.0, 2 * math.pi, 2 * math.pi)])
+def test_the_span_of_a_range_wraps_and_a_full_turn_is_a_full_turn(a0, a1, span) -> None:
+    assert angular_span(_range(a0, a1)) == pytest.approx(span)
+
+
+def test_the_outline_of_a_full_turn_goes_all_round() -> None:
+    outline = range_outline(PART, _range(0.0, 2 * math.pi), samples=9)
+    lower = outline[:9]
+    angles = np.unwrap(np.arctan2(lower[:, 1], lower[:, 0]))
+    assert angles[-1] - angles[0] == pytest.approx(2 * math.pi)
+    np.testing.assert_allclose(np.hypot(lower[:, 0], lower[:, 1]), 0.01 + 2e-4)
+    assert np.allclose(lower[:, 2], 0.005) and np.allclose(outline[9:18, 2], 0.007)
+    np.testing.assert_allclose(outline[0], outline[-1])  # closed
+
+
+def test_the_label_sits_at_the_middle_of_a_wrapping_range() -> None:
+    p = range_label_point(PART, _range(6.0, 0.3))
+    mid = (6.0 + 0.5 * (0.3 + 2 * math.pi - 6.0)) % (2 * math.pi)
+    assert math.atan2(p[1], p[0]) % (2 * math.pi) == pytest.approx(mid)
+    assert p[2] == pytest.approx(0.006)
