@@ -27,6 +27,7 @@ from damage_inspection.io.bagio import (
     type_hash,
 )
 from damage_inspection.io.pointcloud import xyz_to_cloud
+from damage_inspection.ros.qos import DAMAGE_MARKERS
 
 T0 = 1_700_000_000_000_000_000
 
@@ -129,6 +130,7 @@ def test_mcap_records_are_what_rosbag2_writes(bag: tuple[Path, list[tuple]]) -> 
     by_topic = {c.topic: yaml.safe_load(c.metadata["offered_qos_profiles"])[0]
                 for c in summary.channels.values()}  # fmt: skip
     assert by_topic["/inspection/damage_markers"]["durability"] == "transient_local"
+    assert by_topic["/inspection/damage_markers"]["depth"] == DAMAGE_MARKERS.depth == 1
     assert by_topic["/aacmm/scan_lines"]["history"] == "keep_all"
     assert by_topic["/log"] == {**by_topic["/log"], "history": "keep_last", "depth": 10}
 

@@ -1,7 +1,9 @@
-# Internal: one whole cleaned scan (cleaner -> feature_fitter).
+# Internal: cleaned points of one scan (cleaner -> feature_fitter: an even stride, on
+# /inspection/fit_sample; cleaner -> slicer_cwt: the whole scan, on /inspection/cleaned_cloud).
 std_msgs/Header header
 string scan_id
-# The cleaned surface points, frame header.frame_id, fields x y z FLOAT32, metres.
+# The cleaned surface points, frame header.frame_id, fields x y z FLOAT32, metres; on
+# /inspection/cleaned_cloud also pass (UINT16, the pass of each point) when the lines had stamps.
 sensor_msgs/PointCloud2 cloud
 # Bookkeeping so later stages can tell whether the scan is whole.
 bool complete

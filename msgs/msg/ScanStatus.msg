@@ -1,5 +1,5 @@
-# Start and end markers of one scan on /aacmm/scan_lines.
-# A scan is the stream of lines between STARTED and COMPLETED with the same scan_id.
+# Start and end markers of one scan, on /aacmm/scan_status (the lines are on /aacmm/scan_lines).
+# A scan is the stream of lines between STARTED and COMPLETED (or ABORTED) with the same scan_id.
 # This layout is fixed: bags recorded elsewhere carry it, so it must not grow.
 uint8 STARTED=0
 uint8 COMPLETED=1

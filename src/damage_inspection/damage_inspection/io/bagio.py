@@ -241,7 +241,7 @@ DEFAULT_QOS: dict[str, TopicQos] = {
     "/aacmm/scan_lines": TopicQos(history="keep_all", depth=0),
     "/aacmm/scan_status": TopicQos(durability="transient_local"),
     "/inspection/damage_report": TopicQos(durability="transient_local", depth=10),
-    "/inspection/damage_markers": TopicQos(durability="transient_local"),
+    "/inspection/damage_markers": TopicQos(durability="transient_local", depth=1),
 }
 
 
