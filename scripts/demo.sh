@@ -7,4 +7,6 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 "$root/scripts/setup.sh"
 venv="${DAMAGE_INSPECTION_VENV:-$root/.venv}"
 cd "$root"
-exec "$venv/bin/damage-inspect" run "$@"
+# --isolated: the demo claims a free domain on this host, so it cannot meet other ROS software
+# (without it, `damage-inspect run` uses the caller's ROS_DOMAIN_ID and discovery settings).
+exec "$venv/bin/damage-inspect" run --isolated "$@"

@@ -335,3 +335,17 @@ def test_a_converted_point_file_without_a_cylinder_gives_a_report_saying_so(
     assert report.slice_count == 0 and list(report.ranges) == []
     assert any(w.startswith("no cylinder found") for w in report.warnings), \
         list(report.warnings)
+
+
+def test_run_reports_on_the_callers_domain_to_an_independent_subscriber(
+        start_process, ros_domain, tmp_path: Path) -> None:
+    """``damage-inspect run`` uses the caller's DDS settings: a subscriber of the caller's
+    domain (this test's, given to it as ROS_DOMAIN_ID) receives its report."""
+    proc = start_process([sys.executable, "-m", "damage_inspection.cli.main", "run",
+                          str(BAGS / "validation_part.mcap"), "--rate", "0",
+                          "--out", str(tmp_path / "out"), "--quiet"], "run")
+    reports = receive_reports(lambda rs: any(r.scan_id == "validation_part" for r in rs), 150.0)
+    assert [r for r in reports if r.scan_id == "validation_part"], "no report on this domain"
+    assert proc.wait(timeout=60) == 0
+    log = (tmp_path / "run.log").read_text()
+    assert f"ROS_DOMAIN_ID={ros_domain} (the caller's DDS settings)" in log

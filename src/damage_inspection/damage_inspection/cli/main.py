@@ -72,6 +72,9 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--timeout", type=float, default=180.0, help="give up after S seconds")
     p.add_argument("--detector", choices=("auto", "lstm", "threshold"), default=None)
     p.add_argument("--quiet", action="store_true", help="do not forward the nodes' logs")
+    p.add_argument("--isolated", action="store_true",
+                   help="claim a free ROS domain of its own, discovery on this host only "
+                        "(default: the caller's ROS_DOMAIN_ID and discovery settings)")
 
     def run(args: argparse.Namespace) -> int:
         from damage_inspection.ros.run_suite import run_command

@@ -48,11 +48,18 @@ def run_suite(
     bag: Path,
     rate: float,
     out_dir: Path,
-    timeout_s: float = 120.0,
+    timeout_s: float = 180.0,
     detector: str | None = None,
     quiet: bool = False,
+    isolated: bool = False,
 ) -> int:
-    """Run the suite on one bag; returns the exit status (0: report received)."""
+    """Run the suite on one bag; returns the exit status (0: report received).
+
+    The nodes and this process use the caller's DDS settings (``ROS_DOMAIN_ID``,
+    ``ROS_AUTOMATIC_DISCOVERY_RANGE``, ``ROS_LOCALHOST_ONLY`` as given), so that a planner on
+    the cell's domain receives the report. ``isolated``: a free domain of its own, discovery on
+    this host only, instead (tests, and a demo that must not meet other ROS software).
+    """
     bag = Path(bag)
     if not bag.exists():
         raise FileNotFoundError(f"{bag}: no such bag")
@@ -60,13 +67,21 @@ def run_suite(
 
     summary = bag_summary(bag)  # a bag that is not MCAP fails here, with one line
     name = bag.name.removesuffix(".mcap")
-    env = isolated_environment()
-    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+    if isolated:
+        env = isolated_environment()
+        os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID",
+                                               "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+        os.environ.pop("ROS_LOCALHOST_ONLY", None)
+    else:
+        env = dict(os.environ)
     ensure_ament_prefix()
     env["AMENT_PREFIX_PATH"] = os.environ.get("AMENT_PREFIX_PATH", "")
+    domain = env.get("ROS_DOMAIN_ID") or "0 (unset: the default)"
+    where = ("isolated, discovery on this host" if isolated else
+             "the caller's DDS settings")
     print(f"damage-inspect run: {bag} ({summary.message_count} messages, "
           f"{summary.duration_s:.2f} s recorded) at rate {rate:g} on ROS_DOMAIN_ID="
-          f"{env['ROS_DOMAIN_ID']}", flush=True)
+          f"{domain} ({where})", flush=True)
     overrides: dict[str, dict[str, Any]] = {
         "scan_replayer": {"bag_path": str(bag.resolve()), "rate": float(rate)},
     }
@@ -148,4 +163,4 @@ def _write_outputs(msg: Any, slices: Any, bag: Path, name: str, out_dir: Path) -
 def run_command(args: Any) -> int:
     """Entry of the CLI's ``run`` subcommand."""
     return run_suite(args.bag or DEFAULT_BAG, args.rate, args.out, args.timeout,
-                     args.detector, args.quiet)
+                     args.detector, args.quiet, isolated=args.isolated)
