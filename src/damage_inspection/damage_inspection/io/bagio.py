@@ -236,6 +236,33 @@ class TopicQos:
         )  # fmt: skip
 
 
+#: Messages up to this size are written without trailing alignment padding (the line clouds,
+#: larger, end on their last field).
+_TRIM_MAX_BYTES = 1 << 16
+
+
+def trim_trailing_padding(msg: Any, data: bytes) -> bytes:
+    """``data`` (``msg`` serialised) without the alignment padding Fast CDR leaves after a
+    message's last field (4 uninitialised bytes after an empty ``float64[]`` at the end).
+
+    Readers that check a message's length against its fields (``rosbags``) reject those bytes;
+    the shortest prefix that still deserialises to ``msg`` is what the message holds.
+    """
+    from rclpy.serialization import deserialize_message
+
+    best = data
+    # Whole 4-byte words only: a CDR stream is padded to 4 by every writer and reader.
+    for size in range((len(data) - 1) // 4 * 4, max(3, len(data) - 8), -4):
+        try:
+            same = deserialize_message(data[:size], type(msg)) == msg
+        except Exception:  # noqa: BLE001 - a cut into a field: that prefix is too short
+            break
+        if not same:
+            break
+        best = data[:size]
+    return best
+
+
 #: The QoS of the external contract's topics (docs/CONTRACT.md, Topics); others get TopicQos().
 DEFAULT_QOS: dict[str, TopicQos] = {
     "/aacmm/scan_lines": TopicQos(history="keep_all", depth=0),
@@ -358,8 +385,10 @@ class BagWriter:
         """Serialise ``msg`` (CDR) and append it with log time ``stamp_ns`` (ns since epoch)."""
         from rclpy.serialization import serialize_message
 
-        self.write_serialized(topic, type_name_of(msg), serialize_message(msg), stamp_ns,
-                              publish_ns)  # fmt: skip
+        data = serialize_message(msg)
+        if len(data) <= _TRIM_MAX_BYTES:
+            data = trim_trailing_padding(msg, data)
+        self.write_serialized(topic, type_name_of(msg), data, stamp_ns, publish_ns)
 
     def write_serialized(
         self,
