@@ -18,6 +18,7 @@ cleaner:
     completion_grace_s: 2.0    # after COMPLETED, wait this long since the last line for more
     quiet_timeout_s: 10.0      # close an open scan when the stream goes quiet
     history_window_s: 1.0
+    scan_lines_reliability: reliable   # best_effort: also a sensor-data driver
     find_table: true           # find and clip the table plane (never given by hand)
     table_threshold: 0.0002
     table_band: 0.0003

@@ -188,3 +188,82 @@ def test_a_scan_whose_cleaning_fails_still_reaches_the_fitter(monkeypatch) -> No
     assert cleaned.cloud.width * cleaned.cloud.height == 0 and cleaned.lines_received == 5
     assert any("cleaning failed on this scan (RuntimeError: cleaning exploded)" in w
                for w in cleaned.warnings), list(cleaned.warnings)
+
+
+def test_a_best_effort_scanner_driver_feeds_a_whole_scan(start_process) -> None:
+    """A driver publishing with the sensor-data profile (best effort) cannot match the default
+    reliable subscription; with ``scan_lines_reliability:=best_effort`` its scan arrives."""
+    import rclpy
+    from damage_inspection_msgs.msg import CleanedScan, ScanStatus
+    from rclpy.node import Node
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import PointCloud2
+
+    from damage_inspection.io.messages import header
+    from damage_inspection.io.pointcloud import xyz_to_cloud
+    from damage_inspection.ros.qos import (
+        SCAN_STATUS,
+        STAGE,
+        TOPIC_CLEANED,
+        TOPIC_SCAN_LINES,
+        TOPIC_SCAN_STATUS,
+    )
+
+    start_process([sys.executable, "-m", "damage_inspection.nodes.cleaner", "--ros-args",
+                   "-p", "scan_lines_reliability:=best_effort",
+                   "-p", f"completion_grace_s:={GRACE_S}"], "cleaner")
+    rclpy.init()
+    node = Node("test_best_effort_driver")
+    got: list[Any] = []
+    n = 60
+    try:
+        lines = node.create_publisher(PointCloud2, TOPIC_SCAN_LINES, qos_profile_sensor_data)
+        status = node.create_publisher(ScanStatus, TOPIC_SCAN_STATUS, SCAN_STATUS)
+        node.create_subscription(CleanedScan, TOPIC_CLEANED, got.append, STAGE)
+        deadline = time.monotonic() + 60
+        while not (lines.get_subscription_count() and status.get_subscription_count()
+                   and node.count_publishers(TOPIC_CLEANED)):
+            assert time.monotonic() < deadline, "the cleaner did not match the driver"
+            rclpy.spin_once(node, timeout_sec=0.05)
+        time.sleep(1.2)  # past the cleaner's start-up history window
+        status.publish(ScanStatus(header=header("aacmm_base", time.time_ns()),
+                                  scan_id="driver", state=ScanStatus.STARTED))
+        time.sleep(0.2)
+        for i in range(n):
+            lines.publish(xyz_to_cloud(_line(i), "aacmm_base", time.time_ns()))
+            time.sleep(0.005)
+        status.publish(ScanStatus(header=header("aacmm_base", time.time_ns()),
+                                  scan_id="driver", state=ScanStatus.COMPLETED, lines_sent=n,
+                                  points_sent=200 * n))
+        deadline = time.monotonic() + 4 * GRACE_S + 5
+        while not got and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.05)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    assert got, "no CleanedScan: the best-effort lines did not reach the cleaner"
+    assert (got[0].scan_id, got[0].lines_received, got[0].complete) == ("driver", n, True)
+
+
+def test_a_best_effort_driver_the_default_cannot_match_is_named_in_the_log(
+        start_process, tmp_path) -> None:
+    import rclpy
+    from rclpy.node import Node
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import PointCloud2
+
+    from damage_inspection.ros.qos import TOPIC_SCAN_LINES
+
+    start_process([sys.executable, "-m", "damage_inspection.nodes.cleaner"], "cleaner")
+    rclpy.init()
+    node = Node("test_incompatible_driver")
+    log = tmp_path / "cleaner.log"
+    try:
+        node.create_publisher(PointCloud2, TOPIC_SCAN_LINES, qos_profile_sensor_data)
+        deadline = time.monotonic() + 60
+        while "scan_lines_reliability:=best_effort" not in log.read_text():
+            assert time.monotonic() < deadline, log.read_text()
+            rclpy.spin_once(node, timeout_sec=0.1)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()

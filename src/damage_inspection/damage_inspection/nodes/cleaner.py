@@ -18,6 +18,7 @@ from collections import Counter
 from typing import Any
 
 import numpy as np
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 
 from damage_inspection.clean.cleaning import CleanResult
@@ -29,7 +30,7 @@ from damage_inspection.pipeline import clean_stage, table_band
 from damage_inspection.ros.node_main import run_node, stage_failure
 from damage_inspection.ros.params import declare, declare_detect_params
 from damage_inspection.ros.qos import (
-    SCAN_LINES,
+    SCAN_LINES_BY_RELIABILITY,
     SCAN_STATUS,
     STAGE,
     TOPIC_CLEANED,
@@ -68,6 +69,14 @@ class Cleaner(Node):
             "this soon after start-up are history from before this node, and ignored, unless "
             "the scan's lines follow within completion_grace_s, s",
             0.0, 60.0)
+        self.scan_lines_reliability = declare(
+            self, "scan_lines_reliability", "reliable", "QoS reliability of the scan-line "
+            "subscription: reliable (no line lost; reliable publishers only) or best_effort "
+            "(also a driver publishing with the sensor-data profile)")
+        if self.scan_lines_reliability not in SCAN_LINES_BY_RELIABILITY:
+            raise ValueError(f"scan_lines_reliability must be one of "
+                             f"{sorted(SCAN_LINES_BY_RELIABILITY)}, got "
+                             f"{self.scan_lines_reliability!r}")
         self.assembler = ScanAssembler(clean_lines=self.clean_lines)
         self._pending: list[tuple[np.ndarray, int]] = []  # lines not yet handed over
         self._started_at = time.monotonic()
@@ -79,11 +88,22 @@ class Cleaner(Node):
         self._frame_id = "aacmm_base"
         self._publisher = self.create_publisher(CleanedScan, TOPIC_CLEANED, STAGE)
         self._sample_publisher = self.create_publisher(CleanedScan, TOPIC_FIT_SAMPLE, STAGE)
-        self.create_subscription(PointCloud2, TOPIC_SCAN_LINES, self._on_line, SCAN_LINES)
+        self.create_subscription(
+            PointCloud2, TOPIC_SCAN_LINES, self._on_line,
+            SCAN_LINES_BY_RELIABILITY[self.scan_lines_reliability],
+            event_callbacks=SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible))
         self.create_subscription(ScanStatus, TOPIC_SCAN_STATUS, self._on_status, SCAN_STATUS)
         self.create_timer(0.1, self._on_timer)
 
     # -- events ---------------------------------------------------------------------------
+    def _on_incompatible(self, info: Any) -> None:
+        """A scan-line publisher that cannot connect: say why and what to set, once a kind."""
+        kind = getattr(info.last_policy_kind, "name", str(info.last_policy_kind))
+        hint = (" (a best-effort publisher, e.g. the sensor-data profile: set "
+                "scan_lines_reliability:=best_effort)" if "RELIABILITY" in kind else "")
+        self.get_logger().error(f"a publisher on {TOPIC_SCAN_LINES} offers a QoS this "
+                                f"subscription cannot match: {kind}{hint}")
+
     def _on_line(self, msg: Any) -> None:
         self._last_event = time.monotonic()
         declared = int(msg.width) * int(msg.height)

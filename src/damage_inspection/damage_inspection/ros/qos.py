@@ -17,6 +17,19 @@ SCAN_LINES = QoSProfile(
     durability=DurabilityPolicy.VOLATILE,
 )
 
+#: The same, best effort: what a scanner driver publishing with the sensor-data profile can
+#: connect to (a reliable subscription cannot match a best-effort publisher). Reliable
+#: publishers match it too, delivered best effort; lines lost on the way are counted against
+#: COMPLETED's announced count, as always.
+SCAN_LINES_BEST_EFFORT = QoSProfile(
+    history=HistoryPolicy.KEEP_ALL,
+    reliability=ReliabilityPolicy.BEST_EFFORT,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
+#: The cleaner's ``scan_lines_reliability`` parameter: its values and their profiles.
+SCAN_LINES_BY_RELIABILITY = {"reliable": SCAN_LINES, "best_effort": SCAN_LINES_BEST_EFFORT}
+
 #: /aacmm/scan_status: reliable, transient local, so a late cleaner still learns a scan started.
 SCAN_STATUS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
