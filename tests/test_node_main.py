@@ -40,3 +40,39 @@ def test_messages_from_before_the_process_started_are_history() -> None:
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
+
+
+def test_a_parameter_set_on_a_running_node_is_refused_with_the_reason() -> None:
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from damage_inspection.nodes.feature_fitter import FeatureFitter
+    from damage_inspection.ros.node_main import reject_runtime_updates
+
+    rclpy.init()
+    node = FeatureFitter()
+    try:
+        reject_runtime_updates(node)
+        (result,) = node.set_parameters([Parameter("seed", value=7)])
+        assert not result.successful and "read at start-up only" in result.reason
+        assert node.get_parameter("seed").value == 0  # unchanged, as the node uses it
+        (result,) = node.set_parameters([Parameter("use_sim_time", value=False)])
+        assert result.successful
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def test_an_integer_for_a_double_parameter_is_that_number() -> None:
+    import rclpy
+
+    from damage_inspection.nodes.scan_replayer import ScanReplayer
+
+    rclpy.init(args=["--ros-args", "-p", "rate:=2", "-p", "wait_timeout_s:=5"])
+    node = ScanReplayer()
+    try:
+        assert node.get_parameter("rate").value == 2.0
+        assert isinstance(node.get_parameter("wait_timeout_s").value, float)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()

@@ -160,3 +160,27 @@ def test_detect_without_options_runs_the_pipeline_as_the_nodes_do() -> None:
     shipped = {k: v for section in params.values() for k, v in section["ros__parameters"].items()}
     for name in _pipeline_names() & set(shipped):
         assert shipped[name] == getattr(DetectParams(), name), name
+
+
+@pytest.mark.parametrize("end", [0, 1], ids=["lower bounds", "upper bounds"])
+def test_every_node_starts_with_its_numbers_at_their_bounds(declared, end) -> None:
+    """Each node is built with every ranged parameter at one end of its range (integers for
+    doubles where the bound is whole, as a YAML file or ``-p rate:=2`` gives them)."""
+    import rclpy
+
+    for name, table in declared.items():
+        args = ["--ros-args"]
+        for p, (_kind, _default, _desc, bounds) in table.items():
+            if bounds is not None:
+                value = bounds[end]
+                args += ["-p", f"{p}:={int(value) if float(value).is_integer() else value}"]
+        rclpy.init(args=args)
+        try:
+            module = importlib.import_module(f"damage_inspection.nodes.{name}")
+            node = getattr(module, CLASSES[name])()
+            for p, (_kind, _default, _desc, bounds) in table.items():
+                if bounds is not None:
+                    assert node.get_parameter(p).value == pytest.approx(bounds[end]), (name, p)
+            node.destroy_node()
+        finally:
+            rclpy.try_shutdown()

@@ -21,6 +21,7 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> None
     node = None
     try:
         node = factory()
+        reject_runtime_updates(node)
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -28,6 +29,28 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> None
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+
+
+#: Parameters a running node may take: rclpy's own.
+RUNTIME_PARAMETERS = frozenset({"use_sim_time"})
+
+
+def reject_runtime_updates(node: Node) -> None:
+    """Refuse, with the reason, a parameter set on the running node: the suite's nodes read
+    their parameters once, at start-up (a new value would otherwise be stored and silently
+    not used)."""
+    from rcl_interfaces.msg import SetParametersResult
+
+    def on_set(params: list) -> SetParametersResult:
+        names = [p.name for p in params if p.name not in RUNTIME_PARAMETERS]
+        if not names:
+            return SetParametersResult(successful=True)
+        return SetParametersResult(
+            successful=False,
+            reason=f"{', '.join(names)}: read at start-up only; restart {node.get_name()} "
+                   "(or the suite) with the new value")
+
+    node.add_on_set_parameters_callback(on_set)
 
 
 _IMPORTED_NS = time.time_ns()

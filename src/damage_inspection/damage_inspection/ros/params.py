@@ -44,7 +44,21 @@ def declare(
             descriptor.floating_point_range = [
                 FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)
             ]
+    if isinstance(default, float):
+        _float_override(node, name)
     return node.declare_parameter(name, default, descriptor).value
+
+
+def _float_override(node: Node, name: str) -> None:
+    """An integer given for a double parameter (``rate:=2``, ``quiet_timeout_s: 10`` in a YAML
+    file) is that number, not a type error that stops the node: the override is made a double
+    before the parameter is declared."""
+    from rclpy.parameter import Parameter
+
+    overrides = getattr(node, "_parameter_overrides", None)
+    given = overrides.get(name) if isinstance(overrides, dict) else None
+    if given is not None and given.type_ == Parameter.Type.INTEGER:
+        overrides[name] = Parameter(name, Parameter.Type.DOUBLE, float(given.value))
 
 
 def declare_clean_params(node: Node) -> Any:
