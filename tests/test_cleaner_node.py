@@ -236,13 +236,15 @@ def test_a_best_effort_scanner_driver_feeds_a_whole_scan(start_process) -> None:
                                   scan_id="driver", state=ScanStatus.COMPLETED, lines_sent=n,
                                   points_sent=200 * n))
         deadline = time.monotonic() + 4 * GRACE_S + 5
-        while not got and time.monotonic() < deadline:
+        # (Transient-local history of other tests' cleaners may arrive too: only ours counts.)
+        while not any(m.scan_id == "driver" for m in got) and time.monotonic() < deadline:
             rclpy.spin_once(node, timeout_sec=0.05)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
-    assert got, "no CleanedScan: the best-effort lines did not reach the cleaner"
-    assert (got[0].scan_id, got[0].lines_received, got[0].complete) == ("driver", n, True)
+    mine = [m for m in got if m.scan_id == "driver"]
+    assert mine, "no CleanedScan: the best-effort lines did not reach the cleaner"
+    assert (mine[0].lines_received, mine[0].complete) == (n, True)
 
 
 def test_a_best_effort_driver_the_default_cannot_match_is_named_in_the_log(

@@ -71,3 +71,17 @@ def test_a_shuffled_point_file_says_it_could_not_be_cleaned_line_by_line(raw_poi
     path = write_point_file(tmp_path / "shuffled.pcd", shuffled, units="mm")
     warnings = detect_input(path, DetectParams(detector="threshold")).report.warnings
     assert any("not in scan order" in w for w in warnings), warnings
+
+
+def test_a_pcd_in_metres_gives_the_ranges_of_its_bag_without_being_told(bag_ranges,
+                                                                        raw_points,
+                                                                        tmp_path) -> None:
+    """PCD's convention is metres; the default ``--units auto`` reads it so (and says so)."""
+    path = write_point_file(tmp_path / "metres.pcd", raw_points, units="m")
+    report = detect_input(path, DetectParams()).report
+    ranges = sorted(report.ranges, key=lambda r: r.z_start)
+    assert len(ranges) == len(bag_ranges)
+    for got, want in zip(ranges, bag_ranges, strict=True):
+        assert abs(got.z_start - want.z_start) <= SLICE + 1e-9
+        assert abs(got.max_depth - want.max_depth) <= 5e-6
+    assert any(w.startswith("units: read as metres") for w in report.warnings)

@@ -383,3 +383,41 @@ def test_cut_into_lines_says_whether_the_file_runs_along_lines() -> None:
     assert cut_into_lines(pts).scan_order
     assert not cut_into_lines(rng.permutation(pts)).scan_order
     assert not cut_into_lines(np.zeros((0, 3))).scan_order
+
+
+# ---------------------------------------------------------------------------------- units
+
+
+@pytest.mark.parametrize("suffix", [".pcd", ".ply", ".xyz"])
+@pytest.mark.parametrize("units", ["m", "mm"])
+def test_auto_units_read_a_part_in_either_unit_as_the_same_points(tmp_path, suffix,
+                                                                  units) -> None:
+    """A part 40 mm across written in metres or in millimetres reads as the same points."""
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-0.02, 0.02, (2000, 3))  # metres
+    path = write_point_file(tmp_path / f"part{suffix}", pts, units=units)
+    data = read_point_file(path, units="auto")
+    assert data.units == units
+    np.testing.assert_allclose(data.points, pts, atol=2e-7)
+    (said,) = [w for w in data.warnings if w.startswith("units:")]
+    assert ("metres" if units == "m" else "millimetres") in said
+
+
+def test_auto_units_take_the_formats_convention_when_both_sizes_are_plausible(
+        tmp_path) -> None:
+    # Points 3 apart: a 3 mm part or a 3 m scene. PCD is metres by convention, text mm.
+    pts = np.random.default_rng(1).uniform(0, 3, (500, 3)) / np.sqrt(3)
+    pcd = write_point_file(tmp_path / "a.pcd", pts, units="m")
+    xyz = write_point_file(tmp_path / "a.xyz", pts * 1e-3, units="mm")
+    assert read_point_file(pcd, units="auto").units == "m"
+    assert read_point_file(xyz, units="auto").units == "mm"
+    assert "convention" in read_point_file(pcd, units="auto").warnings[-1]
+
+
+def test_a_given_unit_that_makes_the_part_implausible_is_warned_about(tmp_path) -> None:
+    pts = np.random.default_rng(2).uniform(-0.02, 0.02, (500, 3))
+    path = write_point_file(tmp_path / "metres.pcd", pts, units="m")
+    data = read_point_file(path, units="mm")  # 40 um across: no part
+    (said,) = [w for w in data.warnings if w.startswith("units:")]
+    assert "not the size of a scanned part" in said and "auto would read them as metres" in said
+    assert not [w for w in read_point_file(path, units="m").warnings if w.startswith("units:")]

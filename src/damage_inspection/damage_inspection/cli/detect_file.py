@@ -28,9 +28,10 @@ def _hand_over(holder: Any) -> Any:
 
 
 def detect_input(
-    path: str | Path, params: DetectParams | None = None, units: str = "mm"
+    path: str | Path, params: DetectParams | None = None, units: str = "auto"
 ) -> DetectResult:
-    """Read a bag or a point file and run the pipeline on it."""
+    """Read a bag or a point file (``units``: see :func:`pointfiles.read_point_file`) and run
+    the pipeline on it."""
     path = Path(path)
     params = params or DetectParams()
     t0 = time.perf_counter()

@@ -91,8 +91,10 @@ def _add_detect(sub: argparse._SubParsersAction) -> None:
     p.add_argument("input", type=Path, help=".mcap bag or .xyz .txt .csv .asc .pcd .ply file")
     p.add_argument("--report", type=Path, required=True, help="REPORT.json to write")
     p.add_argument("--plot", type=Path, default=None, help="deviation-map picture (.png)")
-    p.add_argument("--units", choices=("mm", "m", "um", "in"), default="mm",
-                   help="unit of a point file (bags are metres)")
+    p.add_argument("--units", choices=("auto", "mm", "m", "um", "in"), default="auto",
+                   help="unit of a point file (bags are metres); auto: mm or m, whichever makes "
+                        "the points the size of a scanned part (PCD and PLY: m when both do), "
+                        "said in the report")
     p.add_argument("--slice-pitch-mm", type=float, default=0.05, help="slice thickness, mm")
     p.add_argument("--angle-bins", type=int, default=0, help="samples per slice (0: auto)")
     p.add_argument("--no-pass-registration", dest="register_passes", action="store_false",

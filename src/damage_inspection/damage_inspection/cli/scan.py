@@ -403,7 +403,8 @@ def add_convert(sub: argparse._SubParsersAction) -> None:
                                    "per line at 100 lines/s, COMPLETED.")
     p.add_argument("input", type=Path, help="point file")
     p.add_argument("--out", type=Path, required=True, help="bag to write (.mcap or a folder)")
-    p.add_argument("--units", choices=("mm", "m", "um", "in"), default="mm",
-                   help="unit of the file's coordinates (default mm)")
+    p.add_argument("--units", choices=("auto", "mm", "m", "um", "in"), default="auto",
+                   help="unit of the file's coordinates (auto: mm or m, whichever makes the "
+                        "points the size of a scanned part; PCD and PLY: m when both do)")
     p.add_argument("--scan-id", help="scan id (default: the bag's name)")
     p.set_defaults(handler=run_convert)

@@ -78,9 +78,67 @@ class PointFileData:
     warnings: list[str] = field(default_factory=list)
     fields: dict[str, np.ndarray] = field(default_factory=dict)
     source_format: str = ""
+    #: The unit the coordinates were read in (the one given, or the one ``"auto"`` chose).
+    units: str = "mm"
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
+
+
+#: The size a scan can have (robust diagonal of its points, metres): a part of a few millimetres
+#: to a robot cell's scene of a few metres. A unit that puts the points outside is not theirs.
+PLAUSIBLE_EXTENT_M = (2e-3, 5.0)
+#: What ``units="auto"`` takes when both millimetres and metres give a plausible size: PCD and
+#: PLY files are metres by their convention (PCL, ROS), text exports of metrology software mm.
+AUTO_DEFAULT_UNITS = {".pcd": "m", ".ply": "m"}
+#: Fewer points than this (or all at one place) say nothing about a unit.
+_PLAUSIBLE_MIN_POINTS = 10
+_UNIT_WORDS = {"mm": "millimetres", "m": "metres", "um": "micrometres", "in": "inches"}
+
+
+def robust_extent(points: np.ndarray) -> float:
+    """Diagonal of the 1st-99th percentile box of ``points`` (their own unit); a few stray
+    points do not make a part look like a room."""
+    pts = np.asarray(points)
+    if pts.shape[0] > 200_000:
+        pts = pts[:: pts.shape[0] // 100_000]
+    if pts.shape[0] == 0:
+        return 0.0
+    lo, hi = np.percentile(pts, [1.0, 99.0], axis=0)
+    return float(np.linalg.norm(hi - lo))
+
+
+def choose_units(extent: float, suffix: str) -> tuple[str, str | None]:
+    """The unit of a file whose points span ``extent`` of its own numbers, and a warning.
+
+    Millimetres or metres, whichever gives a plausible size (:data:`PLAUSIBLE_EXTENT_M`); when
+    both do (a part a few mm across, or a scene a few m across), the format's convention
+    (:data:`AUTO_DEFAULT_UNITS`, else mm). The warning says what was chosen and why.
+    """
+    lo, hi = PLAUSIBLE_EXTENT_M
+    fits = [u for u in ("mm", "m") if lo <= extent * UNIT_SCALE[u] <= hi]
+    default = AUTO_DEFAULT_UNITS.get(suffix, "mm")
+    chosen = fits[0] if len(fits) == 1 else default
+    size = extent * UNIT_SCALE[chosen]
+    if len(fits) == 1:
+        other = "m" if chosen == "mm" else "mm"
+        why = (f"its points span {extent:.4g} in the file's numbers: {_size(size)}; in "
+               f"{_UNIT_WORDS[other]} they would span {_size(extent * UNIT_SCALE[other])}")
+    elif fits:
+        why = (f"its points span {extent:.4g}, a plausible size in mm and in m: the "
+               f"{suffix} convention")
+    else:
+        why = (f"its points span {extent:.4g}, not the size of a scanned part in mm or in m: "
+               f"the {suffix} convention, but check the unit")
+    return chosen, (f"units: read as {_UNIT_WORDS[chosen]} ({why}); --units sets them")
+
+
+def _size(metres: float) -> str:
+    if metres >= 1.0:
+        return f"{metres:.3g} m"
+    if metres >= 1e-3:
+        return f"{metres * 1e3:.3g} mm"
+    return f"{metres * 1e6:.3g} um"
 
 
 def _unit_scale(units: str) -> float:
@@ -523,8 +581,10 @@ def read_point_file(path: str | os.PathLike[str], units: str = "mm") -> PointFil
         tab, comma or semicolon; extra columns ignored; lines that are not numbers skipped and
         counted), ``.pcd`` (ascii, binary, binary_compressed; any fields, organised or not) or
         ``.ply`` (ascii, binary little/big endian; the vertex element's x y z).
-    units : {"mm", "m", "um", "in"}
-        The unit the file's coordinates are in.
+    units : {"auto", "mm", "m", "um", "in"}
+        The unit the file's coordinates are in. ``"auto"``: millimetres or metres, whichever
+        makes the points the size of a scanned part (:func:`choose_units`), said in the
+        warnings. A given unit that makes them implausibly small or large is warned about too.
 
     Returns
     -------
@@ -538,7 +598,7 @@ def read_point_file(path: str | os.PathLike[str], units: str = "mm") -> PointFil
         Unknown extension, missing/unreadable file, bad header, truncated binary data, or no
         finite point at all; the one-line message names the file and the problem.
     """
-    scale = _unit_scale(units)
+    scale = 1.0 if units == "auto" else _unit_scale(units)
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in SUFFIXES:
@@ -569,9 +629,21 @@ def read_point_file(path: str | os.PathLike[str], units: str = "mm") -> PointFil
         raise PointFileError(f"{path}: no points (skipped {skipped} line(s), {nonfinite} "
                              f"non-finite)")  # fmt: skip
     xyz = np.ascontiguousarray(xyz, dtype=np.float64)
+    extent = robust_extent(xyz)
+    if units == "auto":
+        units, said = choose_units(extent, suffix)
+        warnings.append(said)
+        scale = UNIT_SCALE[units]
+    elif xyz.shape[0] >= _PLAUSIBLE_MIN_POINTS and extent > 0:
+        lo, hi = PLAUSIBLE_EXTENT_M
+        if not lo <= extent * scale <= hi:
+            warnings.append(
+                f"units: in {_UNIT_WORDS[units]} the points of {path.name} span "
+                f"{_size(extent * scale)}, not the size of a scanned part: check --units "
+                f"(auto would read them as {_UNIT_WORDS[choose_units(extent, suffix)[0]]})")
     if scale != 1.0:
         xyz *= scale  # in place: xyz is ours (parsed or stacked), one pass less over 10 M rows
-    return PointFileData(xyz, skipped, nonfinite, warnings, fields, kind)
+    return PointFileData(xyz, skipped, nonfinite, warnings, fields, kind, units)
 
 
 def _format_text(values: np.ndarray, sep: str) -> bytes:
@@ -618,7 +690,7 @@ def write_point_file(
     Path
         The written path.
     """
-    scale = _unit_scale(units)
+    scale = 1.0 if units == "auto" else _unit_scale(units)
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in SUFFIXES:
