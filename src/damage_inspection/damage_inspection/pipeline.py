@@ -13,7 +13,8 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -228,6 +229,45 @@ def seat_stage(
         fit = seated_fit(fit, table, table_band(params, table))
     z -= z.dtype.type((fit.origin - estimate.centre) @ estimate.axis)
     return fit, (z, ang, rho)
+
+
+#: Version of the REPORT.json layout (docs/report.schema.json); raised when a key changes.
+REPORT_SCHEMA_VERSION = 1
+#: The units of REPORT.json's keys (their names say them too).
+REPORT_UNITS = {"length": "mm", "depth": "mm", "area": "mm2", "volume": "mm3", "angle": "deg",
+                "time": "s"}
+
+
+def report_provenance(params: DetectParams | None, detector: str,
+                      model_path: str = "") -> dict[str, Any]:
+    """What a REPORT.json says of how it was made: the layout's version, the tool's version,
+    the model file and its SHA-256 (when the LSTM labelled the slices), the time it was
+    written (UTC), the units, and the pipeline parameters used when known (SI, as
+    ``DetectParams`` holds them)."""
+    import datetime
+    import hashlib
+    import json
+
+    from damage_inspection import __version__
+
+    out: dict[str, Any] = {
+        "schema_version": REPORT_SCHEMA_VERSION,
+        "tool": {"name": "damage_inspection", "version": __version__},
+        "created_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "units": dict(REPORT_UNITS),
+    }
+    if detector == "lstm":
+        from damage_inspection.detect.classifier import DEFAULT_MODEL
+
+        path = Path(model_path or (params.model_path if params else "") or DEFAULT_MODEL)
+        try:
+            out["model"] = {"path": path.name,
+                            "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
+        except OSError:
+            pass
+    if params is not None:
+        out["parameters_si"] = json.loads(json.dumps(asdict(params), default=str))
+    return out
 
 
 #: The warning of a table found under the part once its axis was known (it replaces the

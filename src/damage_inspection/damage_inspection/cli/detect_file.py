@@ -15,7 +15,12 @@ from typing import Any
 from damage_inspection.clean.scan_assembly import ScanAssembler
 from damage_inspection.core.report import format_report, read_report_json, write_report_json
 from damage_inspection.io.pointfiles import cut_into_lines, read_point_file
-from damage_inspection.pipeline import DetectParams, DetectResult, detect_points
+from damage_inspection.pipeline import (
+    DetectParams,
+    DetectResult,
+    detect_points,
+    report_provenance,
+)
 
 POINT_FILE_SUFFIXES = {".xyz", ".txt", ".csv", ".asc", ".pcd", ".ply"}
 
@@ -94,6 +99,7 @@ def detect_command(args: Any) -> int:
     params = params_from_args(args)
     result = detect_input(args.input, params, units=args.units)
     report = result.report
+    report.extra.update(report_provenance(params, report.detector))
     write_report_json(report, args.report)
     truth = None
     truth_file = Path(args.input).with_name(Path(args.input).name.removesuffix(".mcap")

@@ -162,6 +162,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="damage-inspect",
         description="Surface damage detection on laser-scanned cylinders (ROS 2 Jazzy suite).",
     )
+    from damage_inspection import __version__
+
+    parser.add_argument("--version", action="version", version=f"damage-inspect {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     for register in REGISTRARS:
         register(sub)

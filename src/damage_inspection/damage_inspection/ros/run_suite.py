@@ -138,9 +138,12 @@ def run_suite(
 
 def _write_outputs(msg: Any, slices: Any, bag: Path, name: str, out_dir: Path) -> int:
     from damage_inspection.io.messages import report_from_msg
+    from damage_inspection.pipeline import report_provenance
 
     report = report_from_msg(msg)
     report.source = report.source or str(bag)
+    # The nodes' parameters are the parameter file's: not known here, so not stated.
+    report.extra.update(report_provenance(None, report.detector))
     truth_file = truth_path(bag)
     truth = read_report_json(truth_file) if truth_file.is_file() else None
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,75 @@
+"""Every REPORT.json the tool writes, and every bundled truth file, validates against
+docs/report.schema.json; a report says how it was made (layout and tool version, model hash,
+time, units, parameters)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+SCHEMA = json.loads((ROOT / "docs" / "report.schema.json").read_text())
+
+
+def _validate(document: dict) -> None:
+    import jsonschema
+
+    jsonschema.validate(document, SCHEMA, format_checker=jsonschema.FormatChecker())
+
+
+def test_the_schema_is_a_valid_schema() -> None:
+    import jsonschema
+
+    jsonschema.Draft202012Validator.check_schema(SCHEMA)
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in (ROOT / "bags").glob("*.truth.json")))
+def test_every_truth_file_validates(name) -> None:
+    _validate(json.loads((ROOT / "bags" / name).read_text()))
+
+
+def test_a_report_from_detect_validates_and_says_how_it_was_made(tmp_path) -> None:
+    import hashlib
+
+    from damage_inspection import __version__
+    from damage_inspection.detect.classifier import DEFAULT_MODEL
+
+    out = tmp_path / "r.json"
+    res = subprocess.run([sys.executable, "-m", "damage_inspection.cli.main", "detect",
+                          str(ROOT / "bags" / "validation_part.mcap"), "--report", str(out)],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    report = json.loads(out.read_text())
+    _validate(report)
+    assert report["schema_version"] == 1 and report["tool"]["version"] == __version__
+    assert report["model"]["sha256"] == hashlib.sha256(DEFAULT_MODEL.read_bytes()).hexdigest()
+    assert report["units"]["length"] == "mm" and report["parameters_si"]["slice_pitch"] == 5e-5
+    # A report without a part (a file with no cylinder) validates too.
+    flat = tmp_path / "flat.xyz"
+    flat.write_text("".join(f"{x} {y} 0\n" for x in range(30) for y in range(30)))
+    res = subprocess.run([sys.executable, "-m", "damage_inspection.cli.main", "detect",
+                          str(flat), "--report", str(tmp_path / "f.json")],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    _validate(json.loads((tmp_path / "f.json").read_text()))
+
+
+def test_a_report_that_breaks_the_layout_does_not_validate() -> None:
+    import jsonschema
+
+    bad = json.loads((ROOT / "bags" / "validation_part.truth.json").read_text())
+    bad["ranges"][0]["kind"] = "crack"
+    with pytest.raises(jsonschema.ValidationError):
+        _validate(bad)
+
+
+def test_the_cli_says_its_version() -> None:
+    from damage_inspection import __version__
+
+    res = subprocess.run([sys.executable, "-m", "damage_inspection.cli.main", "--version"],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and res.stdout.strip() == f"damage-inspect {__version__}"
