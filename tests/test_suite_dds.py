@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import signal
 import subprocess
 import sys
@@ -349,3 +350,22 @@ def test_run_reports_on_the_callers_domain_to_an_independent_subscriber(
     assert proc.wait(timeout=60) == 0
     log = (tmp_path / "run.log").read_text()
     assert f"ROS_DOMAIN_ID={ros_domain} (the caller's DDS settings)" in log
+
+
+def test_ctrl_c_on_run_ends_it_cleanly(start_process, tmp_path: Path) -> None:
+    """SIGINT mid-replay: exit status 130, no traceback from any node, no node left running."""
+    import os
+
+    proc = start_process([sys.executable, "-m", "damage_inspection.cli.main", "run",
+                          str(BAGS / "validation_part.mcap"), "--isolated",
+                          "--out", str(tmp_path / "out")], "run")
+    log = tmp_path / "run.log"
+    wait_for(lambda: "scan 'validation_part' started" in log.read_text(), 120,
+             "the replay to start")
+    children = [int(p) for p in re.findall(r"started \w+ \(pid (\d+)\)", log.read_text())]
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=60) == 130
+    assert "Traceback" not in log.read_text(), log.read_text()[-3000:]
+    for pid in children:
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)

@@ -107,6 +107,11 @@ class ScanReplayer(Node):
             self.get_logger().info("replay finished")
         except BagError as exc:
             self.get_logger().error(f"cannot replay: {exc}")
+        except Exception:  # noqa: BLE001 - below: only a shutdown is let pass quietly
+            # Ctrl-C or a stop while a message was on its way: the context is gone, and the
+            # replay ends with it (a traceback would only say so in forty lines).
+            if self.context.ok() and not self._stop.is_set():
+                raise
 
     def _status(self, scan_id: str, state: int, lines: int, points: int) -> None:
         from damage_inspection_msgs.msg import ScanStatus
