@@ -269,3 +269,13 @@ def test_a_best_effort_driver_the_default_cannot_match_is_named_in_the_log(
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
+
+
+def test_two_suites_on_one_domain_are_warned_about(start_process, tmp_path) -> None:
+    for name in ("cleaner_a", "cleaner_b"):
+        start_process([sys.executable, "-m", "damage_inspection.nodes.cleaner"], name)
+    logs = [tmp_path / "cleaner_a.log", tmp_path / "cleaner_b.log"]
+    deadline = time.monotonic() + 30
+    while not any("two suites share it" in p.read_text() for p in logs):
+        assert time.monotonic() < deadline, [p.read_text() for p in logs]
+        time.sleep(0.2)

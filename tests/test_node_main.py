@@ -76,3 +76,22 @@ def test_an_integer_for_a_double_parameter_is_that_number() -> None:
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
+
+
+def test_two_nodes_of_one_name_on_a_domain_are_told_apart() -> None:
+    import rclpy
+    from rclpy.node import Node
+
+    from damage_inspection.ros.node_main import namesakes
+
+    rclpy.init()
+    a, b, c = Node("twin"), Node("twin"), Node("single")
+    try:
+        deadline = time.monotonic() + 10
+        while namesakes(a) < 1 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert namesakes(a) == 1 and namesakes(c) == 0
+    finally:
+        for n in (a, b, c):
+            n.destroy_node()
+        rclpy.try_shutdown()

@@ -22,6 +22,7 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> None
     try:
         node = factory()
         reject_runtime_updates(node)
+        warn_on_namesakes(node)
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -51,6 +52,40 @@ def reject_runtime_updates(node: Node) -> None:
                    "(or the suite) with the new value")
 
     node.add_on_set_parameters_callback(on_set)
+
+
+#: Seconds after start-up a node looks for another node of its name (discovery takes a moment).
+NAMESAKE_CHECK_S = (2.0, 10.0)
+
+
+def namesakes(node: Node) -> int:
+    """How many other nodes of this node's name and namespace the graph holds."""
+    me = (node.get_name(), node.get_namespace())
+    return sum(1 for entry in node.get_node_names_and_namespaces() if tuple(entry) == me) - 1
+
+
+def warn_on_namesakes(node: Node) -> None:
+    """Warn (twice at most, a few seconds after start-up) when another node of this name runs
+    on the same domain and namespace: two suites sharing it would answer each other's scans
+    and publish every report twice."""
+    pending = list(NAMESAKE_CHECK_S)
+    started = time.monotonic()
+
+    def check() -> None:
+        if not pending or time.monotonic() - started < pending[0]:
+            return
+        pending.pop(0)
+        others = namesakes(node)
+        if others > 0:
+            node.get_logger().warning(
+                f"{others} other node(s) named {node.get_fully_qualified_name()} on this "
+                "ROS domain: two suites share it and will answer each other's scans; give "
+                "each its own ROS_DOMAIN_ID (or `damage-inspect run --isolated`)")
+            pending.clear()
+        if not pending:
+            timer.cancel()
+
+    timer = node.create_timer(0.5, check)
 
 
 _IMPORTED_NS = time.time_ns()
