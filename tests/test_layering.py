@@ -35,7 +35,9 @@ def _layer_of(module: str) -> str | None:
     parts = module.split(".")
     if parts[0] != "damage_inspection" or len(parts) < 2:
         return None
-    return parts[1]
+    # The package's own attributes (``__version__``) belong to no layer; modules outside the
+    # layers are caught by test_every_module_belongs_to_a_layer.
+    return parts[1] if parts[1] in LAYERS else None
 
 
 def _imports(path: Path, root: Path = PACKAGE) -> list[tuple[int, str]]:
