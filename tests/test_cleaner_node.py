@@ -24,7 +24,8 @@ def _line(i: int) -> np.ndarray:
 
 def _run_scan(start_process, scan_id: str, n_lines: int, before_marker: int,
               gap_s: float, stop_after: int | None = None, history_window_s: float = 1.0,
-              settle_s: float = 1.2) -> Any:
+              settle_s: float = 1.2, lines_qos: Any = None,
+              cleaner_args: tuple[str, ...] = ()) -> Any:
     """Send ``before_marker`` lines, COMPLETED announcing ``n_lines``, then the rest one every
     ``gap_s`` (only up to ``stop_after`` lines in all), ``settle_s`` after the cleaner is up;
     return the CleanedScan (None if none came)."""
@@ -46,12 +47,12 @@ def _run_scan(start_process, scan_id: str, n_lines: int, before_marker: int,
 
     start_process([sys.executable, "-m", "damage_inspection.nodes.cleaner", "--ros-args",
                    "-p", f"completion_grace_s:={GRACE_S}",
-                   "-p", f"history_window_s:={history_window_s}"], "cleaner")
+                   "-p", f"history_window_s:={history_window_s}", *cleaner_args], "cleaner")
     rclpy.init()
     node = Node("test_cleaner_feeder")
     got: list[Any] = []
     try:
-        lines = node.create_publisher(PointCloud2, TOPIC_SCAN_LINES, SCAN_LINES)
+        lines = node.create_publisher(PointCloud2, TOPIC_SCAN_LINES, lines_qos or SCAN_LINES)
         status = node.create_publisher(ScanStatus, TOPIC_SCAN_STATUS, SCAN_STATUS)
         node.create_subscription(CleanedScan, TOPIC_CLEANED, got.append, STAGE)
         deadline = time.monotonic() + 60
@@ -82,12 +83,13 @@ def _run_scan(start_process, scan_id: str, n_lines: int, before_marker: int,
                 rclpy.spin_once(node, timeout_sec=0.02)
             send(i)
         deadline = time.monotonic() + 4 * GRACE_S + 3
-        while not got and time.monotonic() < deadline:
+        # (Transient-local history of other tests' cleaners may arrive too: only ours counts.)
+        while not any(m.scan_id == scan_id for m in got) and time.monotonic() < deadline:
             rclpy.spin_once(node, timeout_sec=0.05)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
-    return got[0] if got else None
+    return next((m for m in got if m.scan_id == scan_id), None)
 
 
 def test_lines_trickling_in_after_completed_keep_the_scan_open(start_process) -> None:
@@ -193,58 +195,13 @@ def test_a_scan_whose_cleaning_fails_still_reaches_the_fitter(monkeypatch) -> No
 def test_a_best_effort_scanner_driver_feeds_a_whole_scan(start_process) -> None:
     """A driver publishing with the sensor-data profile (best effort) cannot match the default
     reliable subscription; with ``scan_lines_reliability:=best_effort`` its scan arrives."""
-    import rclpy
-    from damage_inspection_msgs.msg import CleanedScan, ScanStatus
-    from rclpy.node import Node
     from rclpy.qos import qos_profile_sensor_data
-    from sensor_msgs.msg import PointCloud2
 
-    from damage_inspection.io.messages import header
-    from damage_inspection.io.pointcloud import xyz_to_cloud
-    from damage_inspection.ros.qos import (
-        SCAN_STATUS,
-        STAGE,
-        TOPIC_CLEANED,
-        TOPIC_SCAN_LINES,
-        TOPIC_SCAN_STATUS,
-    )
-
-    start_process([sys.executable, "-m", "damage_inspection.nodes.cleaner", "--ros-args",
-                   "-p", "scan_lines_reliability:=best_effort",
-                   "-p", f"completion_grace_s:={GRACE_S}"], "cleaner")
-    rclpy.init()
-    node = Node("test_best_effort_driver")
-    got: list[Any] = []
-    n = 60
-    try:
-        lines = node.create_publisher(PointCloud2, TOPIC_SCAN_LINES, qos_profile_sensor_data)
-        status = node.create_publisher(ScanStatus, TOPIC_SCAN_STATUS, SCAN_STATUS)
-        node.create_subscription(CleanedScan, TOPIC_CLEANED, got.append, STAGE)
-        deadline = time.monotonic() + 60
-        while not (lines.get_subscription_count() and status.get_subscription_count()
-                   and node.count_publishers(TOPIC_CLEANED)):
-            assert time.monotonic() < deadline, "the cleaner did not match the driver"
-            rclpy.spin_once(node, timeout_sec=0.05)
-        time.sleep(1.2)  # past the cleaner's start-up history window
-        status.publish(ScanStatus(header=header("aacmm_base", time.time_ns()),
-                                  scan_id="driver", state=ScanStatus.STARTED))
-        time.sleep(0.2)
-        for i in range(n):
-            lines.publish(xyz_to_cloud(_line(i), "aacmm_base", time.time_ns()))
-            time.sleep(0.005)
-        status.publish(ScanStatus(header=header("aacmm_base", time.time_ns()),
-                                  scan_id="driver", state=ScanStatus.COMPLETED, lines_sent=n,
-                                  points_sent=200 * n))
-        deadline = time.monotonic() + 4 * GRACE_S + 5
-        # (Transient-local history of other tests' cleaners may arrive too: only ours counts.)
-        while not any(m.scan_id == "driver" for m in got) and time.monotonic() < deadline:
-            rclpy.spin_once(node, timeout_sec=0.05)
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    mine = [m for m in got if m.scan_id == "driver"]
-    assert mine, "no CleanedScan: the best-effort lines did not reach the cleaner"
-    assert (mine[0].lines_received, mine[0].complete) == (n, True)
+    msg = _run_scan(start_process, "driver", n_lines=60, before_marker=60, gap_s=0.0,
+                    lines_qos=qos_profile_sensor_data,
+                    cleaner_args=("-p", "scan_lines_reliability:=best_effort"))
+    assert msg is not None, "no CleanedScan: the best-effort lines did not reach the cleaner"
+    assert (msg.lines_received, msg.complete) == (60, True), list(msg.warnings)
 
 
 def test_a_best_effort_driver_the_default_cannot_match_is_named_in_the_log(
