@@ -73,3 +73,40 @@ def test_the_cli_says_its_version() -> None:
     res = subprocess.run([sys.executable, "-m", "damage_inspection.cli.main", "--version"],
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 0 and res.stdout.strip() == f"damage-inspect {__version__}"
+
+
+def test_a_tolerance_turns_a_report_into_a_verdict_and_an_exit_status(tmp_path) -> None:
+    bag = str(ROOT / "bags" / "validation_part.mcap")  # dents of 0.50 and 0.80 mm
+    runs = {}
+    for args in (["--tolerance", "0.9"], ["--tolerance", "0.6"],
+                 ["--tolerance-dent", "0.4", "--tolerance-bump", "1", "--min-area-mm2", "6"]):
+        out = tmp_path / f"{len(runs)}.json"
+        res = subprocess.run([sys.executable, "-m", "damage_inspection.cli.main", "detect", bag,
+                              "--report", str(out), *args],
+                             capture_output=True, text=True, timeout=300)
+        report = json.loads(out.read_text())
+        _validate(report)
+        runs[" ".join(args)] = (res.returncode, report["verdict"])
+    assert runs["--tolerance 0.9"][0] == 0 and runs["--tolerance 0.9"][1]["part"] == "pass"
+    code, v = runs["--tolerance 0.6"]
+    assert code == 1 and v["part"] == "fail" and v["out_of_tolerance"] == [1]  # the 0.8 mm one
+    # 0.4 mm for dents, but only over 6 mm2: the 0.5 mm dent (5.4 mm2) stays within.
+    code, v = runs["--tolerance-dent 0.4 --tolerance-bump 1 --min-area-mm2 6"]
+    assert code == 1 and v["out_of_tolerance"] == [1] and v["tolerance_mm"]["dent"] == 0.4
+
+
+def test_no_part_is_not_inspected_rather_than_passed() -> None:
+    from damage_inspection.core.report import (
+        EXIT_NOT_INSPECTED,
+        DamageReportData,
+        PartEstimate,
+        Tolerance,
+        verdict,
+        verdict_exit_status,
+    )
+
+    empty = DamageReportData(scan_id="s", part=PartEstimate(radius=0.0))
+    v = verdict(empty, Tolerance(dent=1e-4, bump=1e-4))
+    assert v["part"] == "not inspected" and verdict_exit_status(v["part"]) == EXIT_NOT_INSPECTED
+    with pytest.raises(ValueError, match="dent"):
+        verdict(empty, Tolerance(dent=-1.0, bump=0.0))

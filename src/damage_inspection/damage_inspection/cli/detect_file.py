@@ -13,7 +13,14 @@ from pathlib import Path
 from typing import Any
 
 from damage_inspection.clean.scan_assembly import ScanAssembler
-from damage_inspection.core.report import format_report, read_report_json, write_report_json
+from damage_inspection.core.report import (
+    Tolerance,
+    format_report,
+    read_report_json,
+    verdict,
+    verdict_exit_status,
+    write_report_json,
+)
 from damage_inspection.io.pointfiles import cut_into_lines, read_point_file
 from damage_inspection.pipeline import (
     DetectParams,
@@ -100,6 +107,11 @@ def detect_command(args: Any) -> int:
     result = detect_input(args.input, params, units=args.units)
     report = result.report
     report.extra.update(report_provenance(params, report.detector))
+    status = 0
+    tolerance = tolerance_from_args(args)
+    if tolerance is not None:
+        report.extra["verdict"] = verdict(report, tolerance)
+        status = verdict_exit_status(report.extra["verdict"]["part"])
     write_report_json(report, args.report)
     truth = None
     truth_file = Path(args.input).with_name(Path(args.input).name.removesuffix(".mcap")
@@ -115,4 +127,25 @@ def detect_command(args: Any) -> int:
             print(f"picture: {plot_report(result.slices.dmap, report, args.plot)}")
         else:
             print("picture: none (no deviation map: see the warnings)")
-    return 0
+    if tolerance is not None:
+        v = report.extra["verdict"]
+        print(f"verdict: {v['part']}" + (f" (ranges {', '.join(map(str, v['out_of_tolerance']))}"
+                                         " out of tolerance)" if v["out_of_tolerance"] else ""))
+    return status
+
+
+def tolerance_from_args(args: Any) -> Tolerance | None:
+    """``--tolerance`` (both kinds) and ``--tolerance-dent`` / ``--tolerance-bump`` (mm),
+    ``--min-area-mm2``; None when no limit was given."""
+    both = getattr(args, "tolerance", None)
+    dent = getattr(args, "tolerance_dent", None)
+    bump = getattr(args, "tolerance_bump", None)
+    if both is None and dent is None and bump is None:
+        return None
+    if (dent is None or bump is None) and both is None:
+        raise ValueError("give --tolerance, or both --tolerance-dent and --tolerance-bump")
+    tol = Tolerance(dent=(both if dent is None else dent) * 1e-3,
+                    bump=(both if bump is None else bump) * 1e-3,
+                    min_area=(getattr(args, "min_area_mm2", 0.0) or 0.0) * 1e-6)
+    tol.validate()
+    return tol

@@ -111,6 +111,16 @@ def _add_detect(sub: argparse._SubParsersAction) -> None:
                    help="false-discovery rate of the evidence test over a scan's ranges "
                         "(default: DetectParams.evidence_alpha, 0.01)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sample-consensus stages")
+    p.add_argument("--tolerance", type=float, default=None, metavar="MM",
+                   help="acceptance limit of a range's depth, mm (dents and bumps): the report "
+                        "gets a verdict, and the exit status is 0 pass, 1 fail, 3 not "
+                        "inspected (no part, or an incomplete scan)")
+    p.add_argument("--tolerance-dent", type=float, default=None, metavar="MM",
+                   help="the limit for material missing (default: --tolerance)")
+    p.add_argument("--tolerance-bump", type=float, default=None, metavar="MM",
+                   help="the limit for material in excess (default: --tolerance)")
+    p.add_argument("--min-area-mm2", type=float, default=0.0,
+                   help="ranges smaller than this are within tolerance whatever their depth")
 
     def run(args: argparse.Namespace) -> int:
         from damage_inspection.cli.detect_file import detect_command
