@@ -110,3 +110,21 @@ def test_no_part_is_not_inspected_rather_than_passed() -> None:
     assert v["part"] == "not inspected" and verdict_exit_status(v["part"]) == EXIT_NOT_INSPECTED
     with pytest.raises(ValueError, match="dent"):
         verdict(empty, Tolerance(dent=-1.0, bump=0.0))
+
+
+def test_the_report_to_standard_output_and_the_ranges_as_csv(tmp_path) -> None:
+    import csv
+
+    csv_path = tmp_path / "ranges.csv"
+    res = subprocess.run([sys.executable, "-m", "damage_inspection.cli.main", "detect",
+                          str(ROOT / "bags" / "validation_part.mcap"), "--report", "-",
+                          "--csv", str(csv_path), "--tolerance", "0.6"],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 1, res.stderr  # the 0.8 mm dent is out of tolerance
+    report = json.loads(res.stdout)  # nothing but the JSON on standard output
+    _validate(report)
+    assert "report: standard output" in res.stderr and "verdict: fail" in res.stderr
+    rows = list(csv.DictReader(csv_path.open()))
+    assert [r["id"] for r in rows] == [str(r["id"]) for r in report["ranges"]]
+    assert [r["in_tolerance"] for r in rows] == ["true", "false"]
+    assert float(rows[1]["max_depth_mm"]) == report["ranges"][1]["max_depth_mm"]

@@ -8,6 +8,8 @@ library code as the nodes: ``scan_assembly`` then ``pipeline.detect_points``.
 
 from __future__ import annotations
 
+import json
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -17,8 +19,10 @@ from damage_inspection.core.report import (
     Tolerance,
     format_report,
     read_report_json,
+    report_to_json,
     verdict,
     verdict_exit_status,
+    write_ranges_csv,
     write_report_json,
 )
 from damage_inspection.io.pointfiles import cut_into_lines, read_point_file
@@ -102,7 +106,11 @@ def params_from_args(args: Any) -> DetectParams:
 
 
 def detect_command(args: Any) -> int:
-    """Entry of the CLI's ``detect`` subcommand."""
+    """Entry of the CLI's ``detect`` subcommand.
+
+    ``--report -`` writes the JSON to standard output and the human-readable table to standard
+    error, so that the JSON can be piped; ``--csv FILE`` writes the ranges as a table.
+    """
     params = params_from_args(args)
     result = detect_input(args.input, params, units=args.units)
     report = result.report
@@ -112,25 +120,35 @@ def detect_command(args: Any) -> int:
     if tolerance is not None:
         report.extra["verdict"] = verdict(report, tolerance)
         status = verdict_exit_status(report.extra["verdict"]["part"])
-    write_report_json(report, args.report)
+    to_stdout = str(args.report) == "-"
+    human = sys.stderr if to_stdout else sys.stdout
+    if to_stdout:
+        json.dump(report_to_json(report), sys.stdout, indent=2)
+        sys.stdout.write("\n")
+        sys.stdout.flush()
+    else:
+        write_report_json(report, args.report)
     truth = None
     truth_file = Path(args.input).with_name(Path(args.input).name.removesuffix(".mcap")
                                             + ".truth.json")
     if truth_file.is_file():
         truth = read_report_json(truth_file)
-    print(format_report(report, truth))
-    print(f"report: {args.report}")
+    print(format_report(report, truth), file=human)
+    print(f"report: {'standard output' if to_stdout else args.report}", file=human)
+    if getattr(args, "csv", None):
+        print(f"ranges: {write_ranges_csv(report, args.csv)}", file=human)
     if args.plot:
         if result.slices is not None:
             from damage_inspection.io.plotting import plot_report
 
-            print(f"picture: {plot_report(result.slices.dmap, report, args.plot)}")
+            print(f"picture: {plot_report(result.slices.dmap, report, args.plot)}", file=human)
         else:
-            print("picture: none (no deviation map: see the warnings)")
+            print("picture: none (no deviation map: see the warnings)", file=human)
     if tolerance is not None:
         v = report.extra["verdict"]
         print(f"verdict: {v['part']}" + (f" (ranges {', '.join(map(str, v['out_of_tolerance']))}"
-                                         " out of tolerance)" if v["out_of_tolerance"] else ""))
+                                         " out of tolerance)" if v["out_of_tolerance"] else ""),
+              file=human)
     return status
 
 

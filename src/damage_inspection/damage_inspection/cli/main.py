@@ -89,7 +89,10 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
 def _add_detect(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("detect", help="the whole pipeline in one process on a bag or point file")
     p.add_argument("input", type=Path, help=".mcap bag or .xyz .txt .csv .asc .pcd .ply file")
-    p.add_argument("--report", type=Path, required=True, help="REPORT.json to write")
+    p.add_argument("--report", type=Path, required=True,
+                   help="REPORT.json to write; - for standard output (the table then goes to "
+                        "standard error)")
+    p.add_argument("--csv", type=Path, default=None, help="the ranges as CSV, one row a range")
     p.add_argument("--plot", type=Path, default=None, help="deviation-map picture (.png)")
     p.add_argument("--units", choices=("auto", "mm", "m", "um", "in"), default="auto",
                    help="unit of a point file (bags are metres); auto: mm or m, whichever makes "

@@ -208,6 +208,29 @@ def write_report_json(report: DamageReportData, path: str | Path) -> Path:
     return path
 
 
+#: Columns of :func:`write_ranges_csv` (REPORT.json's range keys, in that order).
+RANGE_CSV_COLUMNS = ("id", "kind", "z_start_mm", "z_end_mm", "angle_start_deg", "angle_end_deg",
+                     "max_depth_mm", "mean_depth_mm", "area_mm2", "volume_mm3", "confidence")
+
+
+def write_ranges_csv(report: DamageReportData, path: str | Path) -> Path:
+    """The report's ranges as CSV (one row a range, :data:`RANGE_CSV_COLUMNS`, and
+    ``in_tolerance`` when the report has a verdict), for a spreadsheet or a CAM import."""
+    import csv
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    judged = report.extra.get("verdict")
+    with path.open("w", newline="") as out:
+        writer = csv.writer(out)
+        writer.writerow([*RANGE_CSV_COLUMNS, *(["in_tolerance"] if judged else [])])
+        for rng in report.ranges:
+            row = range_to_json(rng)
+            extra = ([str(rng.id not in judged["out_of_tolerance"]).lower()] if judged else [])
+            writer.writerow([row[c] for c in RANGE_CSV_COLUMNS] + extra)
+    return path
+
+
 def read_report_json(path: str | Path) -> DamageReportData:
     """Read a REPORT.json or SCAN.truth.json file."""
     return report_from_json(json.loads(Path(path).read_text()))
