@@ -27,6 +27,7 @@ from damage_inspection.geometry.registration import PASS_FIELD
 from damage_inspection.io.messages import header, stamp_to_ns
 from damage_inspection.io.pointcloud import MalformedCloudError, cloud_to_xyz, xyz_to_cloud
 from damage_inspection.pipeline import clean_stage, table_band
+from damage_inspection.ros.diagnostics import report_scan
 from damage_inspection.ros.node_main import run_node, stage_failure
 from damage_inspection.ros.params import declare, declare_detect_params
 from damage_inspection.ros.qos import (
@@ -262,6 +263,9 @@ class Cleaner(Node):
             **timing_fields({"clean": time.perf_counter() - t0}),
         )
         self._publisher.publish(msg)
+        lost = max(0, (scan.lines_expected or 0) - scan.lines_received)
+        report_scan(self, scan.scan_id, time.perf_counter() - t0, len(warnings), scan.complete,
+                    lost)
         self.get_logger().info(
             f"scan {scan.scan_id!r}: {scan.lines_received} lines, {scan.points_received} "
             f"points in, {cleaned.kept_count} kept, complete={scan.complete}"

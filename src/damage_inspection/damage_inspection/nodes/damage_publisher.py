@@ -19,6 +19,7 @@ from rclpy.node import Node
 from damage_inspection.core.report import BUMP, KIND_NAMES, DamageReportData
 from damage_inspection.io.messages import header, part_from_msg, report_to_msg
 from damage_inspection.pipeline import Classification, SliceStage, build_report, ranges_stage
+from damage_inspection.ros.diagnostics import report_scan
 from damage_inspection.ros.marker_geometry import range_label_point, range_outline
 from damage_inspection.ros.node_main import HistoryFilter, run_node, stage_failure
 from damage_inspection.ros.params import declare, declare_detect_params
@@ -92,6 +93,8 @@ class DamagePublisher(Node):
         frame_id = slices.header.frame_id or "aacmm_base"
         stamp_ns = time.time_ns()
         self._report_pub.publish(report_to_msg(report, frame_id, stamp_ns))
+        report_scan(self, report.scan_id, time.perf_counter() - t0, len(report.warnings),
+                    report.complete)
         self._marker_pub.publish(self._markers(report, frame_id, stamp_ns))
         self._log(report)
 

@@ -20,6 +20,7 @@ from rclpy.node import Node
 from damage_inspection.io.messages import estimate_to_fields, header
 from damage_inspection.io.pointcloud import cloud_to_xyz
 from damage_inspection.pipeline import fit_stage
+from damage_inspection.ros.diagnostics import report_scan
 from damage_inspection.ros.node_main import HistoryFilter, run_node, stage_failure
 from damage_inspection.ros.params import declare_detect_params
 from damage_inspection.ros.qos import STAGE, TOPIC_FIT_SAMPLE, TOPIC_PART
@@ -66,6 +67,7 @@ class FeatureFitter(Node):
             **timing_fields({"fit": time.perf_counter() - t0}),
         )
         self._publisher.publish(out)
+        report_scan(self, msg.scan_id, time.perf_counter() - t0, len(warnings), msg.complete)
         if fit:
             self.get_logger().info(
                 f"scan {msg.scan_id!r}: R = {fit.radius * 1e3:.4f} mm, noise "

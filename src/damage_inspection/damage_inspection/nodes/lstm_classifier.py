@@ -15,6 +15,7 @@ from rclpy.node import Node
 
 from damage_inspection.io.messages import header
 from damage_inspection.pipeline import SliceStage, classify_stage, preload_classifier
+from damage_inspection.ros.diagnostics import report_scan
 from damage_inspection.ros.node_main import HistoryFilter, run_node, stage_failure
 from damage_inspection.ros.params import declare_detect_params
 from damage_inspection.ros.qos import STAGE, TOPIC_LABELS, TOPIC_SLICES
@@ -72,6 +73,7 @@ class LstmClassifier(Node):
             **timing_fields(timing_from(msg) | {"classify": time.perf_counter() - t0}),
         )
         self._publisher.publish(out)
+        report_scan(self, msg.scan_id, time.perf_counter() - t0, len(warnings))
         damaged = int(np.count_nonzero(probability >= self.params.probability_threshold))
         self.get_logger().info(f"scan {msg.scan_id!r}: {damaged} of {probability.size} slices "
                                f"damaged ({detector or 'no slices'})")

@@ -20,6 +20,7 @@ from damage_inspection.geometry.registration import PASS_FIELD
 from damage_inspection.io.messages import estimate_from_msg, header, part_to_msg, table_from_msg
 from damage_inspection.io.pointcloud import cloud_field, cloud_to_xyz
 from damage_inspection.pipeline import part_estimate, seat_stage, slice_stage, without_no_table
+from damage_inspection.ros.diagnostics import report_scan
 from damage_inspection.ros.node_main import HistoryFilter, run_node, stage_failure
 from damage_inspection.ros.params import declare, declare_detect_params
 from damage_inspection.ros.qos import STAGE, TOPIC_CLEANED, TOPIC_PART, TOPIC_SLICES
@@ -124,6 +125,8 @@ class SlicerCwt(Node):
             **timing_fields(timing | {"slice": time.perf_counter() - t0}),
         )
         self._publisher.publish(out)
+        report_scan(self, msg.scan_id, time.perf_counter() - t0, len(warnings),
+                    cleaned_msg.complete)
         self.get_logger().info(f"scan {msg.scan_id!r}: {out.slice_count} slices x "
                                f"{out.angle_bins} angles")
 

@@ -23,6 +23,9 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> None
         node = factory()
         reject_runtime_updates(node)
         warn_on_namesakes(node)
+        from damage_inspection.ros.diagnostics import NodeDiagnostics
+
+        node.diagnostics = NodeDiagnostics(node)
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -143,4 +146,8 @@ def stage_failure(node: Node, stage: str, exc: BaseException) -> str:
 
     node.get_logger().error(f"{stage} failed on this scan: {exc!r}\n"
                             + "".join(traceback.format_exception(exc))[-2000:])
-    return f"{stage} failed on this scan ({type(exc).__name__}: {exc})"
+    said = f"{stage} failed on this scan ({type(exc).__name__}: {exc})"
+    diagnostics = getattr(node, "diagnostics", None)
+    if diagnostics is not None:
+        diagnostics.failed(stage, said)
+    return said
