@@ -7,8 +7,9 @@ import math
 import numpy as np
 import pytest
 
+from damage_inspection.core.metrics import angle_span
 from damage_inspection.core.report import DamageRange, PartEstimate
-from damage_inspection.ros.marker_geometry import angular_span, range_label_point, range_outline
+from damage_inspection.ros.marker_geometry import range_label_point, range_outline
 
 PART = PartEstimate(shape="cylinder", radius=0.01, length=0.03, axis_origin=(0.0, 0.0, 0.0),
                     axis_direction=(0.0, 0.0, 1.0))
@@ -21,7 +22,8 @@ def _range(a0: float, a1: float) -> DamageRange:
 @pytest.mark.parametrize(("a0", "a1", "span"), [
     (0.2, 0.5, 0.3), (6.0, 0.3, 0.3 + 2 * math.pi - 6.0), (0.0, 2 * math.pi, 2 * math.pi)])
 def test_the_span_of_a_range_wraps_and_a_full_turn_is_a_full_turn(a0, a1, span) -> None:
-    assert angular_span(_range(a0, a1)) == pytest.approx(span)
+    rng = _range(a0, a1)
+    assert angle_span(rng.angle_start, rng.angle_end) == pytest.approx(span)
 
 
 def test_the_outline_of_a_full_turn_goes_all_round() -> None:

@@ -10,6 +10,9 @@ nodes and the offline path cannot drift apart.
 
 from __future__ import annotations
 
+import datetime
+import hashlib
+import json
 import math
 import time
 from collections.abc import Callable
@@ -244,10 +247,6 @@ def report_provenance(params: DetectParams | None, detector: str,
     the model file and its SHA-256 (when the LSTM labelled the slices), the time it was
     written (UTC), the units, and the pipeline parameters used when known (SI, as
     ``DetectParams`` holds them)."""
-    import datetime
-    import hashlib
-    import json
-
     from damage_inspection import __version__
 
     out: dict[str, Any] = {

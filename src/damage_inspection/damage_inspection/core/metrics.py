@@ -52,6 +52,12 @@ def _arcs(start: float, end: float) -> list[tuple[float, float]]:
     return [(s, _TWO_PI), (0.0, e)]
 
 
+def angle_span(start: float, end: float) -> float:
+    """Width in radians, in [0, 2 pi], of an angle interval (wrapping; equal ends modulo 2 pi
+    but not equal numbers, e.g. ``(0, 2 pi)``, are all the way round)."""
+    return sum(e - s for s, e in _arcs(start, end))
+
+
 def angle_overlap(a: tuple[float, float], b: tuple[float, float]) -> float:
     """Overlap in radians of two angle intervals ``(start, end)`` (either may wrap)."""
     return sum(max(0.0, min(e1, e2) - max(s1, s2))

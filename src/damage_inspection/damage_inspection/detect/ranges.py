@@ -905,7 +905,7 @@ def _merge_fragments(labels: np.ndarray, signs: np.ndarray, hit: np.ndarray, dam
                         labels[band][own] = root[0]
                         hit[m] = False
                         root[1], root[2] = min(root[1], first), max(root[2], last)
-                        root[4] = _near(labels[band] == root[0], 2.0 * gap, dmap)
+                        root[4] |= _near(own, 2.0 * gap, dmap)  # the union's reach
                         break
                 else:
                     roots.append([m, first, last, depth[m], _near(own, 2.0 * gap, dmap)])

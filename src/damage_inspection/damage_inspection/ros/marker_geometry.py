@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from damage_inspection.core.metrics import angle_span
 from damage_inspection.core.report import DamageRange, PartEstimate
 from damage_inspection.geometry.frames import PartFrame
 
@@ -11,15 +12,6 @@ from damage_inspection.geometry.frames import PartFrame
 def part_frame(part: PartEstimate) -> PartFrame:
     """The part frame of an estimate."""
     return PartFrame(np.asarray(part.axis_origin), np.asarray(part.axis_direction))
-
-
-def angular_span(rng: DamageRange) -> float:
-    """Angular width of a range, radians in (0, 2*pi]: a range all around the axis
-    (``angle_start = 0``, ``angle_end = 2*pi``) spans a full turn, not none."""
-    span = (rng.angle_end - rng.angle_start) % (2.0 * np.pi)
-    if span == 0.0 and rng.angle_end != rng.angle_start:
-        return 2.0 * np.pi
-    return span
 
 
 def range_outline(part: PartEstimate, rng: DamageRange, samples: int = 24,
@@ -41,7 +33,8 @@ def range_outline(part: PartEstimate, rng: DamageRange, samples: int = 24,
     """
     if samples < 2:
         raise ValueError(f"samples must be >= 2, got {samples}")
-    angles = rng.angle_start + np.linspace(0.0, angular_span(rng), samples)
+    span = angle_span(rng.angle_start, rng.angle_end)
+    angles = rng.angle_start + np.linspace(0.0, span, samples)
     rho = np.full(samples, part.radius + lift)
     frame = part_frame(part)
     lower = frame.from_cylindrical(np.full(samples, rng.z_start), angles, rho)
@@ -51,7 +44,7 @@ def range_outline(part: PartEstimate, rng: DamageRange, samples: int = 24,
 
 def range_label_point(part: PartEstimate, rng: DamageRange, lift: float = 2e-3) -> np.ndarray:
     """Where a range's text label goes: off the surface at the range's centre, (3,) metres."""
-    mid_angle = rng.angle_start + 0.5 * angular_span(rng)
+    mid_angle = rng.angle_start + 0.5 * angle_span(rng.angle_start, rng.angle_end)
     frame = part_frame(part)
     return frame.from_cylindrical(
         np.array([0.5 * (rng.z_start + rng.z_end)]), np.array([mid_angle]),
