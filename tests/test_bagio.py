@@ -332,6 +332,10 @@ def test_unknown_schema(tmp_path: Path) -> None:
         list(read_bag(path))
     assert [m.data for _, m, _ in read_bag(path, topics=["/s"])] == ["ok"]
     assert [t for t, _, _ in read_bag(path, raw=True)] == ["/foo", "/s"]
+    reader = read_bag(path, skip_unknown=True)
+    assert [m.data for _, m, _ in reader] == ["ok"]
+    assert len(reader.warnings) == 1 and "/foo: unknown schema" in reader.warnings[0]
+    assert "skipped" in reader.warnings[0] and reader.error is None
 
 
 def test_writer_validates_and_finishes_after_exception(tmp_path: Path) -> None:

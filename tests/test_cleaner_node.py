@@ -25,10 +25,11 @@ def _line(i: int) -> np.ndarray:
 def _run_scan(start_process, scan_id: str, n_lines: int, before_marker: int,
               gap_s: float, stop_after: int | None = None, history_window_s: float = 1.0,
               settle_s: float = 1.2, lines_qos: Any = None,
-              cleaner_args: tuple[str, ...] = ()) -> Any:
+              cleaner_args: tuple[str, ...] = (), stray_state: int | None = None) -> Any:
     """Send ``before_marker`` lines, COMPLETED announcing ``n_lines``, then the rest one every
     ``gap_s`` (only up to ``stop_after`` lines in all), ``settle_s`` after the cleaner is up;
-    return the CleanedScan (None if none came)."""
+    return the CleanedScan (None if none came). ``stray_state``: a marker of that state sent
+    halfway through the lines before COMPLETED."""
     import rclpy
     from damage_inspection_msgs.msg import CleanedScan, ScanStatus
     from rclpy.node import Node
@@ -74,6 +75,10 @@ def _run_scan(start_process, scan_id: str, n_lines: int, before_marker: int,
         time.sleep(0.2)
         for i in range(before_marker):
             send(i)
+            if stray_state is not None and i == before_marker // 2:
+                time.sleep(0.1)
+                marker(stray_state, 0)
+                time.sleep(0.1)
         time.sleep(0.2)
         marker(ScanStatus.COMPLETED, n_lines)
         last = n_lines if stop_after is None else stop_after
@@ -106,6 +111,15 @@ def test_lines_that_stop_coming_leave_the_scan_incomplete(start_process) -> None
     assert msg is not None and not msg.complete
     assert (msg.lines_expected, msg.lines_received) == (30, 27)
     assert any("lost 3 of 30 lines" in w for w in msg.warnings), list(msg.warnings)
+
+
+def test_a_marker_of_an_unknown_state_neither_starts_nor_ends_the_scan(start_process) -> None:
+    # As offline reading does: it is skipped, and the scan's warnings say so.
+    msg = _run_scan(start_process, "stray", n_lines=20, before_marker=20, gap_s=0.05,
+                    stray_state=7)
+    assert msg is not None and msg.complete, msg and list(msg.warnings)
+    assert (msg.lines_expected, msg.lines_received) == (20, 20)
+    assert "ScanStatus with unknown state 7 skipped" in list(msg.warnings)
 
 
 def test_a_scan_replayed_at_start_up_with_its_lines_behind_the_marker_is_kept(

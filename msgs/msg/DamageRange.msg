@@ -6,8 +6,9 @@ uint8 kind
 # Axial interval, metres from the part-frame origin.
 float64 z_start
 float64 z_end
-# Angular interval, radians in [0, 2*pi), right-handed about the axis from angle 0.
-# The range wraps through 0 when angle_end < angle_start.
+# Angular interval, radians, right-handed about the axis from angle 0: angle_start in
+# [0, 2*pi), angle_end in [0, 2*pi]. The range wraps through 0 when angle_end < angle_start;
+# a range all the way round is angle_start = 0, angle_end = 2*pi.
 float64 angle_start
 float64 angle_end
 # Largest |radial deviation| inside the range, metres.

@@ -291,6 +291,14 @@ class ScanAssembler:
         self._malformed += 1
         self._malformed_reasons[reason] += 1
 
+    def note(self, warning: str) -> None:
+        """A warning about the stream, for the open scan's account (no-op when none is open:
+        :meth:`start` begins a fresh account)."""
+        if not self.active:
+            return
+        if warning not in self._warnings:
+            self._warnings.append(warning)
+
     def end(self, scan_id: str, state: str, lines_sent: int, points_sent: int) -> bool:
         """A COMPLETED or ABORTED marker; True when every announced line is in."""
         if not self.active:

@@ -637,6 +637,10 @@ def _bag_files(path: Path) -> list[Path]:
     return [path]
 
 
+#: The class of a channel whose messages are skipped (``skip_unknown``).
+_SKIPPED = object()
+
+
 class BagReader:
     """Iterate ``(topic, msg, stamp_ns)`` over a bag in file order (see ``read_bag``).
 
@@ -652,11 +656,13 @@ class BagReader:
         *,
         strict: bool = True,
         raw: bool = False,
+        skip_unknown: bool = False,
     ) -> None:
         self.path = Path(path)
         self.topics = None if topics is None else set(topics)
         self.strict = strict
         self.raw = raw
+        self.skip_unknown = skip_unknown
         self.files = _bag_files(self.path)
         self._reset()
 
@@ -684,6 +690,8 @@ class BagReader:
                         continue
                     if cid not in classes:
                         classes[cid] = self._channel_class(file, st, channel)
+                    if classes[cid] is _SKIPPED:
+                        continue
                     if self.raw:
                         yield channel.topic, data, log
                     else:
@@ -717,7 +725,11 @@ class BagReader:
         try:
             return resolve_type(schema.name)
         except (LookupError, ValueError) as exc:
-            raise BagError(f"{file}: topic {channel.topic}: unknown schema: {exc}") from None
+            reason = f"{file}: topic {channel.topic}: unknown schema: {exc}"
+            if not self.skip_unknown:
+                raise BagError(reason) from None
+            self.warnings.append(f"{reason}; its messages skipped")
+            return _SKIPPED
 
     @staticmethod
     def _deserialize(file: Path, data: bytes, cls: Any, channel: Any) -> Any:
@@ -735,6 +747,7 @@ def read_bag(
     *,
     strict: bool = True,
     raw: bool = False,
+    skip_unknown: bool = False,
 ) -> BagReader:
     """Read a rosbag2 MCAP bag: a single ``.mcap`` file or a bag folder.
 
@@ -752,6 +765,9 @@ def read_bag(
     raw : bool
         Yield the CDR bytes instead of deserialised messages (``rclpy`` publishers accept
         them); types are in ``reader.topic_types``.
+    skip_unknown : bool
+        Skip the messages of a topic whose type cannot be imported, with a warning in
+        ``reader.warnings``, instead of raising ``BagError``.
 
     Returns
     -------
@@ -763,10 +779,10 @@ def read_bag(
     ------
     BagError
         Missing file or folder, not MCAP, empty bag (no messages), unknown schema (a type
-        that cannot be imported), non-CDR encoding, truncated/corrupt file (strict); the
-        message names the file.
+        that cannot be imported; unless ``skip_unknown``), non-CDR encoding,
+        truncated/corrupt file (strict); the message names the file.
     """
-    return BagReader(path, topics, strict=strict, raw=raw)
+    return BagReader(path, topics, strict=strict, raw=raw, skip_unknown=skip_unknown)
 
 
 @dataclass

@@ -157,7 +157,14 @@ class Cleaner(Node):
     def _on_status(self, msg: Any) -> None:
         self._last_event = time.monotonic()
         self._flush_lines()  # lines before a marker belong to the scan they arrived in
-        state = _STATE_NAMES.get(int(msg.state), f"state {msg.state}")
+        state = _STATE_NAMES.get(int(msg.state))
+        if state is None:
+            # As offline reading does (scan_bags): a marker of a state this contract does not
+            # define neither starts nor ends a scan.
+            warning = f"ScanStatus with unknown state {msg.state} skipped"
+            self.assembler.note(warning)
+            self.get_logger().warning(f"{warning} (scan {msg.scan_id!r})")
+            return
         if state == "STARTED":
             previous = self.assembler.start(msg.scan_id)
             self._close_deadline = None

@@ -123,7 +123,9 @@ class ScanReplayer(Node):
     def _play_once(self, iteration: int) -> None:
         from damage_inspection_msgs.msg import ScanStatus
 
-        reader = read_bag(self.bag_path, strict=False)
+        # A topic of a type not installed here is left out, as offline reading does; the
+        # scan's own topics still play.
+        reader = read_bag(self.bag_path, strict=False, skip_unknown=True)
         scan_id = self.scan_id or Path(self.bag_path).name.removesuffix(".mcap")
         if self.loop:
             scan_id = f"{scan_id}-{iteration}"
@@ -167,6 +169,9 @@ class ScanReplayer(Node):
             self._status(scan_id, ScanStatus.COMPLETED, lines, points)
         elif reader.error:
             self.get_logger().warning(f"bag damaged after its last scan: {reader.error}")
+        for warning in reader.warnings:
+            if warning != reader.error:
+                self.get_logger().warning(warning)
         self.get_logger().info(
             f"replayed {reader.messages_read} messages ({total_lines} lines) from "
             f"{self.bag_path}" + (" with synthesised markers" if synthesised else ""))

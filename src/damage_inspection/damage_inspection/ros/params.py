@@ -94,8 +94,9 @@ def declare_detect_params(node: Node, clean: bool = False) -> Any:
         clean=declare_clean_params(node) if clean else d.clean,
         slice_pitch=declare(node, "slice_pitch", d.slice_pitch, "slice thickness along the "
                             "axis, m (thesis 6.2.6: 0.05 mm)", 1e-6, 1e-2),
-        angle_bins=declare(node, "angle_bins", d.angle_bins, "samples around a slice; 0 picks "
-                           "them from the arc length (at least 360)", 0, 100_000),
+        angle_bins=declare(node, "angle_bins", d.angle_bins, "samples around a slice: 0 picks "
+                           "them from the arc length, else 360-100000 (1-359 are refused at "
+                           "start-up)", 0, 100_000),
         register_passes=declare(node, "register_passes", d.register_passes, "move each pass "
                                 "(told apart by the pauses between lines, else by the point "
                                 "order) onto the fitted cylinder before slicing: the arm "
