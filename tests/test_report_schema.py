@@ -48,6 +48,8 @@ def test_a_report_from_detect_validates_and_says_how_it_was_made(tmp_path) -> No
     assert report["schema_version"] == 1 and report["tool"]["version"] == __version__
     assert report["model"]["sha256"] == hashlib.sha256(DEFAULT_MODEL.read_bytes()).hexdigest()
     assert report["units"]["length"] == "mm" and report["parameters_si"]["slice_pitch"] == 5e-5
+    assert report["resolution"]["slice_pitch_mm"] == report["slice_pitch_mm"]
+    assert report["resolution"]["axial_mm"] >= report["slice_pitch_mm"]
     # A report without a part (a file with no cylinder) validates too.
     flat = tmp_path / "flat.xyz"
     flat.write_text("".join(f"{x} {y} 0\n" for x in range(30) for y in range(30)))

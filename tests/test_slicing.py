@@ -141,6 +141,20 @@ def test_coarse_laser_lines_are_filled_along_z_and_reported():
     assert m.coverage > 0.99
     assert m.observed_fraction < 0.5
     assert np.nanmax(np.abs(m.residual)) < 8e-5
+    # The report's resolution block says the same, in millimetres and degrees.
+    res = m.resolution()
+    assert res["axial_mm"] == pytest.approx(0.15, rel=0.05) and res["slice_pitch_mm"] == 0.05
+    assert res["angle_bins"] == 720 and res["angular_deg"] == pytest.approx(0.5, rel=0.01)
+    assert res["observed_fraction"] < 0.5 and res["coverage"] > 0.99
+    assert res["points_per_mm2"] == pytest.approx(
+        m.n_points / (2e6 * math.pi * R * L * m.coverage), rel=0.05)
+
+
+def test_a_dense_map_resolves_its_own_bins():
+    pts, frame = make_scan(300_000, seed=7)
+    res = build_deviation_map(pts, frame, R).resolution()
+    assert res["axial_mm"] == res["slice_pitch_mm"] == 0.05
+    assert res["angular_deg"] == pytest.approx(360 / res["angle_bins"])
 
 
 def test_fill_gaps_interpolates_but_never_extrapolates():

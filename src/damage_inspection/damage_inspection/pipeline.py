@@ -455,6 +455,10 @@ def build_report(
         slice_damage_probability=(
             [float(p) for p in labels.probability] if labels is not None else []),
         timing_s=dict(timing_s or {}),
+        # What the map can resolve, beside the damage it found (JSON only: the message
+        # carries the map's own figures on /inspection/slices).
+        extra={"resolution": stage.dmap.resolution()} if stage is not None and stage.dmap
+        else {},
     )
 
 

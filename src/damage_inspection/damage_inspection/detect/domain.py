@@ -113,13 +113,10 @@ def domain_warnings(dmap: DeviationMap, domain: TrainingDomain | None) -> list[s
         return ["the LSTM's model card records no training domain: whether this scan lies "
                 "inside it was not checked"]
     outside = []
-    length = dmap.n_slices * dmap.slice_pitch
-    area = 2 * math.pi * dmap.radius * length * max(dmap.coverage, 1e-9)
     figures = [
         ("noise", dmap.noise_sigma, domain.noise_sigma, 1e6, "um per point"),
         ("radius", dmap.radius, domain.radius, 1e3, "mm"),
-        ("point density", dmap.n_points / area if area > 0 else math.nan, domain.density,
-         1e-6, "points/mm2"),
+        ("point density", dmap.surface_density, domain.density, 1e-6, "points/mm2"),
     ]
     for name, value, (lo, hi), scale, unit in figures:
         if math.isfinite(value) and not lo <= value <= hi:

@@ -149,6 +149,40 @@ class DeviationMap:
         return self.radius * self.angle_step * self.slice_pitch
 
     @property
+    def surface_density(self) -> float:
+        """Points per square metre of the seen (finite) part of the lateral surface; NaN when
+        nothing was seen."""
+        area = 2.0 * math.pi * self.radius * self.n_slices * self.slice_pitch * self.coverage
+        return self.n_points / area if area > 0 else math.nan
+
+    def resolution(self) -> dict[str, float | int]:
+        """What this map can resolve, in the report's units (millimetres, degrees).
+
+        ``axial_mm`` and ``angular_deg`` are the effective resolutions (the spacing of
+        measured bins; never finer than the bins themselves), ``slice_pitch_mm`` and
+        ``bin_arc_mm`` the sampling asked of the map, ``coverage`` and ``observed_fraction``
+        how much of it is seen and how much of that measured rather than interpolated.
+        """
+        arc = self.angle_step * self.radius
+
+        def finite(value: float, floor: float) -> float:
+            return max(value, floor) if math.isfinite(value) else math.nan
+
+        return {
+            "slice_pitch_mm": round(self.slice_pitch * 1e3, 6),
+            "angle_bins": int(self.angle_bins),
+            "bin_arc_mm": round(arc * 1e3, 5),
+            "axial_mm": round(finite(self.effective_pitch, self.slice_pitch) * 1e3, 5),
+            "angular_deg": round(math.degrees(finite(self.effective_angle_step,
+                                                     self.angle_step)), 4),
+            "coverage": round(self.coverage, 4),
+            "observed_fraction": round(self.observed_fraction, 4),
+            "points_per_mm2": round(self.surface_density * 1e-6, 4),
+            "noise_um": round(self.noise_sigma * 1e6, 3),
+            "map_noise_um": round(self.map_sigma * 1e6, 3),
+        }
+
+    @property
     def residual(self) -> np.ndarray:
         """(n_slices, n_angles) float32 deviation minus background, metres (NaN unseen)."""
         return self.deviation - self.background

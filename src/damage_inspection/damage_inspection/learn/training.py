@@ -687,9 +687,8 @@ def measured_domain(seeds: Sequence[int], spec: DataSpec | None = None,
         if res.slices is None or not res.slices.dmap:
             continue
         dmap = res.slices.dmap
-        area = 2 * math.pi * dmap.radius * dmap.n_slices * dmap.slice_pitch * dmap.coverage
         for key, value in (("noise_sigma_m", dmap.noise_sigma), ("radius_m", dmap.radius),
-                           ("density_per_m2", dmap.n_points / area if area > 0 else math.nan)):
+                           ("density_per_m2", dmap.surface_density)):
             if math.isfinite(value):
                 figures[key].append(float(value))
         if progress:
