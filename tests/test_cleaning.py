@@ -7,19 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from damage_inspection.clean.cleaning import (
-    REASONS,
-    CleanParams,
-    LineCleanStats,
-    clean_line,
-    clean_line_mask,
-    clean_scan,
-    decimate,
-    find_table_plane,
-    remove_duplicates,
-    remove_outliers,
-    table_mask,
-)
+from damage_inspection.clean.cleaning import REASONS, CleanParams, clean_scan
+from damage_inspection.clean.lines import LineCleanStats, clean_line, clean_line_mask
+from damage_inspection.clean.outliers import decimate, remove_duplicates, remove_outliers
+from damage_inspection.clean.table import find_table_plane, table_mask
 from damage_inspection.geometry.fitting import fit_cylinder
 
 GOOD, NAN, SPIKE, FRAGMENT = 0, 1, 2, 3
@@ -421,23 +412,23 @@ def test_decimate_keeps_the_surface():
 def test_running_median_of_five_matches_ndimage(n, ties):
     from scipy import ndimage
 
-    from damage_inspection.clean.cleaning import _running_median
+    from damage_inspection.clean.arrays import running_median
 
     rng = np.random.default_rng(n)
     for _ in range(20):
         x = rng.integers(0, 3, n).astype(float) if ties else rng.normal(size=n)
-        assert np.array_equal(_running_median(x, 5),
+        assert np.array_equal(running_median(x, 5),
                               ndimage.median_filter(x, size=5, mode="nearest"))
-    assert _running_median(np.zeros(0), 5).size == 0
+    assert running_median(np.zeros(0), 5).size == 0
 
 
 def test_sorted_unique_is_numpys_unique():
-    from damage_inspection.clean.cleaning import _sorted_unique
+    from damage_inspection.clean.arrays import sorted_unique
 
     rng = np.random.default_rng(3)
     for values in (rng.integers(0, 1000, 5000), rng.integers(-5, 5, 7), np.zeros(0, np.int64),
                    np.array([4]), np.array([2, 2, 2])):
-        assert np.array_equal(_sorted_unique(values), np.unique(values))
+        assert np.array_equal(sorted_unique(values), np.unique(values))
 
 
 @pytest.mark.parametrize("overwrite", [False, True])

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from damage_inspection.clean.cleaning import (
+from damage_inspection.clean.lines import (
     LineBatchStats,
     LineCleanStats,
     clean_line_mask,

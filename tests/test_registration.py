@@ -367,7 +367,7 @@ def test_passes_from_nearly_one_azimuth_stay_one() -> None:
 
 
 def test_points_out_of_scan_order_give_one_pass() -> None:
-    from damage_inspection.clean.cleaning import decimate
+    from damage_inspection.clean.outliers import decimate
 
     z, ang, _ = _swept_passes([10.0, 100.0, 200.0, 290.0])
     shuffle = np.random.default_rng(1).permutation(z.size)

@@ -180,7 +180,7 @@ def test_seen_truth_cuts_back_an_unscanned_part():
 
 
 def test_detect_simulated_cleans_line_by_line():
-    from damage_inspection.clean.cleaning import clean_line
+    from damage_inspection.clean.lines import clean_line
     from damage_inspection.pipeline import DetectParams, detect_points
     from damage_inspection.sim.simulator import simulate_ordered_grid
 

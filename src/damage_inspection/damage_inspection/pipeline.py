@@ -26,10 +26,10 @@ from damage_inspection.clean.cleaning import (
     NO_TABLE,
     CleanParams,
     CleanResult,
-    PlaneFit,
     clean_scan,
     clipped_band,
 )
+from damage_inspection.clean.table import PlaneFit
 from damage_inspection.core.report import DamageRange, DamageReportData, PartEstimate
 from damage_inspection.detect.domain import domain_warnings, training_domain
 from damage_inspection.detect.ranges import extract_ranges

@@ -2,8 +2,8 @@
 
 A scan is the stream of laser lines between STARTED and COMPLETED markers with the same
 ``scan_id``; COMPLETED carries how many lines and points the scanner sent. The assembler cleans
-each line as it arrives (:func:`cleaning.clean_line`), or many lines at once when they are all
-there already (:meth:`ScanAssembler.add_lines`, :func:`cleaning.clean_lines`: the same points
+each line as it arrives (:func:`lines.clean_line`), or many lines at once when they are all
+there already (:meth:`ScanAssembler.add_lines`, :func:`lines.clean_lines`: the same points
 and counts, in a fraction of the time), keeps the survivors, and at the end says exactly what
 was received, what was malformed, what the per-line cleaning dropped and what never arrived, so
 that a report on an incomplete scan can say so instead of pretending.
@@ -19,13 +19,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from damage_inspection.clean.cleaning import (
-    LineBatchStats,
-    LineCleanStats,
-    clean_line,
-    clean_lines,
-    select_rows,
-)
+from damage_inspection.clean.arrays import select_rows
+from damage_inspection.clean.lines import LineBatchStats, LineCleanStats, clean_line, clean_lines
 
 #: A new pass starts where consecutive lines are further apart in time than this many line
 #: periods (median spacing of the stamps) and at least :data:`MIN_PASS_GAP_S`.
@@ -133,10 +128,10 @@ class ScanAssembler:
     Parameters
     ----------
     clean_lines : bool
-        Run :func:`cleaning.clean_line` on each line (False keeps lines as they are, apart
+        Run :func:`lines.clean_line` on each line (False keeps lines as they are, apart
         from non-finite points, which are always dropped and counted).
     line_options : dict, optional
-        Keyword arguments for :func:`cleaning.clean_line`.
+        Keyword arguments for :func:`lines.clean_line`.
     """
 
     def __init__(self, clean_lines: bool = True, line_options: dict | None = None) -> None:

@@ -23,7 +23,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from damage_inspection.clean.cleaning import PlaneFit
+from damage_inspection.clean.table import PlaneFit
 from damage_inspection.geometry.fitting import CylinderFit
 from damage_inspection.geometry.frames import PartFrame
 

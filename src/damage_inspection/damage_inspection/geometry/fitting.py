@@ -36,7 +36,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 
-from damage_inspection.clean.cleaning import finite_rows
+from damage_inspection.clean.arrays import finite_rows
 from damage_inspection.core.report import PartEstimate
 from damage_inspection.geometry.frames import PartFrame, canonical_axis
 

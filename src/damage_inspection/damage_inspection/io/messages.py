@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from damage_inspection.clean.cleaning import PlaneFit
+from damage_inspection.clean.table import PlaneFit
 from damage_inspection.core.report import DamageRange, DamageReportData, PartEstimate
 from damage_inspection.geometry.fitting import CylinderEstimate, FailedFit
 

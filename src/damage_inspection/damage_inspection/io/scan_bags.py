@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from damage_inspection.clean.cleaning import LINE_BATCH_POINTS
+from damage_inspection.clean.lines import LINE_BATCH_POINTS
 from damage_inspection.clean.scan_assembly import AssembledScan, ScanAssembler
 from damage_inspection.core import report
 from damage_inspection.io.bagio import BagError, BagWriter, read_bag, resolve_type
@@ -816,7 +816,7 @@ class BagFeedInfo:
 
 class _LineBatch:
     """Consecutive readable lines gathered for :meth:`ScanAssembler.add_lines`, in a reused
-    float32 buffer of about :data:`cleaning.LINE_BATCH_POINTS` points."""
+    float32 buffer of about :data:`lines.LINE_BATCH_POINTS` points."""
 
     def __init__(self, assembler: ScanAssembler, capacity: int | None = None) -> None:
         self.assembler = assembler
@@ -863,7 +863,7 @@ def feed_bag_to_assembler(
     The event sequence is the replayed one (module docstring): ``start`` at each STARTED
     (recorded or synthesised), ``add_line`` / ``add_malformed`` per line message, ``end`` at
     COMPLETED / ABORTED. Consecutive readable lines go in together
-    (:meth:`ScanAssembler.add_lines`, batches of about :data:`cleaning.LINE_BATCH_POINTS`
+    (:meth:`ScanAssembler.add_lines`, batches of about :data:`lines.LINE_BATCH_POINTS`
     points), which counts and cleans them exactly as ``add_line`` one by one would. A scan is
     finished when its end marker arrives with every announced line in, else at the next
     STARTED or the end of the bag (lines recorded just after their
