@@ -26,6 +26,7 @@ from damage_inspection.clean.arrays import (
     running_median,
     select_rows,
 )
+from damage_inspection.core.robust import MAD_TO_SIGMA
 
 #: Skip links of the per-line chains reach this many points ahead (two returns per camera
 #: column interleave with a step of 2; 3 also bridges one stray point).
@@ -52,7 +53,7 @@ def _line_noise(p: np.ndarray) -> float:
     dd = p[1:-3:stride] - 2.0 * c + p[3:-1:stride]
     dd2 = p[:-4:stride] - 2.0 * c + p[4::stride]
     small = np.minimum(dot_rows(dd, dd), dot_rows(dd2, dd2))
-    return math.sqrt(median_of(small)) / (0.6 * 0.6745 * math.sqrt(6.0))
+    return math.sqrt(median_of(small)) / (0.6 * math.sqrt(6.0) / MAD_TO_SIGMA)
 
 
 def _may_have_layers(p: np.ndarray, step: np.ndarray, floor: float) -> bool:
@@ -413,15 +414,15 @@ def clean_line_mask(
         across = vecs[:, :2].T @ centred.T  # (2, m): the two smallest-variance directions
         # In the laser plane (the middle direction on a curved line): running median.
         dev1 = across[1] - running_median(across[1], spike_window)
-        noise = 1.4826 * median_of(np.abs(dev1))
+        noise = MAD_TO_SIGMA * median_of(np.abs(dev1))
         # Out of it: a laser line is planar, so the coordinate is plain noise about a constant
         # and needs no filter; when it is not (a straight line, where the plane is undefined,
         # or a non-planar line) it is filtered like the other.
         dev0 = across[0] - median_of(across[0])
-        if 1.4826 * median_of(np.abs(dev0)) > 1.5 * noise:
+        if MAD_TO_SIGMA * median_of(np.abs(dev0)) > 1.5 * noise:
             dev0 = across[0] - running_median(across[0], spike_window)
         resid = np.hypot(dev0, dev1)
-        noise = 1.4826 * median_of(resid)
+        noise = MAD_TO_SIGMA * median_of(resid)
         threshold = max(spike_sigma * noise, spike_spacing * spacing)
         spikes = resid > threshold if threshold > 0.0 else np.zeros(m, dtype=bool)
         n_spikes = int(np.count_nonzero(spikes))
@@ -696,7 +697,7 @@ def _line_noise_batch(x: np.ndarray, off: np.ndarray, lines: np.ndarray) -> np.n
     dd = x[:, ci - 1] - 2.0 * c + x[:, ci + 1]
     dd2 = x[:, ci - 2] - 2.0 * c + x[:, ci + 2]
     small = np.minimum(dot_cols(dd, dd), dot_cols(dd2, dd2))
-    noise[big] = np.sqrt(_run_medians(small, coff)) / (0.6 * 0.6745 * math.sqrt(6.0))
+    noise[big] = np.sqrt(_run_medians(small, coff)) / (0.6 * math.sqrt(6.0) / MAD_TO_SIGMA)
     return noise
 
 
@@ -879,9 +880,9 @@ def _clean_line_batch(pts: np.ndarray, lengths: np.ndarray, spike_sigma: float,
         inside1 = _within(off, 1, steps.size)
         spacing = _medians_where(steps, inside1 & (steps > 0.0), off, empty=0.0)
         dev1 = across[1] - _run_running_median(across[1], off, spike_window)
-        noise = 1.4826 * _run_medians(np.abs(dev1), off)
+        noise = MAD_TO_SIGMA * _run_medians(np.abs(dev1), off)
         dev0 = across[0] - np.repeat(_run_medians(across[0].copy(), off), m)
-        filt = 1.4826 * _run_medians(np.abs(dev0), off) > 1.5 * noise
+        filt = MAD_TO_SIGMA * _run_medians(np.abs(dev0), off) > 1.5 * noise
         if filt.any():
             f_pt = np.repeat(filt, m)
             rm0 = _run_running_median(across[0], off, spike_window)
@@ -889,7 +890,7 @@ def _clean_line_batch(pts: np.ndarray, lengths: np.ndarray, spike_sigma: float,
             del rm0, f_pt
         resid = np.hypot(dev0, dev1)
         del dev0, dev1, across
-        noise = 1.4826 * _run_medians(resid.copy(), off)
+        noise = MAD_TO_SIGMA * _run_medians(resid.copy(), off)
         threshold = np.maximum(spike_sigma * noise, spike_spacing * spacing)
         spikes = resid > np.repeat(threshold, m)
         spikes &= np.repeat(threshold > 0.0, m)

@@ -17,6 +17,7 @@ from damage_inspection.clean.arrays import (
     subsample_indices,
     voxel_keys,
 )
+from damage_inspection.core.robust import MAD_TO_SIGMA
 
 
 @dataclass(frozen=True)
@@ -122,7 +123,7 @@ def _is_curved(inliers: np.ndarray, normal: np.ndarray) -> bool:
     resid = h - design @ coef
     # One robust pass: refit without the points the first fit explains worst.
     mad = float(np.median(np.abs(resid)))
-    good = np.abs(resid) <= 4.0 * 1.4826 * mad
+    good = np.abs(resid) <= 4.0 * MAD_TO_SIGMA * mad
     if np.count_nonzero(good) >= 20:
         design, h = design[good], h[good]
         coef, *_ = np.linalg.lstsq(design, h, rcond=None)

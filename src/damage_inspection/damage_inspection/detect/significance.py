@@ -57,7 +57,8 @@ import numpy as np
 from scipy import stats
 
 from damage_inspection.core.report import BUMP, DamageRange
-from damage_inspection.detect.slicing import _MAD_TO_SIGMA, DeviationMap
+from damage_inspection.core.robust import MAD_TO_SIGMA
+from damage_inspection.detect.slicing import DeviationMap
 
 #: Expected share of false ranges among the kept ones (Benjamini-Hochberg level).
 DEFAULT_ALPHA = 0.01
@@ -290,7 +291,7 @@ def _null_of(null: np.ndarray) -> _Null | None:
     if null.size < MIN_NULL_BOXES:
         return None
     med = float(np.median(null))
-    scale = max(_MAD_TO_SIGMA * float(np.median(np.abs(null - med))),
+    scale = max(MAD_TO_SIGMA * float(np.median(np.abs(null - med))),
                 (float(np.quantile(null, TAIL_QUANTILE)) - med) / TAIL_Z, SCALE_FLOOR)
     # The exponential tail's rate from the spacing of two upper quantiles, not from the very
     # top: boxes over a damage (up to a twentieth of them) do not move it.

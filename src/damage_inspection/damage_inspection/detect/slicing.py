@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from damage_inspection.core.robust import MAD_TO_SIGMA
 from damage_inspection.geometry.frames import PartFrame
 
 #: The least number of angular bins (1 degree per bin, thesis 6.2.5).
@@ -32,7 +33,6 @@ MIN_ANGLE_BINS = 360
 #: Largest map the slicer builds (cells); beyond this slice_pitch / angle_bins are unreasonable.
 MAX_CELLS = 60_000_000
 #: MAD to standard deviation for a normal distribution.
-_MAD_TO_SIGMA = 1.4826
 #: Bins whose within-bin variance exceeds this multiple of the median bin variance are left out
 #: of the noise estimate (damage walls, outliers); at 20x a chi-square(1) tail loses 0.3 %.
 _VAR_TRIM = 20.0
@@ -506,7 +506,7 @@ def robust_background(deviation: np.ndarray, z_centers: np.ndarray, n_angles: in
     ridge = 1e-9 * sel.size
     for _ in range(10):
         r = y - fit
-        scale = _MAD_TO_SIGMA * float(np.median(np.abs(r - np.median(r))))
+        scale = MAD_TO_SIGMA * float(np.median(np.abs(r - np.median(r))))
         if math.isfinite(scale_hint):
             scale = max(scale, 0.25 * scale_hint)
         if scale <= 0.0:
@@ -829,5 +829,5 @@ def _map_sigma(residual: np.ndarray, observed: np.ndarray) -> float:
             both = o[1:] & o[:-1]
         d = d[both]
         if d.size >= 10:
-            return float(_MAD_TO_SIGMA * np.median(np.abs(d)) / math.sqrt(2.0))
+            return float(MAD_TO_SIGMA * np.median(np.abs(d)) / math.sqrt(2.0))
     return math.nan

@@ -34,6 +34,7 @@ import pywt
 import scipy.fft
 from scipy.ndimage import uniform_filter1d
 
+from damage_inspection.core.robust import MAD_TO_SIGMA
 from damage_inspection.detect.slicing import DeviationMap
 
 #: The wavelet (see the module docstring for why not Morse / Morlet).
@@ -292,7 +293,7 @@ def slice_features(dmap: DeviationMap, n_scales: int = 20, smooth: int = 10) -> 
     out[:, 0] = abs_rz.max(axis=1)
     out[:, 1] = np.where(has, np.fmin.reduce(r, axis=1), 0.0)
     out[:, 2] = np.where(has, np.fmax.reduce(r, axis=1), 0.0)
-    out[:, 3] = 1.4826 * _row_median(np.abs(r - _row_median(r, count)[:, None]), count)
+    out[:, 3] = MAD_TO_SIGMA * _row_median(np.abs(r - _row_median(r, count)[:, None]), count)
     denom = np.maximum(count, 1)
     out[:, 4] = (abs_rz > 3.0).sum(axis=1) / denom
     out[:, 5] = (abs_rz > 6.0).sum(axis=1) / denom

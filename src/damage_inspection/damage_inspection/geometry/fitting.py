@@ -38,9 +38,9 @@ from scipy.spatial import cKDTree
 
 from damage_inspection.clean.arrays import finite_rows
 from damage_inspection.core.report import PartEstimate
+from damage_inspection.core.robust import MAD_TO_SIGMA
 from damage_inspection.geometry.frames import PartFrame, canonical_axis
 
-_MAD_TO_SIGMA = 1.4826
 #: Points the axis is found on at most (:func:`fit_sample`); steps 1-3 subsample it further.
 FIT_SAMPLE_POINTS = 200_000
 
@@ -286,7 +286,7 @@ def _dominant_planes(points: np.ndarray, seeds: np.ndarray, normals: np.ndarray,
                 normal = np.linalg.svd(inl - centre, full_matrices=False)[2][2]
                 offset = float(normal @ centre)
                 d = inl @ normal - offset
-                sigma = _MAD_TO_SIGMA * float(np.median(np.abs(d)))
+                sigma = MAD_TO_SIGMA * float(np.median(np.abs(d)))
                 band = max(threshold, 4.0 * sigma)
             count = int(np.count_nonzero(np.abs(rest @ normal - offset) < band))
             if sigma <= 2.0 * noise + 1e-12 and (found is None or count > found[0]):
@@ -398,7 +398,7 @@ def _end_face_count(z: np.ndarray, rho: np.ndarray, radius: float, z_lo: float, 
         dev = np.abs(zn - np.median(zn))
         # The face's own thickness (noise, a squareness error, passes registered apart), from
         # the points' spread about its median.
-        half = max(tolerance, 3.0 * _MAD_TO_SIGMA * float(np.median(dev)))
+        half = max(tolerance, 3.0 * MAD_TO_SIGMA * float(np.median(dev)))
         if half > tolerance + radius * math.tan(max_tilt):
             continue  # a thick slab or a cone, not a face
         on_face = int(np.count_nonzero(dev <= half))
@@ -722,7 +722,7 @@ def estimate_cylinder(
             near = res[np.abs(res) < band]
             if near.size < 10:
                 break
-            sigma = max(_MAD_TO_SIGMA * float(np.median(np.abs(near - np.median(near)))),
+            sigma = max(MAD_TO_SIGMA * float(np.median(np.abs(near - np.median(near)))),
                         1e-9 * diag)
             band = 4.0 * sigma
         if not (np.isfinite(radius) and 0 < radius < r_max):
@@ -744,7 +744,7 @@ def estimate_cylinder(
         res = _radial_distance(refine_pts, centre, axis) - radius
         near = res[np.abs(res) < 4.0 * sigma]
         if near.size >= 10:
-            sigma = max(_MAD_TO_SIGMA * float(np.median(np.abs(near - np.median(near)))),
+            sigma = max(MAD_TO_SIGMA * float(np.median(np.abs(near - np.median(near)))),
                         1e-9 * diag)
 
     # Noise-free data has noise0 == 0: compare against the same numerical floor as sigma.

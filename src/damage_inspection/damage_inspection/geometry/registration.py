@@ -33,6 +33,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from damage_inspection.core.robust import MAD_TO_SIGMA
+
 #: Without stamps, a pass ends where the mean direction (about the axis) of the next
 #: points turns from that of the points before by more than this (radians) ...
 SEQUENCE_JUMP = math.radians(30.0)
@@ -385,7 +387,7 @@ def _consensus_start(phi: np.ndarray, zeta: np.ndarray, design: np.ndarray,
         rows = order[a:a + n]
         values = residual[rows]
         med[i] = np.median(values)
-        spread[i] = 1.4826 * np.median(np.abs(values - med[i]))
+        spread[i] = MAD_TO_SIGMA * np.median(np.abs(values - med[i]))
         mean_design[i] = design[rows].mean(axis=0)
     med, spread, mean_design, counts = med[keep], spread[keep], mean_design[keep], counts[keep]
     point_sigma = float(np.median(spread))
@@ -420,7 +422,7 @@ def _tukey_fit(design: np.ndarray, residual: np.ndarray, start: np.ndarray | Non
     for _ in range(_ITERATIONS):
         r = residual - design @ coef
         scale = (fixed_scale if fixed_scale is not None
-                 else 1.4826 * float(np.median(np.abs(r - np.median(r)))))
+                 else MAD_TO_SIGMA * float(np.median(np.abs(r - np.median(r)))))
         if not scale > 0:
             break
         u = r / (_TUKEY_C * scale)
@@ -607,7 +609,7 @@ def settle_pass_ends(z: np.ndarray, angle: np.ndarray, rho: np.ndarray, radius: 
             registration.correction(after, zr, ar))
         res_a = raw - registration.correction(before, zr, ar)
         res_b = raw - registration.correction(after, zr, ar)
-        scale = 1.4826 * float(np.median(np.abs(np.where(rows < e, res_a, res_b))))
+        scale = MAD_TO_SIGMA * float(np.median(np.abs(np.where(rows < e, res_a, res_b))))
         cap = 3.0 * max(scale, MIN_SCALE)
         loss_a, loss_b = np.minimum(np.abs(res_a), cap), np.minimum(np.abs(res_b), cap)
         # What moving the end to each candidate gains: the points between change sides.
