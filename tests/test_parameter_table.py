@@ -80,6 +80,34 @@ def _pipeline_names() -> set[str]:
     return {f.name for f in dataclasses.fields(DetectParams)}
 
 
+def test_the_nodes_declare_the_pipeline_table_as_it_is_written(declared) -> None:
+    """Name, description, range and default of every pipeline and cleaning parameter come from
+    its one declaration (``core/parameters.py`` specs on ``DetectParams``/``CleanParams``)."""
+    from damage_inspection.clean.cleaning import CleanParams
+    from damage_inspection.core.parameters import specs
+    from damage_inspection.pipeline import DetectParams
+
+    rows = [(DetectParams(), n, s) for n, s in specs(DetectParams).items()]
+    rows += [(CleanParams(), n, s) for n, s in specs(CleanParams).items()]
+    problems = []
+    for defaults, name, spec in rows:
+        if not spec.node:
+            continue
+        ros = spec.ros_name or name
+        where = [node for node, table in declared.items() if ros in table]
+        if not where:
+            problems.append(f"{ros}: declared by no node")
+        default = getattr(defaults, name)
+        for node in where:
+            _kind, value, desc, bounds = declared[node][ros]
+            if desc != spec.description or bounds != spec.ros_range:
+                problems.append(f"{node}.{ros}: {desc!r} {bounds} against the table's "
+                                f"{spec.description!r} {spec.ros_range}")
+            if value != (spec.none_as if default is None else default):
+                problems.append(f"{node}.{ros}: default {value!r}, the table's {default!r}")
+    assert not problems, "\n".join(problems)
+
+
 def test_the_parameter_file_sets_every_declared_parameter_and_no_other(declared) -> None:
     """A node's own parameters are all in its section; a pipeline parameter (declared by every
     stage node, used by one or two) is set in at least one; nothing undeclared is set."""

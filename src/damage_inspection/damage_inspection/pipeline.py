@@ -30,6 +30,7 @@ from damage_inspection.clean.cleaning import (
     clipped_band,
 )
 from damage_inspection.clean.table import PlaneFit
+from damage_inspection.core.parameters import check, param
 from damage_inspection.core.report import DamageRange, DamageReportData, PartEstimate
 from damage_inspection.detect.domain import domain_warnings, training_domain
 from damage_inspection.detect.ranges import extract_ranges
@@ -61,68 +62,44 @@ DETECTORS = ("auto", "lstm", "threshold")
 class DetectParams:
     """Parameters of the whole pipeline (SI units). Nodes expose them as ROS parameters.
 
-    Attributes
-    ----------
-    clean : CleanParams
-        Whole-scan cleaning.
-    clean_lines : bool
-        Per-line cleaning (spikes, fragments) as lines arrive.
-    slice_pitch : float > 0
-        Slice thickness along the axis, metres (thesis 6.2.6: 0.05 mm).
-    angle_bins : int
-        Samples around a slice; 0 chooses them from the arc length (never fewer than 360).
-    register_passes : bool
-        Move each pass onto the fitted cylinder before the map is built
-        (:func:`registration.register_passes`), where the points' passes are known (line
-        stamps) or can be told from the point order.
-    detector : {"auto", "lstm", "threshold"}
-        "auto" uses the shipped LSTM when one loads, else the threshold detector.
-    model_path : str
-        LSTM weights; empty means the model shipped in the package.
-    probability_threshold : float in (0, 1)
-        A slice is damaged when its probability is at least this.
-    k_sigma : float > 0
-        Tolerance in units of the map's noise: the threshold detector's, and the core level
-        of the range regions in the damaged slices.
-    evidence_gate : bool
-        Report a range only where the points show it above the scan's own noise
-        (:mod:`significance`); False reports every range the classifier's slices give.
-    evidence_alpha : float in (0, 0.5]
-        False-discovery rate of the evidence test over a scan's ranges.
-    seed : int
-        Seed of the sample-consensus stages, for reproducible reports.
+    Each field's description, unit and range are declared once, with the field
+    (:func:`core.parameters.param`); :meth:`validate` checks them and the nodes declare their
+    parameters from them. ``clean`` is the whole-scan cleaning (:class:`CleanParams`).
+    ``register_passes`` moves each pass onto the fitted cylinder before the map is built
+    (:func:`registration.register_scan`) where the points' passes are known (line stamps) or
+    can be told from the point order. A kept range's confidence is at most one minus its
+    evidence p-value (:func:`map_ranges`).
     """
 
     clean: CleanParams = field(default_factory=CleanParams)
-    clean_lines: bool = True
-    slice_pitch: float = 5e-5
-    angle_bins: int = 0
-    register_passes: bool = True
-    detector: str = "auto"
-    model_path: str = ""
-    probability_threshold: float = 0.5
-    k_sigma: float = 4.0
-    evidence_gate: bool = True
-    evidence_alpha: float = DEFAULT_ALPHA
-    seed: int = 0
+    clean_lines: bool = param(True, "per-line cleaning (spikes, fragments, ghost returns) as "
+                              "lines arrive", node=False)
+    slice_pitch: float = param(5e-5, "slice thickness along the axis, m (thesis 6.2.6: "
+                               "0.05 mm)", 1e-6, 1e-2)
+    angle_bins: int = param(0, "samples around a slice: 0 picks them from the arc length, "
+                            "else 360-100000 (1-359 are refused at start-up)", 360, 100_000,
+                            also=(0,))
+    register_passes: bool = param(True, "move each pass (told apart by the pauses between "
+                                  "lines, else by the point order) onto the fitted cylinder "
+                                  "before slicing: the arm places every pass with its own "
+                                  "error")
+    detector: str = param("auto", "slice classifier: auto (LSTM if a model loads), lstm, or "
+                          "threshold (classical tolerance map)", choices=DETECTORS)
+    model_path: str = param("", "LSTM weights file; empty: the model shipped in the package")
+    probability_threshold: float = param(0.5, "a slice is damaged at this probability or more",
+                                         0.01, 0.99)
+    k_sigma: float = param(4.0, "tolerance in units of the map noise (threshold detector; "
+                           "range regions in damaged slices)", 0.5, 50.0)
+    evidence_gate: bool = param(True, "report a range only where the points show it above the "
+                                "scan's own noise")
+    evidence_alpha: float = param(DEFAULT_ALPHA, "false-discovery rate of that test over a "
+                                  "scan's ranges", 1e-6, 0.5)
+    seed: int = param(0, "seed of the sample-consensus stages", 0, 2**31 - 1)
 
     def validate(self) -> None:
-        """Raise ValueError naming the first parameter out of its range."""
+        """Raise ValueError naming the first parameter out of its range (the table above)."""
         self.clean.validate()
-        if not (math.isfinite(self.slice_pitch) and 1e-6 <= self.slice_pitch <= 1e-2):
-            raise ValueError(f"slice_pitch must be in [1e-6, 1e-2] m, got {self.slice_pitch}")
-        if self.angle_bins != 0 and not 360 <= self.angle_bins <= 100_000:
-            raise ValueError(f"angle_bins must be 0 (auto) or in [360, 100000], "
-                             f"got {self.angle_bins}")
-        if self.detector not in DETECTORS:
-            raise ValueError(f"detector must be one of {DETECTORS}, got {self.detector!r}")
-        if not 0.0 < self.probability_threshold < 1.0:
-            raise ValueError(f"probability_threshold must be in (0, 1), "
-                             f"got {self.probability_threshold}")
-        if not (math.isfinite(self.k_sigma) and self.k_sigma > 0):
-            raise ValueError(f"k_sigma must be > 0, got {self.k_sigma}")
-        if not 0.0 < self.evidence_alpha <= 0.5:
-            raise ValueError(f"evidence_alpha must be in (0, 0.5], got {self.evidence_alpha}")
+        check(self)
 
     def with_(self, **changes: Any) -> DetectParams:
         """A copy with some fields changed."""

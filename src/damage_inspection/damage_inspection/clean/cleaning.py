@@ -29,8 +29,6 @@ import numpy as np
 
 from damage_inspection.clean.arrays import (
     as_points,
-    check_fraction,
-    check_positive,
     finite_rows,
     select_rows,
     subsample_indices,
@@ -45,6 +43,7 @@ from damage_inspection.clean.table import (
     find_table_plane,
     table_mask,
 )
+from damage_inspection.core.parameters import check, param
 
 #: Reasons a point can be dropped, in the order :func:`clean_scan` applies them.
 REASONS = (
@@ -62,73 +61,48 @@ REASONS = (
 class CleanParams:
     """Parameters of :func:`clean_scan` (metres). See the functions each one is passed to.
 
-    Attributes
-    ----------
-    find_table : bool
-        Look for the table plane and clip it.
-    table_threshold : float > 0
-        RANSAC inlier distance of the table plane.
-    table_band : float > 0
-        Least half-width of the band removed about the table; widened to 6 times the table's
-        RMS flatness when that is larger.
-    table_min_fraction : float in [0, 1]
-        Least share of the sample a plane must hold to count as the table.
-    outliers : bool
-    outlier_voxel : float > 0 or None (auto)
-    outlier_points_per_voxel : float > 0
-    outlier_density_fraction : float in [0, 1]
-    outlier_min_neighbourhood : int >= 1
-    min_cluster_fraction : float in [0, 1]
-    cluster_gap : int >= 0
-    duplicates : bool
-    duplicate_tolerance : float > 0
-    decimate_voxel : float > 0 or None (no decimation)
-    decimate_method : "centroid" or "first"
-    sample_size : int >= 100, subsample for the table search
+    Each field's description, unit and range are declared once, with the field
+    (:func:`core.parameters.param`); :meth:`validate` checks them and the nodes declare their
+    parameters from them. ``table_band`` is widened to 6 times the table's RMS flatness when
+    that is larger.
     """
 
-    find_table: bool = True
-    table_threshold: float = 2e-4
-    table_band: float = 3e-4
-    table_min_fraction: float = 0.03
-    outliers: bool = True
-    outlier_voxel: float | None = None
-    outlier_points_per_voxel: float = 20.0
-    outlier_density_fraction: float = 0.05
-    outlier_min_neighbourhood: int = 3
-    min_cluster_fraction: float = 0.01
-    cluster_gap: int = 1
-    duplicates: bool = True
-    duplicate_tolerance: float = 2e-6
-    decimate_voxel: float | None = None
-    decimate_method: str = "centroid"
-    sample_size: int = 20_000
+    find_table: bool = param(True, "find the table plane the part stands on and clip it")
+    table_threshold: float = param(2e-4, "RANSAC inlier distance of the table plane, m",
+                                   1e-6, 0.01)
+    table_band: float = param(3e-4, "least half-width of the band removed about the table, m",
+                              1e-6, 0.01)
+    table_min_fraction: float = param(0.03, "least share of the sample a plane must hold to "
+                                      "count as the table", 0.0, 1.0, node=False)
+    outliers: bool = param(True, "remove sparse and disconnected points (thesis 3.3.3)",
+                           ros_name="remove_outliers")
+    outlier_voxel: float | None = param(None, "voxel edge of the outlier grid, m (None: from "
+                                        "the density)", 1e-6, 0.1, none_as=0.0, node=False)
+    outlier_points_per_voxel: float = param(20.0, "points an automatic outlier voxel holds on "
+                                            "the surface", 1.0, 1e4, node=False)
+    outlier_density_fraction: float = param(0.05, "a point whose voxel and the 26 around it "
+                                            "hold less than this share of the median such "
+                                            "count is a sparse outlier", 0.0, 1.0, node=False)
+    outlier_min_neighbourhood: int = param(3, "least points in a point's voxel and the 26 "
+                                           "around it", 1, 1000, node=False)
+    min_cluster_fraction: float = param(0.01, "clusters holding less than this share of the "
+                                        "largest one's points are disconnected outliers",
+                                        0.0, 1.0, node=False)
+    cluster_gap: int = param(1, "empty voxels a cluster may bridge", 0, 100, node=False)
+    duplicates: bool = param(True, "merge duplicated and overlaid points of overlapping "
+                             "passes (thesis 7.2)", ros_name="remove_duplicates")
+    duplicate_tolerance: float = param(2e-6, "points closer than this are one, m", 1e-9, 1e-4)
+    decimate_voxel: float | None = param(None, "voxel size of the optional decimation that "
+                                         "keeps the surface, m (0: off)", 1e-6, 0.01,
+                                         none_as=0.0)
+    decimate_method: str = param("centroid", "point kept per decimation voxel",
+                                 choices=("centroid", "first"), node=False)
+    sample_size: int = param(20_000, "subsample for the table search", 100, 10_000_000,
+                             node=False)
 
     def validate(self) -> None:
-        """Raise ValueError naming the first parameter out of its range."""
-        check_positive("table_threshold", self.table_threshold)
-        check_positive("table_band", self.table_band)
-        check_fraction("table_min_fraction", self.table_min_fraction)
-        if self.outlier_voxel is not None:
-            check_positive("outlier_voxel", self.outlier_voxel)
-        check_positive("outlier_points_per_voxel", self.outlier_points_per_voxel)
-        check_fraction("outlier_density_fraction", self.outlier_density_fraction)
-        if self.outlier_min_neighbourhood < 1:
-            raise ValueError(
-                f"outlier_min_neighbourhood must be >= 1, got {self.outlier_min_neighbourhood}"
-            )
-        check_fraction("min_cluster_fraction", self.min_cluster_fraction)
-        if self.cluster_gap < 0:
-            raise ValueError(f"cluster_gap must be >= 0, got {self.cluster_gap}")
-        check_positive("duplicate_tolerance", self.duplicate_tolerance)
-        if self.decimate_voxel is not None:
-            check_positive("decimate_voxel", self.decimate_voxel)
-        if self.decimate_method not in ("centroid", "first"):
-            raise ValueError(
-                f"decimate_method must be 'centroid' or 'first', got {self.decimate_method!r}"
-            )
-        if self.sample_size < 100:
-            raise ValueError(f"sample_size must be >= 100, got {self.sample_size}")
+        """Raise ValueError naming the first parameter out of its range (the table above)."""
+        check(self)
 
 
 @dataclass

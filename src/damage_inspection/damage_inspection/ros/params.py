@@ -61,60 +61,41 @@ def _float_override(node: Node, name: str) -> None:
         overrides[name] = Parameter(name, Parameter.Type.DOUBLE, float(given.value))
 
 
+def declare_table(node: Node, params_type: type, **fixed: Any) -> Any:
+    """Declare the node parameters of a parameter dataclass from its table
+    (:mod:`core.parameters`: description, range, name) and return an instance of it with
+    their values; ``fixed`` sets fields that are not node parameters."""
+    from damage_inspection.core.parameters import specs
+
+    defaults = params_type(**fixed)
+    values = dict(fixed)
+    for name, spec in specs(params_type).items():
+        if not spec.node:
+            continue
+        default = getattr(defaults, name)
+        if default is None:
+            default = spec.none_as
+        bounds = spec.ros_range
+        value = declare(node, spec.ros_name or name, default, spec.description,
+                        *(bounds if bounds is not None else ()))
+        values[name] = None if spec.none_as is not None and value == spec.none_as else value
+    return params_type(**values)
+
+
 def declare_clean_params(node: Node) -> Any:
     """Declare the whole-scan cleaning parameters; returns a ``CleanParams``."""
     from damage_inspection.clean.cleaning import CleanParams
 
-    d = CleanParams()
-    decimate = declare(node, "decimate_voxel", 0.0, "voxel size of the optional decimation that "
-                       "keeps the surface, m (0: off)", 0.0, 0.01)
-    return CleanParams(
-        find_table=declare(node, "find_table", d.find_table, "find the table plane the part "
-                           "stands on and clip it"),
-        table_threshold=declare(node, "table_threshold", d.table_threshold, "RANSAC inlier "
-                                "distance of the table plane, m", 1e-6, 0.01),
-        table_band=declare(node, "table_band", d.table_band, "least half-width of the band "
-                           "removed about the table, m", 1e-6, 0.01),
-        outliers=declare(node, "remove_outliers", d.outliers, "remove sparse and disconnected "
-                         "points (thesis 3.3.3)"),
-        duplicates=declare(node, "remove_duplicates", d.duplicates, "merge duplicated and "
-                           "overlaid points of overlapping passes (thesis 7.2)"),
-        duplicate_tolerance=declare(node, "duplicate_tolerance", d.duplicate_tolerance,
-                                    "points closer than this are one, m", 1e-9, 1e-4),
-        decimate_voxel=decimate if decimate > 0 else None,
-    )
+    return declare_table(node, CleanParams)
 
 
 def declare_detect_params(node: Node, clean: bool = False) -> Any:
-    """Declare the pipeline parameters a stage node uses; returns a ``DetectParams``."""
+    """Declare the pipeline parameters a stage node uses; returns a ``DetectParams``
+    (checked: ``angle_bins`` 1-359, which one ROS range cannot refuse, stops the node)."""
+    from damage_inspection.clean.cleaning import CleanParams
     from damage_inspection.pipeline import DetectParams
 
-    d = DetectParams()
-    params = DetectParams(
-        clean=declare_clean_params(node) if clean else d.clean,
-        slice_pitch=declare(node, "slice_pitch", d.slice_pitch, "slice thickness along the "
-                            "axis, m (thesis 6.2.6: 0.05 mm)", 1e-6, 1e-2),
-        angle_bins=declare(node, "angle_bins", d.angle_bins, "samples around a slice: 0 picks "
-                           "them from the arc length, else 360-100000 (1-359 are refused at "
-                           "start-up)", 0, 100_000),
-        register_passes=declare(node, "register_passes", d.register_passes, "move each pass "
-                                "(told apart by the pauses between lines, else by the point "
-                                "order) onto the fitted cylinder before slicing: the arm "
-                                "places every pass with its own error"),
-        detector=declare(node, "detector", d.detector, "slice classifier: auto (LSTM if a "
-                         "model loads), lstm, or threshold (classical tolerance map)"),
-        model_path=declare(node, "model_path", d.model_path, "LSTM weights file; empty: the "
-                           "model shipped in the package"),
-        probability_threshold=declare(node, "probability_threshold", d.probability_threshold,
-                                      "a slice is damaged at this probability or more",
-                                      0.01, 0.99),
-        k_sigma=declare(node, "k_sigma", d.k_sigma, "tolerance in units of the map noise "
-                        "(threshold detector; range regions in damaged slices)", 0.5, 50.0),
-        evidence_gate=declare(node, "evidence_gate", d.evidence_gate, "report a range only "
-                              "where the points show it above the scan's own noise"),
-        evidence_alpha=declare(node, "evidence_alpha", d.evidence_alpha, "false-discovery "
-                               "rate of that test over a scan's ranges", 1e-6, 0.5),
-        seed=declare(node, "seed", d.seed, "seed of the sample-consensus stages", 0, 2**31 - 1),
-    )
+    params = declare_table(node, DetectParams,
+                           clean=declare_clean_params(node) if clean else CleanParams())
     params.validate()
     return params
