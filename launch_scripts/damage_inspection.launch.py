@@ -1,6 +1,7 @@
 """launch_ros launch file for stock ROS 2 installs: the six nodes of nodes.yaml.
 
     ros2 launch launch_scripts/damage_inspection.launch.py bag_path:=/path/scan.mcap rate:=1.0
+    ros2 launch launch_scripts/damage_inspection.launch.py namespace:=arm1   # /arm1/inspection/...
 
 Reads the same node table (nodes.yaml) and parameter file (params.yaml) as the rclpy-only
 launcher (``damage-inspect launch``), so both start the same suite.
@@ -34,9 +35,12 @@ def generate_launch_description() -> LaunchDescription:
     params = str(folder / "params.yaml")
     bag_path = LaunchConfiguration("bag_path")
     rate = LaunchConfiguration("rate")
+    namespace = LaunchConfiguration("namespace")
     actions = [
         DeclareLaunchArgument("bag_path", default_value="", description="bag to replay"),
         DeclareLaunchArgument("rate", default_value="1.0", description="replay speed"),
+        DeclareLaunchArgument("namespace", default_value="",
+                              description="namespace of every node and topic (e.g. arm1)"),
     ]
     for row in table["nodes"]:
         parameters: list = [params]
@@ -46,6 +50,7 @@ def generate_launch_description() -> LaunchDescription:
             package=row.get("package", "damage_inspection"),
             executable=row["executable"],
             name=row["name"],
+            namespace=namespace,
             parameters=parameters,
             arguments=[str(a) for a in row.get("args", [])],
             respawn=bool(row.get("respawn", True)),

@@ -1,7 +1,8 @@
 # Parameters of the six nodes (ROS 2 parameter file). SI units: metres, seconds, radians.
 # Each is declared by its node with a description and a range: a value out of range stops the
 # node at start-up with a message naming it. `damage-inspect run` overrides bag_path and rate.
-scan_replayer:
+# Keys match a node of that name in any namespace (/**/name): `--namespace arm1` keeps them.
+/**/scan_replayer:
   ros__parameters:
     bag_path: ""
     rate: 1.0                  # 1: recorded timing; 0: as fast as subscribers take the lines
@@ -12,7 +13,7 @@ scan_replayer:
     scan_id: ""                # for synthesised markers; default: the bag's name
     frame_id: aacmm_base
 
-cleaner:
+/**/cleaner:
   ros__parameters:
     clean_lines: true          # spikes and fragments along each laser line
     completion_grace_s: 2.0    # after COMPLETED, wait this long since the last line for more
@@ -28,25 +29,25 @@ cleaner:
     decimate_voxel: 0.0        # 0: keep every point
     seed: 0
 
-feature_fitter:
+/**/feature_fitter:
   ros__parameters:
     seed: 0
 
-slicer_cwt:
+/**/slicer_cwt:
   ros__parameters:
     slice_pitch: 0.00005       # 0.05 mm (thesis 6.2.6)
     angle_bins: 0              # 0: from the arc length, at least 360
     register_passes: true      # each pass moved onto the fitted cylinder before slicing
     pending_scans: 4           # scans kept while waiting for their cloud or nominal
 
-lstm_classifier:
+/**/lstm_classifier:
   ros__parameters:
     detector: auto             # auto | lstm | threshold
     model_path: ""             # empty: the model shipped in the package
     probability_threshold: 0.5
     k_sigma: 4.0
 
-damage_publisher:
+/**/damage_publisher:
   ros__parameters:
     slice_pitch: 0.00005
     probability_threshold: 0.5

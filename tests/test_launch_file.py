@@ -49,16 +49,17 @@ def test_launch_file_starts_the_launchers_node_table(launch_stand_in) -> None:
     actions = description.args[0]
     declared = [a for a in actions if type(a).__name__ == "DeclareLaunchArgument"]
     nodes = [a.kwargs for a in actions if type(a).__name__ == "Node"]
-    assert sorted(a.args[0] for a in declared) == ["bag_path", "rate"]
+    assert sorted(a.args[0] for a in declared) == ["bag_path", "namespace", "rate"]
     table = load_node_table(default_node_table())
     assert [n["name"] for n in nodes] == [s.name for s in table]
     for node, spec in zip(nodes, table, strict=True):
         assert (node["package"], node["executable"], node["respawn"], node["arguments"]) == (
             spec.package, spec.executable, spec.respawn, spec.extra_args)
+        assert node["namespace"].args == ("namespace",)
         params_file = Path(node["parameters"][0])
         assert params_file.resolve() == Path(default_params_file()).resolve()
         # Every node the launch file starts has its parameters in that file.
-        assert spec.name in yaml.safe_load(params_file.read_text())
+        assert f"/**/{spec.name}" in yaml.safe_load(params_file.read_text())
     replayer = nodes[[s.name for s in table].index("scan_replayer")]
     overrides = replayer["parameters"][1]
     assert sorted(overrides) == ["bag_path", "rate"]

@@ -116,7 +116,8 @@ def test_the_parameter_file_sets_every_declared_parameter_and_no_other(declared)
     problems = []
     set_anywhere: set[str] = set()
     for node, table in declared.items():
-        given = params.get(node, {}).get("ros__parameters", {})
+        # Keys match the node in any namespace (launch_scripts/params.yaml).
+        given = params.get(f"/**/{node}", {}).get("ros__parameters", {})
         set_anywhere |= set(given)
         problems += [f"{node}.{p}: in params.yaml, not declared" for p in given
                      if p not in table]

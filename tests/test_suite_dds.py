@@ -48,12 +48,15 @@ class LogTap:
 
 
 def start_suite(
-    child_env: dict[str, str], overrides: dict[str, dict[str, Any]], tmp_path: Path
+    child_env: dict[str, str], overrides: dict[str, dict[str, Any]], tmp_path: Path,
+    namespace: str = "",
 ) -> tuple[Launcher, LogTap]:
     tap = LogTap()
-    log = open(tmp_path / "suite.log", "w")  # noqa: SIM115 - closed at interpreter exit
+    log_name = f"suite{'_' + namespace if namespace else ''}.log"
+    log = open(tmp_path / log_name, "w")  # noqa: SIM115 - closed at interpreter exit
     launcher = Launcher(load_node_table(default_node_table()), default_params_file(),
-                        overrides=overrides, env=child_env, out=log, on_line=tap)
+                        overrides=overrides, env=child_env, out=log, on_line=tap,
+                        namespace=namespace)
     launcher.start()
     return launcher, tap
 
@@ -167,6 +170,45 @@ def test_suite_replays_the_validation_part_and_reports_its_damage(
         np.testing.assert_allclose(pts[0], pts[-1])
     # All of them stopped on SIGINT.
     assert all(code is not None for code in codes.values())
+
+
+def test_two_suites_in_two_namespaces_share_a_domain(child_env, tmp_path: Path) -> None:
+    """Two suites (two arms) on one domain, each fed its own bag: each report reaches only the
+    subscriber of its own namespace, and nothing is published in the root namespace."""
+    import rclpy
+    from damage_inspection_msgs.msg import DamageReport
+    from rclpy.node import Node
+
+    from damage_inspection.ros.qos import DAMAGE_REPORT
+
+    bags = {"arm1": "undamaged_part", "arm2": "validation_part"}
+    suites = [start_suite(child_env, {"scan_replayer": {
+        "bag_path": str(BAGS / f"{bag}.mcap"), "rate": 0.0}}, tmp_path, namespace=ns)[0]
+        for ns, bag in bags.items()]
+    got: dict[str, list[Any]] = {"/arm1": [], "/arm2": [], "/": []}
+    rclpy.init()
+    node = Node("test_namespace_listener")
+    try:
+        for where, store in got.items():
+            node.create_subscription(DamageReport, where.rstrip("/") + "/inspection/damage_report",
+                                     store.append, DAMAGE_REPORT)
+        deadline = time.monotonic() + 150
+        while not (got["/arm1"] and got["/arm2"]) and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.1)
+        for _ in range(10):
+            rclpy.spin_once(node, timeout_sec=0.1)
+        nodes = set(node.get_node_names_and_namespaces())
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        for launcher in suites:
+            launcher.stop()
+    logs = "".join(p.read_text() for p in tmp_path.glob("suite_*.log"))
+    assert [r.scan_id for r in got["/arm1"]] == ["undamaged_part"], logs
+    assert [r.scan_id for r in got["/arm2"]] == ["validation_part"], logs
+    assert got["/"] == []
+    assert len(got["/arm1"][0].ranges) == 0 and len(got["/arm2"][0].ranges) == 2
+    assert {("cleaner", "/arm1"), ("cleaner", "/arm2")} <= nodes
 
 
 def test_a_point_file_s_passes_are_registered_from_the_point_order_in_the_suite(

@@ -75,6 +75,8 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--isolated", action="store_true",
                    help="claim a free ROS domain of its own, discovery on this host only "
                         "(default: the caller's ROS_DOMAIN_ID and discovery settings)")
+    p.add_argument("--namespace", default="", help="namespace of the nodes and topics (e.g. "
+                   "arm1: the report on /arm1/inspection/damage_report)")
 
     def run(args: argparse.Namespace) -> int:
         from damage_inspection.ros.run_suite import run_command
@@ -139,11 +141,13 @@ def _add_launch(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("launch", help="start the six nodes (rclpy-only launcher) until Ctrl-C")
     p.add_argument("--nodes", type=Path, default=None, help="node table (YAML)")
     p.add_argument("--params", type=Path, default=None, help="ROS 2 parameter file (YAML)")
+    p.add_argument("--namespace", default="", help="namespace of every node and topic (e.g. "
+                   "arm1: /arm1/aacmm/scan_lines); two suites in two namespaces share a domain")
 
     def run(args: argparse.Namespace) -> int:
         from damage_inspection.ros.launcher import main as launch_main
 
-        argv = []
+        argv = ["--namespace", args.namespace] if args.namespace else []
         if args.nodes:
             argv += ["--nodes", str(args.nodes)]
         if args.params:

@@ -16,7 +16,7 @@ from rclpy.node import Node
 from damage_inspection.core.report import KIND_NAMES, write_report_json
 from damage_inspection.io.messages import report_from_msg
 from damage_inspection.ros.node_main import run_node
-from damage_inspection.ros.qos import DAMAGE_REPORT, TOPIC_DAMAGE_REPORT
+from damage_inspection.ros.qos import DAMAGE_REPORT, TOPIC_DAMAGE_REPORT, relative
 
 
 class CamPlannerClient(Node):
@@ -34,7 +34,8 @@ class CamPlannerClient(Node):
         self._output_dir = Path(self.get_parameter("output_dir").value)
         self._output_dir.mkdir(parents=True, exist_ok=True)
         self._received = 0
-        self.create_subscription(DamageReport, TOPIC_DAMAGE_REPORT, self._on_report, DAMAGE_REPORT)
+        self.create_subscription(DamageReport, relative(TOPIC_DAMAGE_REPORT), self._on_report,
+                                 DAMAGE_REPORT)
         self.get_logger().info(f"writing damage reports to {self._output_dir}")
 
     def _on_report(self, msg) -> None:  # noqa: ANN001 - a DamageReport message

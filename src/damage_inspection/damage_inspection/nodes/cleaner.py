@@ -38,6 +38,7 @@ from damage_inspection.ros.qos import (
     TOPIC_FIT_SAMPLE,
     TOPIC_SCAN_LINES,
     TOPIC_SCAN_STATUS,
+    relative,
 )
 from damage_inspection.ros.stage_msgs import timing_fields
 
@@ -87,13 +88,15 @@ class Cleaner(Node):
         self._close_deadline: float | None = None
         self._malformed_logged: Counter[str] = Counter()
         self._frame_id = "aacmm_base"
-        self._publisher = self.create_publisher(CleanedScan, TOPIC_CLEANED, STAGE)
-        self._sample_publisher = self.create_publisher(CleanedScan, TOPIC_FIT_SAMPLE, STAGE)
+        self._publisher = self.create_publisher(CleanedScan, relative(TOPIC_CLEANED), STAGE)
+        self._sample_publisher = self.create_publisher(CleanedScan, relative(TOPIC_FIT_SAMPLE),
+                                                       STAGE)
         self.create_subscription(
-            PointCloud2, TOPIC_SCAN_LINES, self._on_line,
+            PointCloud2, relative(TOPIC_SCAN_LINES), self._on_line,
             SCAN_LINES_BY_RELIABILITY[self.scan_lines_reliability],
             event_callbacks=SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible))
-        self.create_subscription(ScanStatus, TOPIC_SCAN_STATUS, self._on_status, SCAN_STATUS)
+        self.create_subscription(ScanStatus, relative(TOPIC_SCAN_STATUS), self._on_status,
+                                 SCAN_STATUS)
         self.create_timer(0.1, self._on_timer)
 
     # -- events ---------------------------------------------------------------------------

@@ -31,6 +31,7 @@ from damage_inspection.ros.qos import (
     TOPIC_DAMAGE_REPORT,
     TOPIC_LABELS,
     TOPIC_SLICES,
+    relative,
 )
 from damage_inspection.ros.scan_join import ScanJoiner
 from damage_inspection.ros.stage_msgs import dmap_from_msg, timing_from
@@ -49,12 +50,12 @@ class DamagePublisher(Node):
                                      "their other half (slices or labels)", 1, 64)
         self._joiner = ScanJoiner(self._publish, self.pending_limit, self._dropped)
         self._history = HistoryFilter(self)
-        self._report_pub = self.create_publisher(DamageReport, TOPIC_DAMAGE_REPORT,
+        self._report_pub = self.create_publisher(DamageReport, relative(TOPIC_DAMAGE_REPORT),
                                                  DAMAGE_REPORT)
-        self._marker_pub = self.create_publisher(MarkerArray, TOPIC_DAMAGE_MARKERS,
+        self._marker_pub = self.create_publisher(MarkerArray, relative(TOPIC_DAMAGE_MARKERS),
                                                  DAMAGE_MARKERS)
-        self.create_subscription(SliceProfiles, TOPIC_SLICES, self._on_slices, STAGE)
-        self.create_subscription(SliceLabels, TOPIC_LABELS, self._on_labels, STAGE)
+        self.create_subscription(SliceProfiles, relative(TOPIC_SLICES), self._on_slices, STAGE)
+        self.create_subscription(SliceLabels, relative(TOPIC_LABELS), self._on_labels, STAGE)
 
     def _dropped(self, scan_id: str) -> None:
         self.get_logger().warning(f"scan {scan_id!r}: gave up waiting for its other half")

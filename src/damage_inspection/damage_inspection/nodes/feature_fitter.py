@@ -23,7 +23,7 @@ from damage_inspection.pipeline import fit_stage
 from damage_inspection.ros.diagnostics import report_scan
 from damage_inspection.ros.node_main import HistoryFilter, run_node, stage_failure
 from damage_inspection.ros.params import declare_detect_params
-from damage_inspection.ros.qos import STAGE, TOPIC_FIT_SAMPLE, TOPIC_PART
+from damage_inspection.ros.qos import STAGE, TOPIC_FIT_SAMPLE, TOPIC_PART, relative
 from damage_inspection.ros.stage_msgs import timing_fields
 
 
@@ -36,8 +36,8 @@ class FeatureFitter(Node):
 
         self.params = declare_detect_params(self)
         self._history = HistoryFilter(self)
-        self._publisher = self.create_publisher(InspectedPart, TOPIC_PART, STAGE)
-        self.create_subscription(CleanedScan, TOPIC_FIT_SAMPLE, self._on_sample, STAGE)
+        self._publisher = self.create_publisher(InspectedPart, relative(TOPIC_PART), STAGE)
+        self.create_subscription(CleanedScan, relative(TOPIC_FIT_SAMPLE), self._on_sample, STAGE)
 
     def _on_sample(self, msg: Any) -> None:
         from damage_inspection_msgs.msg import InspectedPart

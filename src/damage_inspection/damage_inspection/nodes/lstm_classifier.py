@@ -18,7 +18,7 @@ from damage_inspection.pipeline import SliceStage, classify_stage, preload_class
 from damage_inspection.ros.diagnostics import report_scan
 from damage_inspection.ros.node_main import HistoryFilter, run_node, stage_failure
 from damage_inspection.ros.params import declare_detect_params
-from damage_inspection.ros.qos import STAGE, TOPIC_LABELS, TOPIC_SLICES
+from damage_inspection.ros.qos import STAGE, TOPIC_LABELS, TOPIC_SLICES, relative
 from damage_inspection.ros.stage_msgs import (
     dmap_from_msg,
     msg_array,
@@ -37,8 +37,8 @@ class LstmClassifier(Node):
         self.params = declare_detect_params(self)
         self._history = HistoryFilter(self)
         # Subscribe first: what arrives while torch and the weights load waits in the reader.
-        self._publisher = self.create_publisher(SliceLabels, TOPIC_LABELS, STAGE)
-        self.create_subscription(SliceProfiles, TOPIC_SLICES, self._on_slices, STAGE)
+        self._publisher = self.create_publisher(SliceLabels, relative(TOPIC_LABELS), STAGE)
+        self.create_subscription(SliceProfiles, relative(TOPIC_SLICES), self._on_slices, STAGE)
         problem = preload_classifier(self.params)
         if problem is None:
             self.get_logger().info(f"detector {self.params.detector}: ready")

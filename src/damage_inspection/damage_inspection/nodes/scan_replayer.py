@@ -28,6 +28,7 @@ from damage_inspection.ros.qos import (
     SCAN_STATUS,
     TOPIC_SCAN_LINES,
     TOPIC_SCAN_STATUS,
+    relative,
 )
 
 _QOS_BY_TOPIC: dict[str, QoSProfile] = {
@@ -77,7 +78,9 @@ class ScanReplayer(Node):
     def _publisher(self, topic: str, msg_type: type) -> Any:
         if topic not in self._topic_publishers:
             qos = _QOS_BY_TOPIC.get(topic, QoSProfile(depth=100))
-            self._topic_publishers[topic] = self.create_publisher(msg_type, topic, qos)
+            # The contract's topics in this node's namespace; any other as the bag names it.
+            name = relative(topic) if topic in _QOS_BY_TOPIC else topic
+            self._topic_publishers[topic] = self.create_publisher(msg_type, name, qos)
         return self._topic_publishers[topic]
 
     def _wait_for_subscribers(self) -> None:

@@ -23,7 +23,7 @@ from damage_inspection.pipeline import part_estimate, seat_stage, slice_stage, w
 from damage_inspection.ros.diagnostics import report_scan
 from damage_inspection.ros.node_main import HistoryFilter, run_node, stage_failure
 from damage_inspection.ros.params import declare, declare_detect_params
-from damage_inspection.ros.qos import STAGE, TOPIC_CLEANED, TOPIC_PART, TOPIC_SLICES
+from damage_inspection.ros.qos import STAGE, TOPIC_CLEANED, TOPIC_PART, TOPIC_SLICES, relative
 from damage_inspection.ros.scan_join import ScanJoiner
 from damage_inspection.ros.stage_msgs import dmap_to_fields, timing_fields, timing_from
 
@@ -39,10 +39,10 @@ class SlicerCwt(Node):
         pending = declare(self, "pending_scans", 4, "scans kept while waiting for their other "
                           "half (cloud or nominal)", 1, 64)
         self._joiner = ScanJoiner(self._on_pair, pending, self._dropped)
-        self._publisher = self.create_publisher(SliceProfiles, TOPIC_SLICES, STAGE)
+        self._publisher = self.create_publisher(SliceProfiles, relative(TOPIC_SLICES), STAGE)
         self._history = HistoryFilter(self)
-        self.create_subscription(CleanedScan, TOPIC_CLEANED, self._on_cleaned, STAGE)
-        self.create_subscription(InspectedPart, TOPIC_PART, self._on_part, STAGE)
+        self.create_subscription(CleanedScan, relative(TOPIC_CLEANED), self._on_cleaned, STAGE)
+        self.create_subscription(InspectedPart, relative(TOPIC_PART), self._on_part, STAGE)
 
     def _on_cleaned(self, msg: Any) -> None:
         if self._history.is_history(msg):

@@ -86,6 +86,22 @@ def _format_value(value: Any) -> str:
     return yaml.safe_dump(value, default_flow_style=True).strip().removesuffix("...").strip()
 
 
+def normalise_namespace(namespace: str) -> str:
+    """``namespace`` as an absolute ROS namespace (``arm1`` -> ``/arm1``; empty -> ``/``).
+
+    Raises ValueError naming what is wrong with it (rclpy's own check).
+    """
+    from rclpy.exceptions import InvalidNamespaceException
+    from rclpy.validate_namespace import validate_namespace
+
+    ns = "/" + namespace.strip().strip("/")
+    try:
+        validate_namespace(ns)
+    except InvalidNamespaceException as exc:
+        raise ValueError(f"namespace {namespace!r}: {str(exc).splitlines()[0]}") from None
+    return ns
+
+
 class _Managed:
     """A node process and its bookkeeping."""
 
@@ -109,6 +125,9 @@ class Launcher:
         ``{node_name: {parameter: value}}`` applied after the file (``-p``).
     env : dict, optional
         Environment of the node processes (default: this one).
+    namespace : str
+        Namespace every node starts in (``arm1`` or ``/arm1``; empty: the root), so that two
+        suites share a domain: their topics (relative names) and node names are apart.
     out : text stream
         Where prefixed node output goes.
     on_line : callable, optional
@@ -127,7 +146,9 @@ class Launcher:
         on_line: Callable[[str, str], None] | None = None,
         max_restarts: int = 5,
         restart_delay_s: float = 0.5,
+        namespace: str = "",
     ) -> None:
+        self._namespace = normalise_namespace(namespace)
         if max_restarts < 0:
             raise ValueError(f"max_restarts must be >= 0, got {max_restarts}")
         self._nodes = {s.name: _Managed(s) for s in specs}
@@ -207,6 +228,8 @@ class Launcher:
         module = f"{spec.package}.nodes.{spec.executable}"
         cmd = [sys.executable, "-m", module, *spec.extra_args, "--ros-args",
                "-r", f"__node:={spec.name}", "--params-file", str(self._params_file)]
+        if self._namespace != "/":
+            cmd += ["-r", f"__ns:={self._namespace}"]
         for key, value in self._overrides.get(spec.name, {}).items():
             cmd += ["-p", f"{key}:={_format_value(value)}"]
         return cmd
@@ -272,8 +295,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="damage-inspect launch")
     parser.add_argument("--nodes", type=Path, default=default_node_table())
     parser.add_argument("--params", type=Path, default=default_params_file())
+    parser.add_argument("--namespace", default="", help="namespace of every node (e.g. arm1)")
     args = parser.parse_args(argv)
-    launcher = Launcher(load_node_table(args.nodes), args.params)
+    launcher = Launcher(load_node_table(args.nodes), args.params, namespace=args.namespace)
     launcher.start()
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())

@@ -16,7 +16,7 @@ from rclpy.node import Node
 from damage_inspection.core.report import read_report_json
 from damage_inspection.io.messages import report_to_msg
 from damage_inspection.ros.env import ensure_ament_prefix
-from damage_inspection.ros.qos import DAMAGE_REPORT, TOPIC_DAMAGE_REPORT
+from damage_inspection.ros.qos import DAMAGE_REPORT, TOPIC_DAMAGE_REPORT, relative
 
 
 def publish_report(path: Path, frame_id: str, duration_s: float) -> int:
@@ -28,7 +28,8 @@ def publish_report(path: Path, frame_id: str, duration_s: float) -> int:
     rclpy.init()
     node = Node("report_publisher")
     try:
-        publisher = node.create_publisher(DamageReport, TOPIC_DAMAGE_REPORT, DAMAGE_REPORT)
+        publisher = node.create_publisher(DamageReport, relative(TOPIC_DAMAGE_REPORT),
+                                          DAMAGE_REPORT)
         publisher.publish(report_to_msg(report, frame_id, time.time_ns()))
         node.get_logger().info(
             f"published {report.scan_id!r} ({len(report.ranges)} ranges) from {path}"

@@ -65,6 +65,9 @@ DAMAGE_MARKERS = QoSProfile(
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
 )
 
+# The topics as the contract and the bags name them: absolute, the names with no namespace.
+# Nodes subscribe and publish them as relative names (:func:`relative`), so a node started
+# in a namespace (``damage-inspect run --namespace arm1``) uses /arm1/aacmm/scan_lines.
 TOPIC_SCAN_LINES = "/aacmm/scan_lines"
 TOPIC_SCAN_STATUS = "/aacmm/scan_status"
 TOPIC_CLEANED = "/inspection/cleaned_cloud"
@@ -76,3 +79,9 @@ TOPIC_SLICES = "/inspection/slices"
 TOPIC_LABELS = "/inspection/slice_labels"
 TOPIC_DAMAGE_REPORT = "/inspection/damage_report"
 TOPIC_DAMAGE_MARKERS = "/inspection/damage_markers"
+
+
+def relative(topic: str) -> str:
+    """``topic`` as a node names it: relative, so that the node's namespace applies (in the
+    root namespace it resolves to the absolute name itself)."""
+    return topic.lstrip("/")

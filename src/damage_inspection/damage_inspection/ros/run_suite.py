@@ -22,6 +22,7 @@ from damage_inspection.ros.launcher import (
     default_node_table,
     default_params_file,
     load_node_table,
+    normalise_namespace,
 )
 
 REPO = Path(__file__).resolve().parents[4]
@@ -52,6 +53,7 @@ def run_suite(
     detector: str | None = None,
     quiet: bool = False,
     isolated: bool = False,
+    namespace: str = "",
 ) -> int:
     """Run the suite on one bag; returns the exit status (0: report received).
 
@@ -59,6 +61,8 @@ def run_suite(
     ``ROS_AUTOMATIC_DISCOVERY_RANGE``, ``ROS_LOCALHOST_ONLY`` as given), so that a planner on
     the cell's domain receives the report. ``isolated``: a free domain of its own, discovery on
     this host only, instead (tests, and a demo that must not meet other ROS software).
+    ``namespace``: the nodes' and this process's (two suites in two namespaces share a
+    domain).
     """
     bag = Path(bag)
     if not bag.exists():
@@ -79,9 +83,10 @@ def run_suite(
     domain = env.get("ROS_DOMAIN_ID") or "0 (unset: the default)"
     where = ("isolated, discovery on this host" if isolated else
              "the caller's DDS settings")
+    ns = normalise_namespace(namespace)
     print(f"damage-inspect run: {bag} ({summary.message_count} messages, "
           f"{summary.duration_s:.2f} s recorded) at rate {rate:g} on ROS_DOMAIN_ID="
-          f"{domain} ({where})", flush=True)
+          f"{domain} ({where})" + (f", namespace {ns}" if ns != "/" else ""), flush=True)
     overrides: dict[str, dict[str, Any]] = {
         "scan_replayer": {"bag_path": str(bag.resolve()), "rate": float(rate)},
     }
@@ -89,12 +94,12 @@ def run_suite(
         overrides["lstm_classifier"] = {"detector": detector}
     sink = open(os.devnull, "w") if quiet else sys.stdout  # noqa: SIM115
     launcher = Launcher(load_node_table(default_node_table()), default_params_file(),
-                        overrides=overrides, env=env, out=sink)
+                        overrides=overrides, env=env, out=sink, namespace=namespace)
     import rclpy
     from rclpy.node import Node
 
     rclpy.init()
-    node = Node("damage_inspect_run")
+    node = Node("damage_inspect_run", namespace=normalise_namespace(namespace))
     reports: list[Any] = []
     slices: dict[str, Any] = {}
     try:
@@ -105,11 +110,12 @@ def run_suite(
             STAGE,
             TOPIC_DAMAGE_REPORT,
             TOPIC_SLICES,
+            relative,
         )
 
-        node.create_subscription(DamageReport, TOPIC_DAMAGE_REPORT, reports.append,
+        node.create_subscription(DamageReport, relative(TOPIC_DAMAGE_REPORT), reports.append,
                                  DAMAGE_REPORT)
-        node.create_subscription(SliceProfiles, TOPIC_SLICES,
+        node.create_subscription(SliceProfiles, relative(TOPIC_SLICES),
                                  lambda m: slices.__setitem__(m.scan_id, m), STAGE)
         expected = expected_scan_ids(bag)
         launcher.start()
@@ -166,4 +172,5 @@ def _write_outputs(msg: Any, slices: Any, bag: Path, name: str, out_dir: Path) -
 def run_command(args: Any) -> int:
     """Entry of the CLI's ``run`` subcommand."""
     return run_suite(args.bag or DEFAULT_BAG, args.rate, args.out, args.timeout,
-                     args.detector, args.quiet, isolated=args.isolated)
+                     args.detector, args.quiet, isolated=args.isolated,
+                     namespace=args.namespace)
