@@ -183,6 +183,30 @@ def test_dropouts_remove_runs() -> None:
     assert len(dropped.lines) == len(base.lines)
 
 
+@pytest.mark.parametrize(("angle_deg", "along"), [(0.0, False), (90.0, True), (45.0, None)])
+def test_the_laser_line_crosses_the_axis_at_the_angle_asked(angle_deg: float, along) -> None:
+    part = sim.PartSpec(R, L)
+    scan = sim.simulate_scan(part, scan=sim.ScanSpec.ideal(
+        target_points=60_000, passes=1, line_angle=math.radians(angle_deg)), rng=2)
+    z_spans, a_spans = [], []
+    for line in scan.lines:
+        if line.shape[0] < 20:
+            continue
+        z, ang, rho = scan.frame.to_cylindrical(line.astype(np.float64))
+        side = np.abs(rho - R) < 1e-4
+        if side.sum() < 20:
+            continue
+        z_spans.append(np.ptp(z[side]))
+        a_spans.append(R * np.ptp(np.unwrap(ang[side])))
+    z_span, arc_span = np.median(z_spans), np.median(a_spans)
+    if along is None:  # at 45 degrees a line runs as far along the axis as around it
+        assert 0.5 < z_span / arc_span < 2.0
+    elif along:
+        assert z_span > 5 * arc_span  # lines along the axis, the sweep around it
+    else:
+        assert arc_span > 5 * z_span  # lines around the part, the sweep along it
+
+
 @pytest.mark.parametrize("target", [2_000, 200_000])
 def test_target_points(target: int) -> None:
     scan = sim.simulate_scan(sim.PartSpec(R, L), scan=sim.ScanSpec(target_points=target),
@@ -228,6 +252,8 @@ def test_given_pose_and_tiny_part() -> None:
         (lambda: sim.simulate_scan(sim.PartSpec(R, L), scan=sim.ScanSpec(
             pose_rotation=np.eye(3))), "together"),
         (lambda: sim.ScannerSpec(standoff=-0.1), "standoff"),
+        (lambda: sim.simulate_scan(sim.PartSpec(R, L), scan=sim.ScanSpec(line_angle=2.0)),
+         "line_angle"),
         (lambda: sim.simulate_random_cylinder(radius=0.0), "radius"),
         (lambda: sim.simulate_random_cylinder(damage_z=9.5e-3), "outside the part"),
         (lambda: sim.simulate_random_cylinder(damage_level=3e-3), "radius"),

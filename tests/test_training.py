@@ -37,6 +37,27 @@ def test_random_cases_stay_inside_the_spec(seed):
     assert training.random_scan_case(seed, spec)["info"] == info  # same seed, same case
 
 
+def test_the_default_spec_draws_no_wide_settings_and_the_wide_one_draws_them_all():
+    import math
+
+    base = training.random_scan_case(5, training.DataSpec())["scan"]
+    assert (base.line_angle, base.pose_rotation, base.table) == (0.0, None, True)
+    assert base.registration_sigma is None
+    drawn = [training.random_scan_case(s, training.WIDE_SPEC)["scan"] for s in range(40)]
+    angles = [sc.line_angle for sc in drawn]
+    assert 0.0 <= min(angles) and max(angles) <= math.pi / 2 and max(angles) > 1.0
+    assert all(sc.pose_rotation is not None for sc in drawn)
+    tilts = [math.degrees(math.acos(sc.pose_rotation[2, 2])) for sc in drawn]
+    assert max(tilts) <= 60.0 + 1e-9 and max(tilts) > 30.0
+    assert 0 < sum(not sc.table for sc in drawn) < 40
+    assert all(0.0 <= sc.registration_sigma <= 40e-6 for sc in drawn)
+    assert {sc.passes for sc in drawn} >= {1, 6}
+    # The wide draws come after the others: a wide scan's part is the default spec's part
+    # drawn from the same ranges.
+    assert training.random_scan_case(7, training.WIDE_SPEC)["info"] == training.random_scan_case(
+        7, training.WIDE_SPEC)["info"]
+
+
 def test_data_spec_validation():
     with pytest.raises(ValueError, match="radius"):
         training.DataSpec(radius=(2e-3, 1e-3)).validate()
@@ -292,6 +313,34 @@ def test_train_command_end_to_end(tmp_path, capsys):
     assert "an ensemble; fine-tune one of its members" in capsys.readouterr().err
     assert main(["ensemble", str(ens), str(out), "--out", str(tmp_path / "two.pt")]) == 2
     assert "already an ensemble" in capsys.readouterr().err
+
+    # An ensemble's members come back out with their cards, to be fine-tuned on data blocks
+    # they never saw (and the widest domain): any split of those is held out from both.
+    assert main(["unpack", str(ens), "--out-dir", str(tmp_path / "members")]) == 0
+    member = tmp_path / "members" / "member_1.pt"
+    assert json.loads(member.with_suffix(".json").read_text())["data"]["val_seeds"] == \
+        card2["data"]["val_seeds"]
+    widened = tmp_path / "wide.pt"
+    assert main(["train", "--scans", "2", "--low-noise-scans", "0", "--wide-scans", "1",
+                 "--epochs", "1", "--steps", "2", "--batch", "2", "--window", "64",
+                 "--threads", "1", "--data-seeds", "2", "--init", str(member),
+                 "--cache", str(tmp_path / "cache"), "--out", str(widened)]) == 0
+    card4 = json.loads(widened.with_suffix(".json").read_text())
+    seeds4 = card4["data"]["train_seeds"] + card4["data"]["val_seeds"]
+    assert {s // 100_000 for s in seeds4} == {12} and card4["data"]["wide_scans"] == 1
+    assert any(s % 100_000 >= training.WIDE_SEED_OFFSET for s in seeds4)
+    assert "train_seeds" not in card4["training"]["init"]
+    # Blocks the parent trained on, without its held-out scans: refused.
+    card_path = member.with_suffix(".json")
+    member_card = json.loads(card_path.read_text())
+    member_card["data"]["val_seeds"] = [999]  # none of them in the data below
+    card_path.write_text(json.dumps(member_card))
+    capsys.readouterr()
+    assert main(["train", "--scans", "2", "--low-noise-scans", "1", "--epochs", "1",
+                 "--data-seeds", "0", "1", "--init", str(member),
+                 "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "z.pt")]) == 2
+    assert "holds scans it trained on but none of its validation scans" in \
+        capsys.readouterr().err
 
 
 def test_points_that_measure_the_rim_do_not_sample_the_damage():

@@ -12,7 +12,13 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from damage_inspection.cli.model import add_domain, add_ensemble, add_evaluate, add_train
+from damage_inspection.cli.model import (
+    add_domain,
+    add_ensemble,
+    add_evaluate,
+    add_train,
+    add_unpack,
+)
 from damage_inspection.cli.scan import add_convert, add_simulate
 
 #: Exceptions that mean "bad input", answered with one line and exit status 2.
@@ -169,6 +175,7 @@ REGISTRARS: list[Callable[[argparse._SubParsersAction], None]] = [
     add_train,
     add_evaluate,
     add_ensemble,
+    add_unpack,
     add_domain,
 ]
 

@@ -82,6 +82,7 @@ def train_command(args: argparse.Namespace) -> int:
 
     n = _positive_int("--scans", args.scans, 2)
     _positive_int("--low-noise-scans", args.low_noise_scans, 0)
+    _positive_int("--wide-scans", args.wide_scans, 0)
     _positive_int("--epochs", args.epochs)
     if not 0 <= args.seed < 80:
         raise ValueError(f"--seed must be in [0, 80) (keeps training and evaluation seeds "
@@ -111,7 +112,8 @@ def train_command(args: argparse.Namespace) -> int:
                        if parent_card_path.is_file() else {})
         parent = {"path": str(args.init),
                   "sha256": hashlib.sha256(Path(args.init).read_bytes()).hexdigest(),
-                  "val_seeds": list(parent_card.get("data", {}).get("val_seeds", []))}
+                  "val_seeds": list(parent_card.get("data", {}).get("val_seeds", [])),
+                  "train_seeds": list(parent_card.get("data", {}).get("train_seeds", []))}
         if not parent["val_seeds"]:
             raise ValueError(f"--init {args.init}: no model card with its validation seeds "
                              f"beside it ({parent_card_path}); without them the validation "
@@ -134,6 +136,11 @@ def train_command(args: argparse.Namespace) -> int:
             files += training.generate_dataset(
                 [base + i for i in range(args.low_noise_scans)], args.cache,
                 training.LOW_NOISE_SPEC, progress=log, channels=config.profile_channels)
+        if args.wide_scans:
+            base = TRAIN_SEED_BASE + 100_000 * block + training.WIDE_SEED_OFFSET
+            files += training.generate_dataset(
+                [base + i for i in range(args.wide_scans)], args.cache, training.WIDE_SPEC,
+                progress=log, channels=config.profile_channels)
     t_data = time.perf_counter() - t0
     scans = training.load_dataset(files)
     # A fit whose origin is far off the truth (it happens on short, wide parts) would teach
@@ -148,12 +155,17 @@ def train_command(args: argparse.Namespace) -> int:
     if parent is not None:
         seeds_here = [int(f.stem.rsplit("_", 1)[1]) for f in files]
         held = set(parent["val_seeds"])
-        order = np.array([i for i, s in enumerate(seeds_here) if s in held]
-                         + [i for i, s in enumerate(seeds_here) if s not in held])
-        n_val = sum(s in held for s in seeds_here)
-        if n_val == 0:
-            raise ValueError(f"--init {args.init}: none of its validation scans is in this "
-                             "data; give the --scans/--data-seeds it was trained with")
+        seen = set(parent["train_seeds"])
+        if any(s in held for s in seeds_here):
+            # The parent's own held-out scans stay held out.
+            order = np.array([i for i, s in enumerate(seeds_here) if s in held]
+                             + [i for i, s in enumerate(seeds_here) if s not in held])
+            n_val = sum(s in held for s in seeds_here)
+        elif not seen or any(s in seen for s in seeds_here):
+            raise ValueError(f"--init {args.init}: the data holds scans it trained on but "
+                             "none of its validation scans; give the --scans/--data-seeds it "
+                             "was trained with, or data blocks it never saw")
+        # else: data blocks the parent never saw; any split of them is held out from both.
     val = [scans[i] for i in order[:n_val]]
     train = [scans[i] for i in order[n_val:]]
     if not train:
@@ -194,6 +206,9 @@ def train_command(args: argparse.Namespace) -> int:
             "low_noise_scans": args.low_noise_scans,
             "low_noise_spec": {k: list(v) if isinstance(v, tuple) else v
                                for k, v in asdict(training.LOW_NOISE_SPEC).items()},
+            "wide_scans": args.wide_scans,
+            "wide_spec": {k: list(v) if isinstance(v, tuple) else v
+                          for k, v in asdict(training.WIDE_SPEC).items()},
             "kinds": list(training.KINDS),
             "train_seeds": [s for i, s in enumerate(file_seeds) if i not in val_idx],
             "val_seeds": [file_seeds[i] for i in sorted(val_idx)],
@@ -202,7 +217,8 @@ def train_command(args: argparse.Namespace) -> int:
             "dropped_seeds_frame_offset": dropped,
             "frame_dz_mm_abs_max": float(max(abs(float(s["frame_dz"])) for s in scans) * 1e3),
         },
-        "training": {"init": parent, "params": hist["params"],
+        "training": {"init": ({k: v for k, v in parent.items() if k != "train_seeds"}
+                              if parent else None), "params": hist["params"],
                      "steps_per_epoch": hist["steps_per_epoch"],
                      "history": hist["history"], "data_seconds": round(t_data, 1),
                      "train_seconds": round(t_train, 1), "threads": args.threads,
@@ -224,6 +240,8 @@ def add_train(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("train", help="train the slice LSTM on simulated scans")
     p.add_argument("--scans", type=int, default=900, help="simulated training scans")
+    p.add_argument("--wide-scans", type=int, default=0,
+                   help="scans per data block from the widest domain (training.WIDE_SPEC)")
     p.add_argument("--low-noise-scans", type=int, default=100,
                    help="extra scans with noise 0.5-5 um (below the main 5-50 um range)")
     p.add_argument("--epochs", type=int, default=12, help="training epochs")
@@ -359,6 +377,29 @@ def ensemble_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def unpack_command(args: argparse.Namespace) -> int:
+    """Write an ensemble's members as model files with their cards (to fine-tune one)."""
+    from damage_inspection.detect import classifier
+
+    model, _ = classifier.load_model(args.ensemble)
+    if not isinstance(model, classifier.SliceEnsemble):
+        raise ValueError(f"{args.ensemble}: one model, not an ensemble")
+    card_path = Path(args.ensemble).with_suffix(".json")
+    cards = (json.loads(card_path.read_text()).get("members", []) if card_path.is_file()
+             else [])
+    out_dir = Path(args.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for i, member in enumerate(model.members):
+        card = cards[i].get("card") if i < len(cards) else None
+        path = out_dir / f"member_{i}.pt"
+        if card:
+            _save_with_card(member, path, dict(card))
+        else:
+            classifier.save_model(member, path)
+        print(f"member {i}: {path}" + ("" if card else " (no card in the ensemble's)"))
+    return 0
+
+
 def domain_command(args: argparse.Namespace) -> int:
     """Measure the training domain of a model and write it into the card beside it."""
     from damage_inspection.learn import training
@@ -400,3 +441,11 @@ def add_ensemble(sub: argparse._SubParsersAction) -> None:
                    help="generated-scan cache holding the members' held-out scans")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.set_defaults(handler=ensemble_command)
+
+
+def add_unpack(sub: argparse._SubParsersAction) -> None:
+    """Register ``damage-inspect unpack``."""
+    p = sub.add_parser("unpack", help="write an ensemble's members as model files with cards")
+    p.add_argument("ensemble", type=Path, help="ensemble file (.pt, card beside)")
+    p.add_argument("--out-dir", type=Path, required=True, help="folder for member_N.pt/.json")
+    p.set_defaults(handler=unpack_command)

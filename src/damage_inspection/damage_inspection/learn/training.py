@@ -19,7 +19,7 @@ import math
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +55,16 @@ class DataSpec:
     target_points: tuple[int, int] = (100_000, 300_000)
     passes: tuple[int, int] = (2, 6)
     p_unregistered: float = 0.3
+    #: Share of the passes with an operator pause, drawn per scan in this range.
+    pause_probability: tuple[float, float] = (0.0, 0.5)
+    #: Angle of the laser line to the circumference, radians (``ScanSpec.line_angle``).
+    line_angle: tuple[float, float] = (0.0, 0.0)
+    #: Arm registration error between passes, m per axis; None: the arm's own.
+    registration_sigma: tuple[float, float] | None = None
+    #: Tilt of the part (and its table) from +z, radians; None: the simulator's 5-40 degrees.
+    tilt: tuple[float, float] | None = None
+    #: Share of the scans with no table under the part.
+    p_no_table: float = 0.0
 
     def validate(self) -> None:
         """Raise ValueError naming the first impossible range."""
@@ -62,9 +72,15 @@ class DataSpec:
             lo, hi = getattr(self, name)
             if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
                 raise ValueError(f"{name} must be a range 0 < lo <= hi, got {(lo, hi)}")
+        for name, top in (("pause_probability", 1.0), ("line_angle", math.pi / 2),
+                          ("registration_sigma", 1e-2), ("tilt", math.radians(80.0))):
+            bounds = getattr(self, name)
+            if bounds is not None and not 0 <= bounds[0] <= bounds[1] <= top:
+                raise ValueError(f"{name} must be a range 0 <= lo <= hi <= {top:g}, got "
+                                 f"{bounds}")
         if not 0 <= int(self.max_damages) <= 20:
             raise ValueError(f"max_damages must be in [0, 20], got {self.max_damages}")
-        for name in ("p_undamaged", "p_unregistered"):
+        for name in ("p_undamaged", "p_unregistered", "p_no_table"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
 
@@ -74,6 +90,18 @@ class DataSpec:
 LOW_NOISE_SPEC = DataSpec(noise_sigma=(0.5e-6, 5e-6))
 #: Seed offset of the low-noise scans within a training seed block.
 LOW_NOISE_SEED_OFFSET = 50_000
+#: Scans of the widest domain (issue 15's list): noise to 60 um, up to 0.9 M points, 1-6
+#: passes with or without pauses and with registration error between them, laser lines at
+#: any angle to the axis, the part tilted with its table 0-60 degrees or with no table, radius
+#: 3-60 mm. The scanner model stays the simulator's own, so that scans of another scanner
+#: model (``benchmarks/bench_trust.py``) are a split training never saw.
+WIDE_SPEC = DataSpec(radius=(3e-3, 60e-3), noise_sigma=(5e-6, 60e-6),
+                     target_points=(100_000, 900_000), passes=(1, 6),
+                     pause_probability=(0.0, 1.0), line_angle=(0.0, math.pi / 2),
+                     registration_sigma=(0.0, 40e-6), tilt=(0.0, math.radians(60.0)),
+                     p_no_table=0.2)
+#: Seed offset of the widest-domain scans within a training seed block.
+WIDE_SEED_OFFSET = 70_000
 
 
 def _loguniform(rng: np.random.Generator, lo: float, hi: float) -> float:
@@ -130,7 +158,7 @@ def random_damage(kind: str, radius: float, length: float, depth: float,
 
 def random_scan_case(seed: int, spec: DataSpec | None = None) -> dict[str, Any]:
     """Draw one training part and scan from ``seed``: ``{"part", "scan", "info"}``."""
-    from damage_inspection.sim.simulator import PartSpec, ScanSpec
+    from damage_inspection.sim.simulator import PartSpec, ScanSpec, tilt_rotation
 
     spec = spec or DataSpec()
     rng = np.random.default_rng(seed)
@@ -158,9 +186,24 @@ def random_scan_case(seed: int, spec: DataSpec | None = None) -> dict[str, Any]:
         dropout_rate=float(rng.uniform(0.0, 0.3)),
         outlier_fraction=float(rng.uniform(0.0, 1e-3)),
         outlier_clusters=float(rng.uniform(0.0, 4.0)),
-        pause_probability=float(rng.uniform(0.0, 0.5)),
+        pause_probability=float(rng.uniform(*spec.pause_probability)),
         scan_id=f"train-{seed}",
     )
+    # The settings below are drawn only when the spec widens them, after every draw above,
+    # so that a scan of the default spec is the same scan whatever they are.
+    wide: dict[str, Any] = {}
+    if spec.line_angle != (0.0, 0.0):
+        wide["line_angle"] = float(rng.uniform(*spec.line_angle))
+    if spec.registration_sigma is not None:
+        wide["registration_sigma"] = float(rng.uniform(*spec.registration_sigma))
+    if spec.tilt is not None:
+        wide["pose_rotation"] = tilt_rotation(float(rng.uniform(*spec.tilt)),
+                                              float(rng.uniform(0.0, 2.0 * math.pi)))
+        wide["pose_translation"] = np.array([0.4, 0.0, -0.05]) + rng.uniform(-0.1, 0.1, 3)
+    if spec.p_no_table > 0.0:
+        wide["table"] = bool(rng.random() >= spec.p_no_table)
+    if wide:
+        scan = replace(scan, **wide)
     info = dict(radius=radius, length=length, noise_sigma=noise, n_damages=len(damages),
                 max_depth=max([d.max_depth(radius) for d in damages], default=0.0))
     return {"part": part, "scan": scan, "info": info}

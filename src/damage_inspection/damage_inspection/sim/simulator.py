@@ -183,6 +183,9 @@ class ScanSpec:
     outlier_clusters: float = 2.0  # expected clusters per scan
     duplicate_fraction: float = 1e-3  # exact duplicated points per returned point
     pause_probability: float = 0.3  # chance that a pass has an operator pause
+    #: Angle of the laser line to the part's circumference, radians: 0 lays the line across
+    #: the axis (the sweep runs along it), pi/2 along the axis (the sweep runs around it).
+    line_angle: float = 0.0
     table: bool = True
     table_margin: float = 8e-3  # m of table seen around the part
     pose_rotation: np.ndarray | None = None
@@ -228,6 +231,7 @@ class ScanSpec:
                          ("table_margin", 1.0)):
             _check_range(name, getattr(self, name), 0.0, hi)
         _check_positive("dropout_length", self.dropout_length, "rays")
+        _check_range("line_angle", self.line_angle, -math.pi / 2, math.pi / 2, "rad")
 
 
 @dataclass
@@ -310,6 +314,14 @@ def _truth(part: PartSpec, frame: PartFrame, scan_id: str, source: str,
 # -- pose and passes -------------------------------------------------------------------------
 
 
+def tilt_rotation(tilt: float, azimuth: float) -> np.ndarray:
+    """(3, 3) rotation tilting +z by ``tilt`` radians towards ``azimuth`` (from +x, radians):
+    a ``ScanSpec.pose_rotation`` whose part axis leans that way (Rodrigues' formula)."""
+    k = np.array([-math.sin(azimuth), math.cos(azimuth), 0.0])
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(tilt) * kx + (1 - math.cos(tilt)) * kx @ kx
+
+
 def _pose(scan: ScanSpec, rng: np.random.Generator) -> PartFrame:
     if (scan.pose_rotation is None) != (scan.pose_translation is None):
         raise ValueError("pose_rotation and pose_translation must be given together or neither")
@@ -356,6 +368,10 @@ def _pass_geometry(part: PartSpec, scanner: ScannerSpec, scan: ScanSpec, azimuth
     across = np.array([-sa, ca, 0.0])
     sweep = np.cross(view, across)
     sweep /= np.linalg.norm(sweep)
+    if scan.line_angle:
+        # The line turned about the view direction: it then crosses the axis at an angle.
+        cg, sg = math.cos(scan.line_angle), math.sin(scan.line_angle)
+        across, sweep = cg * across + sg * sweep, cg * sweep - sg * across
     if sweep[2] < 0:
         sweep = -sweep
     centre = np.array([0.0, 0.0, 0.5 * part.length])
