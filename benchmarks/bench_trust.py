@@ -7,26 +7,29 @@ Three sets, each detector beside the others in the same run, on the same deviati
   ``kind``, ``z_start_mm``, ``z_end_mm``, ``angle_start_deg``, ``angle_end_deg``); without it
   the set is skipped and the output says so;
 - ``bags``: the bundled bags with their truth (``bags/*.truth.json``);
-- ``held-out``: simulated scans from generator settings training never used (noise 50-65 um
-  where training stops at 50, 0.4-0.9 M points where it stops at 0.3 M, passes without
+- ``held-out``: simulated scans from generator settings training never used (noise 60-75 um
+  where training stops at 60, 0.9-1.2 M points where it stops at 0.9 M, passes without
   pauses, 25 um of registration error per axis), a third of them undamaged, with training's
   damages (down to 20 um deep, scratches from 0.08 mm wide);
-- ``other-scanner``: simulated scans as another scanner takes them (0.4-1.3 M points, 4-6
-  passes without pauses, noise 5-50 um, part and table tilted 0-35 degrees), of parts with
+- ``other-scanner``: simulated scans as another scanner model takes them (``OTHER_SCANNER``: a
+  shorter stand-off, a narrower fan and sparser lines than the simulator's own scanner, which
+  is the only one training used; 0.4-1.3 M points, 4-6 passes without pauses, laser lines at
+  0-90 degrees to the axis, noise 5-50 um, part and table tilted 0-35 degrees), of parts with
   damages such a scan resolves (dents, gouges, bumps, scratches at least 0.3 mm wide, 0.1-0.8
   mm deep), a third undamaged.
 
 Detectors: ``lstm`` (the shipped pipeline: LSTM slices, ranges kept only where the points show
 them, :mod:`damage_inspection.detect.significance`), ``lstm-ungated`` (the same slices, every
 candidate range reported) and ``threshold`` (the classical deviation-map detector, gated as
-the pipeline gates it).
+the pipeline gates it); with ``--model PATH`` also ``candidate`` (that model's slices, gated),
+to compare a retrained model with the shipped one on the same maps.
 
 Figures per set and detector (the dev set's scorer's definitions): slice precision, recall and
 F1 of the slices the reported ranges cover; ranges reported and matched; false ranges on clean
 scans; z boundary and angle error p95 of the matched ranges.
 
     .venv/bin/python benchmarks/bench_trust.py [--dev DIR] [--held-out 9] [--other-scanner 15]
-        [--seed 0]
+        [--seed 0] [--model PATH]
 """
 
 from __future__ import annotations
@@ -56,13 +59,27 @@ from damage_inspection.pipeline import (
     classify_stage,
     map_ranges,
 )
-from damage_inspection.sim.simulator import PartSpec, ScannerSpec, ScanSpec, simulate_scan
+from damage_inspection.sim.simulator import (
+    PartSpec,
+    ScannerSpec,
+    ScanSpec,
+    simulate_scan,
+    tilt_rotation,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
-DETECTORS = ("lstm", "lstm-ungated", "threshold")
-#: Generator settings training never used (training: noise 5-50 um, 0.1-0.3 M points).
-HELD_OUT = DataSpec(noise_sigma=(50e-6, 65e-6), target_points=(400_000, 900_000),
+DETECTORS = ["lstm", "lstm-ungated", "threshold"]
+#: Generator settings training never used (training: noise 0.5-60 um, 0.1-0.9 M points).
+HELD_OUT = DataSpec(noise_sigma=(60e-6, 75e-6), target_points=(900_000, 1_200_000),
                     radius=(4e-3, 50e-3), length=(10e-3, 40e-3), p_undamaged=0.34)
+#: A scanner model training never used (it used only ``ScannerSpec()``, the RS4): a shorter
+#: stand-off and a narrower fan, fewer points per line and lines up to three times as fast.
+OTHER_SCANNER = ScannerSpec(point_rate=600_000.0, max_points_per_line=3000,
+                            max_line_rate=300.0, line_width=0.06, standoff=0.11,
+                            standoff_range=0.03, accuracy_2sigma=40e-6,
+                            min_point_spacing=20e-6)
+#: The candidate model of ``--model`` (None: not run).
+CANDIDATE: dict[str, str] = {}
 
 
 @dataclasses.dataclass
@@ -130,12 +147,17 @@ def _all_detectors(result, params: DetectParams) -> dict[str, list[dict]]:
     dmap = result.slices.dmap
     lstm: Classification = result.classification
     thr = classify_stage(result.slices, params.with_(detector="threshold"))
-    return {
+    out = {
         "lstm": _ranges_json(map_ranges(dmap, lstm.probability, params)),
         "lstm-ungated": _ranges_json(map_ranges(dmap, lstm.probability,
                                                 params.with_(evidence_gate=False))),
         "threshold": _ranges_json(map_ranges(dmap, thr.probability, params)),
     }
+    if CANDIDATE:
+        cand = classify_stage(result.slices, params.with_(detector="lstm",
+                                                          model_path=CANDIDATE["path"]))
+        out["candidate"] = _ranges_json(map_ranges(dmap, cand.probability, params))
+    return out
 
 
 def _foreign_truth(path: Path, part_origin_mm: np.ndarray) -> list[Truth]:
@@ -193,19 +215,11 @@ def _held_out_set(n: int, seed: int, params: DetectParams) -> list[dict]:
     return rows
 
 
-def _tilt(tilt_deg: float, azimuth_deg: float) -> np.ndarray:
-    """Rotation tilting the part's axis by ``tilt_deg`` towards ``azimuth_deg`` (Rodrigues)."""
-    t, a = math.radians(tilt_deg), math.radians(azimuth_deg)
-    k = np.array([-math.sin(a), math.cos(a), 0.0])
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(t) * kx + (1 - math.cos(t)) * kx @ kx
-
-
 def _other_scanner_case(i: int, seed: int) -> tuple:
-    """One scan as another scanner takes it (settings training never used: 0.4-1.3 M points,
-    4-6 passes without pauses, the part and its table tilted 0-35 degrees), of a part with
-    damages it can resolve (dents, gouges, bumps, scratches at least 0.3 mm wide; 0.1-0.8 mm
-    deep), a third undamaged."""
+    """One scan as another scanner model takes it (``OTHER_SCANNER``; 0.4-1.3 M points, 4-6
+    passes without pauses, lines at 0-90 degrees to the axis, the part and its table tilted
+    0-35 degrees), of a part with damages it can resolve (dents, gouges, bumps, scratches at
+    least 0.3 mm wide; 0.1-0.8 mm deep), a third undamaged."""
     rng = np.random.default_rng(7_700_000 + 1000 * seed + i)
     radius = float(np.exp(rng.uniform(math.log(6e-3), math.log(38e-3))))
     length = float(rng.uniform(12e-3, 30e-3))
@@ -229,9 +243,11 @@ def _other_scanner_case(i: int, seed: int) -> tuple:
                     target_points=int(rng.integers(400_000, 1_300_000)),
                     noise_sigma=float(np.exp(rng.uniform(math.log(5e-6), math.log(50e-6)))),
                     pause_probability=0.0, registration_sigma=float(rng.uniform(2e-6, 10e-6)),
-                    pose_rotation=_tilt(float(rng.uniform(0, 35)), float(rng.uniform(0, 360))),
+                    pose_rotation=tilt_rotation(math.radians(rng.uniform(0, 35)),
+                                                math.radians(rng.uniform(0, 360))),
                     pose_translation=np.array([0.4, 0.0, 0.0]) + rng.uniform(-0.1, 0.1, 3),
                     scan_id=f"other-scanner-{i}")
+    spec = dataclasses.replace(spec, line_angle=float(rng.uniform(0.0, math.pi / 2)))
     return PartSpec(radius, length, damages), spec
 
 
@@ -239,7 +255,7 @@ def _other_scanner_set(n: int, seed: int, params: DetectParams) -> list[dict]:
     rows = []
     for i in range(n):
         part, spec = _other_scanner_case(i, seed)
-        sim = simulate_scan(part, ScannerSpec(), spec, rng=seed * 1000 + i)
+        sim = simulate_scan(part, OTHER_SCANNER, spec, rng=seed * 1000 + i)
         result = detect_simulated(sim, params)
         truth = [Truth("bump" if r.kind else "dent", r.z_start * 1e3, r.z_end * 1e3,
                        math.degrees(r.angle_start), math.degrees(r.angle_end))
@@ -280,7 +296,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="simulated scans as another scanner takes them, resolvable damages")
     ap.add_argument("--seed", type=int, default=0, help="seed of the simulated scans")
     ap.add_argument("--no-bags", action="store_true", help="skip the bundled bags")
+    ap.add_argument("--model", type=Path, default=None,
+                    help="a candidate LSTM run beside the shipped one ('candidate')")
     args = ap.parse_args(argv)
+    if args.model is not None:
+        CANDIDATE["path"] = str(args.model)
+        DETECTORS.append("candidate")
     params = DetectParams()
     sets: dict[str, list[dict]] = {}
     t0 = time.perf_counter()
