@@ -54,3 +54,4 @@
     evidence_gate: true        # a range only where the points show it above the scan's noise
     evidence_alpha: 0.01       # false-discovery rate of that test over a scan's ranges
     pending_scans: 4
+    part_frame_id: ""          # child frame on /tf_static; empty: inspected_part (NS/inspected_part)

@@ -2,9 +2,9 @@
 # Sets up everything the project needs on a fresh machine, idempotently, and quickly when done:
 #   1. a virtual environment (.venv) with the pinned ROS 2 Jazzy wheels and scientific stack,
 #   2. the fix for the wheels' packaging bug (build-machine include paths in rosidl exports),
-#   3. the interface package msgs/ built with CMake and installed into the venv prefix (so no
-#      `source setup.bash` is needed at run time: the wheels' bootstrapper puts <venv>/lib on
-#      LD_LIBRARY_PATH, and the Python package lands in the venv's site-packages),
+#   3. the interface packages msgs/ and vendor/tf2_msgs built with CMake and installed into the
+#      venv prefix (so no `source setup.bash` is needed at run time: the wheels' bootstrapper
+#      puts <venv>/lib on LD_LIBRARY_PATH, and the Python package lands in site-packages),
 #   4. the ament_python package src/damage_inspection installed editable into the venv.
 # Each step is skipped when a stamp says its inputs have not changed.
 # Environment: DAMAGE_INSPECTION_VENV overrides the venv path; PYTHON the interpreter to use.
@@ -50,7 +50,7 @@ if [ "$(cat "$stamps/requirements" 2>/dev/null)" != "$req_hash" ]; then
   say "installing pinned packages (about a minute on a fresh machine)"
   quiet "$venv/bin/python" -m pip install --disable-pip-version-check -q -r "$root/requirements.lock"
   echo "$req_hash" >"$stamps/requirements"
-  rm -f "$stamps/msgs" "$stamps/package"
+  rm -f "$stamps/msgs" "$stamps/tf2_msgs" "$stamps/package"
 fi
 
 # 2. The wheels were built in a manylinux container; their rosidl_generator_py CMake exports
@@ -66,24 +66,30 @@ for f in "$venv"/share/*/cmake/*rosidl_generator_pyExport.cmake; do
   fi
 done
 
-# 3. The interface package, installed into the venv prefix.
-msgs_hash=$(cd "$root" && hash_of msgs/CMakeLists.txt msgs/package.xml msgs/msg/*.msg)
-if [ "$(cat "$stamps/msgs" 2>/dev/null)" != "$msgs_hash" ] \
-  || ! "$venv/bin/python" -c 'import damage_inspection_msgs.msg' >/dev/null 2>&1; then
-  say "building msgs/ (damage_inspection_msgs)"
-  build="$root/build/msgs-venv"
+# 3. The interface packages, installed into the venv prefix: msgs/ (ours) and tf2_msgs'
+#    TFMessage (vendor/: no Jazzy wheel of it exists; /tf_static needs it).
+build_interfaces() {  # NAME SOURCE_DIR PYTHON_IMPORT
+  local name="$1" src="$2" check="$3" hash
+  hash=$(cd "$src" && hash_of CMakeLists.txt package.xml msg/*.msg)
+  if [ "$(cat "$stamps/$name" 2>/dev/null)" = "$hash" ] \
+    && "$venv/bin/python" -c "$check" >/dev/null 2>&1; then
+    return 0
+  fi
+  say "building $name"
+  local build="$root/build/$name-venv"
   rm -rf "$build"
-  export AMENT_PREFIX_PATH="$venv"
-  export CMAKE_PREFIX_PATH="$venv"
-  quiet "$venv/bin/cmake" -S "$root/msgs" -B "$build" \
+  AMENT_PREFIX_PATH="$venv" CMAKE_PREFIX_PATH="$venv" \
+    quiet "$venv/bin/cmake" -S "$src" -B "$build" \
     -DCMAKE_INSTALL_PREFIX="$venv" -DCMAKE_BUILD_TYPE=Release -DBUILD_TESTING=OFF \
     -DPython3_EXECUTABLE="$venv/bin/python" -DPython3_FIND_VIRTUALENV=ONLY
   quiet "$venv/bin/cmake" --build "$build" -j "$(nproc)"
   quiet "$venv/bin/cmake" --install "$build"
-  "$venv/bin/python" -c 'from damage_inspection_msgs.msg import DamageReport' \
-    || { echo "[setup] error: damage_inspection_msgs built but does not import" >&2; exit 1; }
-  echo "$msgs_hash" >"$stamps/msgs"
-fi
+  "$venv/bin/python" -c "$check" \
+    || { echo "[setup] error: $name built but does not import" >&2; exit 1; }
+  echo "$hash" >"$stamps/$name"
+}
+build_interfaces msgs "$root/msgs" 'from damage_inspection_msgs.msg import DamageReport'
+build_interfaces tf2_msgs "$root/vendor/tf2_msgs" 'from tf2_msgs.msg import TFMessage'
 
 # 4. The Python package (editable, so the working tree is what runs).
 pkg_hash=$(cd "$root" && hash_of src/damage_inspection/setup.py src/damage_inspection/setup.cfg \

@@ -45,7 +45,8 @@ def test_colcon_builds_both_packages_from_the_repository_root(tmp_path: Path) ->
                  "lstm_classifier", "damage_publisher", "damage-inspect"):
         assert (scripts / name).is_file(), f"ros2 run would not find {name}"
     launch = install / "damage_inspection" / "share" / "damage_inspection" / "launch"
-    for name in ("nodes.yaml", "params.yaml", "damage_inspection.launch.py"):
+    for name in ("nodes.yaml", "params.yaml", "damage_inspection.launch.py",
+                 "damage_inspection.rviz"):
         assert (launch / name).is_file(), f"ros2 launch would not find {name}"
     marker = install / "damage_inspection" / "share" / "ament_index" / "resource_index"
     assert (marker / "packages" / "damage_inspection").is_file()

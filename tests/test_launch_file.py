@@ -78,3 +78,17 @@ def test_launch_file_passes_a_rows_extra_arguments(launch_stand_in, tmp_path: Pa
     (node,) = [a.kwargs for a in description.args[0] if type(a).__name__ == "Node"]
     assert node["arguments"] == ["--log-level", "debug"] and node["respawn"] is False
     assert node["parameters"] == [str(folder / "params.yaml")]
+
+
+def test_the_rviz_file_shows_the_suites_own_topics_and_frames() -> None:
+    """The shipped .rviz file is YAML whose topics and frames are the contract's (RViz itself
+    is not installable here)."""
+    from damage_inspection.ros.qos import TOPIC_DAMAGE_MARKERS, TOPIC_SCAN_LINES
+
+    config = yaml.safe_load((LAUNCH_FILE.parent / "damage_inspection.rviz").read_text())
+    manager = config["Visualization Manager"]
+    topics = {d["Topic"]["Value"] for d in manager["Displays"] if "Topic" in d}
+    assert topics == {TOPIC_DAMAGE_MARKERS, TOPIC_SCAN_LINES}
+    assert any(d["Class"] == "rviz_default_plugins/TF" for d in manager["Displays"])
+    assert manager["Global Options"]["Fixed Frame"] == "aacmm_base"
+    assert manager["Views"]["Current"]["Target Frame"] == "inspected_part"

@@ -119,6 +119,11 @@ def test_suite_replays_the_validation_part_and_reports_its_damage(
             [sys.executable, "-m", "damage_inspection.cli.main", "topics", "echo",
              "/inspection/damage_markers", "--count", "1", "--timeout", "20", "--full"],
             env=child_env, capture_output=True, text=True, timeout=60)
+        # The part frame, latched on /tf_static, as an independent listener joining late sees it.
+        tf_echo = subprocess.run(
+            [sys.executable, "-m", "damage_inspection.cli.main", "topics", "echo",
+             "/tf_static", "--count", "1", "--timeout", "20", "--full"],
+            env=child_env, capture_output=True, text=True, timeout=60)
     finally:
         codes = launcher.stop()
     assert reports, "no DamageReport within 90 s:\n" + (tmp_path / "suite.log").read_text()
@@ -168,6 +173,16 @@ def test_suite_replays_the_validation_part_and_reports_its_damage(
         rho = np.linalg.norm(rel - np.outer(rel @ axis, axis), axis=1)
         np.testing.assert_allclose(rho, report.part.radius + 2e-4, atol=1e-6)
         np.testing.assert_allclose(pts[0], pts[-1])
+    # The part frame on /tf_static: its origin and +z are the report's axis origin and axis.
+    assert tf_echo.returncode == 0, tf_echo.stderr
+    (tf,) = json.loads(tf_echo.stdout.split("\n---\n")[0])["transforms"]
+    assert (tf["header"]["frame_id"], tf["child_frame_id"]) == ("aacmm_base", "inspected_part")
+    t, q = tf["transform"]["translation"], tf["transform"]["rotation"]
+    np.testing.assert_allclose([t["x"], t["y"], t["z"]], origin, atol=1e-9)
+    from scipy.spatial.transform import Rotation
+
+    z_axis = Rotation.from_quat([q["x"], q["y"], q["z"], q["w"]]).apply([0.0, 0.0, 1.0])
+    np.testing.assert_allclose(z_axis, axis, atol=1e-6)
     # All of them stopped on SIGINT.
     assert all(code is not None for code in codes.values())
 

@@ -22,11 +22,13 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
-        # The node table, parameters and launch file, for `ros2 launch` from an install.
+        # The node table, parameters, launch file and RViz view, for `ros2 launch` from an
+        # install.
         ("share/" + package_name + "/launch", [
             "../../launch_scripts/nodes.yaml",
             "../../launch_scripts/params.yaml",
             "../../launch_scripts/damage_inspection.launch.py",
+            "../../launch_scripts/damage_inspection.rviz",
         ]),
     ],
     install_requires=["setuptools"],

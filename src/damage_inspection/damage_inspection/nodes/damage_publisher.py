@@ -3,8 +3,8 @@
 Joins each scan's SliceProfiles (the deviation map) with its SliceLabels (per-slice damage
 probability) by ``scan_id``; consecutive damaged slices give the z interval, the map inside
 them the angular interval, kind, depths, area and volume (``ranges.extract_ranges``). Publishes
-the report (reliable, transient local, depth 10), RViz/Foxglove markers, and one log line per
-range.
+the report (reliable, transient local, depth 10), RViz/Foxglove markers, the part frame on
+/tf_static (``part_frame_id`` under the report's frame), and one log line per range.
 """
 
 from __future__ import annotations
@@ -20,17 +20,19 @@ from damage_inspection.core.report import BUMP, KIND_NAMES, DamageReportData
 from damage_inspection.io.messages import header, part_from_msg, report_to_msg
 from damage_inspection.pipeline import Classification, SliceStage, build_report, ranges_stage
 from damage_inspection.ros.diagnostics import report_scan
-from damage_inspection.ros.marker_geometry import range_label_point, range_outline
+from damage_inspection.ros.marker_geometry import part_transform, range_label_point, range_outline
 from damage_inspection.ros.node_main import HistoryFilter, run_node, stage_failure
 from damage_inspection.ros.params import declare, declare_detect_params
 from damage_inspection.ros.qos import (
     DAMAGE_MARKERS,
     DAMAGE_REPORT,
     STAGE,
+    TF_STATIC,
     TOPIC_DAMAGE_MARKERS,
     TOPIC_DAMAGE_REPORT,
     TOPIC_LABELS,
     TOPIC_SLICES,
+    TOPIC_TF_STATIC,
     relative,
 )
 from damage_inspection.ros.scan_join import ScanJoiner
@@ -48,6 +50,14 @@ class DamagePublisher(Node):
         self.params = declare_detect_params(self)
         self.pending_limit = declare(self, "pending_scans", 4, "scans kept while waiting for "
                                      "their other half (slices or labels)", 1, 64)
+        namespace = self.get_namespace().strip("/")
+        self.part_frame_id = declare(
+            self, "part_frame_id", "", "child frame of the part on /tf_static, under the "
+            "report's frame; empty: inspected_part (NAMESPACE/inspected_part in a namespace)"
+            ) or (f"{namespace}/inspected_part" if namespace else "inspected_part")
+        from tf2_msgs.msg import TFMessage
+
+        self._tf_pub = self.create_publisher(TFMessage, TOPIC_TF_STATIC, TF_STATIC)
         self._joiner = ScanJoiner(self._publish, self.pending_limit, self._dropped)
         self._history = HistoryFilter(self)
         self._report_pub = self.create_publisher(DamageReport, relative(TOPIC_DAMAGE_REPORT),
@@ -97,7 +107,23 @@ class DamagePublisher(Node):
         report_scan(self, report.scan_id, time.perf_counter() - t0, len(report.warnings),
                     report.complete)
         self._marker_pub.publish(self._markers(report, frame_id, stamp_ns))
+        if report.part.radius > 0:
+            self._tf_pub.publish(self._part_tf(report, frame_id, stamp_ns))
         self._log(report)
+
+    def _part_tf(self, report: DamageReportData, frame_id: str, stamp_ns: int) -> Any:
+        """The part frame as a static transform (the last scan's part)."""
+        from geometry_msgs.msg import TransformStamped
+        from tf2_msgs.msg import TFMessage
+
+        translation, quaternion = part_transform(report.part)
+        tf = TransformStamped(header=header(frame_id, stamp_ns),
+                              child_frame_id=self.part_frame_id)
+        tf.transform.translation.x, tf.transform.translation.y, tf.transform.translation.z = (
+            float(v) for v in translation)
+        r = tf.transform.rotation
+        r.x, r.y, r.z, r.w = (float(v) for v in quaternion)
+        return TFMessage(transforms=[tf])
 
     def _log(self, report: DamageReportData) -> None:
         log = self.get_logger()

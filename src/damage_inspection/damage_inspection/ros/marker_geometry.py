@@ -1,4 +1,5 @@
-"""Geometry of the visualisation markers (ROS-free): range outlines on the nominal surface."""
+"""Geometry of the visualisation markers and of the part's transform (ROS-free): range outlines
+on the nominal surface, the part frame as a translation and a quaternion."""
 
 from __future__ import annotations
 
@@ -12,6 +13,18 @@ from damage_inspection.geometry.frames import PartFrame
 def part_frame(part: PartEstimate) -> PartFrame:
     """The part frame of an estimate."""
     return PartFrame(np.asarray(part.axis_origin), np.asarray(part.axis_direction))
+
+
+def part_transform(part: PartEstimate) -> tuple[np.ndarray, np.ndarray]:
+    """The part frame as a transform from the measurement frame (REP 103, a tf2 transform):
+    ``(translation (3,), quaternion (x, y, z, w))`` such that a point ``q`` in part
+    coordinates is ``R q + translation`` in the measurement frame, ``R`` being the quaternion's
+    rotation; the part's +z is its axis and its +x angle 0 (:mod:`frames`)."""
+    from scipy.spatial.transform import Rotation
+
+    frame = part_frame(part)
+    quaternion = Rotation.from_matrix(frame.rotation().T).as_quat()  # x, y, z, w
+    return np.asarray(frame.origin, np.float64), quaternion
 
 
 def range_outline(part: PartEstimate, rng: DamageRange, samples: int = 24,

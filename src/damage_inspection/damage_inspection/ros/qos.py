@@ -57,6 +57,14 @@ DAMAGE_REPORT = QoSProfile(
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
 )
 
+#: /tf_static: tf2's static broadcaster profile (reliable, transient local, depth 1).
+TF_STATIC = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+
 #: /inspection/damage_markers: reliable, transient local (RViz/Foxglove joining late see them).
 DAMAGE_MARKERS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
@@ -69,6 +77,8 @@ DAMAGE_MARKERS = QoSProfile(
 # Nodes subscribe and publish them as relative names (:func:`relative`), so a node started
 # in a namespace (``damage-inspect run --namespace arm1``) uses /arm1/aacmm/scan_lines.
 TOPIC_SCAN_LINES = "/aacmm/scan_lines"
+#: The part frame of the last report, for RViz and planners (global, as tf2 has it).
+TOPIC_TF_STATIC = "/tf_static"
 TOPIC_SCAN_STATUS = "/aacmm/scan_status"
 TOPIC_CLEANED = "/inspection/cleaned_cloud"
 #: An even stride of each cleaned scan (CleanedScan, at most 200 k points) for the fitter, sent
