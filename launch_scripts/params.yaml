@@ -12,6 +12,7 @@
     start_delay_s: 0.5
     scan_id: ""                # for synthesised markers; default: the bag's name
     frame_id: aacmm_base
+    publish_clock: false       # /clock from the bag's log times, for nodes with use_sim_time
 
 /**/cleaner:
   ros__parameters:

@@ -409,6 +409,27 @@ def test_run_reports_on_the_callers_domain_to_an_independent_subscriber(
     assert f"ROS_DOMAIN_ID={ros_domain} (the caller's DDS settings)" in log
 
 
+def test_run_with_sim_time_stamps_the_report_in_the_bags_time(start_process,
+                                                               tmp_path: Path) -> None:
+    """``run --sim-time``: the replayer publishes the bag's /clock and the nodes use it, so the
+    report is stamped inside the bag's recorded time span, not at the wall-clock time."""
+    from damage_inspection.io.bagio import bag_summary
+
+    bag = BAGS / "undamaged_part.mcap"
+    summary = bag_summary(bag)
+    proc = start_process([sys.executable, "-m", "damage_inspection.cli.main", "run", str(bag),
+                          "--rate", "0", "--sim-time", "--out", str(tmp_path / "out"),
+                          "--quiet"], "run")
+    reports = receive_reports(lambda rs: any(r.scan_id == "undamaged_part" for r in rs), 150.0)
+    mine = [r for r in reports if r.scan_id == "undamaged_part"]
+    assert mine, (tmp_path / "run.log").read_text()
+    stamp_ns = mine[0].header.stamp.sec * 1_000_000_000 + mine[0].header.stamp.nanosec
+    assert summary.start_ns <= stamp_ns <= summary.end_ns + 1_000_000_000, (
+        stamp_ns, summary.start_ns, summary.end_ns)
+    assert time.time_ns() - stamp_ns > 86_400 * 1_000_000_000  # the bag is older than a day
+    assert proc.wait(timeout=60) == 0
+
+
 def test_ctrl_c_on_run_ends_it_cleanly(start_process, tmp_path: Path) -> None:
     """SIGINT mid-replay: exit status 130, no traceback from any node, no node left running."""
     import os

@@ -83,6 +83,8 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
                         "(default: the caller's ROS_DOMAIN_ID and discovery settings)")
     p.add_argument("--namespace", default="", help="namespace of the nodes and topics (e.g. "
                    "arm1: the report on /arm1/inspection/damage_report)")
+    p.add_argument("--sim-time", action="store_true",
+                   help="the bag's /clock for every node (use_sim_time): stamps in bag time")
 
     def run(args: argparse.Namespace) -> int:
         from damage_inspection.ros.run_suite import run_command

@@ -229,7 +229,7 @@ class Cleaner(Node):
         def send_sample(sample: np.ndarray) -> None:
             # The stride, once the table is clipped: the fitter fits it while this goes on.
             sent.append(True)
-            stamp_ns = time.time_ns()
+            stamp_ns = self.get_clock().now().nanoseconds
             self._sample_publisher.publish(CleanedScan(
                 header=header(self._frame_id, stamp_ns), scan_id=scan.scan_id,
                 cloud=xyz_to_cloud(sample, self._frame_id, stamp_ns), complete=scan.complete,
@@ -246,7 +246,7 @@ class Cleaner(Node):
             send_sample(cleaned.points[:0])
         removed = scan.removed_counts() | {k: v for k, v in cleaned.counts.items()}
         warnings += cleaned.warnings
-        stamp_ns = time.time_ns()
+        stamp_ns = self.get_clock().now().nanoseconds
         table = cleaned.table
         normal = table.normal if table is not None else (0.0, 0.0, 0.0)
         msg = CleanedScan(

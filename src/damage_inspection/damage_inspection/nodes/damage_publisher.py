@@ -102,7 +102,7 @@ class DamagePublisher(Node):
             complete=slices.complete, warnings=warnings, source=slices.source,
             timing_s=timing)
         frame_id = slices.header.frame_id or "aacmm_base"
-        stamp_ns = time.time_ns()
+        stamp_ns = self.get_clock().now().nanoseconds
         self._report_pub.publish(report_to_msg(report, frame_id, stamp_ns))
         report_scan(self, report.scan_id, time.perf_counter() - t0, len(report.warnings),
                     report.complete)

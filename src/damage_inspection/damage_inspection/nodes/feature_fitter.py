@@ -55,7 +55,7 @@ class FeatureFitter(Node):
         if not fit:
             reason = getattr(fit, "reason", "no points left after cleaning")
             warnings.append(f"no cylinder found: {reason}")
-        stamp_ns = time.time_ns()
+        stamp_ns = self.get_clock().now().nanoseconds
         frame_id = msg.header.frame_id or "aacmm_base"
         out = InspectedPart(
             header=header(frame_id, stamp_ns),

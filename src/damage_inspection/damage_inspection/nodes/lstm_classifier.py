@@ -65,7 +65,7 @@ class LstmClassifier(Node):
             except Exception as exc:  # noqa: BLE001 - one bad scan must not stop the node
                 warnings.append(stage_failure(self, "slice classification", exc))
         out = SliceLabels(
-            header=header(msg.header.frame_id, time.time_ns()),
+            header=header(msg.header.frame_id, self.get_clock().now().nanoseconds),
             scan_id=msg.scan_id,
             detector=detector,
             damage_probability=msg_array(probability, np.float32),

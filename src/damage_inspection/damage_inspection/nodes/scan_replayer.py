@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from rclpy.node import Node
-from rclpy.qos import QoSProfile
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 from damage_inspection.io.bagio import BagError, read_bag
 from damage_inspection.io.messages import header
@@ -58,6 +58,20 @@ class ScanReplayer(Node):
         self.scan_id = declare(self, "scan_id", "", "scan id of synthesised markers "
                                "(default: the bag's file name)")
         self.frame_id = declare(self, "frame_id", "aacmm_base", "frame of synthesised markers")
+        self.publish_clock = declare(self, "publish_clock", False, "publish /clock from the "
+                                     "bag's log times, for nodes run with use_sim_time (this "
+                                     "node keeps the system clock)")
+        self._clock_pub = None
+        self._clock_ns: int | None = None  # the bag time /clock says now
+        if self.publish_clock:
+            from rosgraph_msgs.msg import Clock
+
+            # The profile rclpy's time source subscribes /clock with.
+            self._clock_pub = self.create_publisher(
+                Clock, "/clock", QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
+            # Best effort and volatile: a node matched late (or one that missed a message)
+            # learns the time from the next tick, also after the bag has ended.
+            self.create_timer(0.1, self._tick_clock)
         self._topic_publishers: dict[str, Any] = {}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -100,6 +114,10 @@ class ScanReplayer(Node):
 
     def _run(self) -> None:
         try:
+            if self._clock_pub is not None:
+                from damage_inspection.io.bagio import bag_summary
+
+                self._clock_ns = bag_summary(self.bag_path).start_ns  # before the first line
             self._wait_for_subscribers()
             iteration = 0
             while not self._stop.is_set():
@@ -116,11 +134,20 @@ class ScanReplayer(Node):
             if self.context.ok() and not self._stop.is_set():
                 raise
 
+    def _tick_clock(self) -> None:
+        from builtin_interfaces.msg import Time
+        from rosgraph_msgs.msg import Clock
+
+        now = self._clock_ns
+        if now is not None and self._clock_pub is not None:
+            self._clock_pub.publish(Clock(clock=Time(sec=now // 1_000_000_000,
+                                                     nanosec=now % 1_000_000_000)))
+
     def _status(self, scan_id: str, state: int, lines: int, points: int) -> None:
         from damage_inspection_msgs.msg import ScanStatus
 
-        msg = ScanStatus(header=header(self.frame_id, time.time_ns()), scan_id=scan_id,
-                         state=state, lines_sent=lines, points_sent=points)
+        msg = ScanStatus(header=header(self.frame_id, self.get_clock().now().nanoseconds),
+                         scan_id=scan_id, state=state, lines_sent=lines, points_sent=points)
         self._publisher(TOPIC_SCAN_STATUS, ScanStatus).publish(msg)
 
     def _play_once(self, iteration: int) -> None:
@@ -162,6 +189,9 @@ class ScanReplayer(Node):
                 lines += 1
                 total_lines += 1
                 points += int(msg.width) * int(msg.height)
+            if self._clock_pub is not None:
+                self._clock_ns = log_ns
+                self._tick_clock()
             self._publisher(topic, type(msg)).publish(msg)
         if scan_open and (reader.truncated or reader.error):
             # The bag ends inside a scan: say so, so the report is marked incomplete.

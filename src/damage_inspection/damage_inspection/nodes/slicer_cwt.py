@@ -92,7 +92,8 @@ class SlicerCwt(Node):
                     clean=replace(self.params.clean, table_band=cleaned_msg.table_band))
                 fit, cylindrical = seat_stage(estimate_from_msg(msg), points, params, table)
                 part = part_estimate(fit)
-                part_msg = part_to_msg(part, msg.header.frame_id, time.time_ns())
+                part_msg = part_to_msg(part, msg.header.frame_id,
+                                       self.get_clock().now().nanoseconds)
                 part_found = bool(fit)
                 # Completing the fit is the fitter's stage, done here over the cleaned points.
                 timing["fit"] = timing.get("fit", 0.0) + time.perf_counter() - t0
@@ -114,7 +115,7 @@ class SlicerCwt(Node):
             except Exception as exc:  # noqa: BLE001 - one bad scan must not stop the node
                 warnings.append(stage_failure(self, "slicing", exc))
         out = SliceProfiles(
-            header=header(msg.header.frame_id, time.time_ns()),
+            header=header(msg.header.frame_id, self.get_clock().now().nanoseconds),
             scan_id=msg.scan_id,
             part=part_msg,
             part_found=part_found,

@@ -123,12 +123,17 @@ class HistoryFilter:
 
     A stage node that is restarted must not redo, and republish, scans that were finished
     before it came up; one that was merely slow to start must still get the scan it missed.
-    The stage messages' header stamps are wall-clock publish times on the same machine.
+    The stage messages' header stamps are the publishing nodes' clock: the system clock on
+    this machine, against this process's start; or, with ``use_sim_time``, the ``/clock`` of
+    a replayed bag, against the node's clock at construction (0 before the first ``/clock``
+    arrives, when nothing is taken for history).
     """
 
     def __init__(self, node: Node) -> None:
         self._node = node
-        self._started_ns = process_start_ns()
+        clock = node.get_clock()
+        sim_time = bool(getattr(clock, "ros_time_is_active", False))
+        self._started_ns = clock.now().nanoseconds if sim_time else process_start_ns()
 
     def is_history(self, msg: Any) -> bool:
         """True (and logged) for a message stamped before this node started."""

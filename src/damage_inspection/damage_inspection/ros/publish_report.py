@@ -30,7 +30,7 @@ def publish_report(path: Path, frame_id: str, duration_s: float) -> int:
     try:
         publisher = node.create_publisher(DamageReport, relative(TOPIC_DAMAGE_REPORT),
                                           DAMAGE_REPORT)
-        publisher.publish(report_to_msg(report, frame_id, time.time_ns()))
+        publisher.publish(report_to_msg(report, frame_id, node.get_clock().now().nanoseconds))
         node.get_logger().info(
             f"published {report.scan_id!r} ({len(report.ranges)} ranges) from {path}"
         )

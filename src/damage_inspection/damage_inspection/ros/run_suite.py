@@ -54,6 +54,7 @@ def run_suite(
     quiet: bool = False,
     isolated: bool = False,
     namespace: str = "",
+    sim_time: bool = False,
 ) -> int:
     """Run the suite on one bag; returns the exit status (0: report received).
 
@@ -62,7 +63,8 @@ def run_suite(
     the cell's domain receives the report. ``isolated``: a free domain of its own, discovery on
     this host only, instead (tests, and a demo that must not meet other ROS software).
     ``namespace``: the nodes' and this process's (two suites in two namespaces share a
-    domain).
+    domain). ``sim_time``: the replayer publishes the bag's ``/clock`` and every other node
+    runs with ``use_sim_time``, so the report is stamped in the bag's time.
     """
     bag = Path(bag)
     if not bag.exists():
@@ -92,6 +94,11 @@ def run_suite(
     }
     if detector:
         overrides["lstm_classifier"] = {"detector": detector}
+    if sim_time:
+        overrides["scan_replayer"]["publish_clock"] = True
+        for spec in load_node_table(default_node_table()):
+            if spec.name != "scan_replayer":
+                overrides.setdefault(spec.name, {})["use_sim_time"] = True
     sink = open(os.devnull, "w") if quiet else sys.stdout  # noqa: SIM115
     launcher = Launcher(load_node_table(default_node_table()), default_params_file(),
                         overrides=overrides, env=env, out=sink, namespace=namespace)
@@ -173,4 +180,4 @@ def run_command(args: Any) -> int:
     """Entry of the CLI's ``run`` subcommand."""
     return run_suite(args.bag or DEFAULT_BAG, args.rate, args.out, args.timeout,
                      args.detector, args.quiet, isolated=args.isolated,
-                     namespace=args.namespace)
+                     namespace=args.namespace, sim_time=args.sim_time)
