@@ -411,8 +411,10 @@ def domain_command(args: argparse.Namespace) -> int:
     seeds = [TRAIN_SEED_BASE + i for i in range(args.scans)]
     low = [TRAIN_SEED_BASE + training.LOW_NOISE_SEED_OFFSET + i
            for i in range(args.low_noise_scans)]
+    wide = [TRAIN_SEED_BASE + training.WIDE_SEED_OFFSET + i for i in range(args.wide_scans)]
     card["measured_domain"] = training.measured_domain(seeds, low_noise_seeds=low,
-                                                       progress=training.stderr_progress)
+                                                       progress=training.stderr_progress,
+                                                       wide_seeds=wide)
     card_path.write_text(json.dumps(card, indent=1) + "\n")
     print(f"card {card_path}: measured domain of {card['measured_domain']['scans']} training "
           f"scans: {json.dumps(card['measured_domain'])}")
@@ -427,6 +429,8 @@ def add_domain(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scans", type=int, default=60, help="training scans to measure")
     p.add_argument("--low-noise-scans", type=int, default=10,
                    help="low-noise training scans to measure")
+    p.add_argument("--wide-scans", type=int, default=0,
+                   help="widest-domain training scans to measure (training.WIDE_SPEC)")
     p.set_defaults(handler=domain_command)
 
 

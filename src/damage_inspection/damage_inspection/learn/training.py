@@ -701,14 +701,16 @@ def stderr_progress(line: str) -> None:
 
 def measured_domain(seeds: Sequence[int], spec: DataSpec | None = None,
                     low_noise_seeds: Sequence[int] = (),
-                    progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+                    progress: Callable[[str], None] | None = None,
+                    wide_seeds: Sequence[int] = ()) -> dict[str, Any]:
     """The training domain as the pipeline measures it, for a model card.
 
     Training scans (``seeds`` drawn from ``spec``, ``low_noise_seeds`` from
-    :data:`LOW_NOISE_SPEC`) are generated as for training and their maps measured the way a
-    scan's map is at detection time (:mod:`domain`): per-point noise (``DeviationMap
-    .noise_sigma``), radius and point density on the surface. The generator's own settings
-    are not the same figures (the map's pooled noise reads below the generator's sigma).
+    :data:`LOW_NOISE_SPEC`, ``wide_seeds`` from :data:`WIDE_SPEC`) are generated as for
+    training and their maps measured the way a scan's map is at detection time
+    (:mod:`domain`): per-point noise (``DeviationMap.noise_sigma``), radius and point density
+    on the surface. The generator's own settings are not the same figures (the map's pooled
+    noise reads below the generator's sigma).
 
     Returns
     -------
@@ -721,8 +723,9 @@ def measured_domain(seeds: Sequence[int], spec: DataSpec | None = None,
 
     figures: dict[str, list[float]] = {"noise_sigma_m": [], "radius_m": [],
                                        "density_per_m2": []}
-    jobs = [(s, spec or DataSpec()) for s in seeds] + [(s, LOW_NOISE_SPEC)
-                                                       for s in low_noise_seeds]
+    jobs = ([(s, spec or DataSpec()) for s in seeds]
+            + [(s, LOW_NOISE_SPEC) for s in low_noise_seeds]
+            + [(s, WIDE_SPEC) for s in wide_seeds])
     for k, (seed, one_spec) in enumerate(jobs):
         case = random_scan_case(seed, one_spec)
         sim = simulate_scan(case["part"], scan=case["scan"], rng=seed)
