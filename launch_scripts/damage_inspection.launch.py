@@ -1,4 +1,4 @@
-"""launch_ros launch file for stock ROS 2 installs: the six nodes of nodes.yaml.
+"""launch_ros launch file for stock ROS 2 installs: the seven nodes of nodes.yaml.
 
     ros2 launch launch_scripts/damage_inspection.launch.py bag_path:=/path/scan.mcap rate:=1.0
     ros2 launch launch_scripts/damage_inspection.launch.py namespace:=arm1   # /arm1/inspection/...

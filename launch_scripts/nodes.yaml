@@ -26,3 +26,7 @@ nodes:
     package: damage_inspection
     executable: damage_publisher
     respawn: true
+  - name: inspector
+    package: damage_inspection
+    executable: inspector
+    respawn: true

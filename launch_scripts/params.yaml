@@ -1,4 +1,4 @@
-# Parameters of the six nodes (ROS 2 parameter file). SI units: metres, seconds, radians.
+# Parameters of the seven nodes (ROS 2 parameter file). SI units: metres, seconds, radians.
 # Each is declared by its node with a description and a range: a value out of range stops the
 # node at start-up with a message naming it. `damage-inspect run` overrides bag_path and rate.
 # Keys match a node of that name in any namespace (/**/name): `--namespace arm1` keeps them.
@@ -56,3 +56,8 @@
     evidence_alpha: 0.01       # false-discovery rate of that test over a scan's ranges
     pending_scans: 4
     part_frame_id: ""          # child frame on /tf_static; empty: inspected_part (NS/inspected_part)
+
+/**/inspector:
+  ros__parameters:
+    timeout_s: 300.0           # an inspection goal without a timeout gives up after this long
+    frame_id: aacmm_base       # frame of the markers it sends (start, abort, bags without markers)

@@ -70,7 +70,7 @@ done
 #    TFMessage (vendor/: no Jazzy wheel of it exists; /tf_static needs it).
 build_interfaces() {  # NAME SOURCE_DIR PYTHON_IMPORT
   local name="$1" src="$2" check="$3" hash
-  hash=$(cd "$src" && hash_of CMakeLists.txt package.xml msg/*.msg)
+  hash=$(cd "$src" && hash_of CMakeLists.txt package.xml msg/*.msg $(ls action/*.action 2>/dev/null))
   if [ "$(cat "$stamps/$name" 2>/dev/null)" = "$hash" ] \
     && "$venv/bin/python" -c "$check" >/dev/null 2>&1; then
     return 0

@@ -25,7 +25,7 @@ BUILT_IN = {"use_sim_time", "start_type_description_service"}
 CLASSES = {
     "scan_replayer": "ScanReplayer", "cleaner": "Cleaner", "feature_fitter": "FeatureFitter",
     "slicer_cwt": "SlicerCwt", "lstm_classifier": "LstmClassifier",
-    "damage_publisher": "DamagePublisher",
+    "damage_publisher": "DamagePublisher", "inspector": "Inspector",
 }
 
 

@@ -1,4 +1,4 @@
-"""The six nodes in separate processes over real DDS, driven by the bundled bags.
+"""The seven nodes in separate processes over real DDS, driven by the bundled bags.
 
 Each test starts the suite through the rclpy-only launcher on this run's isolated domain,
 replays a bag, and checks the DamageReport on ``/inspection/damage_report`` against the bag's

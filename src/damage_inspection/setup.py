@@ -11,6 +11,7 @@ NODES = {
     "slicer_cwt": "damage_inspection.nodes.slicer_cwt:main",
     "lstm_classifier": "damage_inspection.nodes.lstm_classifier:main",
     "damage_publisher": "damage_inspection.nodes.damage_publisher:main",
+    "inspector": "damage_inspection.nodes.inspector:main",
     "cam_planner_client": "damage_inspection.nodes.cam_planner_client:main",
 }
 

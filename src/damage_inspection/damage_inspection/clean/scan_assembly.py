@@ -168,6 +168,11 @@ class ScanAssembler:
         return self._lines
 
     @property
+    def points_received(self) -> int:
+        """Points the current scan's line messages declared so far."""
+        return self._points
+
+    @property
     def ended(self) -> bool:
         """An end marker (COMPLETED or ABORTED) arrived for the current scan."""
         return self._ended_state is not None

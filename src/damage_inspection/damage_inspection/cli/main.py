@@ -12,6 +12,7 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from damage_inspection.cli.inspect import add_inspect
 from damage_inspection.cli.model import (
     add_domain,
     add_ensemble,
@@ -146,7 +147,7 @@ def _add_detect(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_launch(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("launch", help="start the six nodes (rclpy-only launcher) until Ctrl-C")
+    p = sub.add_parser("launch", help="start the seven nodes (rclpy-only launcher) until Ctrl-C")
     p.add_argument("--nodes", type=Path, default=None, help="node table (YAML)")
     p.add_argument("--params", type=Path, default=None, help="ROS 2 parameter file (YAML)")
     p.add_argument("--namespace", default="", help="namespace of every node and topic (e.g. "
@@ -170,6 +171,7 @@ REGISTRARS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_run,
     _add_detect,
     _add_launch,
+    add_inspect,
     _add_topics,
     _add_publish_report,
     add_simulate,

@@ -933,3 +933,11 @@ def feed_bag_to_assembler(
         warnings=warnings,
     )
     return scans[chosen], info
+
+
+def bag_scan_ids(path: str | os.PathLike[str]) -> set[str]:
+    """The scan ids a replay of the bag announces: its recorded STARTED markers, or the bag's
+    name (the id synthesised markers get)."""
+    reader = read_bag(path, [TOPIC_SCAN_STATUS], strict=False, skip_unknown=True)
+    ids = {msg.scan_id for _, msg, _ in reader if getattr(msg, "state", None) == 0}
+    return ids or {_default_scan_id(Path(path))}

@@ -108,6 +108,14 @@ class Cleaner(Node):
         self.get_logger().error(f"a publisher on {TOPIC_SCAN_LINES} offers a QoS this "
                                 f"subscription cannot match: {kind}{hint}")
 
+    def diagnostic_values(self) -> dict[str, str]:
+        """The open scan's progress, for /diagnostics (and the inspector's feedback)."""
+        return {"open scan": self.assembler.scan_id or "",
+                "open scan lines": str(self.assembler.lines_received + len(self._pending)),
+                "open scan points": str(self.assembler.points_received
+                                        + sum(d for _, d, _ in self._pending)),
+                "lines waiting": str(len(self._pending))}
+
     def _on_line(self, msg: Any) -> None:
         self._last_event = time.monotonic()
         declared = int(msg.width) * int(msg.height)

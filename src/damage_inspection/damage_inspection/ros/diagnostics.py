@@ -7,8 +7,10 @@ One status a node, named ``damage_inspection: <node>`` with the node's name as h
 - **ERROR**: a stage failed on the last scan (:func:`node_main.stage_failure`).
 
 Values: scans handled, the last scan's id, the seconds the node spent on it, the number of its
-warnings, lines lost (where the node knows), and the last error. The topic's QoS is the
-diagnostics convention: reliable, volatile, depth 10.
+warnings, lines lost (where the node knows), and the last error; a node with a
+``diagnostic_values()`` method adds what it returns (the cleaner: the open scan, its lines
+and points so far, the lines waiting to be cleaned). The topic's QoS is the diagnostics
+convention: reliable, volatile, depth 10.
 """
 
 from __future__ import annotations
@@ -79,6 +81,9 @@ class NodeDiagnostics:
                   else f"{self.last_seconds:.3f}",
                   "last scan warnings": str(self.last_warnings),
                   "lines lost": str(self.lines_lost), "last error": self.last_error}
+        extra = getattr(self._node, "diagnostic_values", None)
+        if callable(extra):
+            values.update(extra())
         return self._status(level=self.level, name=f"damage_inspection: {self._node.get_name()}",
                             message=self.message, hardware_id=self._node.get_name(),
                             values=[KeyValue(key=k, value=v) for k, v in values.items()])

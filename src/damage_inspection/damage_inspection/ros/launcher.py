@@ -156,7 +156,7 @@ class Launcher:
         self._overrides = overrides or {}
         self._env = dict(os.environ if env is None else env)
         self._env["PYTHONUNBUFFERED"] = "1"
-        # Six node processes share the cores: one BLAS thread each avoids oversubscription.
+        # Seven node processes share the cores: one BLAS thread each avoids oversubscription.
         for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
             self._env.setdefault(var, "1")
         self._out = out

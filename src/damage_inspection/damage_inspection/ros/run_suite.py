@@ -1,6 +1,6 @@
 """``damage-inspect run [BAG]``: the main job.
 
-Starts the six nodes through the launcher on a ROS domain of its own (localhost discovery),
+Starts the seven nodes through the launcher on a ROS domain of its own (localhost discovery),
 replays BAG, waits for the DamageReport of that scan on ``/inspection/damage_report``, prints
 its ranges (mm, degrees), writes ``DIR/NAME.report.json`` and the deviation-map picture
 ``DIR/NAME.deviation_map.png``, and stops the nodes. Any subscriber on the same domain sees the
@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from damage_inspection.core.report import format_report, read_report_json, write_report_json
+from damage_inspection.io.scan_bags import bag_scan_ids
 from damage_inspection.ros.env import ensure_ament_prefix, isolated_environment
 from damage_inspection.ros.launcher import (
     Launcher,
@@ -32,17 +33,6 @@ DEFAULT_BAG = REPO / "bags" / "validation_part.mcap"
 def truth_path(bag: Path) -> Path:
     """``SCAN.truth.json`` beside a bag."""
     return bag.with_name(bag.name.removesuffix(".mcap") + ".truth.json")
-
-
-def expected_scan_ids(bag: Path) -> set[str]:
-    """Scan ids the replayer will announce for a bag: its recorded STARTED markers, or the
-    bag's name (the id the replayer gives synthesised markers)."""
-    from damage_inspection.io.bagio import read_bag
-    from damage_inspection.ros.qos import TOPIC_SCAN_STATUS
-
-    ids = {msg.scan_id for _, msg, _ in read_bag(bag, [TOPIC_SCAN_STATUS], strict=False)
-           if msg.state == 0}
-    return ids or {bag.name.removesuffix(".mcap")}
 
 
 def run_suite(
@@ -124,7 +114,7 @@ def run_suite(
                                  DAMAGE_REPORT)
         node.create_subscription(SliceProfiles, relative(TOPIC_SLICES),
                                  lambda m: slices.__setitem__(m.scan_id, m), STAGE)
-        expected = expected_scan_ids(bag)
+        expected = bag_scan_ids(bag)
         launcher.start()
         deadline = time.monotonic() + timeout_s
         mine: list[Any] = []
