@@ -2,7 +2,7 @@
 
 1. Replay: the scan_replayer node plays a bag of full 7,520-point lines at 10x the RS4's real
    rate (7.5 M points/s) and as fast as possible; a subscriber in this process counts lines.
-2. Latency: the six nodes run; a scan of 1 M (and 10 M with --big) points is replayed at 10x;
+2. Latency: the seven nodes run; a scan of 1 M (and 10 M with --big) points is replayed at 10x;
    latency = DamageReport arrival - last line arrival, both seen by this process.
 3. Offline detect: ``damage-inspect detect`` on 1 M / 10 M points in a subprocess, wall time
    (and CPU time, steadier on a shared machine) and peak resident memory beside the raw
@@ -114,7 +114,7 @@ def bench_replay(bag: Path, rate: float, env: dict[str, str]) -> dict[str, float
 
 
 def bench_latency(bag: Path, env: dict[str, str], rate: float) -> dict[str, float]:
-    """Last line -> DamageReport, with the six nodes running."""
+    """Last line -> DamageReport, with the seven nodes running."""
     import rclpy
     from damage_inspection_msgs.msg import DamageReport
     from rclpy.node import Node

@@ -42,7 +42,7 @@ def test_colcon_builds_both_packages_from_the_repository_root(tmp_path: Path) ->
     assert (site / "damage_inspection_msgs" / "msg" / "_damage_report.py").is_file()
     scripts = install / "damage_inspection" / "lib" / "damage_inspection"
     for name in ("scan_replayer", "cleaner", "feature_fitter", "slicer_cwt",
-                 "lstm_classifier", "damage_publisher", "damage-inspect"):
+                 "lstm_classifier", "damage_publisher", "inspector", "damage-inspect"):
         assert (scripts / name).is_file(), f"ros2 run would not find {name}"
     launch = install / "damage_inspection" / "share" / "damage_inspection" / "launch"
     for name in ("nodes.yaml", "params.yaml", "damage_inspection.launch.py",
