@@ -213,6 +213,24 @@ def test_malformed_line_is_counted_not_fatal(tmp_path: Path) -> None:
     assert any("malformed" in w for w in assembled.warnings)
 
 
+def test_a_line_the_size_of_a_scan_is_refused_unread_and_counted(tmp_path: Path) -> None:
+    from damage_inspection.clean.scan_assembly import MAX_LINE_POINTS, oversized_line
+
+    assert oversized_line(MAX_LINE_POINTS) is None and oversized_line(MAX_LINE_POINTS + 1)
+    path = tmp_path / "giant_line.mcap"
+    rng = np.random.default_rng(2)
+    with BagWriter(path) as w:
+        for i, n in enumerate((50, MAX_LINE_POINTS + 1, 50)):
+            w.write(TOPIC_SCAN_LINES, xyz_to_cloud(rng.normal(size=(n, 3)).astype(np.float32),
+                                                   "aacmm_base", 1000 + i), 1000 + i)
+    got = read_scan_lines(path)
+    assert len(got.lines) == 2 and [i for i, _ in got.malformed] == [1]
+    assert "line of more than 1,000,000 points" in got.malformed[0][1]
+    assembled, _ = feed_bag_to_assembler(path, ScanAssembler(clean_lines=False))
+    assert assembled.malformed_lines == 1 and assembled.points.shape == (100, 3)
+    assert any("line of more than 1,000,000 points" in w for w in assembled.warnings)
+
+
 def test_converted_point_file_has_markers_and_line_timing(tmp_path: Path) -> None:
     # Two "laser lines" of 40 points each in file order, with a jump between them, in mm.
     t = np.linspace(0, 10, 40)

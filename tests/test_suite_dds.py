@@ -308,7 +308,7 @@ def test_malformed_lines_are_counted_and_reported(child_env, tmp_path: Path) -> 
     scan = simulate_scan(PartSpec(radius=0.008, length=0.02), scan=ScanSpec(target_points=60_000),
                          rng=5)
     lines = [ln for ln in scan.lines if ln.shape[0]]
-    launcher, tap = start_suite(child_env, {}, tmp_path)
+    launcher, tap = start_suite(child_env, {"cleaner": {"max_line_points": 5000}}, tmp_path)
     rclpy.init()
     node = Node("test_bad_scanner")
     try:
@@ -330,10 +330,14 @@ def test_malformed_lines_are_counted_and_reported(child_env, tmp_path: Path) -> 
             points += line.shape[0]
         pub.publish(no_xyz)
         pub.publish(short)
+        # A line the size of a scan (over max_line_points): refused unread, counted.
+        giant = np.tile(lines[3], (6000 // lines[3].shape[0] + 1, 1))[:6000]
+        pub.publish(xyz_to_cloud(giant, "aacmm_base", 0))
         time.sleep(0.2)
         status.publish(ScanStatus(scan_id="bad-lines", state=ScanStatus.COMPLETED,
-                                  lines_sent=len(lines) + 2,
-                                  points_sent=points + lines[0].shape[0] + lines[1].shape[0]))
+                                  lines_sent=len(lines) + 3,
+                                  points_sent=points + lines[0].shape[0] + lines[1].shape[0]
+                                  + 6000))
         node.destroy_node()
         rclpy.try_shutdown()
         reports = receive_reports(lambda rs: any(r.scan_id == "bad-lines" for r in rs), 60)
@@ -343,10 +347,10 @@ def test_malformed_lines_are_counted_and_reported(child_env, tmp_path: Path) -> 
     report = next((r for r in reports if r.scan_id == "bad-lines"), None)
     assert report is not None, (tmp_path / "suite.log").read_text()
     assert not report.complete
-    assert any("2 malformed line messages skipped" in w for w in report.warnings), \
-        list(report.warnings)
+    assert any("3 malformed line messages skipped" in w and "line of more than 5,000 points"
+               in w for w in report.warnings), list(report.warnings)
     assert report.part.radius == pytest.approx(0.008, abs=3e-5)  # the good lines still count
-    assert tap.text("cleaner").count("malformed PointCloud2 skipped") == 2  # once per kind
+    assert tap.text("cleaner").count("malformed PointCloud2 skipped") == 3  # once per kind
 
 
 def test_a_converted_point_file_without_a_cylinder_gives_a_report_saying_so(

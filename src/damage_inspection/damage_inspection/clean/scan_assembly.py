@@ -22,6 +22,19 @@ import numpy as np
 from damage_inspection.clean.arrays import select_rows
 from damage_inspection.clean.lines import LineBatchStats, LineCleanStats, clean_line, clean_lines
 
+#: A line message with more points than this is refused and counted, unread: a laser line holds
+#: a few thousand points (7,520 at most for the RS4), and one the size of a whole scan would
+#: take the cleaner's memory with it.
+MAX_LINE_POINTS = 1_000_000
+
+
+def oversized_line(declared_points: int, limit: int = MAX_LINE_POINTS) -> str | None:
+    """The reason to refuse a line message of ``declared_points`` points, or None."""
+    if declared_points > limit:
+        return f"line of more than {limit:,} points"
+    return None
+
+
 #: A new pass starts where consecutive lines are further apart in time than this many line
 #: periods (median spacing of the stamps) and at least :data:`MIN_PASS_GAP_S`.
 PASS_GAP_PERIODS = 20.0

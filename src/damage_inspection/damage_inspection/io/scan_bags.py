@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from damage_inspection.clean.lines import LINE_BATCH_POINTS
-from damage_inspection.clean.scan_assembly import AssembledScan, ScanAssembler
+from damage_inspection.clean.scan_assembly import AssembledScan, ScanAssembler, oversized_line
 from damage_inspection.core import report
 from damage_inspection.io.bagio import BagError, BagWriter, read_bag, resolve_type
 from damage_inspection.io.messages import stamp_to_ns
@@ -636,6 +636,8 @@ def _events(path: Path, stream: _Stream, scan_id: str | None) -> Iterator[tuple]
                 problem = f"type {type_name}, not {POINTCLOUD2}"
             if msg is not None and not problem:
                 declared = _declared(msg)
+                problem = oversized_line(declared) or ""
+            if msg is not None and not problem:
                 try:
                     xyz, _info = cloud_to_xyz(msg)
                 except (MalformedCloudError, AttributeError, TypeError, ValueError) as exc:

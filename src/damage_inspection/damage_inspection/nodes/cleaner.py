@@ -22,7 +22,12 @@ from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 
 from damage_inspection.clean.cleaning import CleanResult
-from damage_inspection.clean.scan_assembly import AssembledScan, ScanAssembler
+from damage_inspection.clean.scan_assembly import (
+    MAX_LINE_POINTS,
+    AssembledScan,
+    ScanAssembler,
+    oversized_line,
+)
 from damage_inspection.geometry.registration import PASS_FIELD
 from damage_inspection.io.messages import header, stamp_to_ns
 from damage_inspection.io.pointcloud import MalformedCloudError, cloud_to_xyz, xyz_to_cloud
@@ -71,6 +76,10 @@ class Cleaner(Node):
             "this soon after start-up are history from before this node, and ignored, unless "
             "the scan's lines follow within completion_grace_s, s",
             0.0, 60.0)
+        self.max_line_points = declare(
+            self, "max_line_points", MAX_LINE_POINTS, "a line message with more points is "
+            "refused unread and counted as malformed (a laser line holds a few thousand)",
+            1000, 100_000_000)
         self.scan_lines_reliability = declare(
             self, "scan_lines_reliability", "reliable", "QoS reliability of the scan-line "
             "subscription: reliable (no line lost; reliable publishers only) or best_effort "
@@ -120,6 +129,9 @@ class Cleaner(Node):
         self._last_event = time.monotonic()
         declared = int(msg.width) * int(msg.height)
         try:
+            oversized = oversized_line(declared, self.max_line_points)
+            if oversized:
+                raise MalformedCloudError(f"{oversized}: {declared:,} declared")
             points, info = cloud_to_xyz(msg)
         except MalformedCloudError as exc:
             reason = str(exc).split(":")[0][:80]
