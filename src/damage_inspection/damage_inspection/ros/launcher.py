@@ -111,6 +111,7 @@ class _Managed:
         self.restarts = 0
         self.exit_codes: list[int] = []
         self.reader: threading.Thread | None = None
+        self.lost = False  # down for good (given up, or no respawn)
 
 
 class Launcher:
@@ -184,6 +185,11 @@ class Launcher:
     def restarts(self) -> dict[str, int]:
         """How often each node was restarted."""
         return {name: m.restarts for name, m in self._nodes.items()}
+
+    def lost(self) -> list[str]:
+        """Nodes that are down for good: given up after their restarts, or exited without
+        respawn (while the launcher was not stopping them). The suite is then not whole."""
+        return [n for n, m in self._nodes.items() if m.lost]
 
     def running(self) -> dict[str, bool]:
         """Whether each node's process is alive."""
@@ -275,8 +281,10 @@ class Launcher:
                 managed.proc = None
                 name = managed.spec.name
                 if not managed.spec.respawn:
+                    managed.lost = True
                     self._emit("launcher", f"{name} exited with status {code} (no respawn)")
                 elif managed.restarts >= self._max_restarts:
+                    managed.lost = True
                     self._emit("launcher", f"{name} exited with status {code}; "
                                f"gave up after {managed.restarts} restarts")
                 else:
@@ -302,6 +310,14 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    stop.wait()
+    while not stop.wait(0.5):
+        lost = launcher.lost()
+        if lost:
+            # A suite with a node down for good gives no report on any later scan: say so and
+            # end, rather than run on silently.
+            print(f"damage-inspect launch: error: {', '.join(lost)} down for good; the suite "
+                  "is not whole, stopping", file=sys.stderr, flush=True)
+            launcher.stop()
+            return 1
     launcher.stop()
     return 0

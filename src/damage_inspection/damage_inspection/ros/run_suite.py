@@ -118,9 +118,14 @@ def run_suite(
         launcher.start()
         deadline = time.monotonic() + timeout_s
         mine: list[Any] = []
-        while not mine and time.monotonic() < deadline:
+        while not mine and time.monotonic() < deadline and not launcher.lost():
             rclpy.spin_once(node, timeout_sec=0.1)
             mine = [r for r in reports if r.scan_id in expected]
+        if not mine and launcher.lost():
+            print(f"damage-inspect run: error: {', '.join(launcher.lost())} down for good "
+                  f"(restarts: {launcher.restarts()}): no report for scan {sorted(expected)}",
+                  file=sys.stderr)
+            return 1
         if not mine:
             print(f"damage-inspect run: error: no DamageReport for scan {sorted(expected)} "
                   f"within {timeout_s:g} s (restarts: {launcher.restarts()})", file=sys.stderr)
