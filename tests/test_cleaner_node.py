@@ -250,3 +250,69 @@ def test_two_suites_on_one_domain_are_warned_about(start_process, tmp_path) -> N
     while not any("two suites share it" in p.read_text() for p in logs):
         assert time.monotonic() < deadline, [p.read_text() for p in logs]
         time.sleep(0.2)
+
+
+def test_back_to_back_scans_keep_their_own_lines(start_process) -> None:
+    """Six scans with no gap between them, lines 1 ms apart: every scan gets exactly its lines
+    (each scan's lines lie at their own height), though a STARTED can overtake the last lines
+    of the scan before it and a COMPLETED trail the first lines of the next."""
+    import rclpy
+    from damage_inspection_msgs.msg import CleanedScan, ScanStatus
+    from rclpy.node import Node
+    from sensor_msgs.msg import PointCloud2
+
+    from damage_inspection.io.messages import header
+    from damage_inspection.io.pointcloud import cloud_to_xyz, xyz_to_cloud
+    from damage_inspection.ros.qos import (
+        SCAN_LINES,
+        SCAN_STATUS,
+        STAGE,
+        TOPIC_CLEANED,
+        TOPIC_SCAN_LINES,
+        TOPIC_SCAN_STATUS,
+    )
+
+    n_lines, n_scans = 60, 6
+    start_process([sys.executable, "-m", "damage_inspection.nodes.cleaner", "--ros-args",
+                   "-p", "find_table:=false"], "cleaner")
+    rclpy.init()
+    node = Node("test_back_to_back_driver")
+    got: list[Any] = []
+    try:
+        lines = node.create_publisher(PointCloud2, TOPIC_SCAN_LINES, SCAN_LINES)
+        status = node.create_publisher(ScanStatus, TOPIC_SCAN_STATUS, SCAN_STATUS)
+        node.create_subscription(CleanedScan, TOPIC_CLEANED, got.append, STAGE)
+        deadline = time.monotonic() + 60
+        while not (lines.get_subscription_count() and status.get_subscription_count()
+                   and node.count_publishers(TOPIC_CLEANED)):
+            assert time.monotonic() < deadline, "the cleaner node did not come up"
+            rclpy.spin_once(node, timeout_sec=0.05)
+        time.sleep(1.2)
+        for k in range(n_scans):
+            scan_id = f"back-to-back-{k}"
+            status.publish(ScanStatus(header=header("aacmm_base", time.time_ns()),
+                                      scan_id=scan_id, state=ScanStatus.STARTED))
+            for i in range(n_lines):
+                line = _line(i)
+                line[:, 0] += 0.05 * k  # each scan's lines at their own x
+                lines.publish(xyz_to_cloud(line, "aacmm_base", time.time_ns()))
+                time.sleep(0.001)
+            status.publish(ScanStatus(header=header("aacmm_base", time.time_ns()),
+                                      scan_id=scan_id, state=ScanStatus.COMPLETED,
+                                      lines_sent=n_lines, points_sent=200 * n_lines))
+        deadline = time.monotonic() + 30
+
+        def ours() -> list[Any]:  # other tests' cleaners' history may arrive too
+            return [m for m in got if m.scan_id.startswith("back-to-back-")]
+
+        while len(ours()) < n_scans and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.05)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    got = ours()
+    assert [m.scan_id for m in got] == [f"back-to-back-{k}" for k in range(n_scans)]
+    for k, msg in enumerate(got):
+        assert msg.complete and msg.lines_received == n_lines, (k, list(msg.warnings))
+        xyz, _ = cloud_to_xyz(msg.cloud)
+        assert np.all(np.abs(xyz[:, 0] - 0.05 * k) < 0.02), k  # none of another scan's lines

@@ -10,7 +10,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
 
 from tests.test_suite_dds import BAGS, start_suite
@@ -76,6 +75,9 @@ def _call(node: Any, client: Any, timeout: float = 30.0) -> Any:
 def test_a_live_scan_started_and_aborted_by_service_is_reported_incomplete(
         child_env, tmp_path: Path) -> None:
     import rclpy
+    from damage_inspection_msgs.action import Inspect
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.action import ActionClient
     from rclpy.node import Node
     from sensor_msgs.msg import PointCloud2
     from std_srvs.srv import Trigger
@@ -87,42 +89,62 @@ def test_a_live_scan_started_and_aborted_by_service_is_reported_incomplete(
     scan = simulate_scan(PartSpec(radius=0.01, length=0.02), scan=ScanSpec(target_points=60_000),
                          rng=3)
     lines = [ln for ln in scan.lines if ln.shape[0]]
+    half = len(lines) // 2
     launcher, _tap = start_suite(child_env, {}, tmp_path)
-    waiting = subprocess.Popen([*CLI, "inspect", "--timeout", "120"], env=child_env,
-                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     rclpy.init()
     node = Node("test_live_driver")
+    feedback: list[Any] = []
+    counted: list[int] = []
     try:
         pub = node.create_publisher(PointCloud2, TOPIC_SCAN_LINES, SCAN_LINES)
         start = node.create_client(Trigger, "/inspector/start")
         abort = node.create_client(Trigger, "/inspector/abort")
+        client = ActionClient(node, Inspect, "inspect")
+        assert client.wait_for_server(timeout_sec=60)
+        # A planner waits for the next live scan (no bag, no scan id).
+        sent = client.send_goal_async(Inspect.Goal(timeout_s=120.0),
+                                      feedback_callback=lambda f: feedback.append(f.feedback))
+        rclpy.spin_until_future_complete(node, sent, timeout_sec=30)
+        assert sent.result() is not None and sent.result().accepted
         deadline = time.monotonic() + 60
         while pub.get_subscription_count() == 0:
             assert time.monotonic() < deadline, "the cleaner did not subscribe"
             rclpy.spin_once(node, timeout_sec=0.05)
-        time.sleep(2.0)  # the client's goal is in before the scan starts
         started = _call(node, start)
         assert started.success and started.message.startswith("scan-")
+
+        def on_diagnostics(msg: Any) -> None:  # the cleaner counts the open scan's lines
+            for status in msg.status:
+                values = {kv.key: kv.value for kv in status.values}
+                if values.get("open scan") == started.message:
+                    counted.append(int(values["open scan lines"]))
+
+        node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, 10)
         time.sleep(0.5)
-        half = len(lines) // 2
         for line in lines[:half]:
             pub.publish(xyz_to_cloud(line, "aacmm_base", 0))
             time.sleep(0.002)
-        time.sleep(1.5)  # the cleaner's diagnostics count them
+        deadline = time.monotonic() + 30
+        while not (counted and counted[-1] == half) and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.1)
+        assert counted and counted[-1] == half, counted
+        deadline = time.monotonic() + 10  # the inspector's feedback carries the count too
+        while not any(f.lines_received == half for f in feedback) and \
+                time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.1)
         aborted = _call(node, abort)
         assert aborted.success, aborted.message
-        out, _ = waiting.communicate(timeout=180)
+        result_future = sent.result().get_result_async()
+        rclpy.spin_until_future_complete(node, result_future, timeout_sec=120)
+        result = result_future.result().result
         assert not _call(node, abort).success  # nothing open any more
     finally:
-        if waiting.poll() is None:
-            waiting.kill()
         node.destroy_node()
         rclpy.try_shutdown()
         launcher.stop()
-    assert waiting.returncode == 0, out + (tmp_path / "suite.log").read_text()
-    assert f"inspect: scan '{started.message}'" in out
-    assert "complete False" in out
-    assert "scanning:" in out
-    counted = [int(line.split(":")[1].split()[0]) for line in out.splitlines()
-               if line.startswith("  scanning:")]
-    assert max(counted) > 0 and np.all(np.diff(counted) >= 0), out
+    assert result.success, result.message
+    assert result.report.scan_id == started.message and not result.report.complete
+    assert any("aborted" in w for w in result.report.warnings), list(result.report.warnings)
+    stages = [f.stage for f in feedback]
+    assert "scanning" in stages and stages[-1] in ("scanning", "part", "labels", "report")
+    assert any(f.lines_received == half and f.stage == "scanning" for f in feedback)

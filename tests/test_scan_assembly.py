@@ -193,3 +193,37 @@ def test_point_store_joins_blocks_and_frees_them(monkeypatch: pytest.MonkeyPatch
     np.testing.assert_array_equal(out, np.concatenate(parts).astype(np.float32))
     assert out.dtype == np.float32 and out.flags.c_contiguous and out.flags.owndata
     assert store.count == 0 and store._blocks == [] and store.take().shape == (0, 3)
+
+
+def test_stamp_order_puts_an_overtaken_marker_back_in_its_place() -> None:
+    from damage_inspection.clean.scan_assembly import StampOrder
+
+    order = StampOrder(window_s=0.2)
+    t = 1_000_000_000_000
+    # The STARTED of the next scan overtook the last line of this one by a few ms.
+    order.push(t + 5_000_000, "STARTED s1", now_s=10.00)
+    order.push(t + 4_000_000, "last line of s0", now_s=10.01)
+    order.push(t + 6_000_000, "first line of s1", now_s=10.02)
+    assert order.pop_ready(now_s=10.1) == []  # still inside the window
+    assert order.pop_ready(now_s=10.25) == ["last line of s0", "STARTED s1", "first line of s1"]
+    assert len(order) == 0
+
+
+def test_stamp_order_keeps_arrival_order_without_consistent_stamps() -> None:
+    from damage_inspection.clean.scan_assembly import StampOrder
+
+    order = StampOrder(window_s=0.0)
+    bag = 1_704_067_200_000_000_000  # lines replayed in a bag's time
+    wall = bag + 2 * 365 * 86_400 * 1_000_000_000  # a marker stamped on today's clock
+    order.push(bag + 1, "line 1", now_s=0.0)
+    order.push(wall, "marker", now_s=0.001)
+    order.push(bag + 2, "line 2", now_s=0.002)
+    order.push(0, "unstamped", now_s=0.003)
+    assert order.pop_ready(now_s=1.0) == ["line 1", "marker", "line 2", "unstamped"]
+    assert order.untrusted == 1
+    # After a silence the next stream's clock is trusted afresh.
+    order.push(wall + 10, "late", now_s=5.0)
+    order.push(wall + 5, "earlier", now_s=5.001)
+    assert order.pop_ready(now_s=6.0, everything=True) == ["earlier", "late"]
+    with pytest.raises(ValueError, match="window_s"):
+        StampOrder(window_s=-1.0)

@@ -14,6 +14,8 @@ live in one place.
 
 from __future__ import annotations
 
+import heapq
+import math
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -33,6 +35,62 @@ def oversized_line(declared_points: int, limit: int = MAX_LINE_POINTS) -> str | 
     if declared_points > limit:
         return f"line of more than {limit:,} points"
     return None
+
+
+class StampOrder:
+    """Lines and markers, which travel on two topics, put back in the order of their stamps.
+
+    A scanner stamps each line and each marker as it sends it, but the two topics do not keep
+    their order between them: a STARTED can overtake the last lines of the scan before it, a
+    COMPLETED can trail the first lines of the next, and a node busy cleaning a scan takes
+    whatever queued on either topic in no particular order. Each event is held for
+    ``window_s`` after it arrived and released in stamp order, so an event that was overtaken
+    by less than the window takes its place again.
+
+    Stamps are trusted only when they are consistent with the stream: an event without a stamp
+    (0), or one more than :attr:`JUMP_NS` away from the last trusted stamp (markers stamped on
+    another clock than the lines), keeps its arrival order instead. After :attr:`IDLE_S`
+    without events the stream may start on a new clock.
+    """
+
+    #: A stamp this far (ns) from the last trusted one is on another clock.
+    JUMP_NS = 3_600 * 1_000_000_000
+    #: Seconds of silence after which the next stamp is trusted afresh.
+    IDLE_S = 2.0
+
+    def __init__(self, window_s: float = 0.2) -> None:
+        if not window_s >= 0.0:
+            raise ValueError(f"window_s must be >= 0, got {window_s}")
+        self.window_s = float(window_s)
+        self._heap: list[tuple[int, int, float, object]] = []
+        self._seq = 0
+        self._last_key: int | None = None
+        self._last_arrival = -math.inf
+        self.untrusted = 0  # events ordered by arrival for want of a consistent stamp
+
+    def __len__(self) -> int:
+        return len(self._heap)
+
+    def push(self, stamp_ns: int, event: object, now_s: float) -> None:
+        """An event that arrived at ``now_s`` (a monotonic clock), stamped ``stamp_ns``."""
+        if now_s - self._last_arrival > self.IDLE_S and not self._heap:
+            self._last_key = None
+        self._last_arrival = now_s
+        key = int(stamp_ns)
+        if key <= 0 or (self._last_key is not None and abs(key - self._last_key) > self.JUMP_NS):
+            self.untrusted += key > 0
+            key = self._last_key if self._last_key is not None else 0
+        else:
+            self._last_key = max(key, self._last_key or key)
+        self._seq += 1
+        heapq.heappush(self._heap, (key, self._seq, now_s, event))
+
+    def pop_ready(self, now_s: float, everything: bool = False) -> list[object]:
+        """The events whose turn has come (all with ``everything``), in stamp order."""
+        out = []
+        while self._heap and (everything or self._heap[0][2] <= now_s - self.window_s):
+            out.append(heapq.heappop(self._heap)[3])
+        return out
 
 
 #: A new pass starts where consecutive lines are further apart in time than this many line

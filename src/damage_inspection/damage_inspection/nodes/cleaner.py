@@ -26,6 +26,7 @@ from damage_inspection.clean.scan_assembly import (
     MAX_LINE_POINTS,
     AssembledScan,
     ScanAssembler,
+    StampOrder,
     oversized_line,
 )
 from damage_inspection.geometry.registration import PASS_FIELD
@@ -33,7 +34,7 @@ from damage_inspection.io.messages import header, stamp_to_ns
 from damage_inspection.io.pointcloud import MalformedCloudError, cloud_to_xyz, xyz_to_cloud
 from damage_inspection.pipeline import clean_stage, table_band
 from damage_inspection.ros.diagnostics import report_scan
-from damage_inspection.ros.node_main import run_node, stage_failure
+from damage_inspection.ros.node_main import run_node, stage_failure, steady_timer
 from damage_inspection.ros.params import declare, declare_detect_params
 from damage_inspection.ros.qos import (
     SCAN_LINES_BY_RELIABILITY,
@@ -76,6 +77,10 @@ class Cleaner(Node):
             "this soon after start-up are history from before this node, and ignored, unless "
             "the scan's lines follow within completion_grace_s, s",
             0.0, 60.0)
+        self.reorder_window_s = declare(
+            self, "reorder_window_s", 0.2, "lines and markers are held this long and taken in "
+            "the order of their stamps (the two topics do not keep their order between them: "
+            "back-to-back scans would trade lines), s (0: arrival order)", 0.0, 5.0)
         self.max_line_points = declare(
             self, "max_line_points", MAX_LINE_POINTS, "a line message with more points is "
             "refused unread and counted as malformed (a laser line holds a few thousand)",
@@ -89,6 +94,7 @@ class Cleaner(Node):
                              f"{sorted(SCAN_LINES_BY_RELIABILITY)}, got "
                              f"{self.scan_lines_reliability!r}")
         self.assembler = ScanAssembler(clean_lines=self.clean_lines)
+        self._order = StampOrder(self.reorder_window_s)
         self._pending: list[tuple[np.ndarray, int]] = []  # lines not yet handed over
         self._started_at = time.monotonic()
         # The state of an end marker that may be history (see _on_status), else None.
@@ -106,7 +112,7 @@ class Cleaner(Node):
             event_callbacks=SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible))
         self.create_subscription(ScanStatus, relative(TOPIC_SCAN_STATUS), self._on_status,
                                  SCAN_STATUS)
-        self.create_timer(0.1, self._on_timer)
+        steady_timer(self, 0.05, self._on_timer)
 
     # -- events ---------------------------------------------------------------------------
     def _on_incompatible(self, info: Any) -> None:
@@ -123,10 +129,24 @@ class Cleaner(Node):
                 "open scan lines": str(self.assembler.lines_received + len(self._pending)),
                 "open scan points": str(self.assembler.points_received
                                         + sum(d for _, d, _ in self._pending)),
-                "lines waiting": str(len(self._pending))}
+                "lines waiting": str(len(self._pending) + len(self._order))}
 
+    # Arrival: each line and marker goes through the stamp order before it is handled.
     def _on_line(self, msg: Any) -> None:
         self._last_event = time.monotonic()
+        self._order.push(stamp_to_ns(msg.header.stamp), ("line", msg), self._last_event)
+        self._drain()
+
+    def _on_status(self, msg: Any) -> None:
+        self._last_event = time.monotonic()
+        self._order.push(stamp_to_ns(msg.header.stamp), ("status", msg), self._last_event)
+        self._drain()
+
+    def _drain(self) -> None:
+        for kind, msg in self._order.pop_ready(time.monotonic()):
+            (self._handle_line if kind == "line" else self._handle_status)(msg)
+
+    def _handle_line(self, msg: Any) -> None:
         declared = int(msg.width) * int(msg.height)
         try:
             oversized = oversized_line(declared, self.max_line_points)
@@ -177,8 +197,7 @@ class Cleaner(Node):
                                  np.array([d for _, d, _ in pending]),
                                  np.array([t for _, _, t in pending], dtype=np.int64))
 
-    def _on_status(self, msg: Any) -> None:
-        self._last_event = time.monotonic()
+    def _handle_status(self, msg: Any) -> None:
         self._flush_lines()  # lines before a marker belong to the scan they arrived in
         state = _STATE_NAMES.get(int(msg.state))
         if state is None:
@@ -218,6 +237,7 @@ class Cleaner(Node):
                                "node started")
 
     def _on_timer(self) -> None:
+        self._drain()
         self._flush_lines()  # a slow stream: no line waits longer than a timer period
         now = time.monotonic()
         if self._close_deadline is not None and now >= self._close_deadline:

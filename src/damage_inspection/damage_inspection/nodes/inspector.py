@@ -30,7 +30,7 @@ from damage_inspection.io.bagio import BagError
 from damage_inspection.io.scan_bags import bag_scan_ids
 from damage_inspection.ros.bag_player import BagPlayer
 from damage_inspection.ros.diagnostics import DIAGNOSTICS_QOS, TOPIC_DIAGNOSTICS
-from damage_inspection.ros.node_main import run_node
+from damage_inspection.ros.node_main import run_node, steady_timer
 from damage_inspection.ros.params import declare
 from damage_inspection.ros.qos import (
     DAMAGE_REPORT,
@@ -197,10 +197,10 @@ class Inspector(Node):
                 return self._finish(goal_handle, job, False, f"cannot read the bag: {exc}")
             job.stage = "replaying"
         self._jobs.append(job)
-        timer = self.create_timer(timeout_s, lambda: job.done.done() or job.done.set_result(
+        timer = steady_timer(self, timeout_s, lambda: job.done.done() or job.done.set_result(
             None))
-        feedback = self.create_timer(0.2, lambda: self._feedback(goal_handle, job))
-        cancel = self.create_timer(0.1, lambda: self._check_cancel(goal_handle, job))
+        feedback = steady_timer(self, 0.2, lambda: self._feedback(goal_handle, job))
+        cancel = steady_timer(self, 0.1, lambda: self._check_cancel(goal_handle, job))
         if goal.bag_path:
             threading.Thread(target=self._replay, args=(goal.bag_path, goal.scan_id, job),
                              name="inspect-replay", daemon=True).start()

@@ -20,7 +20,8 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 from damage_inspection.io.bagio import read_bag
-from damage_inspection.io.messages import header
+from damage_inspection.io.messages import header, stamp_to_ns
+from damage_inspection.ros.node_main import steady_timer
 from damage_inspection.ros.qos import (
     DAMAGE_REPORT,
     SCAN_LINES,
@@ -76,7 +77,7 @@ class BagPlayer:
 
             self._clock_pub = node.create_publisher(
                 Clock, "/clock", QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
-            node.create_timer(0.1, self._tick_clock)
+            steady_timer(node, 0.1, self._tick_clock)
 
     # -- publishers -----------------------------------------------------------------------
     def publisher(self, topic: str, msg_type: type) -> Any:
@@ -93,11 +94,13 @@ class BagPlayer:
 
         return self.publisher(TOPIC_SCAN_LINES, PointCloud2).get_subscription_count()
 
-    def status(self, scan_id: str, state: int, lines: int = 0, points: int = 0) -> None:
-        """Publish a ScanStatus marker stamped with the node's clock."""
+    def status(self, scan_id: str, state: int, lines: int = 0, points: int = 0,
+               stamp_ns: int = 0) -> None:
+        """Publish a ScanStatus marker stamped ``stamp_ns`` (0: the node's clock now)."""
         from damage_inspection_msgs.msg import ScanStatus
 
-        msg = ScanStatus(header=header(self.frame_id, self._node.get_clock().now().nanoseconds),
+        stamp_ns = stamp_ns or self._node.get_clock().now().nanoseconds
+        msg = ScanStatus(header=header(self.frame_id, stamp_ns),
                          scan_id=scan_id, state=state, lines_sent=lines, points_sent=points)
         self.publisher(TOPIC_SCAN_STATUS, ScanStatus).publish(msg)
 
@@ -148,6 +151,7 @@ class BagPlayer:
         recorded_markers = False
         scan_open = False  # a STARTED (recorded or synthesised) not yet ended
         lines = points = 0  # of the current scan
+        line_stamp = 0  # of the last line: synthesised markers take the lines' clock
         first_log: int | None = None
         wall_start = time.monotonic()
         for topic, msg, log_ns in reader:
@@ -168,8 +172,9 @@ class BagPlayer:
                     lines = points = 0
                     played.scan_ids.append(current)
             elif topic == TOPIC_SCAN_LINES:
+                line_stamp = stamp_to_ns(msg.header.stamp)
                 if not recorded_markers and not scan_open:
-                    self.status(current, ScanStatus.STARTED)
+                    self.status(current, ScanStatus.STARTED, stamp_ns=line_stamp)
                     scan_open = played.synthesised = True
                     played.scan_ids.append(current)
                 lines += 1
@@ -186,9 +191,9 @@ class BagPlayer:
         if scan_open and (reader.truncated or reader.error):
             # The bag ends inside a scan: say so, so the report is marked incomplete.
             log.error(f"bag damaged: {reader.error}; ending scan {current!r} as ABORTED")
-            self.status(current, ScanStatus.ABORTED, lines, points)
+            self.status(current, ScanStatus.ABORTED, lines, points, line_stamp)
         elif scan_open and played.synthesised:
-            self.status(current, ScanStatus.COMPLETED, lines, points)
+            self.status(current, ScanStatus.COMPLETED, lines, points, line_stamp)
         elif reader.error:
             log.warning(f"bag damaged after its last scan: {reader.error}")
         for warning in reader.warnings:

@@ -21,6 +21,8 @@ from typing import Any
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 
+from damage_inspection.ros.node_main import steady_timer
+
 TOPIC_DIAGNOSTICS = "/diagnostics"
 DIAGNOSTICS_QOS = QoSProfile(depth=10)
 PERIOD_S = 1.0
@@ -46,7 +48,7 @@ class NodeDiagnostics:
         self.lines_lost = 0
         self.last_error = ""
         self._failed_stage = ""  # a stage that failed on the scan in hand
-        node.create_timer(PERIOD_S, self.publish)
+        steady_timer(node, PERIOD_S, self.publish)
 
     def scan_done(self, scan_id: str, seconds: float, warnings: int = 0, complete: bool = True,
                   lines_lost: int = 0) -> None:

@@ -93,10 +93,18 @@ def warn_on_namesakes(node: Node) -> None:
         if not pending:
             timer.cancel()
 
-    timer = node.create_timer(0.5, check)
+    timer = steady_timer(node, 0.5, check)
 
 
 _IMPORTED_NS = time.time_ns()
+
+
+def steady_timer(node: Node, period_s: float, callback: Callable[[], Any]) -> Any:
+    """A timer on the steady clock: periods, graces and timeouts are real seconds, also with
+    ``use_sim_time``, where a bag's ``/clock`` stands still once the bag has ended."""
+    from rclpy.clock import Clock, ClockType
+
+    return node.create_timer(period_s, callback, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
 
 def process_start_ns() -> int:
