@@ -32,6 +32,7 @@ FORMATS = [
     ("ply", {"encoding": "ascii"}),
     ("ply", {"encoding": "binary"}),
     ("ply", {"encoding": "binary_big_endian"}),
+    ("e57", {}),  # metres by the standard (pye57)
 ]
 
 

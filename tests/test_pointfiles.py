@@ -421,3 +421,33 @@ def test_a_given_unit_that_makes_the_part_implausible_is_warned_about(tmp_path) 
     (said,) = [w for w in data.warnings if w.startswith("units:")]
     assert "not the size of a scanned part" in said and "auto would read them as metres" in said
     assert not [w for w in read_point_file(path, units="m").warnings if w.startswith("units:")]
+
+
+def test_an_e57_file_gives_every_scan_in_the_file_frame(tmp_path: Path) -> None:
+    """Two scans, the second with a pose (rotated a quarter turn about z, moved 1 m along x):
+    both come back in the file's frame, in order, each point tagged with its scan."""
+    import pye57
+
+    rng = np.random.default_rng(4)
+    a = rng.normal(size=(300, 3)) * 0.01
+    b = rng.normal(size=(200, 3)) * 0.01
+    path = tmp_path / "two_scans.e57"
+    e57 = pye57.E57(str(path), mode="w")
+    e57.write_scan_raw({"cartesianX": a[:, 0], "cartesianY": a[:, 1], "cartesianZ": a[:, 2]})
+    quarter = np.array([np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4)])  # w x y z
+    e57.write_scan_raw({"cartesianX": b[:, 0], "cartesianY": b[:, 1], "cartesianZ": b[:, 2]},
+                       rotation=quarter, translation=np.array([1.0, 0.0, 0.0]))
+    e57.close()
+    data = read_point_file(path, units="m")
+    assert data.points.shape == (500, 3)
+    np.testing.assert_allclose(data.points[:300], a, atol=1e-6)
+    moved = np.column_stack([-b[:, 1] + 1.0, b[:, 0], b[:, 2]])
+    np.testing.assert_allclose(data.points[300:], moved, atol=1e-6)
+    assert data.fields["scan"].tolist() == [0] * 300 + [1] * 200
+    # Round trip through our writer, and a file that is not E57.
+    again = read_point_file(write_point_file(tmp_path / "again.e57", data.points), units="m")
+    np.testing.assert_allclose(again.points, data.points, atol=1e-6)
+    bad = tmp_path / "bad.e57"
+    bad.write_bytes(b"ASTM-E57 but not really" * 10)
+    with pytest.raises(PointFileError, match="not a readable E57 file"):
+        read_point_file(bad, units="m")

@@ -1,7 +1,7 @@
 """``damage-inspect detect INPUT --report REPORT.json``: the whole pipeline in one process.
 
 INPUT is a rosbag2 MCAP (its ``/aacmm/scan_lines``, assembled and counted exactly as the
-cleaner node does) or a point file (``.xyz .txt .csv .asc .pcd .ply``; ``--units`` gives its
+cleaner node does) or a point file (``.xyz .txt .csv .asc .pcd .ply .e57``; ``--units`` gives its
 unit; in scan order it is cut into laser lines and cleaned line by line like a bag). Same
 library code as the nodes: ``scan_assembly`` then ``pipeline.detect_points``.
 """
@@ -25,7 +25,7 @@ from damage_inspection.core.report import (
     write_ranges_csv,
     write_report_json,
 )
-from damage_inspection.io.pointfiles import cut_into_lines, read_point_file
+from damage_inspection.io.pointfiles import SUFFIXES, cut_into_lines, read_point_file
 from damage_inspection.pipeline import (
     DetectParams,
     DetectResult,
@@ -33,7 +33,7 @@ from damage_inspection.pipeline import (
     report_provenance,
 )
 
-POINT_FILE_SUFFIXES = {".xyz", ".txt", ".csv", ".asc", ".pcd", ".ply"}
+POINT_FILE_SUFFIXES = set(SUFFIXES)
 
 
 def _hand_over(holder: Any) -> Any:

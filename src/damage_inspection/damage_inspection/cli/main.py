@@ -99,7 +99,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
 
 def _add_detect(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("detect", help="the whole pipeline in one process on a bag or point file")
-    p.add_argument("input", type=Path, help=".mcap bag or .xyz .txt .csv .asc .pcd .ply file")
+    p.add_argument("input", type=Path, help=".mcap bag or .xyz .txt .csv .asc .pcd .ply .e57 file")
     p.add_argument("--report", type=Path, required=True,
                    help="REPORT.json to write; - for standard output (the table then goes to "
                         "standard error)")

@@ -398,7 +398,7 @@ def run_convert(args: argparse.Namespace) -> int:
 def add_convert(sub: argparse._SubParsersAction) -> None:
     """Register ``damage-inspect convert``."""
     p = sub.add_parser("convert", help="turn a point file into a replayable scan bag",
-                       description="Read INPUT (.xyz .txt .csv .asc .pcd .ply), cut it into "
+                       description="Read INPUT (.xyz .txt .csv .asc .pcd .ply .e57), cut it into "
                                    "laser lines and write a scan bag: STARTED, one PointCloud2 "
                                    "per line at 100 lines/s, COMPLETED.")
     p.add_argument("input", type=Path, help="point file")

@@ -1,4 +1,4 @@
-"""Point-file readers and writers: ``.xyz .txt .csv .asc .pcd .ply`` (ROS-free).
+"""Point-file readers and writers: ``.xyz .txt .csv .asc .pcd .ply .e57`` (ROS-free).
 
 Readers return metres whatever the file's unit (``units`` names the file's unit). Text files are
 parsed in blocks by ``np.loadtxt`` (C parser) after a vectorised pre-pass that finds the few lines
@@ -36,7 +36,7 @@ __all__ = [
 UNIT_SCALE: dict[str, float] = {"mm": 1e-3, "m": 1.0, "um": 1e-6, "in": 0.0254}
 
 TEXT_SUFFIXES = (".xyz", ".txt", ".csv", ".asc")
-SUFFIXES = TEXT_SUFFIXES + (".pcd", ".ply")
+SUFFIXES = TEXT_SUFFIXES + (".pcd", ".ply", ".e57")
 
 #: Text is parsed in blocks of about this many bytes (bounds the memory of the pre-pass).
 _TEXT_BLOCK_BYTES = 32 * 1024 * 1024
@@ -90,7 +90,7 @@ class PointFileData:
 PLAUSIBLE_EXTENT_M = (2e-3, 5.0)
 #: What ``units="auto"`` takes when both millimetres and metres give a plausible size: PCD and
 #: PLY files are metres by their convention (PCL, ROS), text exports of metrology software mm.
-AUTO_DEFAULT_UNITS = {".pcd": "m", ".ply": "m"}
+AUTO_DEFAULT_UNITS = {".pcd": "m", ".ply": "m", ".e57": "m"}
 #: Fewer points than this (or all at one place) say nothing about a unit.
 _PLAUSIBLE_MIN_POINTS = 10
 _UNIT_WORDS = {"mm": "millimetres", "m": "metres", "um": "micrometres", "in": "inches"}
@@ -571,6 +571,37 @@ def _read_ply(path: Path, raw: bytes) -> tuple[np.ndarray, dict[str, np.ndarray]
 # --------------------------------------------------------------------------------------------
 
 
+def _read_e57(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray], str]:
+    """The points of every scan of an E57 file, in the file's frame, in the scans' order
+    (each scan's points as the scanner stored them); the scan of each point in ``scan``."""
+    import pye57
+
+    try:
+        e57 = pye57.E57(str(path))
+    except Exception as exc:  # noqa: BLE001 - libE57Format raises its own types
+        raise PointFileError(f"{path}: not a readable E57 file ({_first_line(exc)})") from None
+    blocks: list[np.ndarray] = []
+    scans: list[np.ndarray] = []
+    try:
+        for index in range(e57.scan_count):
+            data = e57.read_scan(index, ignore_missing_fields=True, transform=True)
+            xyz = np.column_stack([data["cartesianX"], data["cartesianY"], data["cartesianZ"]])
+            blocks.append(xyz.astype(np.float64, copy=False))
+            scans.append(np.full(xyz.shape[0], index, np.uint16))
+    except Exception as exc:  # noqa: BLE001 - a damaged binary section, an unsupported layout
+        raise PointFileError(f"{path}: cannot read scan {len(blocks)} of "
+                             f"{e57.scan_count} ({_first_line(exc)})") from None
+    finally:
+        e57.close()
+    if not blocks:
+        raise PointFileError(f"{path}: no scan in the E57 file")
+    return np.concatenate(blocks), {"scan": np.concatenate(scans)}, "e57"
+
+
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
+
+
 def read_point_file(path: str | os.PathLike[str], units: str = "mm") -> PointFileData:
     """Read a point file into metres.
 
@@ -580,7 +611,9 @@ def read_point_file(path: str | os.PathLike[str], units: str = "mm") -> PointFil
         ``.xyz .txt .csv .asc`` (x y z: the first three numbers of each line; separators space,
         tab, comma or semicolon; extra columns ignored; lines that are not numbers skipped and
         counted), ``.pcd`` (ascii, binary, binary_compressed; any fields, organised or not) or
-        ``.ply`` (ascii, binary little/big endian; the vertex element's x y z).
+        ``.ply`` (ascii, binary little/big endian; the vertex element's x y z) or ``.e57``
+        (ASTM E2807, through ``pye57``: every scan, cartesian or spherical, moved by its pose
+        into the file's common frame, invalid points left out; metres by the standard).
     units : {"auto", "mm", "m", "um", "in"}
         The unit the file's coordinates are in. ``"auto"``: millimetres or metres, whichever
         makes the points the size of a scanned part (:func:`choose_units`), said in the
@@ -609,6 +642,9 @@ def read_point_file(path: str | os.PathLike[str], units: str = "mm") -> PointFil
             xyz, skipped = _read_text(path)
             fields: dict[str, np.ndarray] = {}
             kind = suffix[1:]
+        elif suffix == ".e57":
+            skipped = 0
+            xyz, fields, kind = _read_e57(path)
         else:
             raw = path.read_bytes()
             skipped = 0
@@ -671,7 +707,9 @@ def write_point_file(
     Parameters
     ----------
     path : path-like
-        ``.xyz .txt .asc`` (space separated), ``.csv`` (comma separated), ``.pcd`` or ``.ply``.
+        ``.xyz .txt .asc`` (space separated), ``.csv`` (comma separated), ``.pcd``, ``.ply``
+        or ``.e57`` (one cartesian scan, or one a value of ``fields["scan"]``; E57 is metres
+        by the standard, whatever ``units`` says).
     points : (N, 3) array_like
         Metres.
     units : {"mm", "m", "um", "in"}
@@ -706,6 +744,9 @@ def write_point_file(
         if v.shape[0] != pts.shape[0]:
             raise ValueError(f"fields[{k!r}] must have {pts.shape[0]} values, got {v.shape[0]}")
     n = pts.shape[0]
+    if suffix == ".e57":
+        _write_e57(path, pts * scale, extra)  # metres, as the standard has it
+        return path
     if suffix in TEXT_SUFFIXES:
         table = np.column_stack([pts] + [v.astype(np.float64) for v in extra.values()])
         path.write_bytes(_format_text(table, "," if suffix == ".csv" else " "))
@@ -897,3 +938,19 @@ def group_into_lines(
     bounds = np.append(starts, pts.shape[0]).tolist()
     return [pts[a:b] for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
 
+
+def _write_e57(path: Path, pts: np.ndarray, extra: dict[str, np.ndarray]) -> None:
+    """One cartesian scan per value of ``extra["scan"]`` (one scan without it), no pose."""
+    import pye57
+
+    scan_of = extra.get("scan")
+    groups = [np.arange(pts.shape[0])] if scan_of is None else \
+        [np.flatnonzero(scan_of == v) for v in np.unique(scan_of)]
+    path.unlink(missing_ok=True)
+    e57 = pye57.E57(str(path), mode="w")
+    try:
+        for rows in groups:
+            e57.write_scan_raw({"cartesianX": pts[rows, 0], "cartesianY": pts[rows, 1],
+                                "cartesianZ": pts[rows, 2]})
+    finally:
+        e57.close()
