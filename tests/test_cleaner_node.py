@@ -22,21 +22,13 @@ def _line(i: int) -> np.ndarray:
                             0.2 - 0.0125 * np.cos(theta)]).astype(np.float32)
 
 
-def _run_scan(start_process, scan_id: str, n_lines: int, before_marker: int,
-              gap_s: float, stop_after: int | None = None, history_window_s: float = 1.0,
-              settle_s: float = 1.2, lines_qos: Any = None,
-              cleaner_args: tuple[str, ...] = (), stray_state: int | None = None) -> Any:
-    """Send ``before_marker`` lines, COMPLETED announcing ``n_lines``, then the rest one every
-    ``gap_s`` (only up to ``stop_after`` lines in all), ``settle_s`` after the cleaner is up;
-    return the CleanedScan (None if none came). ``stray_state``: a marker of that state sent
-    halfway through the lines before COMPLETED."""
+def _feeder(node: Any, got: list[Any], lines_qos: Any = None) -> tuple[Any, Any]:
+    """The line and status publishers of a stand-in scanner, and a subscription collecting the
+    cleaner's CleanedScan into ``got``, once the cleaner node is matched to all three."""
     import rclpy
     from damage_inspection_msgs.msg import CleanedScan, ScanStatus
-    from rclpy.node import Node
     from sensor_msgs.msg import PointCloud2
 
-    from damage_inspection.io.messages import header
-    from damage_inspection.io.pointcloud import xyz_to_cloud
     from damage_inspection.ros.qos import (
         SCAN_LINES,
         SCAN_STATUS,
@@ -46,6 +38,32 @@ def _run_scan(start_process, scan_id: str, n_lines: int, before_marker: int,
         TOPIC_SCAN_STATUS,
     )
 
+    lines = node.create_publisher(PointCloud2, TOPIC_SCAN_LINES, lines_qos or SCAN_LINES)
+    status = node.create_publisher(ScanStatus, TOPIC_SCAN_STATUS, SCAN_STATUS)
+    node.create_subscription(CleanedScan, TOPIC_CLEANED, got.append, STAGE)
+    deadline = time.monotonic() + 60
+    while not (lines.get_subscription_count() and status.get_subscription_count()
+               and node.count_publishers(TOPIC_CLEANED)):
+        assert time.monotonic() < deadline, "the cleaner node did not come up"
+        rclpy.spin_once(node, timeout_sec=0.05)
+    return lines, status
+
+
+def _run_scan(start_process, scan_id: str, n_lines: int, before_marker: int,
+              gap_s: float, stop_after: int | None = None, history_window_s: float = 1.0,
+              settle_s: float = 1.2, lines_qos: Any = None,
+              cleaner_args: tuple[str, ...] = (), stray_state: int | None = None) -> Any:
+    """Send ``before_marker`` lines, COMPLETED announcing ``n_lines``, then the rest one every
+    ``gap_s`` (only up to ``stop_after`` lines in all), ``settle_s`` after the cleaner is up;
+    return the CleanedScan (None if none came). ``stray_state``: a marker of that state sent
+    halfway through the lines before COMPLETED."""
+    import rclpy
+    from damage_inspection_msgs.msg import ScanStatus
+    from rclpy.node import Node
+
+    from damage_inspection.io.messages import header
+    from damage_inspection.io.pointcloud import xyz_to_cloud
+
     start_process([sys.executable, "-m", "damage_inspection.nodes.cleaner", "--ros-args",
                    "-p", f"completion_grace_s:={GRACE_S}",
                    "-p", f"history_window_s:={history_window_s}", *cleaner_args], "cleaner")
@@ -53,14 +71,7 @@ def _run_scan(start_process, scan_id: str, n_lines: int, before_marker: int,
     node = Node("test_cleaner_feeder")
     got: list[Any] = []
     try:
-        lines = node.create_publisher(PointCloud2, TOPIC_SCAN_LINES, lines_qos or SCAN_LINES)
-        status = node.create_publisher(ScanStatus, TOPIC_SCAN_STATUS, SCAN_STATUS)
-        node.create_subscription(CleanedScan, TOPIC_CLEANED, got.append, STAGE)
-        deadline = time.monotonic() + 60
-        while not (lines.get_subscription_count() and status.get_subscription_count()
-                   and node.count_publishers(TOPIC_CLEANED)):
-            assert time.monotonic() < deadline, "the cleaner node did not come up"
-            rclpy.spin_once(node, timeout_sec=0.05)
+        lines, status = _feeder(node, got, lines_qos)
         time.sleep(settle_s)  # past the cleaner's start-up history window, unless asked
 
         def marker(state: int, n: int) -> None:
@@ -257,20 +268,11 @@ def test_back_to_back_scans_keep_their_own_lines(start_process) -> None:
     (each scan's lines lie at their own height), though a STARTED can overtake the last lines
     of the scan before it and a COMPLETED trail the first lines of the next."""
     import rclpy
-    from damage_inspection_msgs.msg import CleanedScan, ScanStatus
+    from damage_inspection_msgs.msg import ScanStatus
     from rclpy.node import Node
-    from sensor_msgs.msg import PointCloud2
 
     from damage_inspection.io.messages import header
     from damage_inspection.io.pointcloud import cloud_to_xyz, xyz_to_cloud
-    from damage_inspection.ros.qos import (
-        SCAN_LINES,
-        SCAN_STATUS,
-        STAGE,
-        TOPIC_CLEANED,
-        TOPIC_SCAN_LINES,
-        TOPIC_SCAN_STATUS,
-    )
 
     n_lines, n_scans = 60, 6
     start_process([sys.executable, "-m", "damage_inspection.nodes.cleaner", "--ros-args",
@@ -279,14 +281,7 @@ def test_back_to_back_scans_keep_their_own_lines(start_process) -> None:
     node = Node("test_back_to_back_driver")
     got: list[Any] = []
     try:
-        lines = node.create_publisher(PointCloud2, TOPIC_SCAN_LINES, SCAN_LINES)
-        status = node.create_publisher(ScanStatus, TOPIC_SCAN_STATUS, SCAN_STATUS)
-        node.create_subscription(CleanedScan, TOPIC_CLEANED, got.append, STAGE)
-        deadline = time.monotonic() + 60
-        while not (lines.get_subscription_count() and status.get_subscription_count()
-                   and node.count_publishers(TOPIC_CLEANED)):
-            assert time.monotonic() < deadline, "the cleaner node did not come up"
-            rclpy.spin_once(node, timeout_sec=0.05)
+        lines, status = _feeder(node, got)
         time.sleep(1.2)
         for k in range(n_scans):
             scan_id = f"back-to-back-{k}"
