@@ -179,9 +179,11 @@ def test_a_scan_whose_cleaning_fails_still_reaches_the_fitter(monkeypatch) -> No
     rclpy.init()
     executor = SingleThreadedExecutor()
     got: dict[str, Any] = {}
+    made: list[Any] = []
     try:
         cleaner = cleaner_node.Cleaner()
         feeder = Node("test_cleaner_failure_feeder")
+        made += [cleaner, feeder]
         for n in (cleaner, feeder):
             executor.add_node(n)
         lines = feeder.create_publisher(PointCloud2, TOPIC_SCAN_LINES, SCAN_LINES)
@@ -207,6 +209,8 @@ def test_a_scan_whose_cleaning_fails_still_reaches_the_fitter(monkeypatch) -> No
         spin(10, lambda: len(got) == 2)
     finally:
         executor.shutdown()
+        for n in made:  # else this process's /cleaner stays on the graph for the next tests
+            n.destroy_node()
         rclpy.try_shutdown()
     assert set(got) == {TOPIC_FIT_SAMPLE, TOPIC_CLEANED}
     sample, cleaned = got[TOPIC_FIT_SAMPLE], got[TOPIC_CLEANED]
@@ -311,3 +315,56 @@ def test_back_to_back_scans_keep_their_own_lines(start_process) -> None:
         assert msg.complete and msg.lines_received == n_lines, (k, list(msg.warnings))
         xyz, _ = cloud_to_xyz(msg.cloud)
         assert np.all(np.abs(xyz[:, 0] - 0.05 * k) < 0.02), k  # none of another scan's lines
+
+
+def test_lines_of_a_scan_that_arrive_after_the_next_one_started_still_reach_it(
+        start_process) -> None:
+    """The last lines of a scan come 0.5 s late, after its COMPLETED and the next scan's
+    STARTED (longer than the reorder window): stamped before its end, they go to it, and the
+    next scan gets only its own."""
+    import rclpy
+    from damage_inspection_msgs.msg import ScanStatus
+    from rclpy.node import Node
+
+    from damage_inspection.io.messages import header
+    from damage_inspection.io.pointcloud import xyz_to_cloud
+
+    start_process([sys.executable, "-m", "damage_inspection.nodes.cleaner", "--ros-args",
+                   "-p", "find_table:=false", "-p", f"completion_grace_s:={GRACE_S * 5}"],
+                  "cleaner")
+    rclpy.init()
+    node = Node("test_late_lines_driver")
+    got: list[Any] = []
+    try:
+        lines, status = _feeder(node, got)
+        time.sleep(1.2)
+
+        def marker(scan_id: str, state: int, stamp_ns: int, n: int = 0) -> None:
+            status.publish(ScanStatus(header=header("aacmm_base", stamp_ns), scan_id=scan_id,
+                                      state=state, lines_sent=n, points_sent=200 * n))
+
+        first = [(_line(i), time.time_ns()) for i in range(30)]
+        marker("late-a", ScanStatus.STARTED, first[0][1] - 1000)
+        for line, stamp in first[:25]:
+            lines.publish(xyz_to_cloud(line, "aacmm_base", stamp))
+        marker("late-a", ScanStatus.COMPLETED, first[-1][1] + 1000, 30)
+        marker("late-b", ScanStatus.STARTED, first[-1][1] + 2000)
+        time.sleep(0.5)  # the last five lines of late-a were held up on the way
+        for line, stamp in first[25:]:
+            lines.publish(xyz_to_cloud(line, "aacmm_base", stamp))
+        for i in range(20):
+            line = _line(i)
+            line[:, 0] += 0.05
+            lines.publish(xyz_to_cloud(line, "aacmm_base", time.time_ns()))
+        marker("late-b", ScanStatus.COMPLETED, time.time_ns(), 20)
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and {"late-a", "late-b"} - {m.scan_id for m in got}:
+            rclpy.spin_once(node, timeout_sec=0.05)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    by_id = {m.scan_id: m for m in got if m.scan_id.startswith("late-")}
+    assert (by_id["late-a"].lines_received, by_id["late-a"].complete) == (30, True), \
+        list(by_id["late-a"].warnings)
+    assert (by_id["late-b"].lines_received, by_id["late-b"].complete) == (20, True), \
+        list(by_id["late-b"].warnings)

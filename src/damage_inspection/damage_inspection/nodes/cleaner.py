@@ -95,6 +95,12 @@ class Cleaner(Node):
                              f"{self.scan_lines_reliability!r}")
         self.assembler = ScanAssembler(clean_lines=self.clean_lines)
         self._order = StampOrder(self.reorder_window_s)
+        # A scan whose COMPLETED is in but not all its lines, when the next scan started: its
+        # lines still on their way (stamped up to its end marker) go to it, not to the next.
+        self._draining: ScanAssembler | None = None
+        self._draining_until_ns = 0  # its end marker's stamp
+        self._draining_deadline = 0.0
+        self._end_stamp_ns = 0  # the current scan's end marker's stamp
         self._pending: list[tuple[np.ndarray, int]] = []  # lines not yet handed over
         self._started_at = time.monotonic()
         # The state of an end marker that may be history (see _on_status), else None.
@@ -165,6 +171,12 @@ class Cleaner(Node):
         self._frame_id = msg.header.frame_id or self._frame_id
         # The scanner's stamp of the line: the pauses between passes are read from it.
         stamp_ns = stamp_to_ns(msg.header.stamp)
+        if self._draining is not None and 0 < stamp_ns <= self._draining_until_ns:
+            self._draining.add_line(points, declared, stamp_ns)
+            self._draining_deadline = time.monotonic() + self.completion_grace_s
+            if self._draining.all_lines_in():
+                self._finish_draining()
+            return
         if points.shape[0] == 0:
             self._flush_lines()
             self.assembler.add_line(points, declared, stamp_ns)
@@ -208,6 +220,16 @@ class Cleaner(Node):
             self.get_logger().warning(f"{warning} (scan {msg.scan_id!r})")
             return
         if state == "STARTED":
+            if (self.assembler.active and self.assembler.ended
+                    and not self.assembler.all_lines_in() and self._end_stamp_ns > 0
+                    and stamp_to_ns(msg.header.stamp) >= self._end_stamp_ns):
+                # The scan before ended and waits for lines still on their way: it keeps
+                # waiting beside the new one rather than being cut short.
+                self._finish_draining()
+                self._draining, self.assembler = self.assembler, ScanAssembler(
+                    clean_lines=self.clean_lines)
+                self._draining_until_ns = self._end_stamp_ns
+                self._draining_deadline = time.monotonic() + self.completion_grace_s
             previous = self.assembler.start(msg.scan_id)
             self._close_deadline = None
             self._maybe_history = None
@@ -224,6 +246,7 @@ class Cleaner(Node):
             # scan replayed right at start-up whose lines are still queued behind its marker:
             # which one, the next completion_grace_s tells (no line at all: history).
             self._maybe_history = state
+        self._end_stamp_ns = stamp_to_ns(msg.header.stamp)
         if self.assembler.end(msg.scan_id, state, int(msg.lines_sent), int(msg.points_sent)):
             self._close()
         else:
@@ -240,6 +263,8 @@ class Cleaner(Node):
         self._drain()
         self._flush_lines()  # a slow stream: no line waits longer than a timer period
         now = time.monotonic()
+        if self._draining is not None and now >= self._draining_deadline:
+            self._finish_draining()
         if self._close_deadline is not None and now >= self._close_deadline:
             if self._maybe_history and self.assembler.lines_received == 0:
                 self._ignore_history(self._maybe_history, self.assembler.scan_id or "")
@@ -250,6 +275,11 @@ class Cleaner(Node):
               and now - self._last_event > self.quiet_timeout_s):
             self._publish(self.assembler.finish(
                 f"no line or marker for {self.quiet_timeout_s:g} s"))
+
+    def _finish_draining(self, why_now: str | None = None) -> None:
+        if self._draining is not None:
+            draining, self._draining = self._draining, None
+            self._publish(draining.finish(why_now))
 
     def _close(self) -> None:
         self._flush_lines()
