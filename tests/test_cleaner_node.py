@@ -368,3 +368,50 @@ def test_lines_of_a_scan_that_arrive_after_the_next_one_started_still_reach_it(
         list(by_id["late-a"].warnings)
     assert (by_id["late-b"].lines_received, by_id["late-b"].complete) == (20, True), \
         list(by_id["late-b"].warnings)
+
+
+def test_a_best_effort_driver_at_ten_times_the_scanners_line_rate_loses_no_line(
+        start_process) -> None:
+    """1000 lines/s of 1,500 points (ten times the RS4's 100 lines/s, 1.5 M points/s) from a
+    sensor-data publisher: with ``scan_lines_reliability:=best_effort`` every line arrives."""
+    import rclpy
+    from damage_inspection_msgs.msg import ScanStatus
+    from rclpy.node import Node
+    from rclpy.qos import qos_profile_sensor_data
+
+    from damage_inspection.io.messages import header
+    from damage_inspection.io.pointcloud import xyz_to_cloud
+
+    n_lines, rate = 800, 1000.0
+    theta = np.linspace(-1.2, 1.2, 1500)
+    start_process([sys.executable, "-m", "damage_inspection.nodes.cleaner", "--ros-args",
+                   "-p", "scan_lines_reliability:=best_effort", "-p", "find_table:=false"],
+                  "cleaner")
+    rclpy.init()
+    node = Node("test_fast_best_effort_driver")
+    got: list[Any] = []
+    try:
+        lines, status = _feeder(node, got, qos_profile_sensor_data)
+        time.sleep(1.2)
+        status.publish(ScanStatus(header=header("aacmm_base", time.time_ns()),
+                                  scan_id="fast-driver", state=ScanStatus.STARTED))
+        t0 = time.monotonic()
+        for i in range(n_lines):
+            while time.monotonic() < t0 + i / rate:
+                pass
+            line = np.column_stack([0.0125 * np.sin(theta), np.full(1500, 1e-4 * i),
+                                    0.2 - 0.0125 * np.cos(theta)]).astype(np.float32)
+            lines.publish(xyz_to_cloud(line, "aacmm_base", time.time_ns()))
+        sent_rate = n_lines / (time.monotonic() - t0)
+        status.publish(ScanStatus(header=header("aacmm_base", time.time_ns()),
+                                  scan_id="fast-driver", state=ScanStatus.COMPLETED,
+                                  lines_sent=n_lines, points_sent=1500 * n_lines))
+        deadline = time.monotonic() + 30
+        while not any(m.scan_id == "fast-driver" for m in got) and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.05)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    msg = next(m for m in got if m.scan_id == "fast-driver")
+    assert sent_rate > 0.8 * rate
+    assert (msg.lines_received, msg.complete) == (n_lines, True), list(msg.warnings)
