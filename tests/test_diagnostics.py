@@ -68,6 +68,10 @@ def test_a_running_node_publishes_its_status(start_process) -> None:
             mine = [s for a in got for s in a.status if s.name == "damage_inspection: cleaner"]
         assert mine, "no diagnostics from the cleaner"
         assert mine[0].message == "waiting for a scan" and mine[0].hardware_id == "cleaner"
+        # The cleaner adds its stream's figures: line rate, the open scan, lines waiting.
+        values = {kv.key: kv.value for kv in mine[0].values}
+        assert float(values["line rate (lines/s)"]) == 0.0 and values["open scan"] == ""
+        assert values["open scan lines"] == values["lines waiting"] == "0"
     finally:
         node.destroy_node()
         rclpy.try_shutdown()

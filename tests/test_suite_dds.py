@@ -424,6 +424,26 @@ def test_run_with_sim_time_stamps_the_report_in_the_bags_time(start_process,
     proc = start_process([sys.executable, "-m", "damage_inspection.cli.main", "run", str(bag),
                           "--rate", "0", "--sim-time", "--out", str(tmp_path / "out"),
                           "--quiet"], "run")
+    import rclpy
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+
+    rclpy.init()
+    listener = Node("test_clock_listener")  # an independent subscriber sees the bag's /clock
+    clock: list[int] = []
+    try:
+        listener.create_subscription(
+            Clock, "/clock", lambda m: clock.append(m.clock.sec * 1_000_000_000
+                                                    + m.clock.nanosec),
+            QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
+        deadline = time.monotonic() + 120
+        while not clock and time.monotonic() < deadline:
+            rclpy.spin_once(listener, timeout_sec=0.1)
+    finally:
+        listener.destroy_node()
+        rclpy.try_shutdown()
+    assert clock and summary.start_ns <= clock[0] <= summary.end_ns
     reports = receive_reports(lambda rs: any(r.scan_id == "undamaged_part" for r in rs), 150.0)
     mine = [r for r in reports if r.scan_id == "undamaged_part"]
     assert mine, (tmp_path / "run.log").read_text()

@@ -101,6 +101,8 @@ class Cleaner(Node):
         self._draining_until_ns = 0  # its end marker's stamp
         self._draining_deadline = 0.0
         self._end_stamp_ns = 0  # the current scan's end marker's stamp
+        self._lines_since_report = 0  # lines received since the last diagnostics status
+        self._rate_since = time.monotonic()
         self._pending: list[tuple[np.ndarray, int]] = []  # lines not yet handed over
         self._started_at = time.monotonic()
         # The state of an end marker that may be history (see _on_status), else None.
@@ -130,8 +132,13 @@ class Cleaner(Node):
                                 f"subscription cannot match: {kind}{hint}")
 
     def diagnostic_values(self) -> dict[str, str]:
-        """The open scan's progress, for /diagnostics (and the inspector's feedback)."""
-        return {"open scan": self.assembler.scan_id or "",
+        """The open scan's progress and the line rate, for /diagnostics (and the inspector's
+        feedback)."""
+        now = time.monotonic()
+        rate = self._lines_since_report / max(now - self._rate_since, 1e-3)
+        self._lines_since_report, self._rate_since = 0, now
+        return {"line rate (lines/s)": f"{rate:.1f}",
+                "open scan": self.assembler.scan_id or "",
                 "open scan lines": str(self.assembler.lines_received + len(self._pending)),
                 "open scan points": str(self.assembler.points_received
                                         + sum(d for _, d, _ in self._pending)),
@@ -140,6 +147,7 @@ class Cleaner(Node):
     # Arrival: each line and marker goes through the stamp order before it is handled.
     def _on_line(self, msg: Any) -> None:
         self._last_event = time.monotonic()
+        self._lines_since_report += 1
         self._order.push(stamp_to_ns(msg.header.stamp), ("line", msg), self._last_event)
         self._drain()
 

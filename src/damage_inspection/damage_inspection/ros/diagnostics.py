@@ -8,8 +8,8 @@ One status a node, named ``damage_inspection: <node>`` with the node's name as h
 
 Values: scans handled, the last scan's id, the seconds the node spent on it, the number of its
 warnings, lines lost (where the node knows), and the last error; a node with a
-``diagnostic_values()`` method adds what it returns (the cleaner: the open scan, its lines
-and points so far, the lines waiting to be cleaned). The topic's QoS is the diagnostics
+``diagnostic_values()`` method adds what it returns (the cleaner: its line rate, the open scan,
+its lines and points so far, the lines waiting to be cleaned). The topic's QoS is the diagnostics
 convention: reliable, volatile, depth 10.
 """
 
