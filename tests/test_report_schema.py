@@ -130,3 +130,25 @@ def test_the_report_to_standard_output_and_the_ranges_as_csv(tmp_path) -> None:
     assert [r["id"] for r in rows] == [str(r["id"]) for r in report["ranges"]]
     assert [r["in_tolerance"] for r in rows] == ["true", "false"]
     assert float(rows[1]["max_depth_mm"]) == report["ranges"][1]["max_depth_mm"]
+
+
+def test_detect_talks_as_asked_and_its_help_shows_the_defaults(tmp_path) -> None:
+    cli = [sys.executable, "-m", "damage_inspection.cli.main"]
+    bag = str(ROOT / "bags" / "undamaged_part.mcap")
+    quiet = subprocess.run([*cli, "detect", bag, "--report", str(tmp_path / "q.json"),
+                            "--quiet"], capture_output=True, text=True, timeout=300)
+    assert quiet.returncode == 0 and quiet.stdout == "" and quiet.stderr == ""
+    assert json.loads((tmp_path / "q.json").read_text())["scan_id"] == "undamaged_part"
+    verbose = subprocess.run([*cli, "detect", bag, "--report", str(tmp_path / "v.json"),
+                              "--verbose"], capture_output=True, text=True, timeout=300)
+    assert verbose.returncode == 0
+    assert "resolution: slice_pitch_mm 0.05" in verbose.stdout
+    assert "parameters: " in verbose.stdout and "evidence_alpha 0.01" in verbose.stdout
+    both = subprocess.run([*cli, "detect", bag, "--report", "-", "--quiet", "--verbose"],
+                          capture_output=True, text=True, timeout=60)
+    assert both.returncode == 2 and "not allowed with" in both.stderr
+    helped = subprocess.run([*cli, "detect", "--help"], capture_output=True, text=True,
+                            timeout=60)
+    text = " ".join(helped.stdout.split())
+    assert "slice thickness, mm (default: 0.05)" in text and "(default: auto)" in text
+    assert "(default: None)" not in text

@@ -9,6 +9,7 @@ library code as the nodes: ``scan_assembly`` then ``pipeline.detect_points``.
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -122,6 +123,8 @@ def detect_command(args: Any) -> int:
         status = verdict_exit_status(report.extra["verdict"]["part"])
     to_stdout = str(args.report) == "-"
     human = sys.stderr if to_stdout else sys.stdout
+    if getattr(args, "quiet", False):
+        human = open(os.devnull, "w")  # noqa: SIM115 - closed below
     if to_stdout:
         json.dump(report_to_json(report), sys.stdout, indent=2)
         sys.stdout.write("\n")
@@ -149,6 +152,16 @@ def detect_command(args: Any) -> int:
         print(f"verdict: {v['part']}" + (f" (ranges {', '.join(map(str, v['out_of_tolerance']))}"
                                          " out of tolerance)" if v["out_of_tolerance"] else ""),
               file=human)
+    if getattr(args, "verbose", False):
+        resolution = report.extra.get("resolution")
+        if resolution:
+            print("resolution: " + ", ".join(f"{k} {v}" for k, v in resolution.items()),
+                  file=human)
+        print("parameters: " + ", ".join(f"{k} {v}" for k, v in
+                                         report.extra.get("parameters_si", {}).items()
+                                         if not isinstance(v, dict)), file=human)
+    if human not in (sys.stdout, sys.stderr):
+        human.close()
     return status
 
 

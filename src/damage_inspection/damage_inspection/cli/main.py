@@ -11,6 +11,7 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from damage_inspection.cli.inspect import add_inspect
 from damage_inspection.cli.model import (
@@ -135,6 +136,12 @@ def _add_detect(sub: argparse._SubParsersAction) -> None:
                    help="the limit for material in excess (default: --tolerance)")
     p.add_argument("--min-area-mm2", type=float, default=0.0,
                    help="ranges smaller than this are within tolerance whatever their depth")
+    talk = p.add_mutually_exclusive_group()
+    talk.add_argument("--quiet", action="store_true",
+                      help="print nothing but errors: the report, the exit status and the "
+                           "files written carry the result")
+    talk.add_argument("--verbose", action="store_true",
+                      help="also print the map's resolution and the parameters used")
 
     def run(args: argparse.Namespace) -> int:
         from damage_inspection.cli.detect_file import detect_command
@@ -194,9 +201,26 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser.add_argument("--version", action="version", version=f"damage-inspect {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
+    add_parser = sub.add_parser
+
+    def with_defaults(*args: Any, **kwargs: Any) -> argparse.ArgumentParser:
+        # Every subcommand's --help shows each option's default.
+        kwargs.setdefault("formatter_class", _DefaultsHelp)
+        return add_parser(*args, **kwargs)
+
+    sub.add_parser = with_defaults  # type: ignore[method-assign]
     for register in REGISTRARS:
         register(sub)
     return parser
+
+
+class _DefaultsHelp(argparse.ArgumentDefaultsHelpFormatter):
+    """``(default: X)`` after an option's help, unless it has no default to show."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None or action.default is False or "default" in (action.help or ""):
+            return action.help
+        return super()._get_help_string(action)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
