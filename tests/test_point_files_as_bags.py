@@ -86,3 +86,26 @@ def test_a_pcd_in_metres_gives_the_ranges_of_its_bag_without_being_told(bag_rang
         assert abs(got.z_start - want.z_start) <= SLICE + 1e-9
         assert abs(got.max_depth - want.max_depth) <= 5e-6
     assert any(w.startswith("units: read as metres") for w in report.warnings)
+
+
+def test_an_e57_file_s_scans_are_its_passes(bag_ranges, tmp_path) -> None:
+    """The validation part's lines as an E57 file of one scan a pass: the passes are told apart
+    by the file's scans (stamps a pause apart between them, as a bag's), registered to the
+    cylinder, and the ranges are the bag's."""
+    from damage_inspection.clean.scan_assembly import passes_from_stamps
+
+    scan = read_scan_lines(BAG)
+    line_pass = passes_from_stamps(np.asarray(scan.line_stamps_ns, dtype=np.int64))
+    sizes = [line.shape[0] for line in scan.lines]
+    points = np.concatenate(scan.lines).astype(np.float64)
+    path = write_point_file(tmp_path / "by_pass.e57", points,
+                            fields={"scan": np.repeat(line_pass, sizes).astype(np.uint16)})
+    result = detect_input(path, DetectParams())
+    registration = result.slices.registration
+    assert registration is not None and registration.passes_from == "stamps"
+    assert registration.points.size == np.unique(line_pass).size > 1
+    ranges = sorted(result.report.ranges, key=lambda r: r.z_start)
+    assert len(ranges) == len(bag_ranges)
+    for got, want in zip(ranges, bag_ranges, strict=True):
+        assert abs(got.z_start - want.z_start) <= SLICE + 1e-9
+        assert abs(got.max_depth - want.max_depth) <= 5e-6

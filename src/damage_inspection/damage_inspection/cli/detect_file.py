@@ -15,6 +15,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from damage_inspection.clean.scan_assembly import ScanAssembler
 from damage_inspection.core.report import (
     Tolerance,
@@ -44,6 +46,22 @@ def _hand_over(holder: Any) -> Any:
     return points
 
 
+#: Line period and pause between scans of the stamps :func:`pass_stamps` makes, ns.
+_LINE_PERIOD_NS, _SCAN_PAUSE_NS = 10_000_000, 60_000_000_000
+
+
+def pass_stamps(scan_of: np.ndarray | None, line_starts: np.ndarray) -> np.ndarray | None:
+    """Stamps for the lines of a point file that says which scan each point is from (E57):
+    a line period apart within a scan and a long pause between scans, so that the passes are
+    told apart as a bag's are, by the pauses in the stamps. None for one scan or no scans."""
+    if scan_of is None or np.unique(scan_of).size < 2 or not len(line_starts):
+        return None
+    line_scan = np.asarray(scan_of)[np.asarray(line_starts, dtype=np.int64)]
+    new_scan = np.concatenate([[False], line_scan[1:] != line_scan[:-1]])
+    return (np.arange(line_scan.size, dtype=np.int64) * _LINE_PERIOD_NS
+            + np.cumsum(new_scan) * _SCAN_PAUSE_NS)
+
+
 def detect_input(
     path: str | Path, params: DetectParams | None = None, units: str = "auto"
 ) -> DetectResult:
@@ -55,6 +73,7 @@ def detect_input(
     if path.suffix.lower() in POINT_FILE_SUFFIXES:
         data = read_point_file(path, units=units)
         warnings = list(data.warnings)  # skipped junk lines and non-finite points among them
+        scan_of = data.fields.get("scan")  # E57: each point's scan (a scanner position)
         data.fields = {}  # per-point extras (intensity...): not used by detection
         cuts = cut_into_lines(data.points)
         if cuts.scan_order and params.clean_lines:
@@ -62,7 +81,8 @@ def detect_input(
             # lines are, so that a point file scores as the bag of the same points.
             assembler = ScanAssembler(clean_lines=True)
             assembler.start(path.stem)
-            assembler.add_lines(_hand_over(data), cuts.starts)
+            assembler.add_lines(_hand_over(data), cuts.starts,
+                                stamps_ns=pass_stamps(scan_of, cuts.starts))
             scan = assembler.finish()
             warnings += [w for w in scan.warnings if not w.startswith("no end marker")]
             data = scan
@@ -71,8 +91,11 @@ def detect_input(
                             "to clean one by one (ghost returns and spikes are left to the "
                             "whole-scan outlier removal)")
         timing = {"read": time.perf_counter() - t0}
+        # The passes of an E57 file's scans (from the stamps pass_stamps gave its lines).
+        point_pass = getattr(data, "point_pass", None)
         return detect_points(_hand_over(data), params, scan_id=path.stem, source=str(path),
-                             warnings=warnings, timing_s=timing, consume=True)
+                             warnings=warnings, timing_s=timing, consume=True,
+                             point_pass=point_pass)
     if path.is_dir() or path.suffix.lower() == ".mcap":
         from damage_inspection.io.scan_bags import feed_bag_to_assembler
 
