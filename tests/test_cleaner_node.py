@@ -22,6 +22,18 @@ def _line(i: int) -> np.ndarray:
                             0.2 - 0.0125 * np.cos(theta)]).astype(np.float32)
 
 
+def _marker(status: Any, scan_id: str, state: int, n_lines: int = 0,
+            points_per_line: int = 200, stamp_ns: int = 0) -> None:
+    """Publish a ScanStatus marker (stamped now unless ``stamp_ns``)."""
+    from damage_inspection_msgs.msg import ScanStatus
+
+    from damage_inspection.io.messages import header
+
+    status.publish(ScanStatus(header=header("aacmm_base", stamp_ns or time.time_ns()),
+                              scan_id=scan_id, state=state, lines_sent=n_lines,
+                              points_sent=points_per_line * n_lines))
+
+
 def _feeder(node: Any, got: list[Any], lines_qos: Any = None) -> tuple[Any, Any]:
     """The line and status publishers of a stand-in scanner, and a subscription collecting the
     cleaner's CleanedScan into ``got``, once the cleaner node is matched to all three."""
@@ -61,7 +73,6 @@ def _run_scan(start_process, scan_id: str, n_lines: int, before_marker: int,
     from damage_inspection_msgs.msg import ScanStatus
     from rclpy.node import Node
 
-    from damage_inspection.io.messages import header
     from damage_inspection.io.pointcloud import xyz_to_cloud
 
     start_process([sys.executable, "-m", "damage_inspection.nodes.cleaner", "--ros-args",
@@ -75,9 +86,7 @@ def _run_scan(start_process, scan_id: str, n_lines: int, before_marker: int,
         time.sleep(settle_s)  # past the cleaner's start-up history window, unless asked
 
         def marker(state: int, n: int) -> None:
-            status.publish(ScanStatus(header=header("aacmm_base", time.time_ns()),
-                                      scan_id=scan_id, state=state, lines_sent=n,
-                                      points_sent=200 * n))
+            _marker(status, scan_id, state, n)
 
         def send(i: int) -> None:
             lines.publish(xyz_to_cloud(_line(i), "aacmm_base", time.time_ns()))
@@ -275,7 +284,6 @@ def test_back_to_back_scans_keep_their_own_lines(start_process) -> None:
     from damage_inspection_msgs.msg import ScanStatus
     from rclpy.node import Node
 
-    from damage_inspection.io.messages import header
     from damage_inspection.io.pointcloud import cloud_to_xyz, xyz_to_cloud
 
     n_lines, n_scans = 60, 6
@@ -289,16 +297,13 @@ def test_back_to_back_scans_keep_their_own_lines(start_process) -> None:
         time.sleep(1.2)
         for k in range(n_scans):
             scan_id = f"back-to-back-{k}"
-            status.publish(ScanStatus(header=header("aacmm_base", time.time_ns()),
-                                      scan_id=scan_id, state=ScanStatus.STARTED))
+            _marker(status, scan_id, ScanStatus.STARTED)
             for i in range(n_lines):
                 line = _line(i)
                 line[:, 0] += 0.05 * k  # each scan's lines at their own x
                 lines.publish(xyz_to_cloud(line, "aacmm_base", time.time_ns()))
                 time.sleep(0.001)
-            status.publish(ScanStatus(header=header("aacmm_base", time.time_ns()),
-                                      scan_id=scan_id, state=ScanStatus.COMPLETED,
-                                      lines_sent=n_lines, points_sent=200 * n_lines))
+            _marker(status, scan_id, ScanStatus.COMPLETED, n_lines)
         deadline = time.monotonic() + 30
 
         def ours() -> list[Any]:  # other tests' cleaners' history may arrive too
@@ -326,7 +331,6 @@ def test_lines_of_a_scan_that_arrive_after_the_next_one_started_still_reach_it(
     from damage_inspection_msgs.msg import ScanStatus
     from rclpy.node import Node
 
-    from damage_inspection.io.messages import header
     from damage_inspection.io.pointcloud import xyz_to_cloud
 
     start_process([sys.executable, "-m", "damage_inspection.nodes.cleaner", "--ros-args",
@@ -340,8 +344,7 @@ def test_lines_of_a_scan_that_arrive_after_the_next_one_started_still_reach_it(
         time.sleep(1.2)
 
         def marker(scan_id: str, state: int, stamp_ns: int, n: int = 0) -> None:
-            status.publish(ScanStatus(header=header("aacmm_base", stamp_ns), scan_id=scan_id,
-                                      state=state, lines_sent=n, points_sent=200 * n))
+            _marker(status, scan_id, state, n, stamp_ns=stamp_ns)
 
         first = [(_line(i), time.time_ns()) for i in range(30)]
         marker("late-a", ScanStatus.STARTED, first[0][1] - 1000)
@@ -379,7 +382,6 @@ def test_a_best_effort_driver_at_ten_times_the_scanners_line_rate_loses_no_line(
     from rclpy.node import Node
     from rclpy.qos import qos_profile_sensor_data
 
-    from damage_inspection.io.messages import header
     from damage_inspection.io.pointcloud import xyz_to_cloud
 
     n_lines, rate = 800, 1000.0
@@ -393,8 +395,7 @@ def test_a_best_effort_driver_at_ten_times_the_scanners_line_rate_loses_no_line(
     try:
         lines, status = _feeder(node, got, qos_profile_sensor_data)
         time.sleep(1.2)
-        status.publish(ScanStatus(header=header("aacmm_base", time.time_ns()),
-                                  scan_id="fast-driver", state=ScanStatus.STARTED))
+        _marker(status, "fast-driver", ScanStatus.STARTED)
         t0 = time.monotonic()
         for i in range(n_lines):
             while time.monotonic() < t0 + i / rate:
@@ -403,9 +404,7 @@ def test_a_best_effort_driver_at_ten_times_the_scanners_line_rate_loses_no_line(
                                     0.2 - 0.0125 * np.cos(theta)]).astype(np.float32)
             lines.publish(xyz_to_cloud(line, "aacmm_base", time.time_ns()))
         sent_rate = n_lines / (time.monotonic() - t0)
-        status.publish(ScanStatus(header=header("aacmm_base", time.time_ns()),
-                                  scan_id="fast-driver", state=ScanStatus.COMPLETED,
-                                  lines_sent=n_lines, points_sent=1500 * n_lines))
+        _marker(status, "fast-driver", ScanStatus.COMPLETED, n_lines, points_per_line=1500)
         deadline = time.monotonic() + 30
         while not any(m.scan_id == "fast-driver" for m in got) and time.monotonic() < deadline:
             rclpy.spin_once(node, timeout_sec=0.05)

@@ -142,7 +142,8 @@ class Cleaner(Node):
                 "open scan lines": str(self.assembler.lines_received + len(self._pending)),
                 "open scan points": str(self.assembler.points_received
                                         + sum(d for _, d, _ in self._pending)),
-                "lines waiting": str(len(self._pending) + len(self._order))}
+                "lines waiting": str(len(self._pending) + len(self._order)),
+                "stamps on another clock": str(self._order.untrusted)}
 
     # Arrival: each line and marker goes through the stamp order before it is handled.
     def _on_line(self, msg: Any) -> None:

@@ -115,14 +115,17 @@ class Inspector(Node):
     # -- graph events ----------------------------------------------------------------------
     def _on_status(self, msg: Any) -> None:
         if msg.state == 0:  # STARTED
-            self._open_scan = msg.scan_id
-            for job in self._jobs:
-                if not job.scan_ids:  # "the next scan": this one
-                    job.scan_ids.add(msg.scan_id)
-                if job.wants(msg.scan_id) and job.stage == "waiting":
-                    job.stage = "scanning"
+            self._scan_started(msg.scan_id)
         elif msg.scan_id == self._open_scan:
             self._open_scan = ""
+
+    def _scan_started(self, scan_id: str) -> None:
+        self._open_scan = scan_id
+        for job in self._jobs:
+            if not job.scan_ids:  # "the next scan": this one
+                job.scan_ids.add(scan_id)
+            if job.wants(scan_id) and job.stage == "waiting":
+                job.stage = "scanning"
 
     def _reached(self, scan_id: str, stage: str) -> None:
         for job in self._jobs:
@@ -154,12 +157,7 @@ class Inspector(Node):
         scan_id = "scan-" + time.strftime("%Y%m%dT%H%M%S", time.gmtime()) + \
             f".{time.time_ns() // 1_000_000 % 1000:03d}Z"
         self.player.status(scan_id, ScanStatus.STARTED)
-        self._open_scan = scan_id
-        for job in self._jobs:  # without waiting for our own marker to come back
-            if not job.scan_ids:
-                job.scan_ids.add(scan_id)
-            if job.wants(scan_id) and job.stage == "waiting":
-                job.stage = "scanning"
+        self._scan_started(scan_id)  # without waiting for our own marker to come back
         response.success, response.message = True, scan_id
         return response
 

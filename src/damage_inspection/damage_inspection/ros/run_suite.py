@@ -84,14 +84,15 @@ def run_suite(
     }
     if detector:
         overrides["lstm_classifier"] = {"detector": detector}
+    specs = load_node_table(default_node_table())
     if sim_time:
         overrides["scan_replayer"]["publish_clock"] = True
-        for spec in load_node_table(default_node_table()):
+        for spec in specs:
             if spec.name != "scan_replayer":
                 overrides.setdefault(spec.name, {})["use_sim_time"] = True
     sink = open(os.devnull, "w") if quiet else sys.stdout  # noqa: SIM115
-    launcher = Launcher(load_node_table(default_node_table()), default_params_file(),
-                        overrides=overrides, env=env, out=sink, namespace=namespace)
+    launcher = Launcher(specs, default_params_file(), overrides=overrides, env=env, out=sink,
+                        namespace=namespace)
     import rclpy
     from rclpy.node import Node
 
