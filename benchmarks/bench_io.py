@@ -2,7 +2,7 @@
 
 Run from the repository root::
 
-    PYTHONPATH=src/damage_inspection /tmp/probe-venv/bin/python benchmarks/bench_io.py [--big]
+    .venv/bin/python benchmarks/bench_io.py [--big]
 
 ``--big`` adds the 10 M-line text file (about 330 MB in a temporary folder); ``--bag-only`` runs
 only the bag cases. Prints a table of median seconds and writes
@@ -16,6 +16,8 @@ import argparse
 import ctypes
 import json
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -52,6 +54,17 @@ def median_time(fn: Callable[[], object], repeat: int) -> float:
     return statistics.median(times)
 
 
+def import_seconds(statement: str, repeat: int) -> float:
+    """Median seconds a fresh interpreter takes to run ``statement`` (an import), less the
+    interpreter's own start-up."""
+    code = f"import time; t = time.perf_counter(); {statement}; print(time.perf_counter() - t)"
+    return statistics.median(
+        float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                             check=True).stdout)  # fmt: skip
+        for _ in range(repeat)
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--big", action="store_true", help="also the 10 M-line text file")
@@ -69,6 +82,13 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmpdir = Path(tmp)
         if not args.bag_only:
+            # Once a process: the readers' libraries against Open3D's.
+            here = Path(__file__).resolve().parent
+            row("import, once a process", "pandas plyfile lzf",
+                import_seconds("import pandas, plyfile, lzf", args.repeat))  # fmt: skip
+            row("import, once a process", "open3d", import_seconds(
+                f"import sys; sys.path.insert(0, {str(here)!r}); import bench_io; "
+                "bench_io._open3d()", args.repeat))  # fmt: skip
             sizes = [1_000_000] + ([10_000_000] if args.big else [])
             for n in sizes:
                 pts = rng.normal(size=(n, 3)) * 0.02

@@ -49,9 +49,18 @@ FORMATS = [
 ]  # fmt: skip
 
 
+@pytest.fixture(params=["loadtxt", "pandas"])
+def text_parser(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Run a test with text parsed by numpy's loadtxt (small text) and by pandas (big text)."""
+    monkeypatch.setattr(pf, "FAST_TEXT_MIN_BYTES", 0 if request.param == "pandas" else 1 << 62)
+    return request.param
+
+
 @pytest.mark.parametrize(("suffix", "encoding"), FORMATS)
 @pytest.mark.parametrize("n", [1, 7, 5000])
-def test_round_trip_every_format(tmp_path: Path, suffix: str, encoding: str, n: int) -> None:
+def test_round_trip_every_format(
+    tmp_path: Path, suffix: str, encoding: str, n: int, text_parser: str
+) -> None:
     rng = np.random.default_rng(n)
     pts = rng.uniform(-0.05, 0.05, size=(n, 3))
     intensity = rng.uniform(0, 1000, size=n).astype(np.float32)
@@ -101,7 +110,7 @@ JUNK_TEXT = (
 )
 
 
-def test_text_junk_lines_skipped_and_counted(tmp_path: Path) -> None:
+def test_text_junk_lines_skipped_and_counted(tmp_path: Path, text_parser: str) -> None:
     path = tmp_path / "junk.txt"
     path.write_bytes(JUNK_TEXT.encode("latin-1"))
     data = read_point_file(path, units="m")
@@ -238,10 +247,12 @@ def test_lzf_overlapping_and_long_back_references() -> None:
     assert lzf_decompress(stream, 28) == b"ab" * 14
     with pytest.raises(ValueError, match="expected"):
         lzf_decompress(stream, 27)
-    with pytest.raises(ValueError, match="before the start"):
+    with pytest.raises(ValueError, match="corrupt"):  # a back-reference before the start
         lzf_decompress(bytes([1 << 5, 5]), 3)
-    with pytest.raises(ValueError, match="past the end"):
+    with pytest.raises(ValueError, match="corrupt"):  # a literal run past the end
         lzf_decompress(bytes([5]) + b"ab", 6)
+    with pytest.raises(ValueError, match="expected 40"):  # a stream that ends short
+        lzf_decompress(stream, 40)
 
 
 def test_pcd_organised_padding_multicount_and_nan(tmp_path: Path) -> None:
@@ -277,6 +288,43 @@ def test_ply_with_face_element_after_vertex_and_extra_properties(tmp_path: Path)
     data = read_point_file(path, units="m")
     np.testing.assert_array_equal(data.points, [[1, 2, 3], [4, 5, 6], [7, 8, 9]])
     np.testing.assert_array_equal(data.fields["red"], [255, 0, 10])
+
+
+def test_ply_binary_list_properties_and_list_element_before_vertex(tmp_path: Path) -> None:
+    # A mesh PLY as some tools write it: faces (a list property) first, then the vertices with
+    # a list property of their own; plyfile decodes the rows around the vertices.
+    header = (b"ply\nformat binary_little_endian 1.0\nelement face 2\n"
+              b"property list uchar int vertex_indices\nelement vertex 3\nproperty float x\n"
+              b"property float y\nproperty float z\nproperty list uchar float tags\n"
+              b"end_header\n")  # fmt: skip
+    faces = b"".join(bytes([3]) + np.array(ix, "<i4").tobytes() for ix in ([0, 1, 2], [2, 1, 0]))
+    verts = b"".join(np.array(v, "<f4").tobytes() + bytes([k])
+                     + np.arange(k, dtype="<f4").tobytes()
+                     for k, v in enumerate([[1, 2, 3], [4, 5, 6], [7, 8, 9]]))  # fmt: skip
+    path = tmp_path / "mesh.ply"
+    path.write_bytes(header + faces + verts)
+    data = read_point_file(path, units="m")
+    np.testing.assert_array_equal(data.points, [[1, 2, 3], [4, 5, 6], [7, 8, 9]])
+    assert "tags" not in data.fields
+    path.write_bytes(header + faces + verts[:-5])
+    with pytest.raises(PointFileError, match="mesh.ply: truncated PLY binary data"):
+        read_point_file(path, units="m")
+
+
+def test_ply_ascii_list_element_before_vertex(tmp_path: Path, text_parser: str) -> None:
+    text = ("ply\nformat ascii 1.0\nelement face 2\nproperty list uchar int vertex_indices\n"
+            "element vertex 2\nproperty float x\nproperty float y\nproperty float z\n"
+            "end_header\n3 0 1 2\n4 0 1 2 3\n1 2 3\n4 5 6\n")  # fmt: skip
+    path = tmp_path / "mesh.ply"
+    path.write_text(text)
+    np.testing.assert_array_equal(read_point_file(path, units="m").points, [[1, 2, 3], [4, 5, 6]])
+
+
+def test_pcd_compressed_by_liblzf_round_trips_and_shrinks(tmp_path: Path) -> None:
+    pts = np.repeat(np.arange(3000.0).reshape(-1, 3) * 1e-4, 4, axis=0)  # repetitive: compresses
+    path = write_point_file(tmp_path / "c.pcd", pts, encoding="binary_compressed", units="m")
+    np.testing.assert_allclose(read_point_file(path, units="m").points, pts, atol=1e-8)
+    assert path.stat().st_size < pts.astype(np.float32).nbytes * 0.8
 
 
 def test_ply_binary_element_before_vertex_is_skipped(tmp_path: Path) -> None:

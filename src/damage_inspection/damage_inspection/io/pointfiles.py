@@ -1,9 +1,11 @@
 """Point-file readers and writers: ``.xyz .txt .csv .asc .pcd .ply .e57`` (ROS-free).
 
 Readers return metres whatever the file's unit (``units`` names the file's unit). Text files are
-parsed in blocks by ``np.loadtxt`` (C parser) after a vectorised pre-pass that finds the few lines
-which are not plain numbers (scanner-export headers, labels, ``nan`` rows); only those lines go
-through Python, so a clean 10 M-line file costs about as much as one ``loadtxt`` call.
+parsed in blocks by a C tokenizer (pandas' for big blocks, ``np.loadtxt`` for small ones) after a
+vectorised pre-pass that finds the few lines which are not plain numbers (scanner-export headers,
+labels, ``nan`` rows); only those lines go through Python. PCD and PLY headers are checked here
+(every problem one line naming the file); their bodies are decoded by ``numpy`` views, liblzf
+(``python-neo-lzf``, PCL's compression), ``plyfile`` (binary PLY) and the same text tokenizer.
 
 :func:`cut_into_lines` cuts a point file's points into plausible laser lines, for
 ``damage-inspect convert`` and for ``detect`` on a point file (which cleans them line by line,
@@ -201,7 +203,41 @@ def _parse_text_block(data: bytes) -> tuple[np.ndarray, int]:
     return rows, skipped
 
 
+#: Text at least this big is parsed by pandas' C tokenizer (3.6x ``np.loadtxt`` on 1 M lines,
+#: ``benchmarks/bench_io.py``); smaller text by ``loadtxt``, where pandas' import (0.6 s) would
+#: cost more than it saves.
+FAST_TEXT_MIN_BYTES = 16 * 1024 * 1024
+
+
+def fast_table(
+    body: bytes | bytearray | memoryview, ncols: int, skiprows: int = 0,
+    max_rows: int | None = None,
+) -> np.ndarray | None:  # fmt: skip
+    """The first ``ncols`` columns of whitespace-separated numbers, by pandas' C tokenizer.
+
+    Blank lines are passed over, columns beyond ``ncols`` ignored. Returns None where the text
+    is not a regular table (a line with fewer columns, a token that is not a number), so the
+    careful parser decides and counts what it skips.
+    """
+    import pandas
+
+    try:
+        frame = pandas.read_csv(
+            io.BytesIO(body), sep=r"\s+", header=None, usecols=list(range(ncols)),
+            dtype=np.float64, engine="c", skiprows=skiprows, nrows=max_rows,
+        )  # fmt: skip
+    except (ValueError, pandas.errors.ParserError):
+        return None
+    rows = frame.to_numpy(dtype=np.float64)
+    return None if np.isnan(rows).any() else rows
+
+
 def _loadtxt3(block: bytearray | bytes) -> np.ndarray:
+    if len(block) >= FAST_TEXT_MIN_BYTES:
+        # Only blocks of plain-number bytes come here, so a NaN can only be a short line.
+        rows = fast_table(block, 3)
+        if rows is not None:
+            return rows
     with _warnings.catch_warnings():
         _warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
         try:
@@ -298,47 +334,34 @@ def _read_text(path: Path) -> tuple[np.ndarray, int]:
 
 
 def lzf_decompress(data: bytes | memoryview, expected_size: int) -> bytes:
-    """Decompress an LZF stream (liblzf format, as PCL's binary_compressed uses).
+    """Decompress an LZF stream (PCL's binary_compressed) with liblzf itself.
 
+    ``python-neo-lzf`` binds the C library that PCL writes with (pypcd4 reads through it too).
     Raises ``ValueError`` on a corrupt stream or a size other than ``expected_size``.
     """
-    src = bytes(data)
-    out = bytearray()
-    i, n = 0, len(src)
-    while i < n:
-        ctrl = src[i]
-        i += 1
-        if ctrl < 32:
-            run = ctrl + 1
-            if i + run > n:
-                raise ValueError("LZF literal run past the end of the data")
-            out += src[i : i + run]
-            i += run
-            continue
-        length = ctrl >> 5
-        if length == 7:
-            if i >= n:
-                raise ValueError("LZF back-reference past the end of the data")
-            length += src[i]
-            i += 1
-        if i >= n:
-            raise ValueError("LZF back-reference past the end of the data")
-        ref = len(out) - ((ctrl & 0x1F) << 8) - src[i] - 1
-        i += 1
-        length += 2
-        if ref < 0:
-            raise ValueError("LZF back-reference before the start of the output")
-        dist = len(out) - ref
-        if dist >= length:
-            out += out[ref : ref + length]
-        else:  # overlapping copy repeats the last `dist` bytes
-            pattern = bytes(out[ref:])
-            out += (pattern * (length // dist + 1))[:length]
-        if len(out) > expected_size:
-            break
-    if len(out) != expected_size:
-        raise ValueError(f"LZF data decompressed to {len(out)} bytes, expected {expected_size}")
-    return bytes(out)
+    import lzf
+
+    if expected_size == 0:
+        if len(data):
+            raise ValueError(f"LZF data of {len(data)} bytes, expected nothing")
+        return b""
+    try:
+        out = lzf.decompress(bytes(data), expected_size)
+    except ValueError as exc:
+        raise ValueError(f"corrupt LZF stream ({exc})") from None
+    got = 0 if out is None else len(out)
+    if got != expected_size:
+        raise ValueError(f"LZF data decompressed to {'more than ' if out is None else ''}"
+                         f"{got or expected_size} bytes, expected {expected_size}")  # fmt: skip
+    return out
+
+
+def lzf_compress(data: bytes) -> bytes:
+    """An LZF stream of ``data`` by liblzf; literal runs where it does not compress."""
+    import lzf
+
+    packed = lzf.compress(data) if data else None
+    return packed if packed is not None else lzf_compress_literal(data)
 
 
 def lzf_compress_literal(data: bytes) -> bytes:
@@ -374,6 +397,20 @@ def _unique_names(names: list[str]) -> list[str]:
         seen[name] = k + 1
         out.append(name if k == 0 else f"{name}_{k}")
     return out
+
+
+def _ascii_table(body: memoryview, ncols: int, skiprows: int, max_rows: int,
+                 what: str) -> np.ndarray:  # fmt: skip
+    """The ascii body of a PCD or PLY file as a float table; the caller checks its size."""
+    if len(body) >= FAST_TEXT_MIN_BYTES and max_rows > 0:
+        table = fast_table(body, ncols, skiprows, max_rows)
+        if table is not None:
+            return table
+    try:
+        return np.loadtxt(io.BytesIO(body), dtype=np.float64, comments=None, ndmin=2,
+                          skiprows=skiprows, max_rows=max_rows)  # fmt: skip
+    except ValueError as exc:
+        raise PointFileError(f"{what} ({exc})") from None
 
 
 def _read_pcd(path: Path, raw: bytes) -> tuple[np.ndarray, dict[str, np.ndarray], str]:
@@ -423,12 +460,7 @@ def _read_pcd(path: Path, raw: bytes) -> tuple[np.ndarray, dict[str, np.ndarray]
     body = memoryview(raw)[pos:]
     if data_kind == "ascii":
         ncols = sum(counts)
-        try:
-            table = np.loadtxt(
-                io.BytesIO(body), dtype=np.float64, comments=None, ndmin=2, max_rows=npts
-            )
-        except ValueError as exc:
-            raise PointFileError(f"{path}: bad PCD ascii data ({exc})") from None
+        table = _ascii_table(body, ncols, 0, npts, f"{path}: bad PCD ascii data")
         if table.shape[0] < npts or (npts and table.shape[1] < ncols):
             raise PointFileError(
                 f"{path}: truncated PCD ascii data ({table.shape[0]} of {npts} points)"
@@ -489,6 +521,23 @@ _PLY_TYPES = {
 }  # fmt: skip
 
 
+def _read_ply_binary(path: Path, fmt: str) -> tuple[np.ndarray, dict[str, np.ndarray], str]:
+    """A binary PLY's vertices through ``plyfile`` (memory-mapped; any elements and list
+    properties around them), once our header checks passed."""
+    import plyfile
+
+    try:
+        vertex = plyfile.PlyData.read(str(path))["vertex"].data
+    except plyfile.PlyParseError as exc:
+        problem = "truncated" if "end-of-file" in str(exc) else "bad"
+        raise PointFileError(f"{path}: {problem} PLY binary data ({_first_line(exc)})") from None
+    xyz = np.stack([vertex["x"], vertex["y"], vertex["z"]], axis=1).astype(np.float64)
+    fields = {n: np.array(vertex[n]).astype(vertex.dtype[n].newbyteorder("=")) for n in
+              (vertex.dtype.names or ()) if n not in ("x", "y", "z")
+              and vertex.dtype[n].kind != "O"}  # fmt: skip
+    return xyz, fields, f"ply-{fmt.replace('_endian', '')}"
+
+
 def _read_ply(path: Path, raw: bytes) -> tuple[np.ndarray, dict[str, np.ndarray], str]:
     if not raw.startswith(b"ply"):
         raise PointFileError(f"{path}: bad PLY header (does not start with 'ply')")
@@ -526,44 +575,25 @@ def _read_ply(path: Path, raw: bytes) -> tuple[np.ndarray, dict[str, np.ndarray]
     for axis in "xyz":
         if axis not in pnames:
             raise PointFileError(f"{path}: PLY vertex has no property {axis!r}")
+    if fmt != "ascii":
+        return _read_ply_binary(path, fmt)
     if any(p[1] is not None for p in props):
-        raise PointFileError(f"{path}: PLY vertex with list properties is not supported")
-    if any(p[1] is not None for e in elements[:vi] for p in e[2]):
-        raise PointFileError(f"{path}: PLY list element before the vertex is not supported")
+        raise PointFileError(f"{path}: PLY ascii vertex with list properties is not supported")
     body = memoryview(raw)[body_start:]
-    order = ">" if fmt == "binary_big_endian" else "<"
-    dtype = np.dtype([(n, order + k) for n, k in zip(_unique_names(pnames), (p[2] for p in props),
-                                                      strict=True)])
-    if fmt == "ascii":
-        skip = sum(e[1] for e in elements[:vi])
-        try:
-            table = np.loadtxt(
-                io.BytesIO(body), dtype=np.float64, comments=None, ndmin=2,
-                skiprows=skip, max_rows=nvert,
-            )  # fmt: skip
-        except ValueError as exc:
-            raise PointFileError(f"{path}: bad PLY ascii data ({exc})") from None
-        if table.shape[0] < nvert or (nvert and table.shape[1] < len(props)):
-            raise PointFileError(
-                f"{path}: truncated PLY ascii data ({table.shape[0]} of {nvert} vertices)"
-            )
-        rec = np.empty(nvert, dtype=dtype)
-        for i, n in enumerate(dtype.names or ()):
-            rec[n] = table[:, i]
-    else:
-        offset = 0
-        for _, count, eprops in elements[:vi]:
-            offset += count * sum(np.dtype(p[2]).itemsize for p in eprops)
-        need = offset + nvert * dtype.itemsize
-        if len(body) < need:
-            raise PointFileError(
-                f"{path}: truncated PLY binary data ({len(body)} of {need} bytes)"
-            )
-        rec = np.frombuffer(body, dtype=dtype, count=nvert, offset=offset)
+    dtype = np.dtype([(n, "<" + k) for n, k in zip(_unique_names(pnames), (p[2] for p in props),
+                                                    strict=True)])  # fmt: skip
+    skip = sum(e[1] for e in elements[:vi])
+    table = _ascii_table(body, len(props), skip, nvert, f"{path}: bad PLY ascii data")
+    if table.shape[0] < nvert or (nvert and table.shape[1] < len(props)):
+        raise PointFileError(
+            f"{path}: truncated PLY ascii data ({table.shape[0]} of {nvert} vertices)"
+        )
+    rec = np.empty(nvert, dtype=dtype)
+    for i, n in enumerate(dtype.names or ()):
+        rec[n] = table[:, i]
     xyz = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float64)
-    fields = {n: np.array(rec[n]).astype(rec.dtype[n].newbyteorder("=")) for n in
-              (dtype.names or ()) if n not in ("x", "y", "z")}  # fmt: skip
-    return xyz, fields, f"ply-{fmt.replace('_endian', '')}"
+    fields = {n: np.array(rec[n]) for n in (dtype.names or ()) if n not in ("x", "y", "z")}
+    return xyz, fields, "ply-ascii"
 
 
 # --------------------------------------------------------------------------------------------
@@ -779,7 +809,7 @@ def write_point_file(
             body = rec.tobytes()
         else:
             plain = b"".join(np.ascontiguousarray(rec[k]).tobytes() for k, _ in cols)
-            packed = lzf_compress_literal(plain)
+            packed = lzf_compress(plain)
             body = struct.pack("<II", len(packed), len(plain)) + packed
         path.write_bytes(header + body)
         return path
