@@ -4,6 +4,7 @@
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 "$root/scripts/setup.sh"
+"$root/scripts/install-browser.sh"
 venv="${DAMAGE_INSPECTION_VENV:-$root/.venv}"
 cd "$root"
 echo "[test] ruff check" >&2

@@ -97,11 +97,39 @@ def test_a_tolerance_turns_a_report_into_a_verdict_and_an_exit_status(tmp_path) 
     assert code == 1 and v["out_of_tolerance"] == [1] and v["tolerance_mm"]["dent"] == 0.4
 
 
+def test_a_tolerance_file_judges_each_range_by_its_zone(tmp_path) -> None:
+    # The 0.5 mm dent lies at z 1.8-4.7 mm, 245-255 deg; the 0.8 mm one at z 18.6-21 mm.
+    bag = str(ROOT / "bags" / "validation_part.mcap")
+    zones = tmp_path / "tolerance.yaml"
+    zones.write_text("tolerance_mm: 0.9\nzones:\n"
+                     "  - {name: seat, z_mm: [0, 6], angle_deg: [200, 300], dent_mm: 0.3}\n"
+                     "  - {name: far side, z_mm: [0, 6], angle_deg: [0, 90], dent_mm: 0.01}\n")
+    out = tmp_path / "r.json"
+    res = subprocess.run([sys.executable, "-m", "damage_inspection.cli.main", "detect", bag,
+                          "--report", str(out), "--tolerance", str(zones)],
+                         capture_output=True, text=True, timeout=300)
+    report = json.loads(out.read_text())
+    _validate(report)
+    v = report["verdict"]
+    assert res.returncode == 1 and v["part"] == "fail", res.stderr
+    judged = {j["zone"]: j for j in v["ranges"]}
+    (seat_id,) = [r["id"] for r in report["ranges"] if r["z_start_mm"] < 6]
+    assert v["out_of_tolerance"] == [seat_id]
+    assert judged["seat"]["limit_mm"] == 0.3 and not judged["seat"]["in_tolerance"]
+    assert judged["default"]["limit_mm"] == 0.9 and judged["default"]["in_tolerance"]
+    assert [z["name"] for z in v["zones"]] == ["seat", "far side"]
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("tolerance_mm: 0.9\nzones:\n  - {name: seat, z: [0, 6]}\n")
+    res = subprocess.run([sys.executable, "-m", "damage_inspection.cli.main", "detect", bag,
+                          "--report", str(out), "--tolerance", str(bad)],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2 and "bad.yaml zone 0: unknown keys ['z']" in res.stderr
+
+
 def test_no_part_is_not_inspected_rather_than_passed() -> None:
-    from damage_inspection.core.report import (
+    from damage_inspection.core.report import DamageReportData, PartEstimate
+    from damage_inspection.core.tolerance import (
         EXIT_NOT_INSPECTED,
-        DamageReportData,
-        PartEstimate,
         Tolerance,
         verdict,
         verdict_exit_status,

@@ -8,6 +8,7 @@ library code as the nodes: ``scan_assembly`` then ``pipeline.detect_points``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -19,14 +20,17 @@ import numpy as np
 
 from damage_inspection.clean.scan_assembly import ScanAssembler
 from damage_inspection.core.report import (
-    Tolerance,
     format_report,
     read_report_json,
     report_to_json,
-    verdict,
-    verdict_exit_status,
     write_ranges_csv,
     write_report_json,
+)
+from damage_inspection.core.tolerance import (
+    Tolerance,
+    load_tolerance_yaml,
+    verdict,
+    verdict_exit_status,
 )
 from damage_inspection.io.pointfiles import SUFFIXES, cut_into_lines, read_point_file
 from damage_inspection.pipeline import (
@@ -170,6 +174,11 @@ def detect_command(args: Any) -> int:
             print(f"picture: {plot_report(result.slices.dmap, report, args.plot)}", file=human)
         else:
             print("picture: none (no deviation map: see the warnings)", file=human)
+    if getattr(args, "html", None):
+        from damage_inspection.io.html_report import write_html_report
+
+        dmap = result.slices.dmap if result.slices is not None else None
+        print(f"inspection report: {write_html_report(report, args.html, dmap)}", file=human)
     if tolerance is not None:
         v = report.extra["verdict"]
         print(f"verdict: {v['part']}" + (f" (ranges {', '.join(map(str, v['out_of_tolerance']))}"
@@ -189,17 +198,32 @@ def detect_command(args: Any) -> int:
 
 
 def tolerance_from_args(args: Any) -> Tolerance | None:
-    """``--tolerance`` (both kinds) and ``--tolerance-dent`` / ``--tolerance-bump`` (mm),
+    """``--tolerance`` (a limit in mm for both kinds, or a YAML file of limits and zones),
+    ``--tolerance-dent`` / ``--tolerance-bump`` (mm, overriding the part's default limits) and
     ``--min-area-mm2``; None when no limit was given."""
-    both = getattr(args, "tolerance", None)
+    given = getattr(args, "tolerance", None)
     dent = getattr(args, "tolerance_dent", None)
     bump = getattr(args, "tolerance_bump", None)
-    if both is None and dent is None and bump is None:
+    area = getattr(args, "min_area_mm2", None)
+    if given is None and dent is None and bump is None:
         return None
+    both: float | None = None
+    if given is not None:
+        try:
+            both = float(given)
+        except ValueError:
+            base = load_tolerance_yaml(given)
+            tol = dataclasses.replace(
+                base, dent=base.dent if dent is None else dent * 1e-3,
+                bump=base.bump if bump is None else bump * 1e-3,
+                min_area=base.min_area if not area else area * 1e-6,
+            )  # fmt: skip
+            tol.validate()
+            return tol
     if (dent is None or bump is None) and both is None:
         raise ValueError("give --tolerance, or both --tolerance-dent and --tolerance-bump")
     tol = Tolerance(dent=(both if dent is None else dent) * 1e-3,
                     bump=(both if bump is None else bump) * 1e-3,
-                    min_area=(getattr(args, "min_area_mm2", 0.0) or 0.0) * 1e-6)
+                    min_area=(area or 0.0) * 1e-6)  # fmt: skip
     tol.validate()
     return tol

@@ -106,6 +106,9 @@ def _add_detect(sub: argparse._SubParsersAction) -> None:
                         "standard error)")
     p.add_argument("--csv", type=Path, default=None, help="the ranges as CSV, one row a range")
     p.add_argument("--plot", type=Path, default=None, help="deviation-map picture (.png)")
+    p.add_argument("--html", type=Path, default=None,
+                   help="a self-contained HTML inspection report (one file, nothing fetched): "
+                        "verdict, part, map, ranges, warnings, resolution, provenance")
     p.add_argument("--units", choices=("auto", "mm", "m", "um", "in"), default="auto",
                    help="unit of a point file (bags are metres); auto: mm or m, whichever makes "
                         "the points the size of a scanned part (PCD and PLY: m when both do), "
@@ -126,16 +129,18 @@ def _add_detect(sub: argparse._SubParsersAction) -> None:
                    help="false-discovery rate of the evidence test over a scan's ranges "
                         "(default: DetectParams.evidence_alpha, 0.01)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sample-consensus stages")
-    p.add_argument("--tolerance", type=float, default=None, metavar="MM",
-                   help="acceptance limit of a range's depth, mm (dents and bumps): the report "
-                        "gets a verdict, and the exit status is 0 pass, 1 fail, 3 not "
-                        "inspected (no part, or an incomplete scan)")
+    p.add_argument("--tolerance", default=None, metavar="MM|FILE.yaml",
+                   help="acceptance limit of a range's depth, mm (dents and bumps), or a YAML "
+                        "file of limits per kind and per zone of the part (docs/CONTRACT.md): "
+                        "the report gets a verdict, and the exit status is 0 pass, 1 fail, 3 "
+                        "not inspected (no part, or an incomplete scan)")
     p.add_argument("--tolerance-dent", type=float, default=None, metavar="MM",
-                   help="the limit for material missing (default: --tolerance)")
+                   help="the limit for material missing (default: --tolerance's)")
     p.add_argument("--tolerance-bump", type=float, default=None, metavar="MM",
-                   help="the limit for material in excess (default: --tolerance)")
-    p.add_argument("--min-area-mm2", type=float, default=0.0,
-                   help="ranges smaller than this are within tolerance whatever their depth")
+                   help="the limit for material in excess (default: --tolerance's)")
+    p.add_argument("--min-area-mm2", type=float, default=None,
+                   help="ranges smaller than this are within tolerance whatever their depth "
+                        "(default: 0, or the tolerance file's)")
     talk = p.add_mutually_exclusive_group()
     talk.add_argument("--quiet", action="store_true",
                       help="print nothing but errors: the report, the exit status and the "

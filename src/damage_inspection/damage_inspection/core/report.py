@@ -214,19 +214,25 @@ RANGE_CSV_COLUMNS = ("id", "kind", "z_start_mm", "z_end_mm", "angle_start_deg", 
 
 
 def write_ranges_csv(report: DamageReportData, path: str | Path) -> Path:
-    """The report's ranges as CSV (one row a range, :data:`RANGE_CSV_COLUMNS`, and
-    ``in_tolerance`` when the report has a verdict), for a spreadsheet or a CAM import."""
+    """The report's ranges as CSV (one row a range, :data:`RANGE_CSV_COLUMNS`; with a verdict
+    also ``in_tolerance``, the judging ``zone`` and its ``limit_mm``), for a spreadsheet or a
+    CAM import."""
     import csv
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    judged = report.extra.get("verdict")
+    judged = {j["id"]: j for j in (report.extra.get("verdict") or {}).get("ranges", [])}
+    verdict_columns = ["in_tolerance", "zone", "limit_mm"] if "verdict" in report.extra else []
     with path.open("w", newline="") as out:
         writer = csv.writer(out)
-        writer.writerow([*RANGE_CSV_COLUMNS, *(["in_tolerance"] if judged else [])])
+        writer.writerow([*RANGE_CSV_COLUMNS, *verdict_columns])
         for rng in report.ranges:
             row = range_to_json(rng)
-            extra = ([str(rng.id not in judged["out_of_tolerance"]).lower()] if judged else [])
+            extra = []
+            if verdict_columns:
+                j = judged.get(rng.id, {})
+                extra = [str(j.get("in_tolerance", True)).lower(), j.get("zone", ""),
+                         j.get("limit_mm", "")]  # fmt: skip
             writer.writerow([row[c] for c in RANGE_CSV_COLUMNS] + extra)
     return path
 
@@ -281,51 +287,3 @@ def format_report(report: DamageReportData, truth: DamageReportData | None = Non
     if report.timing_s:
         lines.append("timing: " + "  ".join(f"{k} {v:.3f} s" for k, v in report.timing_s.items()))
     return "\n".join(lines)
-
-
-#: Exit status of ``detect --tolerance``: the part passes, fails, or could not be inspected.
-EXIT_PASS, EXIT_FAIL, EXIT_NOT_INSPECTED = 0, 1, 3
-
-
-@dataclass(frozen=True)
-class Tolerance:
-    """Acceptance limits of a part, metres and square metres.
-
-    A range is out of tolerance when its deepest point exceeds the limit of its kind (material
-    missing: ``dent``; in excess: ``bump``) and its area is at least ``min_area``.
-    """
-
-    dent: float
-    bump: float
-    min_area: float = 0.0
-
-    def validate(self) -> None:
-        """Raise ValueError naming an impossible limit."""
-        for name in ("dent", "bump", "min_area"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"tolerance {name} must be a finite number >= 0, got {value}")
-
-
-def verdict(report: DamageReportData, tolerance: Tolerance) -> dict[str, Any]:
-    """The part's verdict against ``tolerance``, for REPORT.json's ``verdict`` key.
-
-    ``part`` is ``"pass"``, ``"fail"`` (a range out of tolerance) or ``"not inspected"`` (no
-    part found, or the scan incomplete: what is missing may hold damage); ``out_of_tolerance``
-    lists the ids of the ranges beyond their limits.
-    """
-    tolerance.validate()
-    out = [r.id for r in report.ranges
-           if r.max_depth > (tolerance.dent if r.kind == DENT else tolerance.bump)
-           and r.area >= tolerance.min_area]
-    inspected = report.part.radius > 0 and report.slice_count > 0
-    part = "fail" if out else ("pass" if inspected and report.complete else "not inspected")
-    return {"part": part, "out_of_tolerance": out,
-            "tolerance_mm": {"dent": _r(tolerance.dent * _MM, 6),
-                             "bump": _r(tolerance.bump * _MM, 6)},
-            "min_area_mm2": _r(tolerance.min_area * _MM * _MM, 6)}
-
-
-def verdict_exit_status(part_verdict: str) -> int:
-    """The exit status of a part verdict (:data:`EXIT_PASS` ...)."""
-    return {"pass": EXIT_PASS, "fail": EXIT_FAIL}.get(part_verdict, EXIT_NOT_INSPECTED)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import textwrap
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -45,13 +46,35 @@ def _angle_spans(start_deg: float, end_deg: float) -> list[tuple[float, float]]:
     return [(start_deg, 360.0), (0.0, end_deg)]
 
 
+def colour_limit_um(dmap: DeviationMap, report: DamageReportData,
+                    tolerance_um: tuple[float, float] | None = None) -> float:  # fmt: skip
+    """The half-range of the diverging colour scale, micrometres.
+
+    With tolerance limits: 1.5 times the largest, so that the bands at the limits sit inside
+    the scale and what exceeds them saturates. Without: the deepest reported range, or the
+    99.5th percentile of |deviation| on a clean map. Never under 5 map sigmas, so the noise
+    and the form error of a part whose damage is 30 um stay visible rather than saturated.
+    """
+    noise_um = dmap.map_sigma * 1e6 if math.isfinite(dmap.map_sigma) else 0.0
+    if tolerance_um is not None:
+        limit = 1.5 * max(tolerance_um)
+    else:
+        deviation_um = np.asarray(dmap.deviation, dtype=np.float64) * 1e6
+        finite = deviation_um[np.isfinite(deviation_um)]
+        depth_um = max((r.max_depth * 1e6 for r in report.ranges), default=0.0)
+        limit = depth_um if depth_um > 0 else (
+            float(np.percentile(np.abs(finite), 99.5)) if finite.size else 1.0)
+    return max(limit, 5.0 * noise_um, 1.0)
+
+
 def plot_report(
     dmap: DeviationMap,
     report: DamageReportData,
-    path: str | Path,
+    path: str | Path | BinaryIO,
     title: str | None = None,
-) -> Path:
-    """Write the deviation-map picture of a report as PNG; returns the path.
+    tolerance_um: tuple[float, float] | None = None,
+) -> Path | BinaryIO:
+    """Write the deviation-map picture of a report as PNG; returns where it went.
 
     Parameters
     ----------
@@ -59,8 +82,11 @@ def plot_report(
         The map the report was made from (metres; NaN unseen).
     report : DamageReportData
         Its ranges (SI) and per-slice probabilities are drawn.
-    path : path-like
-        Output file (``.png``); parent folders are created.
+    path : path-like or binary file
+        Output file (``.png``; parent folders are created) or an open binary stream.
+    tolerance_um : (float, float), optional
+        The part's (dent, bump) depth limits, micrometres, drawn on the colour bar at -dent and
+        +bump; they also set the colour scale (:func:`colour_limit_um`).
     """
     import matplotlib
 
@@ -68,18 +94,13 @@ def plot_report(
     import matplotlib.pyplot as plt
     from matplotlib.patches import Rectangle
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    if isinstance(path, str | Path):
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
     deviation_um = np.asarray(dmap.deviation, dtype=np.float64) * 1e6
     z0_mm = float(dmap.z_edges[0]) * 1e3 if dmap.n_slices else 0.0
     z1_mm = float(dmap.z_edges[-1]) * 1e3 if dmap.n_slices else 1.0
-    finite = deviation_um[np.isfinite(deviation_um)]
-    # Scale: the deepest reported damage, or the noise when nothing was found.
-    depth_um = max((r.max_depth * 1e6 for r in report.ranges), default=0.0)
-    noise_um = dmap.map_sigma * 1e6 if math.isfinite(dmap.map_sigma) else 0.0
-    limit = depth_um if depth_um > 0 else (
-        float(np.percentile(np.abs(finite), 99.5)) if finite.size else 1.0)
-    limit = max(limit, 5.0 * noise_um, 1.0)
+    limit = colour_limit_um(dmap, report, tolerance_um)
 
     fig = plt.figure(figsize=(12.5, 6.8), dpi=100)
     grid = fig.add_gridspec(1, 3, width_ratios=[6.0, 0.9, 0.16], wspace=0.06)
@@ -94,7 +115,12 @@ def plot_report(
             np.ma.masked_invalid(pooled), origin="lower", aspect="auto", cmap=cmap,
             vmin=-limit, vmax=limit, extent=(0.0, 360.0, z0_mm, z1_mm), interpolation="nearest",
         )
-        fig.colorbar(image, cax=ax_c, label="radial deviation (µm); blue = material missing")
+        bar = fig.colorbar(image, cax=ax_c, extend="both",
+                           label="radial deviation (µm); blue = material missing")
+        if tolerance_um is not None:
+            dent_um, bump_um = tolerance_um
+            for level in (-dent_um, bump_um):
+                bar.ax.axhline(level, color="black", linewidth=2.0)
     for rng in report.ranges:
         z_lo, z_hi = rng.z_start * 1e3, rng.z_end * 1e3
         spans = _angle_spans(math.degrees(rng.angle_start), math.degrees(rng.angle_end))
@@ -132,6 +158,6 @@ def plot_report(
         if len(lines) > 5:
             lines = [*lines[:4], f"... and more: see the report's {len(report.warnings)} warnings"]
         fig.text(0.01, -0.01, "\n".join(lines), fontsize=7, color="darkred", va="top")
-    fig.savefig(path, bbox_inches="tight")
+    fig.savefig(path, bbox_inches="tight", format="png")
     plt.close(fig)
     return path
