@@ -184,7 +184,7 @@ def bench_detect(bag: Path, work: Path, src: str = "installed") -> dict[str, flo
     start = time.perf_counter()
     result = subprocess.run([sys.executable, "-c", code, str(bag), str(out)],
                             capture_output=True, text=True, env=env)
-    if result.returncode:
+    if result.returncode not in (0, 1):  # 1: damage found
         raise RuntimeError(f"detect failed ({src}):\n{result.stderr[-2000:]}")
     total = time.perf_counter() - start
     values = dict(line.split() for line in result.stdout.splitlines()

@@ -111,5 +111,5 @@ def test_a_passing_part_gets_the_pass_banner(tmp_path: Path) -> None:
 
 def test_without_a_tolerance_the_page_says_so(tmp_path: Path) -> None:
     code, report, page = _detect(tmp_path)
-    assert code == 0 and "verdict" not in report
+    assert code == 1 and "verdict" not in report  # damage found
     assert "NO TOLERANCE GIVEN" in page and "<h2>Tolerance</h2>" not in page

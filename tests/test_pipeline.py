@@ -120,7 +120,7 @@ def test_detect_on_a_text_export_with_junk_lines_counts_them(dented_scan, tmp_pa
     report_path = tmp_path / "r.json"
     result = run_cli("detect", str(path), "--report", str(report_path), "--plot",
                      str(tmp_path / "map.png"), "--detector", "threshold")
-    assert result.returncode == 0, result.stderr
+    assert result.returncode == 1, result.stderr  # damage found
     report = json.loads(report_path.read_text())
     assert [w for w in report["warnings"] if "skipped" in w] == [
         "export.xyz: skipped 2 line(s) that are not x y z numbers"]
@@ -173,7 +173,7 @@ def test_detect_takes_the_evidence_options(tmp_path: Path) -> None:
     for name, extra in (("gated", ()), ("ungated", ("--no-evidence-gate",))):
         out = tmp_path / f"{name}.json"
         result = run_cli("detect", bag, "--report", str(out), "--detector", "threshold", *extra)
-        assert result.returncode == 0, result.stderr
+        assert result.returncode == 1, result.stderr  # damage found
         counts[name] = len(json.loads(out.read_text())["ranges"])
     assert counts["gated"] == 2 and counts["ungated"] >= counts["gated"]
 

@@ -42,7 +42,7 @@ def test_a_report_from_detect_validates_and_says_how_it_was_made(tmp_path) -> No
     res = subprocess.run([sys.executable, "-m", "damage_inspection.cli.main", "detect",
                           str(ROOT / "bags" / "validation_part.mcap"), "--report", str(out)],
                          capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stderr
+    assert res.returncode == 1, res.stderr  # damage found: exit 1 without a tolerance too
     report = json.loads(out.read_text())
     _validate(report)
     assert report["schema_version"] == 1 and report["tool"]["version"] == __version__
@@ -56,7 +56,7 @@ def test_a_report_from_detect_validates_and_says_how_it_was_made(tmp_path) -> No
     res = subprocess.run([sys.executable, "-m", "damage_inspection.cli.main", "detect",
                           str(flat), "--report", str(tmp_path / "f.json")],
                          capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stderr
+    assert res.returncode == 3, res.stderr  # no part: not inspected
     _validate(json.loads((tmp_path / "f.json").read_text()))
 
 

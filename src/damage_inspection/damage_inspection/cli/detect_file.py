@@ -28,6 +28,7 @@ from damage_inspection.core.report import (
 )
 from damage_inspection.core.tolerance import (
     Tolerance,
+    detection_exit_status,
     load_tolerance_yaml,
     verdict,
     verdict_exit_status,
@@ -143,7 +144,7 @@ def detect_command(args: Any) -> int:
     result = detect_input(args.input, params, units=args.units)
     report = result.report
     report.extra.update(report_provenance(params, report.detector))
-    status = 0
+    status = detection_exit_status(report)
     tolerance = tolerance_from_args(args)
     if tolerance is not None:
         report.extra["verdict"] = verdict(report, tolerance)

@@ -133,7 +133,8 @@ def _add_detect(sub: argparse._SubParsersAction) -> None:
                    help="acceptance limit of a range's depth, mm (dents and bumps), or a YAML "
                         "file of limits per kind and per zone of the part (docs/CONTRACT.md): "
                         "the report gets a verdict, and the exit status is 0 pass, 1 fail, 3 "
-                        "not inspected (no part, or an incomplete scan)")
+                        "not inspected (no part, or an incomplete scan); without a tolerance "
+                        "it is 0 no damage, 1 damage found, 3 not inspected")
     p.add_argument("--tolerance-dent", type=float, default=None, metavar="MM",
                    help="the limit for material missing (default: --tolerance's)")
     p.add_argument("--tolerance-bump", type=float, default=None, metavar="MM",

@@ -26,12 +26,15 @@ __all__ = [
     "EXIT_PASS",
     "Tolerance",
     "ToleranceZone",
+    "detection_exit_status",
     "load_tolerance_yaml",
     "verdict",
     "verdict_exit_status",
 ]
 
-#: Exit status of ``detect --tolerance``: the part passes, fails, or could not be inspected.
+#: Exit status of ``detect``: the part passes (no damage, or all within tolerance), fails
+#: (damage found, or out of tolerance with a tolerance), or could not be inspected (no part,
+#: or an incomplete scan with nothing found in what came). 2 is a usage or input error.
 EXIT_PASS, EXIT_FAIL, EXIT_NOT_INSPECTED = 0, 1, 3
 
 _MM = 1e3
@@ -182,6 +185,15 @@ def _zone_to_json(zone: ToleranceZone) -> dict[str, Any]:
 def verdict_exit_status(part_verdict: str) -> int:
     """The exit status of a part verdict (:data:`EXIT_PASS` ...)."""
     return {"pass": EXIT_PASS, "fail": EXIT_FAIL}.get(part_verdict, EXIT_NOT_INSPECTED)
+
+
+def detection_exit_status(report: DamageReportData) -> int:
+    """The exit status of a report without a tolerance: damage found (:data:`EXIT_FAIL`),
+    none on a complete scan of a found part (:data:`EXIT_PASS`), else not inspected."""
+    if report.ranges:
+        return EXIT_FAIL
+    inspected = report.part.radius > 0 and report.slice_count > 0 and report.complete
+    return EXIT_PASS if inspected else EXIT_NOT_INSPECTED
 
 
 _TOP_KEYS = {"dent_mm", "bump_mm", "tolerance_mm", "min_area_mm2", "zones"}
