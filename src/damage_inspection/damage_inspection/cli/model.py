@@ -13,6 +13,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from damage_inspection.core.progress import stderr_progress
 from damage_inspection.learn.evaluation import EVAL_SEED_BASE, TRAIN_SEED_BASE
 
 #: Version of the model card layout and of the training recipe.
@@ -119,7 +120,7 @@ def train_command(args: argparse.Namespace) -> int:
                              f"beside it ({parent_card_path}); without them the validation "
                              "split could hold scans the parent trained on")
     torch.set_num_threads(max(1, args.threads))
-    log = training.stderr_progress
+    log = stderr_progress
     t0 = time.perf_counter()
     spec = training.DataSpec()
     data_seeds = list(args.data_seeds) if args.data_seeds else [args.seed]
@@ -278,7 +279,7 @@ def evaluate_command(args: argparse.Namespace) -> int:
     """Run the evaluation suite and write the table."""
     import torch
 
-    from damage_inspection.learn import evaluation, training
+    from damage_inspection.learn import evaluation
 
     _positive_int("--scans", args.scans)
     if not 0 <= args.seed < 80:
@@ -288,7 +289,7 @@ def evaluate_command(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
     text, _ = evaluation.evaluate(args.scans, args.seed, args.model or "",
                                   thesis=not args.no_thesis,
-                                  progress=training.stderr_progress,
+                                  progress=stderr_progress,
                                   scan_input=args.scan_input)
     flag = {"stamped": "", "unstamped": " --no-stamps",
             "unregistered": " --no-pass-registration"}[args.scan_input]
@@ -413,7 +414,7 @@ def domain_command(args: argparse.Namespace) -> int:
            for i in range(args.low_noise_scans)]
     wide = [TRAIN_SEED_BASE + training.WIDE_SEED_OFFSET + i for i in range(args.wide_scans)]
     card["measured_domain"] = training.measured_domain(seeds, low_noise_seeds=low,
-                                                       progress=training.stderr_progress,
+                                                       progress=stderr_progress,
                                                        wide_seeds=wide)
     card_path.write_text(json.dumps(card, indent=1) + "\n")
     print(f"card {card_path}: measured domain of {card['measured_domain']['scans']} training "

@@ -16,7 +16,6 @@ generation can be resumed, run in several processes, and shared by training and 
 from __future__ import annotations
 
 import math
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
@@ -692,11 +691,6 @@ def calibrate_threshold(model: Any, val: list[dict[str, np.ndarray]],
     return {"shift": best_c, "val_f1_before": f1(0.0), "val_f1_after": best_f1,
             "undamaged_alarms_before": base_alarms,
             "undamaged_alarms_after": _alarm_scans(margins, val, best_c, alarm_run)}
-
-
-def stderr_progress(line: str) -> None:
-    """Progress on stderr, one line each."""
-    print(line, file=sys.stderr, flush=True)
 
 
 def measured_domain(seeds: Sequence[int], spec: DataSpec | None = None,
