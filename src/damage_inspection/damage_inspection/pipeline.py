@@ -233,7 +233,7 @@ def report_provenance(params: DetectParams | None, detector: str,
         "units": dict(REPORT_UNITS),
     }
     if detector == "lstm":
-        from damage_inspection.detect.classifier import DEFAULT_MODEL
+        from damage_inspection.detect.slice_inputs import DEFAULT_MODEL
 
         path = Path(model_path or (params.model_path if params else "") or DEFAULT_MODEL)
         try:
@@ -322,7 +322,8 @@ def classify_stage(stage: SliceStage, params: DetectParams) -> Classification:
     """
     warnings: list[str] = []
     if params.detector in ("auto", "lstm"):
-        from damage_inspection.detect.classifier import DEFAULT_MODEL, ModelError, classify_slices
+        from damage_inspection.detect.lstm_numpy import classify_slices
+        from damage_inspection.detect.slice_inputs import DEFAULT_MODEL, ModelError
 
         try:
             probability = classify_slices(stage.dmap, stage.features, params.model_path)
@@ -341,17 +342,23 @@ def classify_stage(stage: SliceStage, params: DetectParams) -> Classification:
     )
 
 
-def preload_classifier(params: DetectParams) -> str | None:
-    """Load the LSTM now (torch import and weights, ~1 s) rather than on the first scan.
+def preload_classifier(params: DetectParams, prefer_torch: bool = False) -> str | None:
+    """Load the LSTM now rather than on the first scan: its numpy weights, or torch and the
+    ``.pt`` (~1.8 s) where the model has no matching numpy companion or ``prefer_torch`` (a
+    long-running node: warm, torch classifies a scan ~0.1 s faster than numpy).
 
     Returns None when ready (or not needed), else the reason it cannot be used.
     """
     if params.detector not in ("auto", "lstm"):
         return None
-    from damage_inspection.detect.classifier import ModelError, cached_model
+    from damage_inspection.detect.lstm_numpy import numpy_model_for
+    from damage_inspection.detect.slice_inputs import ModelError
 
     try:
-        cached_model(params.model_path)
+        if prefer_torch or numpy_model_for(params.model_path) is None:
+            from damage_inspection.detect.classifier import cached_model
+
+            cached_model(params.model_path)
     except ModelError as exc:
         return str(exc)
     return None

@@ -39,7 +39,7 @@ class LstmClassifier(Node):
         # Subscribe first: what arrives while torch and the weights load waits in the reader.
         self._publisher = self.create_publisher(SliceLabels, relative(TOPIC_LABELS), STAGE)
         self.create_subscription(SliceProfiles, relative(TOPIC_SLICES), self._on_slices, STAGE)
-        problem = preload_classifier(self.params)
+        problem = preload_classifier(self.params, prefer_torch=True)
         if problem is None:
             self.get_logger().info(f"detector {self.params.detector}: ready")
         elif self.params.detector == "lstm":
