@@ -6,7 +6,10 @@
    latency = DamageReport arrival - last line arrival, both seen by this process.
 3. Offline detect: ``damage-inspect detect`` on 1 M / 10 M points in a subprocess, wall time
    (and CPU time, steadier on a shared machine) and peak resident memory beside the raw
-   cloud's size (float32 x y z).
+   cloud's size (float32 x y z); beside it, in the same run, Open3D's
+   ``remove_statistical_outlier(8, 1.0)`` alone on the same points (the call only) with the
+   ratio of detect's whole process to it, and detect with the threshold detector (what the
+   LSTM path costs over it, imports included).
 
 Run: ``.venv/bin/python benchmarks/bench_pipeline.py [--big] [--repeats 3]``. Medians; this
 machine is shared, so compare ratios within one run.
@@ -166,7 +169,29 @@ def bench_latency(bag: Path, env: dict[str, str], rate: float) -> dict[str, floa
                                                          for k, v in stages[0].items()}}
 
 
-def bench_detect(bag: Path, work: Path, src: str = "installed") -> dict[str, float]:
+_SOR = ("import sys, time; import numpy as np; sys.path.insert(0, sys.argv[2]); "
+        "import bench_io; from damage_inspection.io.scan_bags import read_scan_lines; "
+        "pts = np.concatenate(read_scan_lines(sys.argv[1]).lines).astype(np.float64); "
+        "pts = pts[np.isfinite(pts).all(axis=1)]; o3d = bench_io._open3d(); "
+        "cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)); "
+        "t = time.perf_counter(); "
+        "cloud.remove_statistical_outlier(nb_neighbors=8, std_ratio=1.0); "
+        "print(time.perf_counter() - t)")
+
+
+def bench_open3d_sor(bag: Path) -> float:
+    """Open3D's ``remove_statistical_outlier(8, 1.0)`` alone on the bag's points (the call
+    only: no import, no reading), seconds; NaN without Open3D."""
+    result = subprocess.run([sys.executable, "-c", _SOR, str(bag), str(REPO / "benchmarks")],
+                            capture_output=True, text=True)  # fmt: skip
+    try:
+        return float(result.stdout.split()[-1])
+    except (IndexError, ValueError):
+        return float("nan")
+
+
+def bench_detect(bag: Path, work: Path, src: str = "installed",
+                 detector: str = "auto") -> dict[str, float]:  # fmt: skip
     """``damage-inspect detect`` in a subprocess: wall time and the child's peak RSS.
 
     The peak RSS is the child's own ``VmHWM`` (/proc/self/status), the high-water mark of its
@@ -176,13 +201,14 @@ def bench_detect(bag: Path, work: Path, src: str = "installed") -> dict[str, flo
     out = work / "r.json"
     code = ("import sys, time; from damage_inspection.cli.main import main; "
             "t = time.perf_counter(); c = time.process_time(); "
-            "rc = main(['detect', sys.argv[1], '--report', sys.argv[2]]); "
+            "rc = main(['detect', sys.argv[1], '--report', sys.argv[2], '--detector', "
+            "sys.argv[3]]); "
             "print('WALL', time.perf_counter() - t); print('CPU', time.process_time() - c); "
             "print('HWM', [ln.split()[1] for ln in open('/proc/self/status') "
             "if ln.startswith('VmHWM')][0]); sys.exit(rc)")
     env = _src_env(dict(os.environ), src)
     start = time.perf_counter()
-    result = subprocess.run([sys.executable, "-c", code, str(bag), str(out)],
+    result = subprocess.run([sys.executable, "-c", code, str(bag), str(out), detector],
                             capture_output=True, text=True, env=env)
     if result.returncode not in (0, 1):  # 1: damage found
         raise RuntimeError(f"detect failed ({src}):\n{result.stderr[-2000:]}")
@@ -315,22 +341,29 @@ def _src_env(env: dict[str, str], src: str) -> dict[str, str]:
 
 def bench_detect_table(bags: dict[int, Path], work: Path, args: argparse.Namespace) -> None:
     srcs = args.src or ["installed"]
-    print("\n== damage-inspect detect (one process)")
-    print(f"{'points':>10} {'detect s':>9} {'cpu s':>6} {'peak RSS MB':>11} {'raw cloud MB':>12} "
-          f"{'RSS/raw':>7}  {'runs (s / MB)':<30} src")
+    print("\n== damage-inspect detect (one process) beside Open3D's outlier step and the "
+          "threshold detector")
+    print(f"{'points':>10} {'detect s':>9} {'process s':>9} {'cpu s':>6} {'peak RSS MB':>11} "
+          f"{'raw cloud MB':>12} {'RSS/raw':>7} {'o3d SOR s':>9} {'process/SOR':>11} "
+          f"{'threshold s':>11} {'LSTM - thr s':>12}  src")
     for size, bag in bags.items():
         runs: dict[str, list[dict[str, float]]] = {src: [] for src in srcs}
+        thr: dict[str, list[dict[str, float]]] = {src: [] for src in srcs}
+        sor = []
         for _ in range(args.repeats):
+            sor.append(bench_open3d_sor(bag))
             for src in srcs:  # alternate, so load changes hit every source alike
                 runs[src].append(bench_detect(bag, work, src))
+                thr[src].append(bench_detect(bag, work, src, detector="threshold"))
         raw = size * 12
+        sor_s = statistics.median(sor)
         for src in srcs:
-            wall = statistics.median(r["detect_s"] for r in runs[src])
-            cpu = statistics.median(r["cpu_s"] for r in runs[src])
-            rss = statistics.median(r["peak_rss"] for r in runs[src])
-            each = " ".join(f"{r['detect_s']:.2f}/{r['peak_rss'] / 1e6:.0f}" for r in runs[src])
-            print(f"{size:>10} {wall:>9.2f} {cpu:>6.2f} {rss / 1e6:>11.0f} {raw / 1e6:>12.0f} "
-                  f"{rss / raw:>7.1f}  {each:<30} {src}")
+            med = {k: statistics.median(r[k] for r in runs[src]) for k in runs[src][0]}
+            thr_s = statistics.median(r["process_s"] for r in thr[src])
+            print(f"{size:>10} {med['detect_s']:>9.2f} {med['process_s']:>9.2f} "
+                  f"{med['cpu_s']:>6.2f} {med['peak_rss'] / 1e6:>11.0f} {raw / 1e6:>12.0f} "
+                  f"{med['peak_rss'] / raw:>7.1f} {sor_s:>9.2f} {med['process_s'] / sor_s:>11.2f} "
+                  f"{thr_s:>11.2f} {med['process_s'] - thr_s:>12.2f}  {src}")
 
 
 if __name__ == "__main__":

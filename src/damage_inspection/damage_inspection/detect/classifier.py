@@ -61,6 +61,7 @@ from damage_inspection.detect.slice_inputs import (  # noqa: F401 - the classifi
     ModelConfig,
     ModelError,
     compress,
+    model_file_key,
     slice_profiles,
     slice_scalars,
 )
@@ -280,30 +281,19 @@ _CACHE: dict[tuple[str, int, int], SliceLSTM | SliceEnsemble] = {}
 _CACHE_LOCK = threading.Lock()
 
 
-def _cache_key(model_path: str | Path) -> tuple[str, int, int] | None:
-    path = Path(model_path) if str(model_path) else DEFAULT_MODEL
-    try:
-        st = path.stat()
-    except OSError:
-        return None
-    return (str(path.resolve()), st.st_mtime_ns, st.st_size)
-
-
 def is_cached(model_path: str | Path = "") -> bool:
     """Whether :func:`cached_model` has this model loaded already."""
-    key = _cache_key(model_path)
+    try:
+        key = model_file_key(model_path)[1]
+    except ModelError:
+        return False
     with _CACHE_LOCK:
-        return key is not None and key in _CACHE
+        return key in _CACHE
 
 
 def cached_model(model_path: str | Path = "") -> SliceLSTM | SliceEnsemble:
     """The model at ``model_path`` (empty: the shipped one), loaded once per process."""
-    path = Path(model_path) if str(model_path) else DEFAULT_MODEL
-    try:
-        st = path.stat()
-    except OSError:
-        raise ModelError(f"{path}: no such model file") from None
-    key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
+    path, key = model_file_key(model_path)
     with _CACHE_LOCK:
         if key not in _CACHE:
             _CACHE[key] = load_model(path)[0]

@@ -23,12 +23,12 @@ from typing import Any
 import numpy as np
 
 from damage_inspection.detect.slice_inputs import (
-    DEFAULT_MODEL,
     FORMAT,
     FORMAT_VERSION,
     SCALAR_NAMES,
     ModelConfig,
     ModelError,
+    model_file_key,
     slice_profiles,
     slice_scalars,
 )
@@ -273,12 +273,7 @@ _CACHE_LOCK = threading.Lock()
 def numpy_model_for(model_path: str | Path = "") -> NumpySliceModel | None:
     """The numpy model mirroring the ``.pt`` at ``model_path`` (empty: the shipped one), once
     per process; None when there is no companion or it does not mirror that ``.pt``."""
-    path = Path(model_path) if str(model_path) else DEFAULT_MODEL
-    try:
-        st = path.stat()
-    except OSError:
-        raise ModelError(f"{path}: no such model file") from None
-    key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
+    path, key = model_file_key(model_path)
     with _CACHE_LOCK:
         if key not in _CACHE:
             npz = companion_path(path)

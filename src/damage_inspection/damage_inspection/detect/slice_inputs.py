@@ -46,6 +46,20 @@ class ModelError(ValueError):
     """A model file that is not a slice-LSTM of ours (or cannot be read)."""
 
 
+def model_file_key(model_path: str | Path = "") -> tuple[Path, tuple[str, int, int]]:
+    """The model file (empty: the shipped one) and the key its per-process caches hold it by
+    (resolved path, modification time, size: a file replaced in place is loaded again).
+
+    Raises ModelError when there is no such file.
+    """
+    path = Path(model_path) if str(model_path) else DEFAULT_MODEL
+    try:
+        st = path.stat()
+    except OSError:
+        raise ModelError(f"{path}: no such model file") from None
+    return path, (str(path.resolve()), st.st_mtime_ns, st.st_size)
+
+
 # -- features ------------------------------------------------------------------------------
 
 
