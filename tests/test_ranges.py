@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from damage_inspection.core import report
-from damage_inspection.detect.ranges import _rim_offset, extract_ranges
+from damage_inspection.detect.boundaries import rim_offset
+from damage_inspection.detect.ranges import extract_ranges
 from damage_inspection.detect.slicing import build_deviation_map
 from damage_inspection.detect.threshold_detector import threshold_detect
 from damage_inspection.geometry.frames import PartFrame
@@ -372,24 +373,24 @@ def test_rim_offset_of_model_profiles():
     # outside is on it).
     x_in = np.arange(20) + 0.5
     outside = np.concatenate([[2.0], level[1:]])
-    assert _rim_offset(outside, 2.0 * (x_in + 1.5), 8) == pytest.approx(1.5)
+    assert rim_offset(outside, 2.0 * (x_in + 1.5), 8) == pytest.approx(1.5)
     # ... but never more than max_out bins out (nothing measured just outside here).
     far = np.where(np.arange(8) >= 5, level, np.nan)
-    assert _rim_offset(far, 2.0 * (x_in + 6.0), 3) == pytest.approx(3.0)
+    assert rim_offset(far, 2.0 * (x_in + 6.0), 3) == pytest.approx(3.0)
     # A bin measured at the level just outside stops the line there (within 1 sigma).
-    assert _rim_offset(level, 2.0 * (x_in + 6.0), 8) == pytest.approx(0.5 + 1.5 / 2.0)
+    assert rim_offset(level, 2.0 * (x_in + 6.0), 8) == pytest.approx(0.5 + 1.5 / 2.0)
     # A step after two unresolved bins: a quarter of the way from the centre of the last bin
     # at the level (0.5) to the first deep one (3.5), 1.25 bins inside the face.
     step = np.full(20, 30.0)
     step[:3] = [0.1, np.nan, np.nan]
-    assert _rim_offset(level, step, 8) == pytest.approx(-1.25)
+    assert rim_offset(level, step, 8) == pytest.approx(-1.25)
     # A steep-walled rim (square root profile) is not extrapolated far past a bin measured at
     # the surrounding level just outside it.
     sqrt_rim = np.concatenate([[0.0], 10.0 * np.sqrt(x_in[:19])])
-    assert -1.0 < _rim_offset(level, sqrt_rim, 8) <= 0.5
+    assert -1.0 < rim_offset(level, sqrt_rim, 8) <= 0.5
     # No surroundings to compare with, or nothing above them: no move.
-    assert _rim_offset(np.full(8, np.nan), step, 8) == 0.0
-    assert _rim_offset(level, np.full(20, 0.5), 8) == 0.0
+    assert rim_offset(np.full(8, np.nan), step, 8) == 0.0
+    assert rim_offset(level, np.full(20, 0.5), 8) == 0.0
 
 
 def _sparse_map(n_rows=400, n_ang=360, sigma=2e-5, seed=0, crossings=()):
@@ -733,8 +734,8 @@ def test_noise_beside_a_deep_damage_does_not_stretch_its_range(seed, monkeypatch
     assert rng.angle_end == pytest.approx(116 * step, abs=1.01 * step)
     assert rng.z_end <= 244 * 5e-5
     # Joined regardless of depth, the pieces stretch the gouge's range over them.
-    import damage_inspection.detect.ranges as ranges_mod
+    import damage_inspection.detect.regions as regions_mod
 
-    monkeypatch.setattr(ranges_mod, "MERGE_DEPTH_RATIO", 0.0)
+    monkeypatch.setattr(regions_mod, "MERGE_DEPTH_RATIO", 0.0)
     (stretched,) = [r for r in extract_ranges(m, prob) if r.max_depth > 3e-4]
     assert stretched.angle_end >= 122 * step and stretched.z_end >= 248 * 5e-5

@@ -8,25 +8,12 @@ meets at least one damaged slice, grown by hysteresis to where its deviation lea
 are two ranges; damaged slices with no region under them still give a range (the classifier's z
 interval, the angles of the strongest deviation there) and a warning.
 
-Two steps make a region's extent the damage's extent:
-
-- **Fragments are joined.** A long scratch or gouge whose bins dip into the noise (a shallow
-  stretch, its walls occluded, a sparse scan between two laser lines) comes out as several
-  pieces of one sign along its line. Pieces less than :data:`MERGE_GAP` apart, or elongated
-  pieces aligned along one line less than :data:`LINE_GAP` apart, are one range when the
-  slices between them are damaged (:func:`_merge_fragments`, :func:`_join_lines`). On a
-  sparse scan the laser line that crossed a damage's tip leaves a piece too small to be a
-  region; within :data:`CHAIN_GAP` of one region, in damaged slices, it is part of that
-  region (:func:`_attach_fringe`).
-- **The z boundaries are refined** (:func:`_refine_z`). Hysteresis stops where the deviation
-  sinks under the grow level, short of the true rim by ``level / slope``: a sloped or shallow
-  rim loses bins there. The deviation profile across the boundary is extrapolated to where it
-  meets the surrounding surface's level, at most :data:`REFINE_MAX_BINS` beyond the region; a
-  step (the first measured bin inside is already deep) is put inside the unmeasured gap before
-  it rather than at the gap's outer end, since interpolated bins there only join the two
-  measured ends. Around the axis the region's faces stand: an angle bin (1 degree, 0.1-1 mm of
-  arc) is already coarse next to a rim, and extrapolating over such bins added more error than
-  it removed on the evaluation scans.
+Two steps make a region's extent the damage's extent: the pieces of one damage are joined
+into one region (:mod:`regions`: fragments along a scratch, aligned pieces along a line, a
+sparse scan's chains and fringes), and the z boundaries are refined to where the damage meets
+the surrounding surface (:mod:`boundaries`). Around the axis the region's faces stand: an angle
+bin (1 degree, 0.1-1 mm of arc) is already coarse next to a rim, and extrapolating over such
+bins added more error than it removed on the evaluation scans.
 
 Depths are those of the residual map (deviation minus its robust low-order background), which
 is the deviation from the nominal with what the nominal fit left behind (radius, axis, ovality
@@ -42,26 +29,29 @@ import math
 
 import numpy as np
 from scipy import ndimage
-from scipy.cluster.hierarchy import DisjointSet
 
 from damage_inspection.core import report
 from damage_inspection.core.metrics import angle_overlap
+from damage_inspection.detect.boundaries import refine_z, widen
+from damage_inspection.detect.regions import (
+    CHAIN_GAP,
+    EDGE_SLICES,
+    MERGE_GAP,
+    join_lines,
+    merge_fragments,
+    sign_regions,
+    split_by_sign,
+)
 from damage_inspection.detect.slicing import DeviationMap
 from damage_inspection.detect.threshold_detector import (
     MIN_CORE_BINS,
     MIN_TOLERANCE,
     auto_tolerance,
     grow_level,
-    hysteresis_regions,
     label_wrapped,
-    renumber_kept,
 )
 
 _TWO_PI = 2.0 * math.pi
-
-
-#: Damaged slices this close to a region's slices are its boundary, not a damage of their own.
-EDGE_SLICES = 3
 #: Least core level inside the damaged slices, metres (see ``extract_ranges``). 60 um before
 #: the passes were registered to the cylinder (``registration``); their offsets then made
 #: regions of 30-60 um on intact surface (a 30 um floor gave 50 false ranges on 120 scans, now
@@ -82,22 +72,6 @@ FALLBACK_SEED_CAP = 4.0
 #: least this many measured bins stand :data:`FALLBACK_SEED_SIGMA` out at the fallback's angle
 #: (one wild bin is an outlier as often as not).
 FALLBACK_MIN_BINS = 2
-#: Same-sign regions this close (metres on the surface) with damaged slices between them are
-#: one damage (see :func:`_merge_fragments`).
-MERGE_GAP = 1e-3
-#: ... when the shallower of the two is at least this fraction of the deeper one's depth: the
-#: noise beside a deep damage holds pieces of a few map sigmas that would otherwise stretch its
-#: range over them (a 0.6 mm gouge 22 degrees wider than it is on a foreign scan), while the
-#: pieces of one scratch whose depth varies along it stay one (at 0.25, the seed 0 suite's
-#: z boundary p95 went from 1.48 to 1.81 mm).
-MERGE_DEPTH_RATIO = 0.1
-#: Elongated same-sign pieces along one line at most this far apart (metres) with damaged
-#: slices between them are one scratch (see :func:`_join_lines`) ...
-LINE_GAP = 3e-3
-#: ... when the line between them is within this many degrees of both their axes ...
-LINE_ANGLE = 20.0
-#: ... and both are at least this elongated (ratio of principal standard deviations).
-LINE_ASPECT = 2.0
 #: Rows (metres along z) kept on either side of the damaged slices (see ``extract_ranges``):
 #: more than a join (LINE_GAP) and a refined boundary (OUTER_BINS) reach ...
 BAND_MARGIN = 5e-3
@@ -106,11 +80,6 @@ BAND_GUARD = 12
 #: A map is sampled sparsely where its measured bins lie more than this many bins apart (median,
 #: along z or around the axis): only there do small pieces form chains or a region's fringe.
 SPARSE_SPACING = 1.5
-#: A small piece joins a region beside it (:func:`_attach_fringe`) only when at most this share
-#: of the bins between them was measured: the gap is the sampling's, not intact surface.
-FRINGE_MEASURED_SHARE = 0.5
-#: Pieces of a sparse scan's damage this close (metres) form one chain (:func:`_add_chains`).
-CHAIN_GAP = 0.5e-3
 #: Largest radius (metres) of the window a wide region's depth is averaged over, and at most
 #: this fraction of the region's width (see :func:`_averaged_depth`) ...
 DEPTH_WINDOW = 0.5e-3
@@ -119,22 +88,6 @@ DEPTH_WINDOW_FRACTION = 0.25
 DEPTH_MIN_BINS = 3
 #: ... when the largest 3-bin mean is at most this many map sigmas deeper.
 DEPTH_NOISE_SIGMA = 4.0
-#: Bins beyond a region's face that a refined z boundary may move (see :func:`_rim_offset`).
-REFINE_MAX_BINS = 8
-#: Bins outside a face whose profile gives the level of the surrounding surface.
-OUTER_BINS = 8
-#: Most bins inside a face that the rim fit looks at (and at most half the region).
-INNER_MAX_BINS = 40
-#: The rim is the part of the profile below this fraction of its rise above the surroundings.
-RAMP_FRACTION = 0.5
-#: Profile values at least this many map sigmas above the surrounding level are on the rim.
-RAMP_MARGIN = 1.0
-#: How far (map sigmas) the fitted rim line may pass above a resolved bin outward of it.
-RIM_TOLERANCE = 1.0
-#: Bins at a region's tip (first rows) whose columns, widened by one, carry the edge profile.
-TIP_BINS = 3
-#: Where in an unresolved gap before a step its boundary is put, from the gap's outer end.
-STEP_FRACTION = 0.25
 #: Bins above that level a region needs before its width is judged (:func:`_one_bin_across`).
 NARROW_MIN_BINS = 3
 #: Depth (map sigmas) a region needs before its width is judged.
@@ -213,19 +166,19 @@ def extract_ranges(
         level everywhere. Ignored when ``tolerance`` is given.
     merge_gap : float
         Same-sign regions closer than this on the surface (metres, >= 0) whose gap lies in
-        damaged slices are one range (:func:`_merge_fragments`); elongated pieces along one
-        line are joined over up to :data:`LINE_GAP` (:func:`_join_lines`). 0: neither.
+        damaged slices are one range (:func:`merge_fragments`); elongated pieces along one
+        line are joined over up to :data:`LINE_GAP` (:func:`join_lines`). 0: neither.
     refine_boundaries : bool
         Move each region's z boundaries to where its rim profile meets the surrounding level
-        (:func:`_refine_z`); False: the region's bin faces.
+        (:func:`refine_z`); False: the region's bin faces.
     chain_gap : float
         On a sparse scan, pieces with too few measured core bins on their own that lie within
         this (metres, >= 0) of each other are one region when together they have enough
-        (:func:`_add_chains`); 0: off. Not used with ``damage_mask``, nor on a map whose
+        (:func:`add_chains`); 0: off. Not used with ``damage_mask``, nor on a map whose
         measured bins lie at most :data:`SPARSE_SPACING` bins apart.
     attach_fringe : bool
         Small pieces within ``chain_gap`` of one region, in damaged slices (a laser line's
-        crossing of a damage's tapering tip), join that region (:func:`_attach_fringe`);
+        crossing of a damage's tapering tip), join that region (:func:`attach_fringe`);
         False: they are dropped as its fringe.
     warnings : list of str or None
         Appended to with what could not be resolved (damaged slices with no region under them).
@@ -358,10 +311,10 @@ def _extract(dmap: DeviationMap, prob: np.ndarray, damaged: np.ndarray,
     if damage_mask is None:
         min_bins = MIN_CORE_BINS if min_area is None else max(1, math.ceil(
             min_area / dmap.bin_area - 1e-9))
-        labels, signs, pieces = _regions(residual, high, low, dmap, min_bins,
-                                         float(chain_gap), damaged if attach_fringe else None)
+        labels, signs, pieces = sign_regions(residual, high, low, dmap, min_bins,
+                                             float(chain_gap), damaged if attach_fringe else None)
     else:
-        labels, signs = _split_by_sign(np.asarray(damage_mask, bool), residual)
+        labels, signs = split_by_sign(np.asarray(damage_mask, bool), residual)
         pieces = labels
     for at_cut, rows in ((cut[0], slice(0, BAND_GUARD)), (cut[1], slice(-BAND_GUARD, None))):
         if at_cut and _crosses(residual[rows], _rows(high, rows), _rows(low, rows),
@@ -375,9 +328,9 @@ def _extract(dmap: DeviationMap, prob: np.ndarray, damaged: np.ndarray,
         hit[np.unique(hit_rows[hit_rows > 0])] = True
     hit[0] = False
     if merge_gap > 0 and np.count_nonzero(hit) > 1:
-        labels, hit = _merge_fragments(labels, signs, hit, damaged, dmap, float(merge_gap))
+        labels, hit = merge_fragments(labels, signs, hit, damaged, dmap, float(merge_gap))
     if merge_gap > 0 and np.count_nonzero(hit) > 1:
-        labels, hit = _join_lines(labels, signs, hit, damaged, dmap)
+        labels, hit = join_lines(labels, signs, hit, damaged, dmap)
     out: list[report.DamageRange] = []
     covered = np.zeros(dmap.n_slices, bool)
     peak = _peak_map(residual, dmap.observed)
@@ -394,7 +347,7 @@ def _extract(dmap: DeviationMap, prob: np.ndarray, damaged: np.ndarray,
         if across:
             narrow[id(rng)] = across
         if norm is not None:
-            _refine_z(rng, dmap, norm, labels, int(lab), box[0], int(signs[lab - 1]))
+            refine_z(rng, dmap, norm, labels, int(lab), box[0], int(signs[lab - 1]))
         covered[rng.slice_start:rng.slice_end + 1] = True
         out.append(rng)
     significant = FALLBACK_MIN_SIGMA * sigma
@@ -482,172 +435,6 @@ def _one_bin_across(residual: np.ndarray, labels: np.ndarray, lab: int,
     if float(np.median(per_col[per_col > 0])) <= 1.0:
         return "z"
     return ""
-
-
-def _near(mask: np.ndarray, gap: float, dmap: DeviationMap) -> np.ndarray:
-    """``mask`` grown by half of ``gap`` (metres on the surface) along z and along the arc,
-    wrapping in angle: two parts of it within ``gap`` of each other touch."""
-    n_ang = mask.shape[1]
-    half_r = max(1, math.ceil(0.5 * gap / dmap.slice_pitch))
-    half_c = min(max(1, math.ceil(0.5 * gap / (dmap.radius * dmap.angle_step))), n_ang // 2)
-    pad = np.concatenate([mask[:, n_ang - half_c:], mask, mask[:, :half_c]], axis=1)
-    return ndimage.maximum_filter(pad, size=(2 * half_r + 1, 2 * half_c + 1), mode="constant",
-                                  cval=False)[:, half_c:half_c + n_ang]
-
-
-def _regions(residual: np.ndarray, high: float | np.ndarray, low: float | np.ndarray,
-             dmap: DeviationMap, min_bins: int, chain_gap: float,
-             damaged: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Hysteresis regions with ``min_bins`` measured core bins, then the chains of smaller
-    pieces (:func:`_add_chains`; none when ``chain_gap`` is 0).
-
-    One hysteresis pass with a single core bin as the least: its pieces with ``min_bins``
-    measured core bins are exactly the regions of ``hysteresis_regions(..., min_bins)`` (the
-    least only filters whole pieces after growth and bridging), numbered the same way, and
-    the rest are what chains are made of. Returns ``(labels, signs, pieces)``, ``pieces``
-    the labels of every piece with a core bin.
-    """
-    pieces, piece_signs = hysteresis_regions(residual, high, low, 1, observed=dmap.observed)
-    n = piece_signs.size
-    with np.errstate(invalid="ignore"):
-        core = np.abs(residual) > high
-    core &= dmap.observed
-    n_core = np.bincount(pieces[core], minlength=n + 1)
-    keep = n_core >= max(1, min_bins)
-    keep[0] = False
-    labels = renumber_kept(pieces, keep)
-    signs = piece_signs[keep[1:]]
-    if chain_gap <= 0 or keep[1:].all():
-        return labels, signs, pieces
-    small = np.where(keep[pieces], 0, pieces)
-    return (*_add_chains(labels, signs, small, piece_signs, core, dmap, min_bins, chain_gap,
-                         damaged), pieces)
-
-
-def _add_chains(labels: np.ndarray, signs: np.ndarray, small: np.ndarray,
-                small_signs: np.ndarray, core: np.ndarray, dmap: DeviationMap, min_bins: int,
-                gap: float, damaged: np.ndarray | None = None
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """Add the regions of a sparse scan whose core bins lie apart: chains of small pieces.
-
-    On a sparse scan (laser lines further apart than the bins) a scratch is measured only
-    where a line crosses it: one or two measured core bins per crossing, the bins between
-    interpolated, and no piece reaches ``min_bins`` measured core bins on its own. The
-    pieces with fewer (``small``: labels, 0 elsewhere; ``small_signs`` by label; ``core``
-    the measured core bins) that lie within ``gap`` of each other and of no accepted region
-    of their sign form a chain; a chain with ``min_bins`` measured core bins in all is a
-    region (the evidence the hysteresis asks of one piece). Each new chain then takes in the
-    other small pieces within :data:`LINE_GAP` of it (a scratch's further crossings), unless
-    they are as near another new chain. Small pieces too few for a chain but within ``gap``
-    of one accepted region join it (:func:`_attach_fringe`, with ``damaged``: slice flags).
-
-    Returns ``labels`` with the chains added (ids after the existing ones) and their signs.
-    """
-    labels = labels.copy()
-    new_signs = [signs]
-    total = signs.size
-    for sign in (-1, 1):
-        ids = np.flatnonzero(small_signs == sign) + 1
-        if ids.size == 0:
-            continue
-        mine = np.isin(small, ids)
-        if not mine.any():
-            continue
-        accepted = np.isin(labels, np.flatnonzero(signs == sign) + 1)
-        groups, n = label_wrapped(_near(mine, gap, dmap))
-        chain = np.where(mine, groups, 0)
-        keep = np.bincount(chain[core & mine], minlength=n + 1) >= min_bins
-        keep[0] = False
-        keep[np.unique(groups[accepted])] = False  # beside an accepted region: its fringe
-        if damaged is not None and accepted.any():
-            labels = _attach_fringe(labels, chain, groups, ~keep, accepted, damaged, dmap, gap)
-        k = int(keep.sum())
-        if k == 0:
-            continue
-        chains = renumber_kept(chain, keep, total)
-        labels = np.where(chains > 0, chains, labels)
-        new_signs.append(np.full(k, sign, np.int8))
-        # Further crossings: free pieces within LINE_GAP of exactly one new chain join it.
-        free = mine & (chains == 0) & (labels == 0)  # not given to an accepted region
-        if free.any():
-            reach, m = label_wrapped(_near((chains > 0) | free, LINE_GAP, dmap))
-            owner = np.zeros(m + 1, np.int32)
-            owners = np.zeros(m + 1, np.int64)
-            for lab in range(total + 1, total + k + 1):
-                at = np.unique(reach[labels == lab])
-                owner[at] = lab
-                owners[at] += 1
-            owner[owners != 1] = 0
-            owner[0] = 0
-            join = free & (owner[reach] > 0)
-            labels = np.where(join, owner[reach], labels).astype(np.int32)
-        total += k
-    return labels, np.concatenate(new_signs)
-
-
-def _attach_fringe(labels: np.ndarray, chain: np.ndarray, groups: np.ndarray,
-                   dropped: np.ndarray, accepted: np.ndarray, damaged: np.ndarray,
-                   dmap: DeviationMap, gap: float) -> np.ndarray:
-    """Give the small pieces within ``gap`` of one accepted region to that region.
-
-    ``chain`` labels the small pieces of one sign by their group (``groups``: the pieces
-    grown by half of ``gap``, :func:`_near`); ``accepted`` marks the bins of the accepted
-    regions of that sign. A group within ``gap`` of exactly one accepted region, in at least
-    one damaged slice (``damaged``, by row), becomes part of it: on a sparse scan the laser
-    line that crossed a damage's tapering tip measured a core bin or two there, apart from
-    the region by the unmeasured rows before the next line, and the damage reaches that line.
-    Groups that form chains of their own (not ``dropped``, by group id) are left to
-    :func:`_add_chains`. A group is given only across bins that were not measured (at most
-    :data:`FRINGE_MEASURED_SHARE` of the bins between it and the region): on a dense scan the
-    measured surface between says the damage stops short of it. Returns the relabelled
-    ``labels``.
-    """
-    observed = dmap.observed
-    half_r = max(1, math.ceil(0.5 * gap / dmap.slice_pitch))
-    # Only the rows within half a gap of the accepted regions can hold a group that reaches them.
-    rows = np.flatnonzero(accepted.any(axis=1))
-    r0, r1 = max(0, int(rows[0]) - half_r), min(len(labels), int(rows[-1]) + 1 + half_r)
-    cand = np.unique(groups[r0:r1][_near(accepted[r0:r1], gap, dmap)])
-    cand = cand[(cand > 0) & dropped[cand]]
-    if cand.size == 0:
-        return labels
-    boxes = ndimage.find_objects(chain)
-    out = labels.copy()
-    for g in cand.tolist():
-        box = boxes[g - 1]
-        # The group reaches half a gap beyond its pieces, the owner's bins another half.
-        lo, hi = max(0, box[0].start - 2 * half_r), min(len(labels), box[0].stop + 2 * half_r)
-        piece = chain[lo:hi] == g
-        if not damaged[lo:hi][piece.any(axis=1)].any():
-            continue
-        owners = np.unique(labels[lo:hi][_near(groups[lo:hi] == g, gap, dmap)
-                                          & accepted[lo:hi]])
-        if owners.size != 1:
-            continue
-        # Only across unmeasured bins: where the bins between the piece and the region were
-        # measured, the surface there showed no damage, and the piece is noise beside it.
-        owner = labels[lo:hi] == owners[0]
-        bridge = _near(piece, gap, dmap) & _near(owner, gap, dmap) & ~piece & ~owner
-        if np.count_nonzero(bridge & observed[lo:hi]) > FRINGE_MEASURED_SHARE * max(
-                1, np.count_nonzero(bridge)):
-            continue
-        out[lo:hi][piece] = owners[0]
-    return out
-
-
-def _split_by_sign(mask: np.ndarray, residual: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Label a given damage mask into dent (r < 0) and bump (r > 0) regions."""
-    labels = np.zeros(mask.shape, np.int32)
-    signs = []
-    total = 0
-    with np.errstate(invalid="ignore"):
-        for sign in (-1, 1):
-            lab, n = label_wrapped(mask & (sign * residual > 0))
-            if n:
-                labels = np.where(lab > 0, lab + total, labels)
-                signs.append(np.full(n, sign, np.int8))
-                total += n
-    return labels, (np.concatenate(signs) if signs else np.zeros(0, np.int8))
 
 
 def _peak_map(residual: np.ndarray, observed: np.ndarray) -> np.ndarray:
@@ -836,7 +623,7 @@ def _fallback_seed(dmap: DeviationMap, block: np.ndarray, a: int, b: int
             # Only columns holding a deviation a fallback range may be reported for (else an
             # arm's offset summed over the rows could outweigh the one deep bin of a pit).
             tall = (np.where(finite, sign * block, 0.0) >= FALLBACK_MIN_SIGMA * sigma).any(axis=0)
-            gain = np.where(_widen(tall), gain, 0.0)
+            gain = np.where(widen(tall), gain, 0.0)
             c = int(np.argmax(gain))
             if gain[c] > best:
                 best, pick = float(gain[c]), (sign, c)
@@ -844,315 +631,9 @@ def _fallback_seed(dmap: DeviationMap, block: np.ndarray, a: int, b: int
             sign, c = pick
             cols = np.zeros(block.shape[1], bool)
             cols[c] = True
-            cols = _widen(cols)
+            cols = widen(cols)
             cand = np.where(finite & cols[None, :], sign * block, -np.inf)
             i, j = np.unravel_index(int(np.argmax(cand)), cand.shape)
             support = int(np.count_nonzero(sign * norm[:, cols] > FALLBACK_SEED_SIGMA))
     return int(i), int(j), -1 if block[i, j] < 0 else 1, support
-
-
-def _merge_fragments(labels: np.ndarray, signs: np.ndarray, hit: np.ndarray, damaged: np.ndarray,
-                     dmap: DeviationMap, gap: float) -> tuple[np.ndarray, np.ndarray]:
-    """Join the reported same-sign regions that are pieces of one damage.
-
-    Two regions are joined when they come within ``gap`` metres of each other on the surface
-    (along z and along the arc, each), the slices between them, if any, are damaged (at most
-    :data:`EDGE_SLICES` are not): the classifier saw one damage running through the gap, and
-    the shallower is at least :data:`MERGE_DEPTH_RATIO` of the deeper one's depth.
-    This is what a scratch or gouge needs when stretches of it sink into the noise, its walls
-    are occluded or a sparse scan leaves interpolated bins between its pieces; two damages of
-    one sign with intact surface between them stay apart unless they are within ``gap``.
-
-    Returns the relabelled ``labels`` (a joined region takes the id of its deepest piece) and
-    the updated ``hit`` flags.
-    """
-    residual = dmap.residual
-    half_r = max(1, math.ceil(0.5 * gap / dmap.slice_pitch))
-    half_c = max(1, math.ceil(0.5 * gap / (dmap.radius * dmap.angle_step)))
-    labels = labels.copy()
-    hit = hit.copy()
-    n_ang = labels.shape[1]
-    half_c = min(half_c, n_ang // 2)
-    for sign in (-1, 1):
-        ids = np.flatnonzero(hit[1:] & (signs == sign)) + 1
-        if ids.size < 2:
-            continue
-        mine = np.isin(labels, ids)
-        # Each piece grown by half the gap: pieces within the gap touch (wrapping in angle).
-        pad = np.concatenate([mine[:, n_ang - half_c:], mine, mine[:, :half_c]], axis=1)
-        near = ndimage.maximum_filter(pad, size=(2 * half_r + 1, 2 * half_c + 1),
-                                      mode="constant", cval=False)[:, half_c:half_c + n_ang]
-        groups, n = label_wrapped(near)
-        depth = _piece_depths(residual, labels, ids, sign)
-        for k in range(1, n + 1):
-            members = np.unique(labels[(groups == k) & mine])
-            if members.size < 2:
-                continue
-            spans = sorted((int(rows[0]), int(rows[-1]), int(m)) for m in members
-                           for rows in [np.flatnonzero((labels == m).any(axis=1))])
-            # Deepest first: each piece joins the deepest piece within the gap that it is
-            # alike with (in depth, and with damaged slices between), or starts one of its own.
-            rows = np.flatnonzero((groups == k).any(axis=1))
-            band = slice(int(rows[0]), int(rows[-1]) + 1)
-            order = sorted(spans, key=lambda s: -depth[s[2]])
-            roots: list[list] = []  # [root id, first row, last row, depth, bins within gap]
-            for first, last, m in order:
-                own = labels[band] == m
-                for root in roots:
-                    lo, hi = sorted(((root[1], root[2]), (first, last)))
-                    if (depth[m] >= MERGE_DEPTH_RATIO * root[3] and (root[4] & own).any()
-                            and np.count_nonzero(~damaged[lo[1] + 1:hi[0]]) <= EDGE_SLICES):
-                        labels[band][own] = root[0]
-                        hit[m] = False
-                        root[1], root[2] = min(root[1], first), max(root[2], last)
-                        root[4] |= _near(own, 2.0 * gap, dmap)  # the union's reach
-                        break
-                else:
-                    roots.append([m, first, last, depth[m], _near(own, 2.0 * gap, dmap)])
-    return labels, hit
-
-
-def _piece_depths(residual: np.ndarray, labels: np.ndarray, ids: np.ndarray, sign: int
-                  ) -> dict[int, float]:
-    """Deepest residual (metres, along ``sign``) of each labelled piece in ``ids``."""
-    depths = ndimage.maximum(np.where(np.isfinite(residual), sign * residual, 0.0), labels, ids)
-    return dict(zip(ids.tolist(), np.atleast_1d(depths).tolist(), strict=True))
-
-
-def _piece_axes(labels: np.ndarray, ids: np.ndarray, dmap: DeviationMap
-                ) -> dict[int, tuple[np.ndarray, np.ndarray, float, float, int, int]]:
-    """Shape of each piece on the unrolled surface (metres: z, arc).
-
-    Returns ``{id: (centre, unit principal axis, half-length along it, aspect, first row,
-    last row)}``; the aspect is the ratio of the principal standard deviations.
-    """
-    arc = dmap.radius * dmap.angle_step
-    n_ang = labels.shape[1]
-    out = {}
-    boxes = ndimage.find_objects(labels)
-    for m in ids:
-        box = boxes[m - 1] if m - 1 < len(boxes) else None
-        if box is None:
-            continue
-        r, c = np.nonzero(labels[box[0]] == m)
-        if r.size < 2:
-            continue
-        r = r + box[0].start
-        # Columns unwrapped about the piece's circular mean: a piece over angle 0 stays whole.
-        theta = c * (_TWO_PI / n_ang)
-        mid = math.atan2(float(np.sin(theta).mean()), float(np.cos(theta).mean())) % _TWO_PI
-        mid_c = mid / (_TWO_PI / n_ang)
-        cu = mid_c + (c - mid_c + 0.5 * n_ang) % n_ang - 0.5 * n_ang
-        pts = np.stack([(r + 0.5) * dmap.slice_pitch, (cu + 0.5) * arc], axis=1)
-        centre = pts.mean(axis=0)
-        var, vec = np.linalg.eigh(np.cov((pts - centre).T))
-        axis = vec[:, 1]
-        along = (pts - centre) @ axis
-        aspect = math.sqrt(max(float(var[1]), 0.0) / max(float(var[0]), 1e-24))
-        out[int(m)] = (centre, axis, 0.5 * float(along.max() - along.min()), aspect,
-                       int(r.min()), int(r.max()))
-    return out
-
-
-def _join_lines(labels: np.ndarray, signs: np.ndarray, hit: np.ndarray, damaged: np.ndarray,
-                dmap: DeviationMap) -> tuple[np.ndarray, np.ndarray]:
-    """Join elongated same-sign pieces that lie along one line: the pieces of one scratch.
-
-    Two pieces join when both are elongated (principal aspect >= :data:`LINE_ASPECT`), the
-    line between their centres runs within :data:`LINE_ANGLE` degrees of both their axes, the
-    gap between their ends along it is at most :data:`LINE_GAP`, the slices between them
-    are damaged (at most :data:`EDGE_SLICES` are not) and their depths are alike (as in
-    :func:`_merge_fragments`). A scratch crossing a sparse scan, or
-    sinking into the noise over a stretch, leaves such pieces further apart than
-    :data:`MERGE_GAP`; two separate damages are rarely both elongated and aligned with each
-    other. Returns the relabelled ``labels`` and updated ``hit``.
-    """
-    residual = dmap.residual
-    labels = labels.copy()
-    hit = hit.copy()
-    circ = dmap.radius * _TWO_PI
-    cos_max = math.cos(math.radians(LINE_ANGLE))
-    for sign in (-1, 1):
-        ids = np.flatnonzero(hit[1:] & (signs == sign)) + 1
-        if ids.size < 2:
-            continue
-        geo = _piece_axes(labels, ids, dmap)
-        keys = sorted((k for k in geo if geo[k][3] >= LINE_ASPECT), key=lambda k: geo[k][4])
-        depth = _piece_depths(residual, labels, ids, sign)
-        pieces = DisjointSet(keys)
-        for i, a in enumerate(keys):
-            ca, xa, la, _, a0, a1 = geo[a]
-            for b in keys[i + 1:]:
-                if min(depth[a], depth[b]) < MERGE_DEPTH_RATIO * max(depth[a], depth[b]):
-                    continue
-                cb, xb, lb, _, b0, b1 = geo[b]
-                d = cb - ca
-                d[1] = (d[1] + 0.5 * circ) % circ - 0.5 * circ
-                dist = float(np.hypot(d[0], d[1]))
-                if dist <= 0.0 or dist - la - lb > LINE_GAP:
-                    continue
-                if abs(d @ xa) < cos_max * dist or abs(d @ xb) < cos_max * dist:
-                    continue
-                (_, end), (start, _) = sorted(((a0, a1), (b0, b1)))
-                if np.count_nonzero(~damaged[end + 1:start]) > EDGE_SLICES:
-                    continue
-                pieces.merge(a, b)
-        for k in keys:
-            top = pieces[k]
-            if top != k:
-                labels[labels == k] = top
-                hit[k] = False
-    return labels, hit
-
-
-def _refine_z(rng: report.DamageRange, dmap: DeviationMap, norm: np.ndarray,
-              labels: np.ndarray, lab: int, rows: slice, sign: int) -> None:
-    """Move ``rng``'s z boundaries to where the region's rim meets the surrounding level.
-
-    ``norm`` is the residual in map sigmas. Each end is refined on its own profile
-    (:func:`_edge_profile`, :func:`_rim_offset`); ``slice_start``/``slice_end`` follow.
-    """
-    r0, r1 = rows.start, rows.stop - 1
-    n = dmap.n_slices
-    lo = max(0, r0 - OUTER_BINS)
-    hi = min(n, r1 + 1 + OUTER_BINS)
-    window = labels[lo:hi]
-    with np.errstate(invalid="ignore"):
-        # Other regions' bins are not this damage's surroundings.
-        v = np.where((window == 0) | (window == lab), sign * norm[lo:hi], np.nan)
-    mine = window == lab
-    obs = dmap.observed[lo:hi]
-    start = _edge_offset(v, obs, mine, r0 - lo, r1 - lo)
-    end = _edge_offset(v[::-1], obs[::-1], mine[::-1], hi - 1 - r1, hi - 1 - r0)
-    pitch = dmap.slice_pitch
-    z_lo, z_hi = float(dmap.z_edges[0]), float(dmap.z_edges[-1])
-    z_start = max(z_lo, float(dmap.z_edges[r0]) - start * pitch)
-    z_end = min(z_hi, float(dmap.z_edges[r1 + 1]) + end * pitch)
-    if not z_start < z_end:
-        return
-    rng.z_start, rng.z_end = z_start, z_end
-    # The slices the interval overlaps (a boundary on a slice face does not reach past it).
-    rng.slice_start = int(np.clip(math.floor((z_start - z_lo) / pitch + 1e-9), 0, n - 1))
-    rng.slice_end = int(np.clip(math.ceil((z_end - z_lo) / pitch - 1e-9) - 1,
-                                rng.slice_start, n - 1))
-
-
-def _edge_offset(v: np.ndarray, obs: np.ndarray, mine: np.ndarray, first: int, last: int
-                 ) -> float:
-    """Bins outward of the face before row ``first`` (region in rows ``first..last``) at which
-    the region's rim meets the surrounding level; see :func:`_rim_offset`.
-
-    The profile runs over the columns where the region reaches furthest in z (its first
-    :data:`TIP_BINS` rows, then as far in as the rim goes, widened by a column): beyond the
-    boundary that is where the damage ends last, and other columns would only add noise.
-    """
-    n_in = max(1, min(INNER_MAX_BINS, (last - first + 2) // 2))
-    tip = mine[first:first + TIP_BINS].any(axis=0)
-    cols = _widen(tip)
-    inner = slice(first, first + n_in)
-    e_in = _edge_profile(v[inner], obs[inner], cols)
-    fin = np.isfinite(e_in)
-    if fin.any():
-        # The columns of the rim as far in as the fit reaches, not only of the tip rows.
-        deep = np.flatnonzero(fin & (e_in >= RAMP_FRACTION * np.nanmax(e_in)))
-        k_rim = int(deep[0]) if deep.size else 0
-        cols = _widen(mine[first:first + max(k_rim + 1, TIP_BINS)].any(axis=0))
-        e_in = _edge_profile(v[inner], obs[inner], cols)
-    lo = max(0, first - OUTER_BINS)
-    e_out = _edge_profile(v[lo:first], obs[lo:first], cols)[::-1]
-    return _rim_offset(e_out, e_in, REFINE_MAX_BINS)
-
-
-def _widen(cols: np.ndarray) -> np.ndarray:
-    """Columns and their neighbours (wrapping through angle 0)."""
-    return cols | np.roll(cols, 1) | np.roll(cols, -1)
-
-
-def _edge_profile(v: np.ndarray, obs: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """Per row, the largest measured value of ``v`` over ``cols``; NaN where not resolved.
-
-    A row is resolved when its largest finite value over ``cols`` (interpolated bins
-    included) is a measured bin or lies next to one in the same row. An interpolated bin
-    only joins measured bins along z; where the deepest bin of a row is such a bin with no
-    measurement beside it, the row's measured bins say nothing about the damage there (they
-    may lie beside a narrow tip), and the row is left out. Beside a measured bin the surface
-    is smooth on the scale of a bin, and the measurement overrules the interpolation.
-    """
-    if not cols.any():
-        return np.full(len(v), np.nan)
-    vv = v[:, cols]
-    fin = np.isfinite(vv)
-    near = obs.copy()
-    near[:, 1:] |= obs[:, :-1]
-    near[:, :-1] |= obs[:, 1:]
-    near[:, 0] |= obs[:, -1]
-    near[:, -1] |= obs[:, 0]
-    measured = np.where(fin & obs[:, cols], vv, -np.inf).max(axis=1)
-    k = np.argmax(np.where(fin, vv, -np.inf), axis=1)
-    rows = np.arange(len(v))
-    resolved = fin[rows, k] & near[:, cols][rows, k] & np.isfinite(measured)
-    return np.where(resolved, measured, np.nan)
-
-
-def _rim_offset(e_out: np.ndarray, e_in: np.ndarray, max_out: float) -> float:
-    """Where a rim meets the surrounding level, in bins outward of the region's face.
-
-    Parameters
-    ----------
-    e_out : (k,) float
-        Edge profile (map sigmas, NaN unresolved) of the bins outside the face, nearest first:
-        bin ``j`` is centred at ``-(j + 0.5)``.
-    e_in : (m,) float
-        Of the bins inside, from the face inward: bin ``j`` centred at ``j + 0.5``.
-    max_out : float
-        Farthest the boundary may move outward, bins.
-
-    The surrounding level is the median of ``e_out`` (a maximum over several columns of noise
-    sits above zero, and a registration offset may shift it). The rim is the part of
-    ``e_in`` below :data:`RAMP_FRACTION` of its peak and at least :data:`RAMP_MARGIN` above
-    that level; a straight line fitted to it is followed outward to the level (a cap's
-    profile is close to linear near its rim), but not beyond the first rim bin inward, nor
-    more than ``max_out`` bins out, nor where it would pass more than :data:`RIM_TOLERANCE`
-    above the nearest resolved bin outward of the rim. With fewer than two rim bins the edge
-    is a step: the boundary lies in the gap between the last resolved bin before it and the
-    first deep one, and is put :data:`STEP_FRACTION` of the way in from the outer end. Nothing
-    was measured in the gap: a sloped rim hidden there ends near its outer end (the map's
-    interpolation across it is then right), a true step lies anywhere in it; a quarter of the
-    way did better on the evaluation scans than either end or the middle. The gap may lie
-    inside the region when its edge bins are interpolated. Returns 0 when the profile cannot
-    say (fewer than two resolved bins outside, nothing above the level).
-    """
-    fin_out = np.isfinite(e_out)
-    fin_in = np.isfinite(e_in)
-    if np.count_nonzero(fin_out) < 2 or not fin_in.any():
-        return 0.0
-    level = float(np.median(e_out[fin_out]))
-    peak = float(np.nanmax(e_in))
-    if peak <= level + RAMP_MARGIN:
-        return 0.0  # nothing inside stands above the surroundings
-    k_deep = int(np.flatnonzero(fin_in & (e_in - level >= RAMP_FRACTION * (peak - level)))[0])
-    x = np.arange(k_deep + 1) + 0.5
-    e = e_in[:k_deep + 1]
-    rim = np.isfinite(e) & (e >= level + RAMP_MARGIN)
-    k_rim = int(np.flatnonzero(rim)[0]) if rim.any() else k_deep
-    # The nearest resolved bin outward of the rim: the surface there is at its level.
-    before = np.flatnonzero(np.isfinite(e[:k_rim]))
-    if before.size:
-        x_lo, e_lo = before[-1] + 0.5, float(e[before[-1]])
-    else:
-        j = int(np.flatnonzero(fin_out)[0])
-        x_lo, e_lo = -(j + 0.5), float(e_out[j])
-    if np.count_nonzero(rim) < 2:
-        return float(min(-(x_lo + STEP_FRACTION * (x[k_deep] - x_lo)), max_out))
-    x, e = x[rim], e[rim]
-    xm, em = float(x.mean()), float(e.mean())
-    slope = float(((x - xm) * (e - em)).sum() / ((x - xm) ** 2).sum())
-    if slope <= 0.0:
-        return 0.0
-    # The line may not run more than RIM_TOLERANCE above the resolved bin outward of the rim:
-    # a rim steeper at its foot than further in (a steep-walled dent) is not extrapolated
-    # past surface measured at its level.
-    x0 = max(xm - (em - level) / slope, x_lo - (e_lo - level + RIM_TOLERANCE) / slope)
-    x0 = min(max(x0, -max_out), float(x[0]))
-    return float(-x0)
 
