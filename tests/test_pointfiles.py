@@ -8,13 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from damage_inspection.io import pointfiles as pf
+from damage_inspection.io.formats import text as text_format
+from damage_inspection.io.formats.pcd import lzf_decompress
 from damage_inspection.io.pointfiles import (
     RETURN_WINDOW,
     PointFileError,
     cut_into_lines,
     group_into_lines,
-    lzf_decompress,
     read_point_file,
     write_point_file,
 )
@@ -52,7 +52,8 @@ FORMATS = [
 @pytest.fixture(params=["loadtxt", "pandas"])
 def text_parser(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
     """Run a test with text parsed by numpy's loadtxt (small text) and by pandas (big text)."""
-    monkeypatch.setattr(pf, "FAST_TEXT_MIN_BYTES", 0 if request.param == "pandas" else 1 << 62)
+    monkeypatch.setattr(text_format, "FAST_TEXT_MIN_BYTES",
+                        0 if request.param == "pandas" else 1 << 62)
     return request.param
 
 
@@ -136,7 +137,7 @@ def test_text_block_boundaries_do_not_change_result(
     lines.insert(200, "1.2.3 4 5")  # numeric characters, not a number: slow fallback
     path = tmp_path / "b.xyz"
     path.write_text("\n".join(lines))
-    monkeypatch.setattr(pf, "_TEXT_BLOCK_BYTES", block)
+    monkeypatch.setattr(text_format, "TEXT_BLOCK_BYTES", block)
     data = read_point_file(path, units="m")
     np.testing.assert_allclose(data.points, pts, atol=1e-12)
     assert data.skipped_lines == 3

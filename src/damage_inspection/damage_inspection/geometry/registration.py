@@ -65,7 +65,7 @@ SEQUENCE_MIN_LINE_LENGTH = 10e-3
 LINE_SAMPLE = 20_000
 SEQUENCE_MAX_PASSES = 16
 #: A laser line starts where the step between consecutive points is this many times their
-#: median step (the jump back across the arc; ``pointfiles.group_into_lines`` uses the same).
+#: median step (the jump back across the arc; ``line_cuts.group_into_lines`` uses the same).
 LINE_JUMP = 8.0
 #: Surface points either side of a pass's end that :func:`settle_pass_ends` may move it by,
 #: and the least gain (metres of capped residual per point moved) that moves it.

@@ -343,7 +343,7 @@ def convert_point_file(
     """Turn a point file into a replayable scan bag (no ground truth).
 
     The points are read (:func:`pointfiles.read_point_file`, ``units`` the file's unit), cut
-    into plausible laser lines (:func:`pointfiles.group_into_lines`) and written as a scan:
+    into plausible laser lines (:func:`line_cuts.group_into_lines`) and written as a scan:
     STARTED, one PointCloud2 per line at 100 lines/s, COMPLETED. Scalar per-point fields of PCD
     and PLY files (intensity...) travel after x y z.
 
