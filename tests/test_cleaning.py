@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from damage_inspection.clean.cleaning import REASONS, CleanParams, clean_scan
-from damage_inspection.clean.lines import LineCleanStats, clean_line, clean_line_mask
+from damage_inspection.clean.lines import LineCleanStats, LineOptions, clean_line, clean_line_mask
 from damage_inspection.clean.outliers import decimate, remove_duplicates, remove_outliers
 from damage_inspection.clean.table import find_table_plane, table_mask
 from damage_inspection.geometry.fitting import fit_cylinder
@@ -158,11 +158,11 @@ def test_clean_line_bad_arguments():
     with pytest.raises(ValueError, match="points"):
         clean_line(np.zeros((5, 2)))
     with pytest.raises(ValueError, match="spike_window"):
-        clean_line(np.zeros((5, 3)), spike_window=4)
+        clean_line(np.zeros((5, 3)), LineOptions(spike_window=4))
     with pytest.raises(ValueError, match="min_fragment"):
-        clean_line(np.zeros((5, 3)), min_fragment=0)
+        clean_line(np.zeros((5, 3)), LineOptions(min_fragment=0))
     with pytest.raises(ValueError, match="spike_sigma"):
-        clean_line(np.zeros((5, 3)), spike_sigma=0.0)
+        clean_line(np.zeros((5, 3)), LineOptions(spike_sigma=0.0))
 
 
 def scanner_line(seed: int, spacing: float = 0.18e-3, noise: float = 14e-6,

@@ -10,6 +10,7 @@ import pytest
 from damage_inspection.clean.lines import (
     LineBatchStats,
     LineCleanStats,
+    LineOptions,
     clean_line_mask,
     clean_lines,
 )
@@ -69,8 +70,9 @@ def scan_lines() -> list[np.ndarray]:
     return lines
 
 
-def _per_line(lines: list[np.ndarray], **options) -> tuple[np.ndarray, list[LineCleanStats]]:
-    masks, stats = zip(*(clean_line_mask(line, **options) for line in lines), strict=True)
+def _per_line(lines: list[np.ndarray], options: LineOptions | None = None
+              ) -> tuple[np.ndarray, list[LineCleanStats]]:
+    masks, stats = zip(*(clean_line_mask(line, options) for line in lines), strict=True)
     return np.concatenate(masks), list(stats)
 
 
@@ -100,11 +102,11 @@ def test_clean_lines_matches_clean_line_mask(scan_lines, batch_points) -> None:
 
 def test_clean_lines_matches_float32_lines_and_other_options(scan_lines) -> None:
     lines = [line.astype(np.float32) for line in scan_lines[:120]]
-    options = dict(spike_window=7, spike_sigma=5.0, gap_factor=4.0, min_fragment=8,
-                   ghost_spacing=2.5)
-    keep_ref, stats_ref = _per_line(lines, **options)
+    options = LineOptions(spike_window=7, spike_sigma=5.0, gap_factor=4.0, min_fragment=8,
+                          ghost_spacing=2.5)
+    keep_ref, stats_ref = _per_line(lines, options)
     keep, stats = clean_lines(np.concatenate(lines),
-                              np.cumsum([0] + [len(line) for line in lines[:-1]]), **options)
+                              np.cumsum([0] + [len(line) for line in lines[:-1]]), options)
     np.testing.assert_array_equal(keep, keep_ref)
     _assert_same(stats, stats_ref)
 
@@ -132,7 +134,7 @@ def test_clean_lines_edge_cases() -> None:
     with pytest.raises(ValueError, match="line_starts"):
         clean_lines(np.zeros((5, 3)), [])
     with pytest.raises(ValueError, match="spike_window"):
-        clean_lines(np.zeros((5, 3)), [0], spike_window=4)
+        clean_lines(np.zeros((5, 3)), [0], LineOptions(spike_window=4))
     with pytest.raises(ValueError, match="batch_points"):
         clean_lines(np.zeros((5, 3)), [0], batch_points=0)
 

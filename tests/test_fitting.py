@@ -10,6 +10,7 @@ import pytest
 from damage_inspection.core.report import PartEstimate
 from damage_inspection.geometry.fitting import (
     CylinderFit,
+    CylinderSearch,
     FailedFit,
     estimate_cylinder,
     finish_cylinder,
@@ -232,15 +233,15 @@ def test_bad_arguments():
     with pytest.raises(ValueError, match="points"):
         fit_cylinder(pts[:, :2])
     with pytest.raises(ValueError, match="threshold"):
-        fit_cylinder(pts, threshold=-1.0)
+        fit_cylinder(pts, search=CylinderSearch(threshold=-1.0))
     with pytest.raises(ValueError, match="min_inlier_fraction"):
         fit_cylinder(pts, min_inlier_fraction=0.0)
     with pytest.raises(ValueError, match="min_arc"):
         fit_cylinder(pts, min_arc=7.0)
     with pytest.raises(ValueError, match="hypotheses"):
-        fit_cylinder(pts, hypotheses=0)
+        fit_cylinder(pts, search=CylinderSearch(hypotheses=0))
     with pytest.raises(ValueError, match="max_radius"):
-        fit_cylinder(pts, max_radius=0.0)
+        fit_cylinder(pts, search=CylinderSearch(max_radius=0.0))
 
 
 def make_short_wide(

@@ -9,6 +9,7 @@ numpy's per-call cost per line. Metres.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, fields
@@ -327,29 +328,48 @@ class LineCleanStats:
                 "ghost": self.ghosts}
 
 
-def _check_line_options(spike_sigma: float, spike_spacing: float, spike_window: int,
-                        gap_factor: float, min_fragment: int, ghost_spacing: float) -> None:
-    """Raise ValueError naming the first per-line cleaning option out of its range."""
-    check_positive("spike_sigma", spike_sigma)
-    check_positive("spike_spacing", spike_spacing)
-    check_positive("gap_factor", gap_factor)
-    check_positive("ghost_spacing", ghost_spacing)
-    if not (isinstance(spike_window, (int, np.integer)) and spike_window >= 3
-            and spike_window % 2 == 1):
-        raise ValueError(f"spike_window must be an odd integer >= 3, got {spike_window}")
-    if not (isinstance(min_fragment, (int, np.integer)) and min_fragment >= 1):
-        raise ValueError(f"min_fragment must be an integer >= 1, got {min_fragment}")
+@dataclass(frozen=True)
+class LineOptions:
+    """Settings of per-line cleaning (:func:`clean_line`, :func:`clean_lines`).
+
+    Attributes
+    ----------
+    spike_sigma, spike_spacing : float > 0
+        A spike stands farther than ``max(spike_sigma * noise, spike_spacing * spacing)`` from
+        the running median across the line; a ghost's cliff is a step beyond
+        ``max(spike_sigma * noise, ghost_spacing * spacing)``.
+    spike_window : odd int >= 3
+        Points of the running median; up to ``spike_window // 2`` consecutive spikes are found.
+    gap_factor : float > 0
+        A gap is a step longer than this many local median spacings.
+    min_fragment : int >= 1
+        Runs of fewer points between gaps are fragments.
+    ghost_spacing : float > 0
+        See ``spike_sigma``.
+    """
+
+    spike_sigma: float = 6.0
+    spike_spacing: float = 3.0
+    spike_window: int = 5
+    gap_factor: float = 5.0
+    min_fragment: int = 5
+    ghost_spacing: float = 2.0
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first option out of its range."""
+        check_positive("spike_sigma", self.spike_sigma)
+        check_positive("spike_spacing", self.spike_spacing)
+        check_positive("gap_factor", self.gap_factor)
+        check_positive("ghost_spacing", self.ghost_spacing)
+        w, f = self.spike_window, self.min_fragment
+        if not (isinstance(w, (int, np.integer)) and w >= 3 and w % 2 == 1):
+            raise ValueError(f"spike_window must be an odd integer >= 3, got {w}")
+        if not (isinstance(f, (int, np.integer)) and f >= 1):
+            raise ValueError(f"min_fragment must be an integer >= 1, got {f}")
 
 
 def clean_line_mask(
-    points: np.ndarray,
-    *,
-    spike_sigma: float = 6.0,
-    spike_spacing: float = 3.0,
-    spike_window: int = 5,
-    gap_factor: float = 5.0,
-    min_fragment: int = 5,
-    ghost_spacing: float = 2.0,
+    points: np.ndarray, options: LineOptions | None = None
 ) -> tuple[np.ndarray, LineCleanStats]:
     """Which points of one ordered laser line to keep; see :func:`clean_line`.
 
@@ -359,8 +379,11 @@ def clean_line_mask(
     stats : LineCleanStats
     """
     pts = as_points(points)
-    _check_line_options(spike_sigma, spike_spacing, spike_window, gap_factor, min_fragment,
-                        ghost_spacing)
+    options = options or LineOptions()
+    options.validate()
+    spike_sigma, spike_spacing = options.spike_sigma, options.spike_spacing
+    spike_window, gap_factor = options.spike_window, options.gap_factor
+    min_fragment, ghost_spacing = options.min_fragment, options.ghost_spacing
 
     n = pts.shape[0]
     finite = finite_rows(pts) if n else np.zeros(0, dtype=bool)
@@ -463,14 +486,7 @@ def clean_line_mask(
 
 
 def clean_line(
-    points: np.ndarray,
-    *,
-    spike_sigma: float = 6.0,
-    spike_spacing: float = 3.0,
-    spike_window: int = 5,
-    gap_factor: float = 5.0,
-    min_fragment: int = 5,
-    ghost_spacing: float = 2.0,
+    points: np.ndarray, options: LineOptions | None = None
 ) -> tuple[np.ndarray, LineCleanStats]:
     """Clean one laser line whose points are ordered along the line.
 
@@ -492,11 +508,8 @@ def clean_line(
     Parameters
     ----------
     points : (N, 3) float32 or float64, metres, in line order
-    spike_sigma, spike_spacing : float > 0
-    spike_window : odd int >= 3
-    gap_factor : float > 0
-    min_fragment : int >= 1
-    ghost_spacing : float > 0
+    options : LineOptions, optional
+        The thresholds above (defaults: ``LineOptions()``).
 
     Returns
     -------
@@ -504,15 +517,7 @@ def clean_line(
     stats : LineCleanStats
     """
     pts = as_points(points)
-    keep, stats = clean_line_mask(
-        pts,
-        spike_sigma=spike_sigma,
-        spike_spacing=spike_spacing,
-        spike_window=spike_window,
-        gap_factor=gap_factor,
-        min_fragment=min_fragment,
-        ghost_spacing=ghost_spacing,
-    )
+    keep, stats = clean_line_mask(pts, options)
     return pts[keep], stats
 
 
@@ -951,13 +956,8 @@ def _clean_line_batch(pts: np.ndarray, lengths: np.ndarray, spike_sigma: float,
 def clean_lines(
     points: np.ndarray,
     line_starts: np.ndarray,
+    options: LineOptions | None = None,
     *,
-    spike_sigma: float = 6.0,
-    spike_spacing: float = 3.0,
-    spike_window: int = 5,
-    gap_factor: float = 5.0,
-    min_fragment: int = 5,
-    ghost_spacing: float = 2.0,
     batch_points: int = LINE_BATCH_POINTS,
 ) -> tuple[np.ndarray, LineBatchStats]:
     """:func:`clean_line_mask` of many laser lines at once: the same masks and counts (for
@@ -972,7 +972,7 @@ def clean_lines(
         Index of each line's first point: non-decreasing, the first 0; line ``l`` is
         ``points[line_starts[l]:line_starts[l + 1]]``, the last one runs to N (empty lines
         are allowed).
-    spike_sigma, spike_spacing, spike_window, gap_factor, min_fragment, ghost_spacing
+    options : LineOptions, optional
         As for :func:`clean_line`.
     batch_points : int >= 1
         Lines are cleaned in batches of about this many points (a longer line alone).
@@ -983,8 +983,8 @@ def clean_lines(
     stats : LineBatchStats, one entry per line
     """
     pts = as_points(points)
-    _check_line_options(spike_sigma, spike_spacing, spike_window, gap_factor, min_fragment,
-                        ghost_spacing)
+    options = options or LineOptions()
+    options.validate()
     if batch_points < 1:
         raise ValueError(f"batch_points must be >= 1, got {batch_points}")
     n = pts.shape[0]
@@ -993,9 +993,8 @@ def clean_lines(
             starts[0] != 0 or starts[-1] > n or np.any(np.diff(starts) < 0))):
         raise ValueError("line_starts must be non-decreasing indices into points, the first 0")
     bounds = np.append(starts, n)
-    options = dict(spike_sigma=spike_sigma, spike_spacing=spike_spacing,
-                   spike_window=int(spike_window), gap_factor=gap_factor,
-                   min_fragment=int(min_fragment), ghost_spacing=ghost_spacing)
+    batch_options = dataclasses.asdict(options) | {"spike_window": int(options.spike_window),
+                                                   "min_fragment": int(options.min_fragment)}
     keep = np.zeros(n, dtype=bool)
     parts = []
     first = 0
@@ -1005,7 +1004,7 @@ def clean_lines(
         last = min(max(last, first + 1), starts.size)
         a, b = int(bounds[first]), int(bounds[last])
         keep[a:b], part = _clean_line_batch(pts[a:b], np.diff(bounds[first:last + 1]),
-                                            **options)
+                                            **batch_options)
         parts.append(part)
         first = last
     return keep, LineBatchStats.concatenate(parts)

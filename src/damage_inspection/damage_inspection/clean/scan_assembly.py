@@ -22,7 +22,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from damage_inspection.clean.arrays import select_rows
-from damage_inspection.clean.lines import LineBatchStats, LineCleanStats, clean_line, clean_lines
+from damage_inspection.clean.lines import (
+    LineBatchStats,
+    LineCleanStats,
+    LineOptions,
+    clean_line,
+    clean_lines,
+)
 
 #: A line message with more points than this is refused and counted, unread: a laser line holds
 #: a few thousand points (7,520 at most for the RS4), and one the size of a whole scan would
@@ -201,13 +207,14 @@ class ScanAssembler:
     clean_lines : bool
         Run :func:`lines.clean_line` on each line (False keeps lines as they are, apart
         from non-finite points, which are always dropped and counted).
-    line_options : dict, optional
-        Keyword arguments for :func:`lines.clean_line`.
+    line_options : LineOptions, optional
+        The per-line cleaning's settings (:class:`lines.LineOptions`).
     """
 
-    def __init__(self, clean_lines: bool = True, line_options: dict | None = None) -> None:
+    def __init__(self, clean_lines: bool = True,
+                 line_options: LineOptions | None = None) -> None:  # fmt: skip
         self.clean_lines = clean_lines
-        self.line_options = dict(line_options or {})
+        self.line_options = line_options or LineOptions()
         self.scan_id: str | None = None
         self._reset()
 
@@ -276,7 +283,7 @@ class ScanAssembler:
         n = int(points.shape[0])
         self._points += int(declared_points if declared_points is not None else n)
         if self.clean_lines:
-            kept, stats = clean_line(points, **self.line_options)
+            kept, stats = clean_line(points, self.line_options)
         else:
             finite = np.isfinite(points).all(axis=1)
             kept = points[finite]
@@ -339,7 +346,7 @@ class ScanAssembler:
         self._points += int(np.sum(declared_points) if declared_points is not None
                             else points.shape[0])
         if self.clean_lines:
-            keep, stats = clean_lines(points, starts, **self.line_options)
+            keep, stats = clean_lines(points, starts, self.line_options)
         else:
             keep = np.isfinite(points).all(axis=1)
             stats = LineBatchStats.empty(lengths)

@@ -514,23 +514,67 @@ def _refine(points: np.ndarray, centre: np.ndarray, axis: np.ndarray, radius: fl
 # public
 
 
+@dataclass(frozen=True)
+class CylinderSearch:
+    """Settings of the sample-consensus cylinder search (:func:`estimate_cylinder`).
+
+    Attributes
+    ----------
+    threshold : float > 0 or None, metres
+        MSAC inlier distance; None: 3 times the noise estimated from the normals' PCA.
+    min_points : int >= 10
+        Fewer finite points give ``FailedFit("too few points ...")``.
+    max_radius : float > 0 or None, metres
+        Hypotheses with larger radii are ignored; None: the diagonal of the cloud's box.
+    inlier_sigma : float > 0
+        Final inliers: |radial residual| <= inlier_sigma * noise.
+    max_noise_ratio : float > 1
+        The radial residual spread about the fit may exceed the local noise (out-of-plane spread
+        of the small neighbourhoods) at most this many times: a sphere or a free-form surface
+        fits some cylinder, but only loosely.
+    pool_size, seed_count, neighbours, hypotheses, eval_size, refine_size : int
+        Subsample sizes: k-d tree pool for normals, seeds with normals, neighbours per normal,
+        MSAC hypotheses, points scoring each hypothesis, points of the refinement.
+    """
+
+    threshold: float | None = None
+    min_points: int = 30
+    max_radius: float | None = None
+    inlier_sigma: float = 3.0
+    max_noise_ratio: float = 5.0
+    pool_size: int = 100_000
+    seed_count: int = 2_000
+    neighbours: int = 16
+    hypotheses: int = 1_500
+    eval_size: int = 4_000
+    refine_size: int = 60_000
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first setting out of its range."""
+        t, r = self.threshold, self.max_radius
+        if t is not None and not (np.isfinite(t) and t > 0):
+            raise ValueError(f"threshold must be > 0 m or None, got {t}")
+        if self.min_points < 10:
+            raise ValueError(f"min_points must be >= 10, got {self.min_points}")
+        if r is not None and not (np.isfinite(r) and r > 0):
+            raise ValueError(f"max_radius must be > 0 m or None, got {r}")
+        if not self.inlier_sigma > 0:
+            raise ValueError(f"inlier_sigma must be > 0, got {self.inlier_sigma}")
+        if not self.max_noise_ratio > 1:
+            raise ValueError(f"max_noise_ratio must be > 1, got {self.max_noise_ratio}")
+        for name, least in (("pool_size", 100), ("seed_count", 10), ("neighbours", 5),
+                            ("hypotheses", 1), ("eval_size", 50), ("refine_size", 50)):
+            if getattr(self, name) < least:
+                raise ValueError(f"{name} must be >= {least}, got {getattr(self, name)}")
+
+
 def fit_cylinder(
     points: np.ndarray,
     rng: np.random.Generator | int | None = None,
+    search: CylinderSearch | None = None,
     *,
-    threshold: float | None = None,
-    min_points: int = 30,
     min_inlier_fraction: float = 0.25,
     min_arc: float = math.radians(30.0),
-    max_radius: float | None = None,
-    inlier_sigma: float = 3.0,
-    max_noise_ratio: float = 5.0,
-    pool_size: int = 100_000,
-    seed_count: int = 2_000,
-    neighbours: int = 16,
-    hypotheses: int = 1_500,
-    eval_size: int = 4_000,
-    refine_size: int = 60_000,
     return_mask: bool = True,
 ) -> CylinderFit | FailedFit:
     """Find the dominant cylinder in a point cloud and fit it robustly.
@@ -543,10 +587,8 @@ def fit_cylinder(
     ----------
     points : (N, 3) float, metres; non-finite rows are ignored
     rng : numpy Generator, seed or None
-    threshold : float > 0 or None, metres
-        MSAC inlier distance; None: 3 times the noise estimated from the normals' PCA.
-    min_points : int >= 10
-        Fewer finite points give ``FailedFit("too few points ...")``.
+    search : CylinderSearch, optional
+        The sample-consensus search's settings (defaults: ``CylinderSearch()``).
     min_inlier_fraction : float in (0, 1]
         Least share of the points the cylinder must explain (a plane or a sphere does not):
         its lateral inliers plus the points on its flat end faces (planes normal to the axis at
@@ -554,17 +596,6 @@ def fit_cylinder(
         short wide part.
     min_arc : float in (0, 2 pi], radians
         Least angle around the axis the inliers must cover (a flat patch fits any huge cylinder).
-    max_radius : float > 0 or None, metres
-        Hypotheses with larger radii are ignored; None: the diagonal of the cloud's box.
-    inlier_sigma : float > 0
-        Final inliers: |radial residual| <= inlier_sigma * noise.
-    max_noise_ratio : float > 1
-        The radial residual spread about the fit may exceed the local noise (out-of-plane spread
-        of the small neighbourhoods) at most this many times: a sphere or a free-form surface
-        fits some cylinder, but only loosely.
-    pool_size, seed_count, neighbours, hypotheses, eval_size, refine_size : int
-        Subsample sizes: k-d tree pool for normals, seeds with normals, neighbours per normal,
-        MSAC hypotheses, points scoring each hypothesis, points of the refinement.
     return_mask : bool
         Keep the (N,) inlier mask in the result.
 
@@ -572,15 +603,12 @@ def fit_cylinder(
     -------
     CylinderFit, or FailedFit (falsy) with the reason when no cylinder is found.
     """
-    estimate = estimate_cylinder(
-        points, rng, threshold=threshold, min_points=min_points, max_radius=max_radius,
-        inlier_sigma=inlier_sigma, max_noise_ratio=max_noise_ratio, pool_size=pool_size,
-        seed_count=seed_count, neighbours=neighbours, hypotheses=hypotheses,
-        eval_size=eval_size, refine_size=refine_size)
+    search = search or CylinderSearch()
+    estimate = estimate_cylinder(points, rng, search)
     if not estimate:
         return estimate
     return finish_cylinder(estimate, points, min_inlier_fraction=min_inlier_fraction,
-                           min_arc=min_arc, inlier_sigma=inlier_sigma,
+                           min_arc=min_arc, inlier_sigma=search.inlier_sigma,
                            return_mask=return_mask)
 
 
@@ -599,23 +627,13 @@ def fit_sample(points: np.ndarray, max_points: int = FIT_SAMPLE_POINTS) -> np.nd
 def estimate_cylinder(
     points: np.ndarray,
     rng: np.random.Generator | int | None = None,
-    *,
-    threshold: float | None = None,
-    min_points: int = 30,
-    max_radius: float | None = None,
-    inlier_sigma: float = 3.0,
-    max_noise_ratio: float = 5.0,
-    pool_size: int = 100_000,
-    seed_count: int = 2_000,
-    neighbours: int = 16,
-    hypotheses: int = 1_500,
-    eval_size: int = 4_000,
-    refine_size: int = 60_000,
+    search: CylinderSearch | None = None,
 ) -> CylinderEstimate | FailedFit:
     """Steps 1-3 of the module docstring: the axis, radius and noise of the dominant cylinder.
 
-    Parameters as :func:`fit_cylinder`; every step works on subsamples of ``points``, so a
-    sample of the scan (:func:`fit_sample`) gives the axis as well as the whole scan does.
+    Parameters as :func:`fit_cylinder` (``search`` the settings, validated here); every step
+    works on subsamples of ``points``, so a sample of the scan (:func:`fit_sample`) gives the
+    axis as well as the whole scan does.
 
     Returns
     -------
@@ -624,21 +642,12 @@ def estimate_cylinder(
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3), got {pts.shape}")
-    if threshold is not None and not (np.isfinite(threshold) and threshold > 0):
-        raise ValueError(f"threshold must be > 0 m or None, got {threshold}")
-    if min_points < 10:
-        raise ValueError(f"min_points must be >= 10, got {min_points}")
-    if max_radius is not None and not (np.isfinite(max_radius) and max_radius > 0):
-        raise ValueError(f"max_radius must be > 0 m or None, got {max_radius}")
-    if not inlier_sigma > 0:
-        raise ValueError(f"inlier_sigma must be > 0, got {inlier_sigma}")
-    if not max_noise_ratio > 1:
-        raise ValueError(f"max_noise_ratio must be > 1, got {max_noise_ratio}")
-    for name, value, least in (("pool_size", pool_size, 100), ("seed_count", seed_count, 10),
-                               ("neighbours", neighbours, 5), ("hypotheses", hypotheses, 1),
-                               ("eval_size", eval_size, 50), ("refine_size", refine_size, 50)):
-        if value < least:
-            raise ValueError(f"{name} must be >= {least}, got {value}")
+    search = search or CylinderSearch()
+    search.validate()
+    threshold, min_points, max_radius = search.threshold, search.min_points, search.max_radius
+    pool_size, seed_count, neighbours = search.pool_size, search.seed_count, search.neighbours
+    hypotheses, eval_size, refine_size = search.hypotheses, search.eval_size, search.refine_size
+    inlier_sigma, max_noise_ratio = search.inlier_sigma, search.max_noise_ratio
     gen = np.random.default_rng(rng)
 
     n_total = pts.shape[0]
