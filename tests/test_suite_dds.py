@@ -289,6 +289,64 @@ def test_killed_cleaner_is_restarted_and_the_report_says_what_was_lost(
     assert 0 < n_lost < 1116
 
 
+#: For each stage node: the node upstream of it and what that node logs once it has published
+#: its output on the scan (the stage node is frozen until then, then killed: it dies holding
+#: the scan, as if killed mid-stage).
+MID_STAGE_KILLS = {
+    "slicer_cwt": ("cleaner", "scan 'validation_part': "),
+    "lstm_classifier": ("slicer_cwt", "scan 'validation_part': "),
+    "damage_publisher": ("lstm_classifier", "scan 'validation_part': "),
+}
+
+
+@pytest.mark.parametrize("victim", sorted(MID_STAGE_KILLS))
+def test_a_stage_node_killed_mid_stage_is_restarted_and_the_scan_still_gets_its_report(
+    child_env, tmp_path: Path, victim: str
+) -> None:
+    import os
+
+    bag = BAGS / "validation_part.mcap"
+    truth = read_report_json(BAGS / "validation_part.truth.json")
+    upstream, said = MID_STAGE_KILLS[victim]
+    launcher, tap = start_suite(
+        child_env, {"scan_replayer": {"bag_path": str(bag), "rate": 4.0}}, tmp_path)
+    # One listener from the start to the end (it sees each report once, as it is published);
+    # the faults are made from its predicate, between its spins.
+    step: dict[str, Any] = {"state": "wait start"}
+
+    def choreography(reports: list[Any]) -> bool:
+        now = time.monotonic()
+        if step["state"] == "wait start" and "scan 'validation_part' started" in tap.text(
+                "cleaner"):
+            step["pid"] = launcher.pid(victim)
+            os.kill(step["pid"], signal.SIGSTOP)  # it still receives its input, never acts
+            step["state"] = "frozen"
+        elif step["state"] == "frozen" and said in tap.text(upstream):
+            step["state"], step["t"] = "upstream done", now
+        elif step["state"] == "upstream done" and now > step["t"] + 0.5:
+            os.kill(step["pid"], signal.SIGKILL)  # dies holding the scan
+            step["state"] = "killed"
+        elif step["state"] == "killed" and any(r.scan_id == "validation_part" for r in reports):
+            step["state"], step["t"] = "reported", now
+        return step["state"] == "reported" and now > step["t"] + 3.0  # a second would come
+
+    try:
+        reports = receive_reports(choreography, 150)
+    finally:
+        launcher.stop()
+    log = (tmp_path / "suite.log").read_text()
+    assert step["state"] == "reported", (step, log[-6000:])
+    assert launcher.restarts()[victim] == 1
+    ours = [r for r in reports if r.scan_id == "validation_part"]
+    assert len(ours) == 1, [list(r.warnings) for r in ours]  # exactly one report
+    (report,) = ours
+    assert f"{victim} restarted while this scan was in flight" in " ".join(report.warnings)
+    assert "recovering scan 'validation_part'" in tap.text(victim)
+    assert len(report.ranges) == len(truth.ranges)
+    for want in truth.ranges:
+        assert deepest_over(report, want).max_depth == pytest.approx(want.max_depth, rel=0.1)
+
+
 def test_malformed_lines_are_counted_and_reported(child_env, tmp_path: Path) -> None:
     """A bad publisher joins the line stream: its messages are skipped, counted, reported."""
     import rclpy

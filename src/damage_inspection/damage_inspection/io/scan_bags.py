@@ -244,6 +244,43 @@ def _write_lines(writer: BagWriter, lines: Sequence[np.ndarray], stamps_ns: np.n
     return n_lines, n_points, last
 
 
+def write_scan_sequence_bag(
+    scans: Sequence[tuple[str, SimulatedScan]],
+    path: str | os.PathLike[str],
+    gap_ns: int = 0,
+    frame_id: str = "aacmm_base",
+    start_ns: int = DEFAULT_START_NS,
+) -> Path:
+    """Write several simulated scans one after another into one bag, as a production cell
+    scans part after part: each ``(scan_id, scan)`` gets its STARTED, lines (the first 10 ms
+    after STARTED), COMPLETED (10 ms after the last line) and ground truth; the next STARTED
+    comes 2 ms after the truth plus ``gap_ns`` (0: back to back, no pause at all).
+
+    Returns the bag path (no truth JSON: each scan's truth is in the bag).
+    """
+    from damage_inspection.io.messages import report_to_msg
+
+    path = Path(path)
+    t = _check_ns("start_ns", start_ns)
+    gap_ns = _check_ns("gap_ns", gap_ns)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with BagWriter(path) as writer:
+        for scan_id, scan in scans:
+            stamps = np.asarray(scan.line_stamps_ns, dtype=np.int64)
+            writer.write(TOPIC_SCAN_STATUS, _status_msg(frame_id, t, scan_id, 0, 0, 0), t)
+            n_lines, n_points, last = _write_lines(writer, scan.lines,
+                                                   t + _MARKER_GAP_NS + stamps, frame_id)
+            t_end = (t if last is None else last) + _MARKER_GAP_NS
+            writer.write(TOPIC_SCAN_STATUS,
+                         _status_msg(frame_id, t_end, scan_id, 1, n_lines, n_points), t_end)
+            truth = dataclasses.replace(scan.truth, scan_id=scan_id, detector="ground_truth",
+                                        source=f"simulator: {path.name}")
+            writer.write(TOPIC_TRUTH, report_to_msg(truth, frame_id, t_end + 1_000_000),
+                         t_end + 1_000_000)
+            t = t_end + 2_000_000 + gap_ns
+    return path
+
+
 def write_scan_bag(
     scan: SimulatedScan,
     path: str | os.PathLike[str],

@@ -71,17 +71,19 @@ class DamagePublisher(Node):
         self.get_logger().warning(f"scan {scan_id!r}: gave up waiting for its other half")
 
     def _on_slices(self, msg: Any) -> None:
-        if not self._history.is_history(msg):
+        if not self._history.is_history(msg, self._on_slices):
             self._joiner.add_first(msg.scan_id, msg)
 
     def _on_labels(self, msg: Any) -> None:
-        if not self._history.is_history(msg):
+        if not self._history.is_history(msg, self._on_labels):
             self._joiner.add_second(msg.scan_id, msg)
 
     def _publish(self, slices: Any, labels: Any) -> None:
         t0 = time.perf_counter()
         part = part_from_msg(slices.part)
         warnings = list(slices.warnings) + list(labels.warnings)
+        if self._history.recovering:
+            warnings.append(self._history.recovering)
         timing = timing_from(labels)
         stage = classification = None
         ranges = []

@@ -42,11 +42,12 @@ class FeatureFitter(Node):
     def _on_sample(self, msg: Any) -> None:
         from damage_inspection_msgs.msg import InspectedPart
 
-        if self._history.is_history(msg):
+        if self._history.is_history(msg, self._on_sample):
             return
         t0 = time.perf_counter()
         sample, _ = cloud_to_xyz(msg.cloud)
-        warnings: list[str] = []  # the fitter's own; the slicer joins the cleaner's
+        # The fitter's own warnings; the slicer joins the cleaner's.
+        warnings: list[str] = [self._history.recovering] if self._history.recovering else []
         try:
             fit = fit_stage(sample, self.params) if sample.shape[0] else None
         except Exception as exc:  # noqa: BLE001 - one bad scan must not stop the node

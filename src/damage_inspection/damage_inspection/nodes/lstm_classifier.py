@@ -50,10 +50,10 @@ class LstmClassifier(Node):
     def _on_slices(self, msg: Any) -> None:
         from damage_inspection_msgs.msg import SliceLabels
 
-        if self._history.is_history(msg):
+        if self._history.is_history(msg, self._on_slices):
             return
         t0 = time.perf_counter()
-        warnings: list[str] = []
+        warnings: list[str] = [self._history.recovering] if self._history.recovering else []
         detector = ""
         probability = np.zeros(0, np.float32)
         if msg.part_found and msg.slice_count:
@@ -61,7 +61,7 @@ class LstmClassifier(Node):
                 dmap, features = dmap_from_msg(msg, msg.part.radius)
                 labels = classify_stage(SliceStage(dmap, features), self.params)
                 probability, detector = labels.probability, labels.detector
-                warnings = labels.warnings
+                warnings += labels.warnings
             except Exception as exc:  # noqa: BLE001 - one bad scan must not stop the node
                 warnings.append(stage_failure(self, "slice classification", exc))
         out = SliceLabels(

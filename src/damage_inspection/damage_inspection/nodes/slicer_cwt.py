@@ -45,7 +45,7 @@ class SlicerCwt(Node):
         self.create_subscription(InspectedPart, relative(TOPIC_PART), self._on_part, STAGE)
 
     def _on_cleaned(self, msg: Any) -> None:
-        if self._history.is_history(msg):
+        if self._history.is_history(msg, self._on_cleaned):
             return
         # Read the cloud now, not once the nominal has come; a failure is reported with the
         # scan.
@@ -62,7 +62,7 @@ class SlicerCwt(Node):
         self._joiner.add_first(msg.scan_id, (msg, points, point_pass))
 
     def _on_part(self, msg: Any) -> None:
-        if not self._history.is_history(msg):
+        if not self._history.is_history(msg, self._on_part):
             self._joiner.add_second(msg.scan_id, msg)
 
     def _dropped(self, scan_id: str) -> None:
@@ -75,6 +75,8 @@ class SlicerCwt(Node):
         t0 = time.perf_counter()
         # The cleaner's account and warnings, then the fitter's own.
         warnings = list(cleaned_msg.warnings) + list(msg.warnings)
+        if self._history.recovering:
+            warnings.append(self._history.recovering)
         if isinstance(point_pass, Exception):
             warnings.append(f"the cloud's {PASS_FIELD!r} field is unreadable ({point_pass}): "
                             "passes told apart by the point order, if at all")

@@ -126,8 +126,19 @@ def process_start_ns() -> int:
     return min(start_ns, _IMPORTED_NS)
 
 
+#: Seconds a restarted stage node waits, after the first message from before its start, for
+#: the reports already made (transient local, like the stage topics) before it decides which
+#: scan was in flight when it died.
+RECOVERY_GRACE_S = 2.0
+
+
+def _stamp_ns(msg: Any) -> int:
+    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+
+
 class HistoryFilter:
-    """Tells stage messages published before this node started (transient-local history).
+    """Tells stage messages published before this node started (transient-local history), and
+    recovers the scan that was in flight when an earlier process of this node died.
 
     A stage node that is restarted must not redo, and republish, scans that were finished
     before it came up; one that was merely slow to start must still get the scan it missed.
@@ -135,23 +146,94 @@ class HistoryFilter:
     this machine, against this process's start; or, with ``use_sim_time``, the ``/clock`` of
     a replayed bag, against the node's clock at construction (0 before the first ``/clock``
     arrives, when nothing is taken for history).
+
+    Recovery: a history message handed in with ``again`` (the callback that processes it) is
+    held; :data:`RECOVERY_GRACE_S` after the first one, the newest held message of each input
+    is handed back to its callback unless a DamageReport of its scan stamped after it has been
+    seen (the reports are transient local too: a restarted node sees the last ten). So a
+    slicer, classifier or fitter killed mid-stage finishes the scan it was on when the
+    launcher restarts it, and never redoes a reported one. While a message is handed back,
+    :attr:`recovering` is the warning the node adds to what it publishes, so the report says
+    the scan was recovered.
     """
 
-    def __init__(self, node: Node) -> None:
+    def __init__(self, node: Node, grace_s: float = RECOVERY_GRACE_S) -> None:
         self._node = node
         clock = node.get_clock()
         sim_time = bool(getattr(clock, "ros_time_is_active", False))
         self._started_ns = clock.now().nanoseconds if sim_time else process_start_ns()
+        self._grace_s = grace_s
+        self._reported: dict[str, int] = {}
+        self._held: dict[Callable[[Any], Any], Any] = {}
+        self._timer: Any = None
+        self._handing_back: Any = None
+        #: The warning to carry while a recovered message is being processed, else None.
+        self.recovering: str | None = None
+        self._reports_sub: Any = None
 
-    def is_history(self, msg: Any) -> bool:
-        """True (and logged) for a message stamped before this node started."""
-        stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+    def _watch_reports(self) -> None:
+        from damage_inspection_msgs.msg import DamageReport
+
+        from damage_inspection.ros.qos import DAMAGE_REPORT, TOPIC_DAMAGE_REPORT, relative
+
+        self._reports_sub = self._node.create_subscription(
+            DamageReport, relative(TOPIC_DAMAGE_REPORT), self._on_report, DAMAGE_REPORT)
+
+    def _on_report(self, msg: Any) -> None:
+        stamp = _stamp_ns(msg)
+        if stamp > self._reported.get(msg.scan_id, -1):
+            self._reported[msg.scan_id] = stamp
+
+    def is_history(self, msg: Any, again: Callable[[Any], Any] | None = None) -> bool:
+        """True for a message stamped before this node started (the caller then ignores it
+        now); with ``again``, the message may be handed back to it later (see the class)."""
+        if msg is self._handing_back:
+            return False
+        stamp = _stamp_ns(msg)
         if stamp >= self._started_ns:
             return False
-        self._node.get_logger().info(
-            f"ignoring {type(msg).__name__} of scan {getattr(msg, 'scan_id', '?')!r}: "
-            "published before this node started")
+        if again is None:
+            self._ignore(msg, "published before this node started")
+            return True
+        if self._reports_sub is None:
+            self._watch_reports()
+        held = self._held.get(again)
+        if held is None or _stamp_ns(held) <= stamp:
+            if held is not None:
+                self._ignore(held, "a newer one came from before this node started")
+            self._held[again] = msg
+        else:
+            self._ignore(msg, "a newer one came from before this node started")
+        if self._timer is None:
+            self._timer = steady_timer(self._node, self._grace_s, self._decide)
         return True
+
+    def _ignore(self, msg: Any, why: str) -> None:
+        self._node.get_logger().info(
+            f"ignoring {type(msg).__name__} of scan {getattr(msg, 'scan_id', '?')!r}: {why}")
+
+    def _decide(self) -> None:
+        self._timer.cancel()
+        self._node.destroy_timer(self._timer)
+        held, self._held = self._held, {}
+        for again, msg in held.items():
+            scan_id = getattr(msg, "scan_id", "")
+            if self._reported.get(scan_id, -1) >= _stamp_ns(msg):
+                self._ignore(msg, "published before this node started, and reported since")
+                continue
+            name = self._node.get_name()
+            self._node.get_logger().warning(
+                f"recovering scan {scan_id!r}: its {type(msg).__name__} came before this node "
+                "started and no report on it has come (a restart mid-scan)")
+            self.recovering = (f"{name} restarted while this scan was in flight: the scan was "
+                               f"recovered from the {type(msg).__name__} kept on its topic")
+            self._handing_back = msg
+            try:
+                again(msg)
+            finally:
+                self._handing_back = None
+                self.recovering = None
+        self._timer = None
 
 
 def stage_failure(node: Node, stage: str, exc: BaseException) -> str:
