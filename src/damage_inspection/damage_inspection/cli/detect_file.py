@@ -149,6 +149,10 @@ def detect_command(args: Any) -> int:
     if tolerance is not None:
         report.extra["verdict"] = verdict(report, tolerance)
         status = verdict_exit_status(report.extra["verdict"]["part"])
+    meshes_dir = getattr(args, "repair_meshes", None)
+    if meshes_dir:
+        report.extra["repair_meshes"] = write_repair_meshes(
+            report, result.slices.dmap if result.slices is not None else None, meshes_dir)
     to_stdout = str(args.report) == "-"
     human = sys.stderr if to_stdout else sys.stdout
     if getattr(args, "quiet", False):
@@ -196,6 +200,32 @@ def detect_command(args: Any) -> int:
     if human not in (sys.stdout, sys.stderr):
         human.close()
     return status
+
+
+def write_repair_meshes(report: Any, dmap: Any, folder: str | os.PathLike[str]
+                        ) -> list[dict[str, Any]]:
+    """Each range's repair mesh (``io/repair_mesh.py``) as ``SCAN_rangeN.ply`` and ``.stl`` in
+    ``folder``; what was written, for REPORT.json's ``repair_meshes``."""
+    from damage_inspection.core.report import KIND_NAMES
+    from damage_inspection.io.repair_mesh import repair_mesh, write_ply_mesh, write_stl
+
+    out: list[dict[str, Any]] = []
+    if dmap is None:
+        return out
+    folder = Path(folder)
+    for rng in report.ranges:
+        mesh = repair_mesh(rng, dmap)
+        if mesh is None:
+            continue
+        stem = folder / f"{report.scan_id or 'scan'}_range{rng.id}"
+        ply = write_ply_mesh(mesh, stem.with_suffix(".ply"))
+        stl = write_stl(mesh, stem.with_suffix(".stl"))
+        out.append({"id": rng.id, "kind": KIND_NAMES.get(rng.kind, "dent"), "ply": ply.name,
+                    "stl": stl.name, "volume_mm3": round(mesh.volume * 1e9, 5),
+                    "report_volume_mm3": round(rng.volume * 1e9, 5),
+                    "triangles": int(len(mesh.triangles)),
+                    "closed": mesh.boundary_edges() == 0})
+    return out
 
 
 def tolerance_from_args(args: Any) -> Tolerance | None:

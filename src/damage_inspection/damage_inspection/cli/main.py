@@ -106,6 +106,10 @@ def _add_detect(sub: argparse._SubParsersAction) -> None:
                         "standard error)")
     p.add_argument("--csv", type=Path, default=None, help="the ranges as CSV, one row a range")
     p.add_argument("--plot", type=Path, default=None, help="deviation-map picture (.png)")
+    p.add_argument("--repair-meshes", type=Path, default=None, metavar="DIR",
+                   help="write each range's repair geometry into DIR: a closed mesh of the "
+                        "material to add (dent) or remove (bump), part frame, as PLY (metres) "
+                        "and STL (mm)")
     p.add_argument("--html", type=Path, default=None,
                    help="a self-contained HTML inspection report (one file, nothing fetched): "
                         "verdict, part, map, ranges, warnings, resolution, provenance")

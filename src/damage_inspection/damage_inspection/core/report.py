@@ -62,6 +62,10 @@ class DamageRange:
     slice_end: int = 0
     confidence: float = 1.0
     shape: str = ""
+    #: (K, 2) slice and angle-bin indices of the deviation-map bins whose depths make up
+    #: ``area`` and ``volume`` (detections only; not in messages or REPORT.json): the repair
+    #: geometry is built on them (``io/repair_mesh.py``).
+    footprint: np.ndarray | None = field(default=None, repr=False, compare=False)
 
 
 @dataclass

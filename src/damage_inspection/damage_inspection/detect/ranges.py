@@ -400,6 +400,8 @@ def _extract(dmap: DeviationMap, prob: np.ndarray, damaged: np.ndarray,
         r.id = i
         r.slice_start += row0
         r.slice_end += row0
+        if r.footprint is not None:
+            r.footprint = r.footprint + np.array([row0, 0])
         if id(r) in narrow:
             size = (dmap.radius * dmap.angle_step if narrow[id(r)] == "angle"
                      else dmap.slice_pitch)
@@ -526,7 +528,8 @@ def _region_range(dmap: DeviationMap, residual: np.ndarray, peak: np.ndarray,
         angle_start=float(a_start),
         angle_end=float(a_end), max_depth=max(deepest, 0.0), mean_depth=float(vals.mean()),
         area=float(vals.size * dmap.bin_area), volume=float(vals.sum() * dmap.bin_area),
-        slice_start=int(r0), slice_end=int(r1), confidence=float(np.mean(prob[r0:r1 + 1])))
+        slice_start=int(r0), slice_end=int(r1), confidence=float(np.mean(prob[r0:r1 + 1])),
+        footprint=np.argwhere(sub) + np.array([rows.start, 0]))
 
 
 def _angles_meet(r1: report.DamageRange, r2: report.DamageRange,
@@ -589,7 +592,8 @@ def _fallback_range(dmap: DeviationMap, residual: np.ndarray, a: int, b: int, pr
         max_depth=max(deepest, 0.0) if math.isfinite(deepest) else float(vals.max()),
         mean_depth=float(vals.mean()),
         area=float(vals.size * dmap.bin_area), volume=float(vals.sum() * dmap.bin_area),
-        slice_start=a, slice_end=b, confidence=float(np.mean(prob[a:b + 1]))), support
+        slice_start=a, slice_end=b, confidence=float(np.mean(prob[a:b + 1])),
+        footprint=np.argwhere(region) + np.array([a, 0])), support
 
 
 def _fallback_seed(dmap: DeviationMap, block: np.ndarray, a: int, b: int
