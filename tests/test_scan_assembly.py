@@ -209,6 +209,21 @@ def test_stamp_order_puts_an_overtaken_marker_back_in_its_place() -> None:
     assert len(order) == 0
 
 
+def test_an_end_marker_takes_what_came_before_it_without_waiting_the_window() -> None:
+    from damage_inspection.clean.scan_assembly import StampOrder
+
+    order = StampOrder(window_s=0.2)
+    t = 1_000_000_000_000
+    order.push(t + 2, "line 2", now_s=10.00)
+    order.push(t + 1, "line 1", now_s=10.01)
+    order.push(t + 9, "next scan's line", now_s=10.02)
+    order.push(t + 3, "COMPLETED", now_s=10.03)
+    assert order.pop_through(t + 3) == ["line 1", "line 2", "COMPLETED"]
+    assert order.pop_ready(now_s=10.1) == []  # what came after it keeps its window
+    assert order.pop_ready(now_s=10.3) == ["next scan's line"]
+    assert order.pop_through(0) == []  # an unstamped marker orders nothing
+
+
 def test_stamp_order_keeps_arrival_order_without_consistent_stamps() -> None:
     from damage_inspection.clean.scan_assembly import StampOrder
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import heapq
 import math
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -95,6 +96,24 @@ class StampOrder:
         """The events whose turn has come (all with ``everything``), in stamp order."""
         out = []
         while self._heap and (everything or self._heap[0][2] <= now_s - self.window_s):
+            out.append(heapq.heappop(self._heap)[3])
+        return out
+
+    def count_through(self, stamp_ns: int, predicate: Callable[[object], bool]) -> int:
+        """How many held events stamped up to ``stamp_ns`` satisfy ``predicate``."""
+        key = int(stamp_ns)
+        return sum(1 for k, _, _, event in self._heap if k <= key and predicate(event))
+
+    def pop_through(self, stamp_ns: int) -> list[object]:
+        """The events stamped up to ``stamp_ns`` (as :meth:`push` keyed them), in stamp order,
+        whether or not their window has passed: an end marker needs no wait for the lines
+        stamped before it that are already here (one still on its way joins the ended scan
+        as it drains)."""
+        key = int(stamp_ns)
+        if key <= 0 or (self._last_key is not None and abs(key - self._last_key) > self.JUMP_NS):
+            return []  # an untrusted stamp orders nothing
+        out = []
+        while self._heap and self._heap[0][0] <= key:
             out.append(heapq.heappop(self._heap)[3])
         return out
 

@@ -95,6 +95,8 @@ class Cleaner(Node):
                              f"{self.scan_lines_reliability!r}")
         self.assembler = ScanAssembler(clean_lines=self.clean_lines)
         self._order = StampOrder(self.reorder_window_s)
+        #: (stamp, msg) of the open scan's COMPLETED once it has arrived, held or handled.
+        self._end_marker: tuple[int, Any] | None = None
         # A scan whose COMPLETED is in but not all its lines, when the next scan started: its
         # lines still on their way (stamped up to its end marker) go to it, not to the next.
         self._draining: ScanAssembler | None = None
@@ -149,17 +151,47 @@ class Cleaner(Node):
     def _on_line(self, msg: Any) -> None:
         self._last_event = time.monotonic()
         self._lines_since_report += 1
-        self._order.push(stamp_to_ns(msg.header.stamp), ("line", msg), self._last_event)
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        self._order.push(stamp_ns, ("line", msg), self._last_event)
+        end = self._end_marker
+        if end is not None and end[1].scan_id != self.assembler.scan_id:
+            end = self._end_marker = None  # that scan is over
+        if end is not None and 0 < stamp_ns <= end[0]:
+            # A line of a scan whose end marker is already here: the marker fixed its place,
+            # so it is handled now, with what came before it, not a window later.
+            self._handle_events(self._order.pop_through(stamp_ns))
+            self._end_if_all_here()
         self._drain()
 
     def _on_status(self, msg: Any) -> None:
         self._last_event = time.monotonic()
-        self._order.push(stamp_to_ns(msg.header.stamp), ("status", msg), self._last_event)
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        self._order.push(stamp_ns, ("status", msg), self._last_event)
+        if (_STATE_NAMES.get(int(msg.state)) == "COMPLETED" and int(msg.lines_sent) > 0
+                and stamp_ns > 0 and msg.scan_id == self.assembler.scan_id):
+            self._end_marker = (stamp_ns, msg)
+            self._end_if_all_here()
         self._drain()
 
+    def _handle_events(self, events: list[tuple[str, Any]]) -> None:
+        for kind, event in events:
+            (self._handle_line if kind == "line" else self._handle_status)(event)
+
+    def _end_if_all_here(self) -> None:
+        """Hand on the open scan's end marker, and what came before it by stamp, as soon as
+        every line it announced has arrived (handled, in the batch, or held in the stamp
+        order before it): the report comes without the window's wait. Until then, and for any
+        other end, the window still puts late lines and markers in their place."""
+        if self._end_marker is None or self._draining is not None:
+            return
+        stamp_ns, msg = self._end_marker
+        held = self._order.count_through(stamp_ns, lambda event: event[0] == "line")
+        if self.assembler.lines_received + len(self._pending) + held >= int(msg.lines_sent):
+            self._end_marker = None
+            self._handle_events(self._order.pop_through(stamp_ns))
+
     def _drain(self) -> None:
-        for kind, msg in self._order.pop_ready(time.monotonic()):
-            (self._handle_line if kind == "line" else self._handle_status)(msg)
+        self._handle_events(self._order.pop_ready(time.monotonic()))
 
     def _handle_line(self, msg: Any) -> None:
         declared = int(msg.width) * int(msg.height)
