@@ -15,8 +15,8 @@ The bags (see ``BAGS`` below for every parameter):
 
 - ``validation_part``: the demo bag. The thesis's validation part (7.1): diameter 25.02 mm,
   height 35 mm, a side dent 4.05 mm wide and 0.80 mm deep at z 18.55-20.95 mm, angle ~90 deg,
-  and a smaller dent ~0.5 mm deep near the bottom at z 1.8-4.7 mm, angle ~250 deg, as in
-  ``shared/examples/deviation_map_example.png``. Four passes, RS4 noise and all artefacts.
+  and a smaller dent ~0.5 mm deep near the bottom at z 1.8-4.7 mm, angle ~250 deg, as in the
+  thesis's deviation map of that part. Four passes, RS4 noise and all artefacts.
 - ``undamaged_part``: no damage, radius 9.5 mm, length 28 mm, axis tilted 25 deg: for false
   alarms.
 - ``several_damages``: one of each kind (dent, gouge, flat, scratch, pits, bump) on a 24 mm x

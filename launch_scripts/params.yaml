@@ -58,6 +58,8 @@
     evidence_alpha: 0.01       # false-discovery rate of that test over a scan's ranges
     pending_scans: 4
     part_frame_id: ""          # child frame on /tf_static; empty: inspected_part (NS/inspected_part)
+    tolerance_file: ""         # YAML of limits per kind and zone: each report gets a verdict
+    tolerance_mm: 0.0          # one depth limit (mm) when no tolerance_file; 0: no verdict
 
 /**/inspector:
   ros__parameters:

@@ -59,3 +59,26 @@ def test_slice_profiles_round_trip_through_serialisation() -> None:
     assert got.n_points == 1234
     assert got.passes_registered is dmap.passes_registered is True
     assert got.map_sigma == pytest.approx(1.1e-5)
+
+
+def test_a_report_s_verdict_travels_in_the_damage_report_message() -> None:
+    from damage_inspection_msgs.msg import DamageReport
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from damage_inspection.core.report import DamageRange, DamageReportData, PartEstimate
+    from damage_inspection.core.tolerance import Tolerance, verdict
+    from damage_inspection.io.messages import report_from_msg, report_to_msg
+
+    report = DamageReportData(scan_id="s", part=PartEstimate(radius=0.01), slice_count=100,
+                              ranges=[DamageRange(id=0, max_depth=2e-4),
+                                      DamageRange(id=1, max_depth=6e-4)])  # fmt: skip
+    plain = deserialize_message(serialize_message(report_to_msg(report, "f", 1)), DamageReport)
+    assert plain.verdict == "" and list(plain.out_of_tolerance) == []
+    assert "verdict" not in report_from_msg(plain).extra
+    report.extra["verdict"] = verdict(report, Tolerance(dent=5e-4, bump=1e-4))
+    msg = deserialize_message(serialize_message(report_to_msg(report, "f", 1)), DamageReport)
+    assert msg.verdict == "fail" and list(msg.out_of_tolerance) == [1]
+    assert (msg.tolerance_dent, msg.tolerance_bump) == pytest.approx((5e-4, 1e-4))
+    back = report_from_msg(msg).extra["verdict"]
+    assert back["part"] == "fail" and back["out_of_tolerance"] == [1]
+    assert back["tolerance_mm"] == {"dent": 0.5, "bump": 0.1}

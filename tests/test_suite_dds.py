@@ -101,8 +101,11 @@ def test_suite_replays_the_validation_part_and_reports_its_damage(
 ) -> None:
     bag = BAGS / "validation_part.mcap"
     truth = read_report_json(BAGS / "validation_part.truth.json")
+    zones = tmp_path / "tolerance.yaml"  # the 0.5 mm dent (z 1.8-4.7 mm) in a tight zone
+    zones.write_text("tolerance_mm: 0.9\nzones:\n  - {name: seat, z_mm: [0, 6], dent_mm: 0.3}\n")
     launcher, tap = start_suite(
-        child_env, {"scan_replayer": {"bag_path": str(bag), "rate": 0.0}}, tmp_path)
+        child_env, {"scan_replayer": {"bag_path": str(bag), "rate": 0.0},
+                    "damage_publisher": {"tolerance_file": str(zones)}}, tmp_path)
     try:
         reports = receive_reports(
             lambda rs: any(r.scan_id == "validation_part" for r in rs), 90)
@@ -133,6 +136,11 @@ def test_suite_replays_the_validation_part_and_reports_its_damage(
     assert report.header.frame_id == "aacmm_base"
     assert report.part.shape == "cylinder"
     assert report.part.radius == pytest.approx(truth.part.radius, abs=2e-5)
+    # The verdict travels in the message: the shallow dent fails its zone, the deep one passes.
+    (seat,) = [r.id for r in report.ranges if r.z_start < 6e-3]
+    assert report.verdict == "fail" and list(report.out_of_tolerance) == [seat]
+    assert report.tolerance_dent == pytest.approx(0.9e-3)
+    assert "verdict fail" in tap.text("damage_publisher")
     assert report.part.length == pytest.approx(truth.part.length, abs=2e-4)
     assert report.slice_pitch == pytest.approx(5e-5)
     assert report.slice_count == len(report.slice_damage_probability) > 600

@@ -9,6 +9,15 @@ DamageRange[] ranges
 # False when the scan arrived incomplete (lines lost, aborted): warnings say what was lost.
 bool complete
 string[] warnings
+# Acceptance, with a tolerance given to damage_publisher (or detect --tolerance).
+# "" when no tolerance was given; else "pass", "fail" or "not inspected" (no part found, or
+# the scan incomplete with nothing out of tolerance).
+string verdict
+# Ids of the ranges beyond the limit that judges them (their zone's, or the part's).
+uint32[] out_of_tolerance
+# The part's depth limits, metres (material missing, material in excess); 0 without a tolerance.
+float64 tolerance_dent
+float64 tolerance_bump
 # --- beyond the minimum of docs/CONTRACT.md, Messages (DamageReport) ---
 # Which classifier labelled the slices ("lstm", "threshold").
 string detector

@@ -158,11 +158,30 @@ def report_to_msg(report: DamageReportData, frame_id: str, stamp_ns: int) -> Any
         source=report.source,
         stage_names=list(report.timing_s),
         stage_seconds=[float(v) for v in report.timing_s.values()],
+        **_verdict_fields(report.extra.get("verdict")),
     )
 
 
+def _verdict_fields(judged: dict[str, Any] | None) -> dict[str, Any]:
+    """The DamageReport's acceptance fields from REPORT.json's ``verdict`` (mm) or none."""
+    if not judged:
+        return {}
+    return {"verdict": str(judged["part"]),
+            "out_of_tolerance": [int(i) for i in judged["out_of_tolerance"]],
+            "tolerance_dent": float(judged["tolerance_mm"]["dent"]) * 1e-3,
+            "tolerance_bump": float(judged["tolerance_mm"]["bump"]) * 1e-3}
+
+
 def report_from_msg(msg: Any) -> DamageReportData:
-    """Inverse of :func:`report_to_msg`."""
+    """Inverse of :func:`report_to_msg` (the verdict, when there is one, in ``extra``)."""
+    extra: dict[str, Any] = {}
+    if getattr(msg, "verdict", ""):
+        extra["verdict"] = {
+            "part": msg.verdict, "out_of_tolerance": [int(i) for i in msg.out_of_tolerance],
+            "tolerance_mm": {"dent": round(float(msg.tolerance_dent) * 1e3, 6),
+                             "bump": round(float(msg.tolerance_bump) * 1e3, 6)},
+            "ranges": [],
+        }
     return DamageReportData(
         scan_id=msg.scan_id,
         part=part_from_msg(msg.part),
@@ -175,6 +194,7 @@ def report_from_msg(msg: Any) -> DamageReportData:
         detector=msg.detector,
         slice_damage_probability=[float(p) for p in msg.slice_damage_probability],
         timing_s=dict(zip(msg.stage_names, (float(s) for s in msg.stage_seconds), strict=False)),
+        extra=extra,
     )
 
 

@@ -112,7 +112,7 @@ def _check_ns(name: str, value: int) -> int:
 # --------------------------------------------------------------------------------------------
 
 _ANGLE_FIELDS = {"angle_center", "direction", "angle_span", "max_incidence", "tilt_jitter",
-                 "azimuths", "elevations"}  # fmt: skip
+                 "azimuths", "elevations", "line_angle"}  # fmt: skip
 _MICRON_FIELDS = {"noise_sigma", "registration_sigma", "line_drift", "accuracy_2sigma",
                   "arm_volumetric_error", "min_point_spacing"}  # fmt: skip
 _PLAIN_FIELDS = {"count", "seed", "profile", "passes", "points_per_line", "target_points",

@@ -4,7 +4,8 @@ Joins each scan's SliceProfiles (the deviation map) with its SliceLabels (per-sl
 probability) by ``scan_id``; consecutive damaged slices give the z interval, the map inside
 them the angular interval, kind, depths, area and volume (``ranges.extract_ranges``). Publishes
 the report (reliable, transient local, depth 10), RViz/Foxglove markers, the part frame on
-/tf_static (``part_frame_id`` under the report's frame), and one log line per range.
+/tf_static (``part_frame_id`` under the report's frame), and one log line per range. With a
+tolerance (``tolerance_file`` or ``tolerance_mm``) every report carries its verdict.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import numpy as np
 from rclpy.node import Node
 
 from damage_inspection.core.report import BUMP, KIND_NAMES, DamageReportData
+from damage_inspection.core.tolerance import Tolerance, load_tolerance_yaml, verdict
 from damage_inspection.io.messages import header, part_from_msg, report_to_msg
 from damage_inspection.pipeline import Classification, SliceStage, build_report, ranges_stage
 from damage_inspection.ros.diagnostics import report_scan
@@ -57,6 +59,7 @@ class DamagePublisher(Node):
             ) or (f"{namespace}/inspected_part" if namespace else "inspected_part")
         from tf2_msgs.msg import TFMessage
 
+        self._tolerance, self._tolerance_problem = self._declare_tolerance()
         self._tf_pub = self.create_publisher(TFMessage, TOPIC_TF_STATIC, TF_STATIC)
         self._joiner = ScanJoiner(self._publish, self.pending_limit, self._dropped)
         self._history = HistoryFilter(self)
@@ -66,6 +69,25 @@ class DamagePublisher(Node):
                                                  DAMAGE_MARKERS)
         self.create_subscription(SliceProfiles, relative(TOPIC_SLICES), self._on_slices, STAGE)
         self.create_subscription(SliceLabels, relative(TOPIC_LABELS), self._on_labels, STAGE)
+
+    def _declare_tolerance(self) -> tuple[Tolerance | None, str | None]:
+        """The acceptance limits the reports are judged by, from ``tolerance_file`` (YAML,
+        ``core.tolerance.load_tolerance_yaml``) or ``tolerance_mm`` (one depth limit for dents
+        and bumps); (None, None) without either, (None, the reason) when the file is bad."""
+        path = declare(self, "tolerance_file", "", "YAML of acceptance limits per kind and per "
+                       "zone (docs/CONTRACT.md, Tolerances): each report gets a verdict; "
+                       "empty: tolerance_mm")
+        limit_mm = declare(self, "tolerance_mm", 0.0, "one depth limit for dents and bumps, "
+                           "mm, when no tolerance_file is given; 0: no verdict", 0.0, 100.0)
+        try:
+            if path:
+                return load_tolerance_yaml(path), None
+            if limit_mm > 0:
+                return Tolerance(dent=limit_mm * 1e-3, bump=limit_mm * 1e-3), None
+        except ValueError as exc:
+            self.get_logger().error(f"no verdicts: {exc}")
+            return None, f"no verdict: the tolerance is not usable ({exc})"
+        return None, None
 
     def _dropped(self, scan_id: str) -> None:
         self.get_logger().warning(f"scan {scan_id!r}: gave up waiting for its other half")
@@ -103,6 +125,10 @@ class DamagePublisher(Node):
             slices.scan_id, part, self.params, stage, classification, ranges,
             complete=slices.complete, warnings=warnings, source=slices.source,
             timing_s=timing)
+        if self._tolerance is not None:
+            report.extra["verdict"] = verdict(report, self._tolerance)
+        elif self._tolerance_problem:
+            report.warnings.append(self._tolerance_problem)
         frame_id = slices.header.frame_id or "aacmm_base"
         stamp_ns = self.get_clock().now().nanoseconds
         self._report_pub.publish(report_to_msg(report, frame_id, stamp_ns))
@@ -129,8 +155,10 @@ class DamagePublisher(Node):
 
     def _log(self, report: DamageReportData) -> None:
         log = self.get_logger()
+        judged = report.extra.get("verdict")
         log.info(f"scan {report.scan_id!r}: {len(report.ranges)} damage ranges, "
-                 f"complete={report.complete}, detector={report.detector or '-'}")
+                 f"complete={report.complete}, detector={report.detector or '-'}"
+                 + (f", verdict {judged['part']}" if judged else ""))
         for rng in report.ranges:
             log.info(
                 f"  #{rng.id} {KIND_NAMES.get(rng.kind, rng.kind)}: z {rng.z_start * 1e3:.2f}"
