@@ -21,6 +21,7 @@
     quiet_timeout_s: 10.0      # close an open scan when the stream goes quiet
     history_window_s: 1.0
     max_line_points: 1000000   # a line message with more points is refused unread, counted
+    max_scan_points: 50000000  # a scan holds at most this many: lines beyond refused, counted
     reorder_window_s: 0.2      # lines and markers taken in stamp order after this long
     scan_lines_reliability: reliable   # best_effort: also a sensor-data driver
     find_table: true           # find and clip the table plane (never given by hand)

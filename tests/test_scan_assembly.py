@@ -242,3 +242,30 @@ def test_stamp_order_keeps_arrival_order_without_consistent_stamps() -> None:
     assert order.pop_ready(now_s=6.0, everything=True) == ["earlier", "late"]
     with pytest.raises(ValueError, match="window_s"):
         StampOrder(window_s=-1.0)
+
+
+def test_a_scan_over_its_point_cap_refuses_and_counts_the_lines_beyond() -> None:
+    rng = np.random.default_rng(4)
+    lines = [rng.normal(size=(100, 3)) * 1e-3 for _ in range(10)]
+    one = ScanAssembler(clean_lines=False, max_points=450)
+    one.start("s")
+    for line in lines:
+        one.add_line(line, stamp_ns=None)
+    one.end("s", "COMPLETED", 10, 1000)
+    scan = one.finish()
+    assert scan.points.shape[0] == 400 and scan.lines_received == 10
+    assert not scan.complete
+    assert any("refused 6 lines (600 points) beyond the scan's cap of 450" in w
+               for w in scan.warnings), scan.warnings
+    assert scan.removed_counts()["over_cap_points"] == 600
+    assert scan.removed_counts()["malformed_line_points"] == 0
+    # The same lines handed over at once (a bag) are cut at the same line.
+    batch = ScanAssembler(clean_lines=False, max_points=450)
+    batch.start("s")
+    batch.add_lines(np.concatenate(lines), np.arange(0, 1000, 100))
+    batch.end("s", "COMPLETED", 10, 1000)
+    got = batch.finish()
+    np.testing.assert_array_equal(got.points, scan.points)
+    assert got.warnings == scan.warnings and got.removed_counts() == scan.removed_counts()
+    with pytest.raises(ValueError, match="max_points"):
+        ScanAssembler(max_points=0)

@@ -31,6 +31,10 @@ from damage_inspection.clean.lines import (
     clean_lines,
 )
 
+#: A scan holds at most this many points (600 MB as float32 x y z): lines beyond are refused
+#: and counted, and the scan is reported incomplete, instead of the cleaner running out of
+#: memory on a stream that never ends.
+MAX_SCAN_POINTS = 50_000_000
 #: A line message with more points than this is refused and counted, unread: a laser line holds
 #: a few thousand points (7,520 at most for the RS4), and one the size of a whole scan would
 #: take the cleaner's memory with it.
@@ -210,11 +214,16 @@ class AssembledScan:
     complete: bool
     warnings: list[str] = field(default_factory=list)
     point_pass: np.ndarray | None = None
+    #: Points of the lines refused beyond the scan's point cap (``ScanAssembler.max_points``).
+    over_cap_points: int = 0
 
     def removed_counts(self) -> dict[str, int]:
         """Points lost before whole-scan cleaning, by reason."""
         counts = {f"line_{k}": v for k, v in self.line_stats.as_counts().items()}
-        counts["malformed_line_points"] = self.points_received - self.line_stats.input_count
+        counts["malformed_line_points"] = (self.points_received - self.line_stats.input_count
+                                           - self.over_cap_points)
+        if self.over_cap_points:
+            counts["over_cap_points"] = self.over_cap_points
         return counts
 
 
@@ -228,12 +237,18 @@ class ScanAssembler:
         from non-finite points, which are always dropped and counted).
     line_options : LineOptions, optional
         The per-line cleaning's settings (:class:`lines.LineOptions`).
+    max_points : int
+        Most points a scan holds (as received): lines beyond are refused, counted, and the
+        scan reported incomplete (:data:`MAX_SCAN_POINTS`).
     """
 
-    def __init__(self, clean_lines: bool = True,
-                 line_options: LineOptions | None = None) -> None:  # fmt: skip
+    def __init__(self, clean_lines: bool = True, line_options: LineOptions | None = None,
+                 max_points: int = MAX_SCAN_POINTS) -> None:  # fmt: skip
+        if max_points < 1:
+            raise ValueError(f"max_points must be >= 1, got {max_points}")
         self.clean_lines = clean_lines
         self.line_options = line_options or LineOptions()
+        self.max_points = int(max_points)
         self.scan_id: str | None = None
         self._reset()
 
@@ -244,6 +259,8 @@ class ScanAssembler:
         self._points = 0
         self._malformed = 0
         self._malformed_reasons: Counter[str] = Counter()
+        self._over_cap_lines = 0
+        self._over_cap_points = 0
         self._warnings: list[str] = []
         self._expected: tuple[int, int] | None = None
         self._ended_state: str | None = None
@@ -301,6 +318,10 @@ class ScanAssembler:
         self._lines += 1
         n = int(points.shape[0])
         self._points += int(declared_points if declared_points is not None else n)
+        if self._store.count + n > self.max_points or self._over_cap_lines:
+            self._over_cap_lines += 1
+            self._over_cap_points += int(declared_points if declared_points is not None else n)
+            return LineCleanStats()
         if self.clean_lines:
             kept, stats = clean_line(points, self.line_options)
         else:
@@ -361,6 +382,25 @@ class ScanAssembler:
             self._implicit = True
             self._warnings.append(_BEFORE_STARTED)
         lengths = np.diff(np.append(starts, points.shape[0]))
+        room = self.max_points - self._store.count
+        fit = 0 if self._over_cap_lines else int(np.searchsorted(np.cumsum(lengths), room,
+                                                                 side="right"))
+        if fit < starts.size:  # the lines beyond the cap are refused, one by one
+            refused = np.arange(fit, starts.size)
+            declared = (np.asarray(declared_points)[refused] if declared_points is not None
+                        else lengths[refused])
+            self._lines += int(refused.size)
+            self._points += int(np.sum(declared))
+            self._over_cap_lines += int(refused.size)
+            self._over_cap_points += int(np.sum(declared))
+            cut = int(starts[fit]) if fit < starts.size else points.shape[0]
+            points, starts, lengths = points[:cut], starts[:fit], lengths[:fit]
+            if declared_points is not None:
+                declared_points = np.asarray(declared_points)[:fit]
+            if stamps_ns is not None:
+                stamps_ns = np.asarray(stamps_ns)[:fit]
+            if fit == 0:
+                return LineBatchStats.empty(np.zeros(0, dtype=np.int64))
         self._lines += int(starts.size)
         self._points += int(np.sum(declared_points) if declared_points is not None
                             else points.shape[0])
@@ -450,6 +490,11 @@ class ScanAssembler:
             reasons = ", ".join(f"{n} {r}" for r, n in self._malformed_reasons.most_common())
             warnings.append(f"{self._malformed} malformed line messages skipped ({reasons})")
             complete = False
+        if self._over_cap_lines:
+            warnings.append(f"refused {self._over_cap_lines} lines ({self._over_cap_points} "
+                            f"points) beyond the scan's cap of {self.max_points:,} points "
+                            "(max_scan_points): what they held is not inspected")
+            complete = False
         points = self._store.take()
         point_pass = self._point_pass(int(points.shape[0]))
         scan = AssembledScan(
@@ -464,6 +509,7 @@ class ScanAssembler:
             complete=complete,
             warnings=warnings,
             point_pass=point_pass,
+            over_cap_points=self._over_cap_points,
         )
         self.scan_id = None
         self._reset()

@@ -24,6 +24,7 @@ from rclpy.node import Node
 from damage_inspection.clean.cleaning import CleanResult
 from damage_inspection.clean.scan_assembly import (
     MAX_LINE_POINTS,
+    MAX_SCAN_POINTS,
     AssembledScan,
     ScanAssembler,
     StampOrder,
@@ -85,6 +86,10 @@ class Cleaner(Node):
             self, "max_line_points", MAX_LINE_POINTS, "a line message with more points is "
             "refused unread and counted as malformed (a laser line holds a few thousand)",
             1000, 100_000_000)
+        self.max_scan_points = declare(
+            self, "max_scan_points", MAX_SCAN_POINTS, "a scan holds at most this many points: "
+            "lines beyond are refused, counted, and the scan reported incomplete (bounds the "
+            "cleaner's memory on a stream that never ends)", 10_000, 1_000_000_000)
         self.scan_lines_reliability = declare(
             self, "scan_lines_reliability", "reliable", "QoS reliability of the scan-line "
             "subscription: reliable (no line lost; reliable publishers only) or best_effort "
@@ -93,7 +98,8 @@ class Cleaner(Node):
             raise ValueError(f"scan_lines_reliability must be one of "
                              f"{sorted(SCAN_LINES_BY_RELIABILITY)}, got "
                              f"{self.scan_lines_reliability!r}")
-        self.assembler = ScanAssembler(clean_lines=self.clean_lines)
+        self.assembler = ScanAssembler(clean_lines=self.clean_lines,
+                                       max_points=self.max_scan_points)
         self._order = StampOrder(self.reorder_window_s)
         #: (stamp, msg) of the open scan's COMPLETED once it has arrived, held or handled.
         self._end_marker: tuple[int, Any] | None = None
@@ -268,7 +274,7 @@ class Cleaner(Node):
                 # waiting beside the new one rather than being cut short.
                 self._finish_draining()
                 self._draining, self.assembler = self.assembler, ScanAssembler(
-                    clean_lines=self.clean_lines)
+                    clean_lines=self.clean_lines, max_points=self.max_scan_points)
                 self._draining_until_ns = self._end_stamp_ns
                 self._draining_deadline = time.monotonic() + self.completion_grace_s
             previous = self.assembler.start(msg.scan_id)
