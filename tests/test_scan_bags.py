@@ -388,7 +388,7 @@ def test_bundled_bags_hold_what_the_readme_says() -> None:
 
 def _marked_bag(path: Path, scans: list[tuple[str, int, int]]) -> None:
     """Scans as (scan_id, lines written, lines announced by COMPLETED), 20 points a line."""
-    from damage_inspection.io.scan_bags import _status_msg
+    from damage_inspection.io.scan_bags.writing import status_msg as _status_msg
 
     rng = np.random.default_rng(0)
     t = 1000
@@ -431,10 +431,10 @@ def test_feed_bag_cleans_lines_in_batches_as_one_by_one(
 ) -> None:
     # The bag's lines go through ScanAssembler.add_lines in batches (150 points: most lines
     # alone, some too long for the batch); the result is add_line's on each line in turn.
-    from damage_inspection.io import scan_bags
+    from damage_inspection.io.scan_bags import reading
 
     if batch is not None:
-        monkeypatch.setattr(scan_bags, "LINE_BATCH_POINTS", batch)
+        monkeypatch.setattr(reading, "LINE_BATCH_POINTS", batch)
     _, path = simulated
     bad = tmp_path / "bad_line.mcap"
     _bare_bag(bad, 5, malformed_at=2)
@@ -462,7 +462,7 @@ def test_point_cloud_cdr_reader_matches_rclpy() -> None:
     from rclpy.serialization import deserialize_message, serialize_message
     from sensor_msgs.msg import PointCloud2, PointField
 
-    from damage_inspection.io.scan_bags import _cloud_from_cdr
+    from damage_inspection.io.scan_bags.reading import cloud_from_cdr as _cloud_from_cdr
 
     rng = np.random.default_rng(3)
     plain = xyz_to_cloud(rng.normal(size=(7, 3)).astype(np.float32), "aacmm_base", 12345)
