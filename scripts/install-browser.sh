@@ -18,8 +18,12 @@ if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null 2>&1; then
 fi
 say "installing chromium-headless-shell (apt-get, about 90 MB)"
 export DEBIAN_FRONTEND=noninteractive
-apt-get update -qq
+if ! apt-get update -qq; then
+  say "apt-get update failed: the HTML report's browser test cannot run (under CI=true it fails)"
+  exit 0
+fi
 if ! apt-get install -y -qq --no-install-recommends "chromium-headless-shell=$pin" >/dev/null 2>&1; then
   say "version $pin is no longer in the archive; installing its current build"
-  apt-get install -y -qq --no-install-recommends chromium-headless-shell >/dev/null
+  apt-get install -y -qq --no-install-recommends chromium-headless-shell >/dev/null \
+    || say "could not install chromium-headless-shell: the HTML report's browser test cannot run"
 fi
