@@ -26,8 +26,9 @@ def _browser() -> str:
         if found:
             return found
     if os.environ.get("CI"):
-        pytest.fail("no Chromium: scripts/setup.sh installs chromium-headless-shell")
-    pytest.skip("no Chromium on this machine (scripts/setup.sh installs it)")
+        pytest.fail("no Chromium: scripts/install-browser.sh installs chromium-headless-shell")
+    pytest.skip("no Chromium on this machine: scripts/install-browser.sh (run by scripts/test.sh "
+                "as root) installs it; under CI=true its absence fails this test instead")
 
 
 def _detect(tmp_path: Path, *args: str) -> tuple[int, dict, str]:

@@ -393,8 +393,7 @@ class ScanAssembler:
             self._points += int(np.sum(declared))
             self._over_cap_lines += int(refused.size)
             self._over_cap_points += int(np.sum(declared))
-            cut = int(starts[fit]) if fit < starts.size else points.shape[0]
-            points, starts, lengths = points[:cut], starts[:fit], lengths[:fit]
+            points, starts, lengths = points[:int(starts[fit])], starts[:fit], lengths[:fit]
             if declared_points is not None:
                 declared_points = np.asarray(declared_points)[:fit]
             if stamps_ns is not None:

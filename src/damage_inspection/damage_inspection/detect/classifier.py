@@ -61,6 +61,7 @@ from damage_inspection.detect.slice_inputs import (  # noqa: F401 - the classifi
     ModelConfig,
     ModelError,
     compress,
+    ensemble_config,
     model_file_key,
     slice_profiles,
     slice_scalars,
@@ -164,8 +165,7 @@ class SliceEnsemble(nn.Module):
                 raise ValueError("ensemble members must read the same profile length and "
                                  "scalars")
         self.members = nn.ModuleList(members)
-        self.config = ModelConfig(**{**asdict(first), "profile_channels": max(
-            m.config.profile_channels for m in members)})
+        self.config = ensemble_config([m.config for m in members])
 
     def forward(self, profile: torch.Tensor, scalars: torch.Tensor) -> torch.Tensor:
         probs = torch.stack([

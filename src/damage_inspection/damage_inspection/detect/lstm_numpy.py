@@ -16,7 +16,6 @@ import hashlib
 import json
 import sys
 import threading
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +27,7 @@ from damage_inspection.detect.slice_inputs import (
     SCALAR_NAMES,
     ModelConfig,
     ModelError,
+    ensemble_config,
     model_file_key,
     slice_profiles,
     slice_scalars,
@@ -195,9 +195,7 @@ class NumpySliceModel:
         if not members:
             raise ValueError("a model needs at least one member")
         self.members = [_Member(c, w) for c, w in members]
-        first = self.members[0].config
-        self.config = ModelConfig(**{**asdict(first), "profile_channels": max(
-            m.config.profile_channels for m in self.members)})
+        self.config = ensemble_config([m.config for m in self.members])
 
     def predict(self, profiles: np.ndarray, scalars: np.ndarray) -> np.ndarray:
         """P(damaged) per slice: ``(T, C, P)``, ``(T, S)`` -> ``(T,)`` float32 (as

@@ -9,7 +9,7 @@ read them from here, so a process that only infers need not import torch.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -196,3 +196,10 @@ class ModelConfig:
             raise ValueError(f"z_kernel must be an odd int in [1, 63], got {self.z_kernel!r}")
         if not 0.0 <= float(self.dropout) < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+
+
+def ensemble_config(configs: list[ModelConfig]) -> ModelConfig:
+    """What an ensemble's inputs must be: the first member's config with the widest member's
+    ``profile_channels`` (each member reads its own first channels)."""
+    return ModelConfig(**{**asdict(configs[0]),
+                          "profile_channels": max(c.profile_channels for c in configs)})

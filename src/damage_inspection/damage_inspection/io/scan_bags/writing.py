@@ -175,6 +175,31 @@ def write_lines(writer: BagWriter, lines: Sequence[np.ndarray], stamps_ns: np.nd
     return n_lines, n_points, last
 
 
+def _write_scan(writer: BagWriter, scan: SimulatedScan, scan_id: str, start_ns: int,
+                frame_id: str, bag_name: str) -> tuple[report.DamageReportData, int, int, int]:
+    """One scan into an open bag: STARTED at ``start_ns``, its lines from 10 ms after,
+    COMPLETED 10 ms after the last, the ground truth 1 ms after that. Returns the truth and
+    the lines, points and time (ns) of the truth message written."""
+    from damage_inspection.io.messages import report_to_msg
+
+    stamps = np.asarray(scan.line_stamps_ns, dtype=np.int64)
+    if stamps.shape != (len(scan.lines),):
+        raise ValueError(f"scan.line_stamps_ns must have one stamp per line ({len(scan.lines)}),"
+                         f" got shape {stamps.shape}")
+    truth = dataclasses.replace(scan.truth, scan_id=scan_id,
+                                source=f"{scan.truth.source or 'simulator'}: {bag_name}",
+                                detector="ground_truth")
+    writer.write(TOPIC_SCAN_STATUS, status_msg(frame_id, start_ns, scan_id, 0, 0, 0), start_ns)
+    n_lines, n_points, last = write_lines(writer, scan.lines, start_ns + MARKER_GAP_NS + stamps,
+                                          frame_id)
+    t_end = (start_ns if last is None else last) + MARKER_GAP_NS
+    writer.write(TOPIC_SCAN_STATUS, status_msg(frame_id, t_end, scan_id, 1, n_lines, n_points),
+                 t_end)
+    t_truth = t_end + 1_000_000
+    writer.write(TOPIC_TRUTH, report_to_msg(truth, frame_id, t_truth), t_truth)
+    return truth, n_lines, n_points, t_truth
+
+
 def write_scan_sequence_bag(
     scans: Sequence[tuple[str, SimulatedScan]],
     path: str | os.PathLike[str],
@@ -183,32 +208,19 @@ def write_scan_sequence_bag(
     start_ns: int = DEFAULT_START_NS,
 ) -> Path:
     """Write several simulated scans one after another into one bag, as a production cell
-    scans part after part: each ``(scan_id, scan)`` gets its STARTED, lines (the first 10 ms
-    after STARTED), COMPLETED (10 ms after the last line) and ground truth; the next STARTED
-    comes 2 ms after the truth plus ``gap_ns`` (0: back to back, no pause at all).
+    scans part after part: each ``(scan_id, scan)`` as :func:`write_scan_bag` writes one; the
+    next STARTED comes 1 ms after the truth plus ``gap_ns`` (0: back to back, no pause at all).
 
     Returns the bag path (no truth JSON: each scan's truth is in the bag).
     """
-    from damage_inspection.io.messages import report_to_msg
-
     path = Path(path)
     t = check_ns("start_ns", start_ns)
     gap_ns = check_ns("gap_ns", gap_ns)
     path.parent.mkdir(parents=True, exist_ok=True)
     with BagWriter(path) as writer:
         for scan_id, scan in scans:
-            stamps = np.asarray(scan.line_stamps_ns, dtype=np.int64)
-            writer.write(TOPIC_SCAN_STATUS, status_msg(frame_id, t, scan_id, 0, 0, 0), t)
-            n_lines, n_points, last = write_lines(writer, scan.lines,
-                                                   t + MARKER_GAP_NS + stamps, frame_id)
-            t_end = (t if last is None else last) + MARKER_GAP_NS
-            writer.write(TOPIC_SCAN_STATUS,
-                         status_msg(frame_id, t_end, scan_id, 1, n_lines, n_points), t_end)
-            truth = dataclasses.replace(scan.truth, scan_id=scan_id, detector="ground_truth",
-                                        source=f"simulator: {path.name}")
-            writer.write(TOPIC_TRUTH, report_to_msg(truth, frame_id, t_end + 1_000_000),
-                         t_end + 1_000_000)
-            t = t_end + 2_000_000 + gap_ns
+            t_truth = _write_scan(writer, scan, scan_id, t, frame_id, path.name)[3]
+            t = t_truth + 1_000_000 + gap_ns
     return path
 
 
@@ -249,29 +261,13 @@ def write_scan_bag(
     Path
         The bag path. Empty lines are not written; COMPLETED counts what was.
     """
-    from damage_inspection.io.messages import report_to_msg
-
     path = Path(path)
     start_ns = check_ns("start_ns", start_ns)
-    stamps = np.asarray(scan.line_stamps_ns, dtype=np.int64)
-    if stamps.shape != (len(scan.lines),):
-        raise ValueError(f"scan.line_stamps_ns must have one stamp per line ({len(scan.lines)}),"
-                         f" got shape {stamps.shape}")
     scan_id = scan_id or default_scan_id(path)
-    t_lines = start_ns + MARKER_GAP_NS + stamps
-    truth = dataclasses.replace(scan.truth, scan_id=scan_id,
-                                source=f"{scan.truth.source or 'simulator'}: {path.name}",
-                                detector="ground_truth")
     path.parent.mkdir(parents=True, exist_ok=True)
     with BagWriter(path, compression=compression, chunk_size=chunk_size) as writer:
-        writer.write(TOPIC_SCAN_STATUS, status_msg(frame_id, start_ns, scan_id, 0, 0, 0),
-                     start_ns)
-        n_lines, n_points, last = write_lines(writer, scan.lines, t_lines, frame_id)
-        t_end = (start_ns if last is None else last) + MARKER_GAP_NS
-        writer.write(TOPIC_SCAN_STATUS,
-                     status_msg(frame_id, t_end, scan_id, 1, n_lines, n_points), t_end)
-        t_truth = t_end + 1_000_000
-        writer.write(TOPIC_TRUTH, report_to_msg(truth, frame_id, t_truth), t_truth)
+        truth, n_lines, n_points, _ = _write_scan(writer, scan, scan_id, start_ns, frame_id,
+                                                  path.name)
     if simulation is None:
         simulation = simulation_record("unknown", scan.part, chosen=scan.info)
     truth.extra = {**truth.extra, "bag": path.name, "lines_sent": n_lines,
