@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 from damage_inspection.core.progress import stderr_progress
-from damage_inspection.learn.evaluation import EVAL_SEED_BASE, TRAIN_SEED_BASE
 
 #: Version of the model card layout and of the training recipe.
 CARD_VERSION = "1.0"
@@ -80,6 +79,7 @@ def train_command(args: argparse.Namespace) -> int:
 
     from damage_inspection.detect import classifier
     from damage_inspection.learn import training
+    from damage_inspection.learn.evaluation import EVAL_SEED_BASE, TRAIN_SEED_BASE
 
     n = _positive_int("--scans", args.scans, 2)
     _positive_int("--low-noise-scans", args.low_noise_scans, 0)
@@ -404,6 +404,7 @@ def unpack_command(args: argparse.Namespace) -> int:
 def domain_command(args: argparse.Namespace) -> int:
     """Measure the training domain of a model and write it into the card beside it."""
     from damage_inspection.learn import training
+    from damage_inspection.learn.evaluation import TRAIN_SEED_BASE
 
     card_path = Path(args.model).with_suffix(".json")
     if not card_path.is_file():

@@ -16,7 +16,8 @@ import math
 
 import numpy as np
 from scipy import ndimage
-from scipy.cluster.hierarchy import DisjointSet
+from scipy.sparse import coo_array
+from scipy.sparse.csgraph import connected_components
 
 from damage_inspection.detect.slicing import DeviationMap
 from damage_inspection.detect.threshold_detector import (
@@ -347,10 +348,11 @@ def join_lines(labels: np.ndarray, signs: np.ndarray, hit: np.ndarray, damaged: 
         geo = piece_axes(labels, ids, dmap)
         keys = sorted((k for k in geo if geo[k][3] >= LINE_ASPECT), key=lambda k: geo[k][4])
         depth = piece_depths(residual, labels, ids, sign)
-        pieces = DisjointSet(keys)
+        joined: list[tuple[int, int]] = []
         for i, a in enumerate(keys):
             ca, xa, la, _, a0, a1 = geo[a]
-            for b in keys[i + 1:]:
+            for j in range(i + 1, len(keys)):
+                b = keys[j]
                 if min(depth[a], depth[b]) < MERGE_DEPTH_RATIO * max(depth[a], depth[b]):
                     continue
                 cb, xb, lb, _, b0, b1 = geo[b]
@@ -364,10 +366,26 @@ def join_lines(labels: np.ndarray, signs: np.ndarray, hit: np.ndarray, damaged: 
                 (_, end), (start, _) = sorted(((a0, a1), (b0, b1)))
                 if np.count_nonzero(~damaged[end + 1:start]) > EDGE_SLICES:
                     continue
-                pieces.merge(a, b)
-        for k in keys:
-            top = pieces[k]
-            if top != k:
-                labels[labels == k] = top
-                hit[k] = False
+                joined.append((i, j))
+        if not joined:
+            continue
+        for k, top in _join_representatives(keys, joined).items():
+            labels[labels == k] = top
+            hit[k] = False
     return labels, hit
+
+
+def _join_representatives(keys: list[int], joined: list[tuple[int, int]]) -> dict[int, int]:
+    """Each key joined to an earlier one, mapped to the first key (in ``keys`` order) of its
+    connected group; ``joined`` holds index pairs into ``keys``."""
+    i, j = np.array(joined).T
+    graph = coo_array((np.ones(i.size), (i, j)), shape=(len(keys), len(keys)))
+    _, group = connected_components(graph, directed=False)
+    first: dict[int, int] = {}
+    out: dict[int, int] = {}
+    for k, g in zip(keys, group.tolist(), strict=True):
+        if g in first:
+            out[k] = first[g]
+        else:
+            first[g] = k
+    return out

@@ -54,7 +54,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats
+from scipy.special import ndtr
 
 from damage_inspection.core.report import BUMP, DamageRange
 from damage_inspection.core.robust import MAD_TO_SIGMA
@@ -281,7 +281,9 @@ class _Null:
         if stat > self.tail_start:
             tail = 1.0 - TAIL_START
             return tail * math.exp(-(stat - self.tail_start) / self.tail_mean_excess)
-        return float(stats.norm.sf((stat - self.median) / self.scale))
+        # ndtr(-z) is the Gaussian's upper tail (what scipy.stats.norm.sf computes), without
+        # importing scipy.stats (0.4 s, a third of detect's start-up)
+        return float(ndtr(-(stat - self.median) / self.scale))
 
 
 def _null_of(null: np.ndarray) -> _Null | None:
