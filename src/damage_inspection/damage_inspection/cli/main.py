@@ -22,6 +22,7 @@ from damage_inspection.cli.model import (
     add_unpack,
 )
 from damage_inspection.cli.scan import add_convert, add_simulate
+from damage_inspection.core.allocator import keep_freed_memory
 
 #: Exceptions that mean "bad input", answered with one line and exit status 2.
 InputErrors: tuple[type[BaseException], ...] = (ValueError, FileNotFoundError, IsADirectoryError)
@@ -237,6 +238,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point; returns the exit status."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    keep_freed_memory()
     try:
         return int(args.handler(args) or 0)
     except InputErrors as exc:
