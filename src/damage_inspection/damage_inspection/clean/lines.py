@@ -589,6 +589,10 @@ class LineBatchStats:
             noise=float(self.noise[last]) if last >= 0 else math.nan,
             ghosts=int(self.ghosts.sum()))
 
+    def take(self, lines: slice) -> LineBatchStats:
+        """The entries of ``lines`` only."""
+        return LineBatchStats(*[getattr(self, f.name)[lines] for f in fields(self)])
+
     @classmethod
     def concatenate(cls, parts: list[LineBatchStats]) -> LineBatchStats:
         if not parts:

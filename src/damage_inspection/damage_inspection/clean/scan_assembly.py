@@ -358,7 +358,8 @@ class ScanAssembler:
 
     def add_lines(self, points: np.ndarray, line_starts: np.ndarray,
                   declared_points: np.ndarray | None = None,
-                  stamps_ns: np.ndarray | None = None) -> LineBatchStats:
+                  stamps_ns: np.ndarray | None = None,
+                  cleaned: tuple[np.ndarray, LineBatchStats] | None = None) -> LineBatchStats:
         """Readable lines that are all there at once (a bag): the account and the points are
         those of :meth:`add_line` on each line in turn.
 
@@ -368,6 +369,9 @@ class ScanAssembler:
         line_starts : (L,) int, where each line starts in ``points`` (the first at 0)
         declared_points : (L,) int, optional, each line message's ``width * height``
         stamps_ns : (L,) int, optional, each line message's header stamp
+        cleaned : (keep (N,) bool, stats), optional
+            What :func:`lines.clean_lines` with this assembler's options gave for these lines
+            (cleaned elsewhere: ``clean.line_pool``); used instead of cleaning them here.
         """
         starts = np.asarray(line_starts, dtype=np.int64).reshape(-1)
         if starts.size == 0:
@@ -394,6 +398,8 @@ class ScanAssembler:
             self._over_cap_lines += int(refused.size)
             self._over_cap_points += int(np.sum(declared))
             points, starts, lengths = points[:int(starts[fit])], starts[:fit], lengths[:fit]
+            if cleaned is not None:
+                cleaned = (cleaned[0][:points.shape[0]], cleaned[1].take(slice(0, fit)))
             if declared_points is not None:
                 declared_points = np.asarray(declared_points)[:fit]
             if stamps_ns is not None:
@@ -403,7 +409,9 @@ class ScanAssembler:
         self._lines += int(starts.size)
         self._points += int(np.sum(declared_points) if declared_points is not None
                             else points.shape[0])
-        if self.clean_lines:
+        if self.clean_lines and cleaned is not None:
+            keep, stats = cleaned
+        elif self.clean_lines:
             keep, stats = clean_lines(points, starts, self.line_options)
         else:
             keep = np.isfinite(points).all(axis=1)

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from damage_inspection.clean.line_pool import LineCleaningPool, available_cores
 from damage_inspection.clean.lines import LINE_BATCH_POINTS
 from damage_inspection.clean.scan_assembly import AssembledScan, ScanAssembler, oversized_line
 from damage_inspection.core import report
@@ -372,12 +373,16 @@ class BagFeedInfo:
 
 
 class _LineBatch:
-    """Consecutive readable lines gathered for :meth:`ScanAssembler.add_lines`, in a reused
-    float32 buffer of about :data:`lines.LINE_BATCH_POINTS` points."""
+    """Consecutive readable lines gathered for :meth:`ScanAssembler.add_lines`, in a float32
+    buffer of about :data:`lines.LINE_BATCH_POINTS` points (reused, or a new one for each
+    batch sent to a cleaning pool, which keeps it until its lines are back)."""
 
-    def __init__(self, assembler: ScanAssembler, capacity: int | None = None) -> None:
+    def __init__(self, assembler: ScanAssembler, pool: LineCleaningPool | None = None,
+                 capacity: int | None = None) -> None:
         self.assembler = assembler
-        self._buffer = np.empty((capacity or LINE_BATCH_POINTS, 3), dtype=np.float32)
+        self.pool = pool
+        self._capacity = capacity or LINE_BATCH_POINTS
+        self._buffer = np.empty((self._capacity, 3), dtype=np.float32)
         self._n = 0
         self._starts: list[int] = []
         self._declared: list[int] = []
@@ -388,9 +393,8 @@ class _LineBatch:
         if self._n + k > self._buffer.shape[0] or points.dtype != np.float32:
             self.flush()
             if k > self._buffer.shape[0] or points.dtype != np.float32:
-                self.assembler.add_lines(points, np.zeros(1, dtype=np.int64),
-                                         np.array([declared]),
-                                         None if stamp_ns is None else np.array([stamp_ns]))
+                self._send(points, np.zeros(1, dtype=np.int64), np.array([declared]),
+                           None if stamp_ns is None else np.array([stamp_ns]))
                 return
         self._buffer[self._n:self._n + k] = points
         self._starts.append(self._n)
@@ -399,21 +403,62 @@ class _LineBatch:
         self._n += k
 
     def flush(self) -> None:
+        """Hand the lines gathered so far on."""
         if self._starts:
             stamps = (None if any(t is None for t in self._stamps)
                       else np.array(self._stamps, dtype=np.int64))
-            self.assembler.add_lines(self._buffer[:self._n], np.array(self._starts),
-                                     np.array(self._declared), stamps)
+            self._send(self._buffer[:self._n], np.array(self._starts),
+                       np.array(self._declared), stamps)
+            if self.pool is not None:
+                self._buffer = np.empty((self._capacity, 3), dtype=np.float32)
         self._n = 0
         self._starts.clear()
         self._declared.clear()
         self._stamps.clear()
+
+    def settle(self) -> None:
+        """:meth:`flush`, then wait until every line sent is in the assembler (before any
+        other event reaches it)."""
+        self.flush()
+        if self.pool is not None:
+            self._add_cleaned(self.pool.drain())
+
+    def _send(self, points: np.ndarray, starts: np.ndarray, declared: np.ndarray,
+              stamps: np.ndarray | None) -> None:
+        if self.pool is None or not self.assembler.clean_lines:
+            self.assembler.add_lines(points, starts, declared, stamps)
+            return
+        self._add_cleaned(self.pool.submit(points, starts, (points, starts, declared, stamps)))
+
+    def _add_cleaned(self, done: list) -> None:
+        for (points, starts, declared, stamps), keep, stats in done:
+            self.assembler.add_lines(points, starts, declared, stamps, cleaned=(keep, stats))
+
+
+#: A bag smaller than this is read and cleaned in one process (starting workers costs more).
+POOL_MIN_BAG_BYTES = 4 * 1024 * 1024
+
+
+def cleaning_workers(path: Path, workers: int | None) -> int:
+    """How many processes clean a bag's lines: ``workers``, or when None the cores this process
+    may use, for a bag of :data:`POOL_MIN_BAG_BYTES` and more (1 below)."""
+    if workers is not None:
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        return workers
+    try:
+        size = sum(f.stat().st_size for f in path.rglob("*.mcap")) if path.is_dir() \
+            else path.stat().st_size
+    except OSError:
+        return 1
+    return available_cores() if size >= POOL_MIN_BAG_BYTES else 1
 
 
 def feed_bag_to_assembler(
     path: str | os.PathLike[str],
     assembler: ScanAssembler | None = None,
     scan_id: str | None = None,
+    workers: int | None = None,
 ) -> tuple[AssembledScan, BagFeedInfo]:
     """Drive a :class:`scan_assembly.ScanAssembler` with a bag, as the cleaner node is driven.
 
@@ -435,6 +480,10 @@ def feed_bag_to_assembler(
     scan_id : str, optional
         Which scan to return when the bag holds several (default: the first with lines), and
         the id of synthesised markers.
+    workers : int, optional
+        Processes that clean the lines (:func:`cleaning_workers`; default: the cores, for a
+        large bag). With more than one, lines are cleaned in worker processes while this one
+        reads the next (``clean.line_pool``); the result is the same.
 
     Returns
     -------
@@ -448,10 +497,19 @@ def feed_bag_to_assembler(
     """
     path = Path(path)
     assembler = assembler or ScanAssembler()
+    n_workers = cleaning_workers(path, workers) if assembler.clean_lines else 1
+    if n_workers > 1:
+        with LineCleaningPool(n_workers, assembler.line_options) as pool:
+            return _feed(path, assembler, scan_id, pool)
+    return _feed(path, assembler, scan_id, None)
+
+
+def _feed(path: Path, assembler: ScanAssembler, scan_id: str | None,
+          pool: LineCleaningPool | None) -> tuple[AssembledScan, BagFeedInfo]:
     stream = _Stream(path)
     scans: list[AssembledScan] = []
     first = last = None
-    pending = _LineBatch(assembler)
+    pending = _LineBatch(assembler, pool)
     for ev in _events(path, stream, scan_id):
         kind = ev[0]
         if kind == "line":
@@ -459,7 +517,7 @@ def feed_bag_to_assembler(
             first = ev[3] if first is None else first
             last = ev[3]
             continue
-        pending.flush()  # the lines so far go in before the event that follows them
+        pending.settle()  # the lines so far go in before the event that follows them
         if kind == "start":
             previous = assembler.start(ev[1])
             if previous is not None:
@@ -468,7 +526,7 @@ def feed_bag_to_assembler(
             assembler.add_malformed(ev[1], ev[2])
         elif assembler.end(ev[1], ev[2], ev[3], ev[4]):
             scans.append(assembler.finish())
-    pending.flush()
+    pending.settle()
     if assembler.active:
         scans.append(assembler.finish("end of the bag"))
     if not scans:
