@@ -477,6 +477,9 @@ def test_run_reports_on_the_callers_domain_to_an_independent_subscriber(
     assert proc.wait(timeout=60) == 0
     log = (tmp_path / "run.log").read_text()
     assert f"ROS_DOMAIN_ID={ros_domain} (the caller's DDS settings)" in log
+    # Its own phases: the replay's markers and the report, seen by run's node.
+    timing = next(line for line in log.splitlines() if line.startswith("timing: nodes up"))
+    assert "replay begun" in timing and "after it ended" in timing, timing
 
 
 def test_run_with_sim_time_stamps_the_report_in_the_bags_time(start_process,

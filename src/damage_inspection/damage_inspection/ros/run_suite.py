@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -101,18 +102,24 @@ def run_suite(
     reports: list[Any] = []
     slices: dict[str, Any] = {}
     try:
-        from damage_inspection_msgs.msg import DamageReport, SliceProfiles
+        from damage_inspection_msgs.msg import DamageReport, ScanStatus, SliceProfiles
 
         from damage_inspection.ros.qos import (
             DAMAGE_REPORT,
+            SCAN_STATUS,
             STAGE,
             TOPIC_DAMAGE_REPORT,
+            TOPIC_SCAN_STATUS,
             TOPIC_SLICES,
             relative,
         )
 
-        node.create_subscription(DamageReport, relative(TOPIC_DAMAGE_REPORT), reports.append,
+        phases = RunPhases(time.monotonic())
+        node.create_subscription(DamageReport, relative(TOPIC_DAMAGE_REPORT),
+                                 lambda m: (reports.append(m), phases.report(m.scan_id)),
                                  DAMAGE_REPORT)
+        node.create_subscription(ScanStatus, relative(TOPIC_SCAN_STATUS), phases.status,
+                                 SCAN_STATUS)
         node.create_subscription(SliceProfiles, relative(TOPIC_SLICES),
                                  lambda m: slices.__setitem__(m.scan_id, m), STAGE)
         expected = bag_scan_ids(bag)
@@ -136,13 +143,53 @@ def run_suite(
         settle = time.monotonic() + 2.0
         while msg.scan_id not in slices and time.monotonic() < settle:
             rclpy.spin_once(node, timeout_sec=0.05)
-        return _write_outputs(msg, slices.get(msg.scan_id), bag, name, out_dir)
+        status = _write_outputs(msg, slices.get(msg.scan_id), bag, name, out_dir)
+        print(phases.line(msg.scan_id))
+        return status
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
         launcher.stop()
         if sink is not sys.stdout:
             sink.close()
+
+
+@dataclass
+class RunPhases:
+    """When the replay of each scan began and ended and its report came, as this process saw
+    them (monotonic seconds), for the timing line ``run`` prints."""
+
+    launched: float
+    started: dict[str, float] = field(default_factory=dict)
+    ended: dict[str, float] = field(default_factory=dict)
+    reported: dict[str, float] = field(default_factory=dict)
+
+    def status(self, msg: Any) -> None:
+        now = time.monotonic()
+        if int(msg.state) == 0:
+            self.started.setdefault(msg.scan_id, now)
+        else:
+            self.ended.setdefault(msg.scan_id, now)
+
+    def report(self, scan_id: str) -> None:
+        self.reported.setdefault(scan_id, time.monotonic())
+
+    def line(self, scan_id: str) -> str:
+        """``timing: nodes up ... s after launch, replay ... s, report ... s after its end``
+        (what was not seen is left out)."""
+        parts = []
+        start, end = self.started.get(scan_id), self.ended.get(scan_id)
+        done = self.reported.get(scan_id)
+        if start is not None:
+            parts.append(f"nodes up and replay begun {start - self.launched:.2f} s after launch")
+            if end is not None:
+                parts.append(f"replay {end - start:.2f} s")
+            if done is not None:
+                parts.append(f"report {done - start:.2f} s after the replay began")
+        if end is not None and done is not None:
+            parts.append(f"{done - end:.2f} s after it ended" if start is not None
+                         else f"report {done - end:.2f} s after the replay ended")
+        return "timing: " + (", ".join(parts) or "no scan marker seen")
 
 
 def _write_outputs(msg: Any, slices: Any, bag: Path, name: str, out_dir: Path) -> int:
