@@ -31,11 +31,12 @@ TOP_PAD = 64 * 1024 * 1024
 _done = False
 
 
-def keep_freed_memory() -> bool:
+def keep_freed_memory(trim_threshold: int = TRIM_THRESHOLD) -> bool:
     """Tune glibc's allocator for large, short-lived numpy arrays; once a process.
 
-    Returns True when the settings were taken (glibc), False elsewhere. Call it before the
-    first large allocation.
+    ``trim_threshold`` bytes of free memory at the heap's top are kept before any is given
+    back. Returns True when the settings were taken (glibc), False elsewhere. Call it before
+    the first large allocation.
     """
     global _done
     if _done:
@@ -51,7 +52,7 @@ def keep_freed_memory() -> bool:
     mallopt.restype = ctypes.c_int
     ok = all(mallopt(option, value) == 1 for option, value in (
         (_M_MMAP_THRESHOLD, MMAP_THRESHOLD),
-        (_M_TRIM_THRESHOLD, TRIM_THRESHOLD),
+        (_M_TRIM_THRESHOLD, int(trim_threshold)),
         (_M_TOP_PAD, TOP_PAD)))
     _done = ok
     return ok

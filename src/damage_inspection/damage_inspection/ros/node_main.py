@@ -11,12 +11,18 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
+from damage_inspection.core.allocator import keep_freed_memory
 from damage_inspection.ros.env import ensure_ament_prefix
+
+#: Free heap a node keeps between scans (core.allocator): a scan's working set of a few
+#: hundred MB, not a 10 M-point scan's peak for good.
+NODE_TRIM_THRESHOLD = 256 * 1024 * 1024
 
 
 def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> None:
     """Init rclpy, build the node, spin until Ctrl-C or shutdown, then clean up."""
     ensure_ament_prefix()
+    keep_freed_memory(NODE_TRIM_THRESHOLD)
     rclpy.init(args=args)
     node = None
     try:
