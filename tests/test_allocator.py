@@ -1,4 +1,4 @@
-"""core.allocator: glibc's settings taken, once a process, and results unchanged by them."""
+"""core.allocator: glibc's settings taken, once a process, within glibc's limits."""
 
 from __future__ import annotations
 
