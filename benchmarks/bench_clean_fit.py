@@ -26,7 +26,8 @@ import time
 import numpy as np
 
 from damage_inspection.clean.cleaning import clean_scan
-from damage_inspection.clean.lines import clean_line_mask, clean_lines
+from damage_inspection.clean.line_batches import clean_lines
+from damage_inspection.clean.lines import clean_line_mask
 from damage_inspection.clean.outliers import decimate, remove_duplicates, remove_outliers
 from damage_inspection.clean.table import find_table_plane
 from damage_inspection.geometry.fitting import fit_cylinder

@@ -7,13 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from damage_inspection.clean.lines import (
-    LineBatchStats,
-    LineCleanStats,
-    LineOptions,
-    clean_line_mask,
-    clean_lines,
-)
+from damage_inspection.clean.line_batches import LineBatchStats, clean_lines
+from damage_inspection.clean.lines import LineCleanStats, LineOptions, clean_line_mask
 from damage_inspection.sim import damage_shapes as ds
 from damage_inspection.sim import simulator as sim
 

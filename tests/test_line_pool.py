@@ -10,8 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from damage_inspection.clean.line_batches import LineBatchStats, clean_lines
 from damage_inspection.clean.line_pool import LineCleaningPool
-from damage_inspection.clean.lines import LineBatchStats, LineOptions, clean_lines
+from damage_inspection.clean.lines import LineOptions
 from damage_inspection.clean.scan_assembly import AssembledScan, ScanAssembler
 from damage_inspection.io.scan_bags import feed_bag_to_assembler
 from damage_inspection.io.scan_bags.reading import POOL_MIN_BAG_BYTES, cleaning_workers

@@ -1,6 +1,6 @@
 """Laser lines cleaned in worker processes, in order, while the caller reads the next ones.
 
-Cleaning a bag's lines (:func:`lines.clean_lines`) is two thirds of reading it and holds the
+Cleaning a bag's lines (:func:`line_batches.clean_lines`) is two thirds of reading it and holds the
 GIL most of the time (many numpy calls on a line's thousand points), so threads do not
 share it out; processes do. :class:`LineCleaningPool` sends batches of whole lines to forked
 workers and hands the results back in the order the batches went in, so that the caller
@@ -21,9 +21,10 @@ from typing import Any
 
 import numpy as np
 
-from damage_inspection.clean.lines import LineBatchStats, LineOptions, clean_lines
+from damage_inspection.clean.line_batches import LineBatchStats, clean_lines
+from damage_inspection.clean.lines import LineOptions
 
-#: Batches in flight at most (each about lines.LINE_BATCH_POINTS points) before the caller
+#: Batches in flight at most (each about line_batches.LINE_BATCH_POINTS points) before the caller
 #: waits for the oldest: enough to keep every worker busy, few enough to bound the memory.
 MAX_IN_FLIGHT_PER_WORKER = 3
 
@@ -60,7 +61,7 @@ class LineCleaningPool:
     ----------
     workers : int >= 1
     options : LineOptions, optional
-        As for :func:`lines.clean_lines`.
+        As for :func:`line_batches.clean_lines`.
     """
 
     def __init__(self, workers: int, options: LineOptions | None = None) -> None:

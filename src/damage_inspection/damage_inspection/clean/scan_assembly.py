@@ -3,7 +3,7 @@
 A scan is the stream of laser lines between STARTED and COMPLETED markers with the same
 ``scan_id``; COMPLETED carries how many lines and points the scanner sent. The assembler cleans
 each line as it arrives (:func:`lines.clean_line`), or many lines at once when they are all
-there already (:meth:`ScanAssembler.add_lines`, :func:`lines.clean_lines`: the same points
+there already (:meth:`ScanAssembler.add_lines`, :func:`line_batches.clean_lines`: the same points
 and counts, in a fraction of the time), keeps the survivors, and at the end says exactly what
 was received, what was malformed, what the per-line cleaning dropped and what never arrived, so
 that a report on an incomplete scan can say so instead of pretending.
@@ -23,13 +23,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from damage_inspection.clean.arrays import select_rows
-from damage_inspection.clean.lines import (
-    LineBatchStats,
-    LineCleanStats,
-    LineOptions,
-    clean_line,
-    clean_lines,
-)
+from damage_inspection.clean.line_batches import LineBatchStats, clean_lines
+from damage_inspection.clean.lines import LineCleanStats, LineOptions, clean_line
 
 #: A scan holds at most this many points (600 MB as float32 x y z): lines beyond are refused
 #: and counted, and the scan is reported incomplete, instead of the cleaner running out of
@@ -370,8 +365,8 @@ class ScanAssembler:
         declared_points : (L,) int, optional, each line message's ``width * height``
         stamps_ns : (L,) int, optional, each line message's header stamp
         cleaned : (keep (N,) bool, stats), optional
-            What :func:`lines.clean_lines` with this assembler's options gave for these lines
-            (cleaned elsewhere: ``clean.line_pool``); used instead of cleaning them here.
+            What :func:`line_batches.clean_lines` with this assembler's options gave for these
+            lines (cleaned elsewhere: ``clean.line_pool``); used instead of cleaning them here.
         """
         starts = np.asarray(line_starts, dtype=np.int64).reshape(-1)
         if starts.size == 0:

@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from damage_inspection.clean.line_batches import LINE_BATCH_POINTS
 from damage_inspection.clean.line_pool import LineCleaningPool, available_cores
-from damage_inspection.clean.lines import LINE_BATCH_POINTS
 from damage_inspection.clean.scan_assembly import AssembledScan, ScanAssembler, oversized_line
 from damage_inspection.core import report
 from damage_inspection.io.bagio import BagError, read_bag, resolve_type
@@ -374,7 +374,7 @@ class BagFeedInfo:
 
 class _LineBatch:
     """Consecutive readable lines gathered for :meth:`ScanAssembler.add_lines`, in a float32
-    buffer of about :data:`lines.LINE_BATCH_POINTS` points (reused, or a new one for each
+    buffer of about :data:`line_batches.LINE_BATCH_POINTS` points (reused, or a new one for each
     batch sent to a cleaning pool, which keeps it until its lines are back)."""
 
     def __init__(self, assembler: ScanAssembler, pool: LineCleaningPool | None = None,
@@ -465,7 +465,7 @@ def feed_bag_to_assembler(
     The event sequence is the replayed one (module docstring): ``start`` at each STARTED
     (recorded or synthesised), ``add_line`` / ``add_malformed`` per line message, ``end`` at
     COMPLETED / ABORTED. Consecutive readable lines go in together
-    (:meth:`ScanAssembler.add_lines`, batches of about :data:`lines.LINE_BATCH_POINTS`
+    (:meth:`ScanAssembler.add_lines`, batches of about :data:`line_batches.LINE_BATCH_POINTS`
     points), which counts and cleans them exactly as ``add_line`` one by one would. A scan is
     finished when its end marker arrives with every announced line in, else at the next
     STARTED or the end of the bag (lines recorded just after their
