@@ -341,9 +341,9 @@ def test_face_points_count_only_on_a_face_normal_to_the_axis():
 
 @pytest.mark.parametrize(("n", "m"), [(10, 50), (1000, 200), (5_000_000, 100_000)])
 def test_subsample_is_the_sorted_distinct_draws(n, m):
-    from damage_inspection.geometry.fitting import _subsample
+    from damage_inspection.geometry.cylinder_search import subsample
 
-    got = _subsample(n, m, np.random.default_rng(3))
+    got = subsample(n, m, np.random.default_rng(3))
     draws = np.random.default_rng(3).integers(0, n, m) if n > m else np.arange(n)
     np.testing.assert_array_equal(got, np.unique(draws))
 
@@ -365,14 +365,14 @@ def test_float32_cloud_far_from_the_origin_fits_as_float64():
 
 
 def test_refinement_jacobian_matches_finite_differences():
-    from damage_inspection.geometry.fitting import _CylinderModel
+    from damage_inspection.geometry.cylinder_refine import CylinderModel
 
     rng = np.random.default_rng(0)
     theta, z = rng.uniform(0, 6, 5000), rng.uniform(0, 0.03, 5000)
     pts = np.stack([0.0125 * np.cos(theta), 0.0125 * np.sin(theta), z], axis=1)
     pts += rng.normal(0, 1e-5, pts.shape)
     axis = np.array([0.01, 0.02, 1.0]) / np.linalg.norm([0.01, 0.02, 1.0])
-    model = _CylinderModel(pts, np.array([1e-4, -2e-4, 0.0]), axis, 0.0124)
+    model = CylinderModel(pts, np.array([1e-4, -2e-4, 0.0]), axis, 0.0124)
     x = np.array([0.003, -0.002, 0.01, 0.005, 1.01])
     jac = model.jac(x)
     numeric = np.empty_like(jac)

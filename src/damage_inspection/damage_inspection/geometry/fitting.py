@@ -24,7 +24,9 @@ step 4 (:func:`finish_cylinder`) is the only pass over every point. The two run 
 node suite: the fitter runs steps 1-3 on the stride the cleaner sends once the table is clipped,
 the slicer step 4 on the cleaned cloud (``pipeline.fit_stage``, ``pipeline.seat_stage``).
 
-Units are metres and radians.
+This module holds the results and the two drivers; the steps' pieces are in
+``cylinder_search`` (1, 2), ``cylinder_refine`` (3), ``cylinder_extent`` (4) and
+``cylinder_math`` (a point's axial and radial coordinates). Units are metres and radians.
 """
 
 from __future__ import annotations
@@ -33,12 +35,25 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.spatial import cKDTree
 
 from damage_inspection.clean.arrays import finite_rows
 from damage_inspection.core.report import PartEstimate
 from damage_inspection.core.robust import MAD_TO_SIGMA
+from damage_inspection.geometry.cylinder_extent import (
+    arc_coverage,
+    end_face_count,
+    inlier_run,
+)
+from damage_inspection.geometry.cylinder_math import radial_distance
+from damage_inspection.geometry.cylinder_refine import irls, refine
+from damage_inspection.geometry.cylinder_search import (
+    chunked_costs,
+    dominant_planes,
+    off_planes,
+    pair_hypotheses,
+    pca_normals,
+    subsample,
+)
 from damage_inspection.geometry.frames import PartFrame, canonical_axis
 
 #: Points the axis is found on at most (:func:`fit_sample`); steps 1-3 subsample it further.
@@ -125,7 +140,7 @@ class CylinderFit:
 
     def residuals(self, points: np.ndarray) -> np.ndarray:
         """(N,) float64 radial deviation ``rho - radius`` (metres, positive outside)."""
-        return _radial_distance(np.asarray(points, dtype=np.float64), self.origin,
+        return radial_distance(np.asarray(points, dtype=np.float64), self.origin,
                                 self.axis) - self.radius
 
     def to_part_estimate(self) -> PartEstimate:
@@ -141,373 +156,6 @@ class CylinderFit:
             inlier_count=int(self.inlier_count),
             point_count=int(self.point_count),
         )
-
-
-# --------------------------------------------------------------------------------------------
-# geometry helpers
-
-
-def _axial_radial(points: np.ndarray, centre: np.ndarray, axis: np.ndarray,
-                  chunk: int = 1 << 16) -> tuple[np.ndarray, np.ndarray]:
-    """(N,) float64 axial coordinate from ``centre`` and (N,) distance to the line
-    ``centre + t * axis`` (unit axis).
-
-    Column arithmetic in chunks (no (N, 3) temporaries, no BLAS call; float32 input is never
-    copied whole); the distance comes from the two components normal to the axis, which
-    does not lose digits as ``sqrt(|v|^2 - t^2)`` does.
-    """
-    n = points.shape[0]
-    e1, e2 = _perpendicular_basis(axis)
-    z = np.empty(n)
-    rho = np.empty(n)
-    for start in range(0, n, chunk):
-        p = points[start:start + chunk]
-        v = [p[:, k].astype(np.float64) - centre[k] for k in range(3)]
-        z[start:start + chunk] = v[0] * axis[0] + v[1] * axis[1] + v[2] * axis[2]
-        x = v[0] * e1[0] + v[1] * e1[1] + v[2] * e1[2]
-        y = v[0] * e2[0] + v[1] * e2[1] + v[2] * e2[2]
-        np.sqrt(x * x + y * y, out=rho[start:start + chunk])  # np.hypot is not vectorised
-    return z, rho
-
-
-def _radial_distance(points: np.ndarray, centre: np.ndarray, axis: np.ndarray) -> np.ndarray:
-    """(N,) distance of each point to the line ``centre + t * axis`` (unit axis)."""
-    return _axial_radial(points, centre, axis)[1]
-
-
-def _perpendicular_basis(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(axis, helper)
-    e1 /= np.linalg.norm(e1)
-    return e1, np.cross(axis, e1)
-
-
-def _subsample(n: int, m: int, rng: np.random.Generator) -> np.ndarray:
-    """Sorted distinct indices of ``m`` draws (with replacement) from ``range(n)``: the same
-    as ``np.unique`` of them, which is 4x slower (its hash-based path)."""
-    if n <= m:
-        return np.arange(n)
-    idx = np.sort(rng.integers(0, n, m))
-    first = np.empty(idx.size, dtype=bool)
-    first[0] = True
-    np.not_equal(idx[1:], idx[:-1], out=first[1:])
-    return idx[first]
-
-
-def _pca_normals(pool: np.ndarray, seeds: np.ndarray, k: int
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Unit normals (S, 3), out-of-plane spread ``sqrt(l0)`` (S,) and surface variation
-    ``l0 / (l0 + l1 + l2)`` (S,) at ``seeds``, from their ``k`` nearest neighbours in ``pool``."""
-    # Sliding-midpoint tree without node compaction: 3-4x faster to build on a scan's pool,
-    # and the k nearest neighbours (an exact search) are the same.
-    tree = cKDTree(pool, balanced_tree=False, compact_nodes=False)
-    _, nn = tree.query(seeds, k=k)
-    nb = pool[nn]
-    nb = nb - nb.mean(axis=1, keepdims=True)
-    cov = np.einsum("sni,snj->sij", nb, nb) / k
-    vals, vecs = np.linalg.eigh(cov)
-    variation = vals[:, 0] / np.maximum(vals.sum(axis=1), 1e-300)
-    return vecs[:, :, 0], np.sqrt(np.maximum(vals[:, 0], 0.0)), variation
-
-
-def _hypotheses(p: np.ndarray, n: np.ndarray, pairs: np.ndarray, min_sin: float,
-                max_radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Cylinders through point pairs with normals: centres (K,3), axes (K,3), radii (K,)."""
-    p1, p2 = p[pairs[:, 0]], p[pairs[:, 1]]
-    n1, n2 = n[pairs[:, 0]], n[pairs[:, 1]]
-    axes = np.cross(n1, n2)
-    s = np.linalg.norm(axes, axis=1)
-    ok = s > min_sin
-    p1, p2, n1, n2, axes = p1[ok], p2[ok], n1[ok], n2[ok], axes[ok] / s[ok, None]
-
-    # Project onto the plane normal to the axis; solve p1 + a n1 = p2 + b n2 there.
-    def flat(v: np.ndarray) -> np.ndarray:
-        return v - (v * axes).sum(axis=1, keepdims=True) * axes
-
-    q1, q2, m1, m2 = flat(p1), flat(p2), flat(n1), flat(n2)
-    d = q2 - q1
-    # a m1 - b m2 = d: least squares in 3-D coordinates of the 2-D plane.
-    m11 = (m1 * m1).sum(axis=1)
-    m22 = (m2 * m2).sum(axis=1)
-    m12 = (m1 * m2).sum(axis=1)
-    det = m11 * m22 - m12 * m12
-    good = det > 1e-12
-    d1 = (m1 * d).sum(axis=1)
-    d2 = (m2 * d).sum(axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        a = (d1 * m22 - d2 * m12) / det
-        b = (d1 * m12 - d2 * m11) / det
-    c1 = q1 + a[:, None] * m1
-    c2 = q2 + b[:, None] * m2
-    centres = 0.5 * (c1 + c2)
-    r1 = np.linalg.norm(q1 - centres, axis=1)
-    r2 = np.linalg.norm(q2 - centres, axis=1)
-    radii = 0.5 * (r1 + r2)
-    good &= np.isfinite(radii) & (radii < max_radius) & (radii > 0.0)
-    # The two normal lines must nearly meet (they do exactly on a cylinder).
-    good &= np.linalg.norm(c1 - c2, axis=1) < 0.2 * radii
-    return centres[good], axes[good], radii[good]
-
-
-def _dominant_planes(points: np.ndarray, seeds: np.ndarray, normals: np.ndarray,
-                     threshold: float, noise: float, rng: np.random.Generator,
-                     min_share: float = 0.1, max_planes: int = 2, tries: int = 300
-                     ) -> list[tuple[np.ndarray, float, float]]:
-    """Flat planes that hold at least ``min_share`` of ``points`` (M, 3) each.
-
-    Hypotheses are the seeds' tangent planes (``seeds``, ``normals`` (S, 3)), scored loosely
-    (a PCA normal is a fraction of a degree off, which tilts a 100 mm face by tenths of a mm),
-    the best few polished by least squares on their inliers. A plane counts only when its
-    points scatter about it no more than twice the local ``noise``: a strip along a curved
-    flank spreads across its band. Returns ``(normal (3,), offset, half_width)`` per plane,
-    points within ``half_width`` of ``normal . p = offset`` being its inliers (metres).
-    """
-    planes: list[tuple[np.ndarray, float, float]] = []
-    left = np.ones(points.shape[0], dtype=bool)
-    loose = 10.0 * threshold
-    for _ in range(max_planes):
-        rest = points[left]
-        if rest.shape[0] < max(50, min_share * points.shape[0]):
-            break
-        pick = rng.integers(0, seeds.shape[0], min(tries, seeds.shape[0]))
-        n, off = normals[pick], (normals[pick] * seeds[pick]).sum(axis=1)
-        score = rest[:: max(1, rest.shape[0] // 1000)]
-        d = score @ n.T - off
-        cost = np.minimum(d * d, loose * loose).sum(axis=0)
-        found = None
-        for j in np.argsort(cost)[:3]:
-            normal, offset, band = n[j], float(off[j]), loose
-            sigma = math.inf
-            for _ in range(5):
-                inl = rest[np.abs(rest @ normal - offset) < band]
-                if inl.shape[0] < 10:
-                    break
-                centre = inl.mean(axis=0)
-                normal = np.linalg.svd(inl - centre, full_matrices=False)[2][2]
-                offset = float(normal @ centre)
-                d = inl @ normal - offset
-                sigma = MAD_TO_SIGMA * float(np.median(np.abs(d)))
-                band = max(threshold, 4.0 * sigma)
-            count = int(np.count_nonzero(np.abs(rest @ normal - offset) < band))
-            if sigma <= 2.0 * noise + 1e-12 and (found is None or count > found[0]):
-                found = (count, normal, offset, band)
-        if found is None or found[0] < min_share * points.shape[0]:
-            break
-        _, normal, offset, band = found
-        planes.append((normal, offset, band))
-        left &= np.abs(points @ normal - offset) >= band
-    return planes
-
-
-def _off_planes(points: np.ndarray, planes: list[tuple[np.ndarray, float, float]]
-                ) -> np.ndarray:
-    """(M,) bool: True where a point lies on none of ``planes`` (see _dominant_planes)."""
-    keep = np.ones(points.shape[0], dtype=bool)
-    for normal, offset, band in planes:
-        keep &= np.abs(points @ normal - offset) >= band
-    return keep
-
-
-def _msac_costs(points: np.ndarray, centres: np.ndarray, axes: np.ndarray,
-                radii: np.ndarray, threshold: float) -> np.ndarray:
-    """(K,) MSAC cost of each hypothesis on ``points`` (M, 3), with matrix products."""
-    sq = (points * points).sum(axis=1)[:, None]
-    along = points @ axes.T - (centres * axes).sum(axis=1)[None, :]
-    d2 = sq - 2.0 * points @ centres.T + (centres * centres).sum(axis=1)[None, :] - along**2
-    res = np.sqrt(np.maximum(d2, 0.0)) - radii[None, :]
-    return np.minimum(res * res, threshold * threshold).sum(axis=0)
-
-
-def _chunked_costs(points: np.ndarray, centres: np.ndarray, axes: np.ndarray,
-                   radii: np.ndarray, threshold: float) -> np.ndarray:
-    costs = np.empty(radii.size)
-    step = max(1, 2_000_000 // max(points.shape[0], 1))
-    for s in range(0, radii.size, step):
-        costs[s:s + step] = _msac_costs(points, centres[s:s + step], axes[s:s + step],
-                                        radii[s:s + step], threshold)
-    return costs
-
-
-def _arc_coverage(angles: np.ndarray, bins: int = 360, min_share: float = 0.05) -> float:
-    """Angle (rad) covered by ``angles``: 2 pi minus the largest circular run of bins holding
-    less than ``min_share`` of the median occupied bin."""
-    if angles.size == 0:
-        return 0.0
-    hist = np.bincount((np.mod(angles, 2 * np.pi) / (2 * np.pi) * bins).astype(np.int64)
-                       % bins, minlength=bins)
-    # Bins far thinner than the typical one hold stray points, not surface.
-    thin = hist < min_share * float(np.median(hist[hist > 0]))
-    empty = np.concatenate([thin, thin])
-    if not empty.any():
-        return 2 * np.pi
-    if empty.all():
-        return 0.0
-    # Longest run of True in the doubled (circular) sequence.
-    edges = np.diff(np.concatenate(([0], empty.astype(np.int8), [0])))
-    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
-    gap = min(int((ends - starts).max()), bins)
-    return 2 * np.pi * (bins - gap) / bins
-
-
-def _main_run(z: np.ndarray, bins: int = 400, min_share: float = 0.02, max_gap: int = 4
-              ) -> tuple[float, float]:
-    """Axial extent of the bulk of ``z``: the widest stretch of histogram bins holding at least
-    ``min_share`` of the median occupied bin, bridging up to ``max_gap`` thin bins (so a few
-    stray points beyond the part's ends do not stretch its length)."""
-    lo, hi = float(z.min()), float(z.max())
-    if hi <= lo:
-        return lo, hi
-    hist, edges = np.histogram(z, bins=bins, range=(lo, hi))
-    thr = min_share * float(np.median(hist[hist > 0]))
-    full = hist >= thr
-    # Close gaps of up to max_gap bins between full bins.
-    idx = np.flatnonzero(full)
-    if idx.size == 0:
-        return lo, hi
-    breaks = np.flatnonzero(np.diff(idx) > max_gap + 1)
-    run_starts = np.concatenate(([idx[0]], idx[breaks + 1]))
-    run_ends = np.concatenate((idx[breaks], [idx[-1]]))
-    weights = np.array([hist[s:e + 1].sum() for s, e in zip(run_starts, run_ends, strict=True)])
-    j = int(np.argmax(weights))
-    return float(edges[run_starts[j]]), float(edges[run_ends[j] + 1])
-
-
-def _end_face_count(z: np.ndarray, rho: np.ndarray, radius: float, z_lo: float, z_hi: float,
-                    tolerance: float, max_tilt: float = math.radians(2.0),
-                    min_points: int = 50) -> int:
-    """Number of points on the flat end faces of a fitted cylinder.
-
-    A face is a plane nearly normal to the axis (tilted at most ``max_tilt``) at either end of
-    the lateral inliers' run ``[z_lo, z_hi]``, inside the rim (``rho < radius - tolerance``,
-    so no lateral inlier counts twice). ``z, rho`` (N,) are the points' axial coordinate and
-    distance to the axis, ``tolerance`` the inlier threshold (metres). A short wide part (ring,
-    flange, disc) shows more face than flank: its face points are part, not clutter.
-    """
-    reach = max(1e-3, 0.05 * (z_hi - z_lo))
-    # The interior points near either end, once: the rest is work on that small subset.
-    inside = rho < radius - tolerance
-    inside &= (np.abs(z - z_lo) <= reach) | (np.abs(z - z_hi) <= reach)
-    z_near = z[inside]
-    count = 0
-    for end in (z_lo, z_hi):
-        near = np.abs(z_near - end) <= reach
-        n_near = int(np.count_nonzero(near))
-        if n_near < min_points:
-            continue
-        zn = z_near[near]
-        dev = np.abs(zn - np.median(zn))
-        # The face's own thickness (noise, a squareness error, passes registered apart), from
-        # the points' spread about its median.
-        half = max(tolerance, 3.0 * MAD_TO_SIGMA * float(np.median(dev)))
-        if half > tolerance + radius * math.tan(max_tilt):
-            continue  # a thick slab or a cone, not a face
-        on_face = int(np.count_nonzero(dev <= half))
-        # A face is flat: most interior points near the end lie in its slab.
-        if on_face >= 0.5 * n_near:
-            count += on_face
-    return count
-
-
-# --------------------------------------------------------------------------------------------
-# refinement
-
-
-class _CylinderModel:
-    """Residuals ``dist(p, axis) - r`` and their Jacobian, in units of the initial radius.
-
-    Parameters ``x``: axis = normalise(a0 + x0 e1 + x1 e2), centre = c0 + x2 e1 + x3 e2
-    (e1, e2 normal to the initial axis a0), radius = x4; ``x = (0, 0, 0, 0, 1)`` is the start.
-    """
-
-    def __init__(self, points: np.ndarray, centre: np.ndarray, axis: np.ndarray,
-                 radius: float) -> None:
-        self.axis0, self.centre0, self.scale = axis, centre, radius
-        self.e1, self.e2 = _perpendicular_basis(axis)
-        # Columns, not an (N, 3) array: the residuals and the Jacobian are then plain vector
-        # arithmetic (no BLAS call, no (N, 3) temporaries).
-        self.cols = [(points[:, k].astype(np.float64) - centre[k]) / radius for k in range(3)]
-        self._cache: tuple[bytes, tuple] | None = None
-
-    def unpack(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-        raw = self.axis0 + x[0] * self.e1 + x[1] * self.e2
-        return raw / np.linalg.norm(raw), x[2] * self.e1 + x[3] * self.e2, float(x[4])
-
-    def to_world(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-        a, c, r = self.unpack(x)
-        return self.centre0 + c * self.scale, a, r * self.scale
-
-    def _radial(self, x: np.ndarray) -> tuple:
-        """Axial coordinate t, radial vector w (3 columns) and its length at ``x`` (the last
-        evaluation is kept: scipy asks for the Jacobian at the point it just evaluated)."""
-        key = np.asarray(x, dtype=np.float64).tobytes()
-        if self._cache is not None and self._cache[0] == key:
-            return self._cache[1]
-        a, c, _ = self.unpack(x)
-        v = [self.cols[k] - c[k] for k in range(3)]
-        t = v[0] * a[0] + v[1] * a[1] + v[2] * a[2]
-        w = [v[k] - t * a[k] for k in range(3)]
-        dist = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
-        self._cache = (key, (a, t, w, dist))
-        return self._cache[1]
-
-    def fun(self, x: np.ndarray) -> np.ndarray:
-        return self._radial(x)[3] - float(x[4])
-
-    def jac(self, x: np.ndarray) -> np.ndarray:
-        a, t, w, dist = self._radial(x)
-        inv = -1.0 / np.maximum(dist, 1e-12)
-        norm = np.linalg.norm(self.axis0 + x[0] * self.e1 + x[1] * self.e2)
-        out = np.empty((t.shape[0], 5))
-        # d(dist)/d(centre offset along e_k) = -u . e_k, u = w / |w| the radial unit vector.
-        for j, e in ((2, self.e1), (3, self.e2)):
-            col = np.multiply(w[0], e[0], out=out[:, j])
-            col += w[1] * e[1]
-            col += w[2] * e[2]
-            col *= inv
-        # d(dist)/d(a) = -t u for a unit a, chained through the normalisation
-        # a = normalise(a0 + x0 e1 + x1 e2): u . (e_k - (e_k . a) a) / norm = (u . e_k) / norm
-        # since u is normal to a, so these columns are the two above times t / norm.
-        scale = t / norm
-        np.multiply(out[:, 2], scale, out=out[:, 0])
-        np.multiply(out[:, 3], scale, out=out[:, 1])
-        out[:, 4] = -1.0
-        return out
-
-
-_X0 = np.array([0.0, 0.0, 0.0, 0.0, 1.0])
-
-
-def _irls(points: np.ndarray, centre: np.ndarray, axis: np.ndarray, radius: float,
-          f_scale: float, iterations: int = 6) -> tuple[np.ndarray, np.ndarray, float]:
-    """A few Gauss-Newton steps with soft-L1 weights: cheap (5 x 5 solves) and good enough for
-    the intermediate rounds; the final polish is :func:`_refine`."""
-    model = _CylinderModel(points, centre, axis, radius)
-    x = _X0.copy()
-    f2 = (f_scale / radius) ** 2
-    for _ in range(iterations):
-        r = model.fun(x)
-        j = model.jac(x)
-        w = 1.0 / np.sqrt(1.0 + r * r / f2)
-        jw = j * w[:, None]
-        try:
-            dx = np.linalg.solve(jw.T @ j, -(jw.T @ r))
-        except np.linalg.LinAlgError:
-            break
-        x = x + dx
-        # 1e-8 radii (0.1 nm on a 12.5 mm part): the steps shrink ~3x per iteration, and the
-        # winner is polished by _refine anyway.
-        if np.abs(dx).max() < 1e-8:
-            break
-    return model.to_world(x)
-
-
-def _refine(points: np.ndarray, centre: np.ndarray, axis: np.ndarray, radius: float,
-            f_scale: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """Robust least squares (scipy, soft-L1 loss, analytic Jacobian) of a cylinder."""
-    model = _CylinderModel(points, centre, axis, radius)
-    sol = least_squares(model.fun, _X0, jac=model.jac, loss="soft_l1",
-                        f_scale=f_scale / radius, method="trf", x_scale="jac", max_nfev=30)
-    return model.to_world(sol.x)
 
 
 # --------------------------------------------------------------------------------------------
@@ -663,7 +311,7 @@ def estimate_cylinder(
         rows = idx if finite_idx is None else finite_idx[idx]
         return pts[rows].astype(np.float64)
 
-    pool = take(_subsample(n_finite, pool_size, gen))
+    pool = take(subsample(n_finite, pool_size, gen))
     centroid = pool.mean(axis=0)
     pool -= centroid
     # Per column: a reduction over axis 0 of an (N, 3) array is 15x slower in numpy.
@@ -673,21 +321,21 @@ def estimate_cylinder(
     r_max = max_radius if max_radius is not None else diag
 
     k = min(neighbours, pool.shape[0])
-    seeds = pool[_subsample(pool.shape[0], seed_count, gen)]
-    normals, spread, _ = _pca_normals(pool, seeds, k)
+    seeds = pool[subsample(pool.shape[0], seed_count, gen)]
+    normals, spread, _ = pca_normals(pool, seeds, k)
     noise0 = float(np.median(spread)) * math.sqrt(k / max(k - 3, 1))
     t = threshold if threshold is not None else max(3.0 * noise0, 1e-9 * diag)
 
-    evaluation = pool[_subsample(pool.shape[0], eval_size, gen)]
+    evaluation = pool[subsample(pool.shape[0], eval_size, gen)]
     # Big flat planes (the end face of a ring or a disc, a table left in) are no cylinder, but
     # a huge cylinder tangent to one explains a strip of it: on a short wide part that strip
     # outscores the flank, whose pairs are then also a small share of all pairs. The planes'
     # points are left out of the hypotheses and of their scoring (unless nearly nothing else
     # is left: then the scan is a plane, and the checks below say so).
-    planes = _dominant_planes(evaluation, seeds, normals, t, noise0, gen)
+    planes = dominant_planes(evaluation, seeds, normals, t, noise0, gen)
     if planes:
-        seeds_off = _off_planes(seeds, planes)
-        eval_off = _off_planes(evaluation, planes)
+        seeds_off = off_planes(seeds, planes)
+        eval_off = off_planes(evaluation, planes)
         if min(np.count_nonzero(seeds_off) / seeds.shape[0],
                np.count_nonzero(eval_off) / evaluation.shape[0]) >= 0.05:
             seeds, normals, evaluation = seeds[seeds_off], normals[seeds_off], \
@@ -698,7 +346,7 @@ def estimate_cylinder(
     # MSAC over two-points-with-normals hypotheses.
     pairs = gen.integers(0, seeds.shape[0], size=(hypotheses, 2))
     pairs = pairs[pairs[:, 0] != pairs[:, 1]]
-    centres, axes, radii = _hypotheses(seeds, normals, pairs, math.sin(math.radians(5.0)),
+    centres, axes, radii = pair_hypotheses(seeds, normals, pairs, math.sin(math.radians(5.0)),
                                        r_max)
     if radii.size == 0:
         return FailedFit("no cylinder hypothesis: the normals are (nearly) parallel, "
@@ -707,27 +355,27 @@ def estimate_cylinder(
     # A stride, not a prefix: the subsample is sorted, so its first rows are the first laser
     # lines in scan order (one end face, say), not a random share of the part.
     screen = evaluation[:: max(1, evaluation.shape[0] // max(50, eval_size // 8))]
-    costs = _chunked_costs(screen, centres, axes, radii, t)
+    costs = chunked_costs(screen, centres, axes, radii, t)
     top = np.argsort(costs)[: max(3, min(radii.size, 64))]
-    costs = _chunked_costs(evaluation, centres[top], axes[top], radii[top], t)
+    costs = chunked_costs(evaluation, centres[top], axes[top], radii[top], t)
     top = top[np.argsort(costs)]
 
-    refine_pts = take(_subsample(n_finite, refine_size, gen)) - centroid
+    refine_pts = take(subsample(n_finite, refine_size, gen)) - centroid
     # The candidates compete on about 15 000 of them (a stride of a random subset is random).
     small = refine_pts[:: max(1, refine_pts.shape[0] // 15_000)]
     if planes:
-        small = small[_off_planes(small, planes)]
+        small = small[off_planes(small, planes)]
     best = None
     for j in top[:3]:
         centre, axis, radius = centres[j], axes[j], float(radii[j])
         band, sigma = 2.0 * t, t / 3.0
         for _ in range(4):
-            res = _radial_distance(small, centre, axis) - radius
+            res = radial_distance(small, centre, axis) - radius
             sel = np.abs(res) < band
             if np.count_nonzero(sel) < 10:
                 break
-            centre, axis, radius = _irls(small[sel], centre, axis, radius, sigma)
-            res = _radial_distance(small, centre, axis) - radius
+            centre, axis, radius = irls(small[sel], centre, axis, radius, sigma)
+            res = radial_distance(small, centre, axis) - radius
             near = res[np.abs(res) < band]
             if near.size < 10:
                 break
@@ -736,7 +384,7 @@ def estimate_cylinder(
             band = 4.0 * sigma
         if not (np.isfinite(radius) and 0 < radius < r_max):
             continue
-        res = _radial_distance(small, centre, axis) - radius
+        res = radial_distance(small, centre, axis) - radius
         inl_share = float(np.mean(np.abs(res) <= inlier_sigma * sigma))
         # Rank by inlier share; among equals, the tighter fit.
         key = (round(inl_share, 2), -sigma)
@@ -746,11 +394,11 @@ def estimate_cylinder(
         return FailedFit("no cylinder hypothesis survived refinement", n_total)
     _, centre, axis, radius, sigma = best
     # Final robust least squares (soft-L1) on the points near the surface.
-    res = _radial_distance(refine_pts, centre, axis) - radius
+    res = radial_distance(refine_pts, centre, axis) - radius
     sel = np.abs(res) < 4.0 * sigma
     if np.count_nonzero(sel) >= 10:
-        centre, axis, radius = _refine(refine_pts[sel], centre, axis, radius, f_scale=sigma)
-        res = _radial_distance(refine_pts, centre, axis) - radius
+        centre, axis, radius = refine(refine_pts[sel], centre, axis, radius, f_scale=sigma)
+        res = radial_distance(refine_pts, centre, axis) - radius
         near = res[np.abs(res) < 4.0 * sigma]
         if near.size >= 10:
             sigma = max(MAD_TO_SIGMA * float(np.median(np.abs(near - np.median(near)))),
@@ -820,7 +468,7 @@ def finish_cylinder(
     if n_finite == 0:
         return FailedFit("too few points: 0 finite", n_total)
     thr = inlier_sigma * sigma
-    res_all, inl, z_in, (z_lo, z_hi) = _inlier_run(z_all, rho_all, radius, thr)
+    res_all, inl, z_in, (z_lo, z_hi) = inlier_run(z_all, rho_all, radius, thr)
     # Part frame per frames.py: the origin moves to the lowest axial coordinate of the inliers.
     frame = PartFrame(centre, axis)
     if z_in.size:
@@ -837,7 +485,7 @@ def finish_cylinder(
     # The end faces are part of the part: a ring or a disc shows more face than flank.
     # Counted on a stride of the points (a share needs no more), scaled back.
     step = max(1, z_all.size // 500_000)
-    n_face = step * _end_face_count(z_all[::step], rho_all[::step], radius, z_lo, z_hi,
+    n_face = step * end_face_count(z_all[::step], rho_all[::step], radius, z_lo, z_hi,
                                     thr) if z_in.size else 0
     share = (n_inl + n_face) / n_finite
     if share < min_inlier_fraction:
@@ -847,7 +495,7 @@ def finish_cylinder(
             f"need {100 * min_inlier_fraction:.0f} %",
             n_total,
         )
-    coverage = _arc_coverage(angles)
+    coverage = arc_coverage(angles)
     if coverage < min_arc:
         return FailedFit(
             f"no cylinder: the inliers cover {math.degrees(coverage):.1f} deg around the axis, "
@@ -885,16 +533,4 @@ def finish_cylinder(
         warnings=warnings,
     )
 
-
-def _inlier_run(z: np.ndarray, rho: np.ndarray, radius: float, threshold: float
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[float, float]]:
-    """Radial residuals, the inlier mask (within ``threshold`` and in the main axial run), the
-    inliers' z and the run's ends, from cylindrical coordinates about the fitted axis."""
-    res = rho - rho.dtype.type(radius)
-    inl = np.abs(res) <= threshold
-    z_in = z[inl]
-    z_lo, z_hi = _main_run(z_in) if z_in.size else (0.0, 0.0)
-    in_run = (z_in >= z_lo) & (z_in <= z_hi)
-    inl[np.flatnonzero(inl)[~in_run]] = False
-    return res, inl, z_in[in_run], (z_lo, z_hi)
 
