@@ -11,7 +11,7 @@ import pytest
 from damage_inspection.core import report
 from damage_inspection.detect.boundaries import rim_offset
 from damage_inspection.detect.ranges import extract_ranges
-from damage_inspection.detect.slicing import build_deviation_map
+from damage_inspection.detect.slicing import MapOptions, build_deviation_map
 from damage_inspection.detect.threshold_detector import threshold_detect
 from damage_inspection.geometry.frames import PartFrame
 from tests.synthetic_maps import map_from_residual
@@ -112,7 +112,7 @@ def scan(damages, n=500_000, sigma=1.4e-5, seed=0, angle_bins=None):
         dd = dmg(z, a)
         d = np.where(np.abs(dd) > np.abs(d), dd, d)
     pts = frame.from_cylindrical(z, a, R + d + rng.normal(0, sigma, n))
-    return build_deviation_map(pts, frame, R, angle_bins=angle_bins)
+    return build_deviation_map(pts, frame, R, MapOptions(angle_bins=angle_bins))
 
 
 def _angle_err(a, b):

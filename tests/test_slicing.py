@@ -9,6 +9,7 @@ import pytest
 
 from damage_inspection.detect.slicing import (
     MIN_ANGLE_BINS,
+    MapOptions,
     _binned_median,
     auto_angle_bins,
     build_deviation_map,
@@ -103,7 +104,7 @@ def test_angle_bins_limited_by_density():
     assert m_dense.angle_bins == 1440
     assert m_sparse.angle_bins == MIN_ANGLE_BINS  # never fewer than 360
     assert any("angular sampling" in w for w in m_sparse.warnings)
-    fixed = build_deviation_map(sparse, frame2, R, angle_bins=500)
+    fixed = build_deviation_map(sparse, frame2, R, MapOptions(angle_bins=500))
     assert fixed.angle_bins == 500
 
 
@@ -135,7 +136,7 @@ def test_coarse_laser_lines_are_filled_along_z_and_reported():
     lines = np.arange(0.0, L, 1.5e-4) + 1e-5
     z = np.repeat(lines, 2000) + rng.normal(0, 2e-6, lines.size * 2000)
     pts, frame = make_scan(z.size, seed=6, z=np.clip(z, 0, None))
-    m = build_deviation_map(pts, frame, R, angle_bins=720)
+    m = build_deviation_map(pts, frame, R, MapOptions(angle_bins=720))
     assert m.effective_pitch == pytest.approx(1.5e-4, rel=0.05)
     assert any("effective axial resolution" in w for w in m.warnings)
     assert m.coverage > 0.99
@@ -211,20 +212,22 @@ def test_a_flat_deeper_than_a_fifth_of_the_radius_is_kept():
     cut = (z > 4.6e-3) & (z < 5.6e-3) & (np.sin(a) * radius > chord)
     rho[cut] = chord / np.sin(a[cut])
     rho += rng.normal(0.0, 5e-6, z.size)
-    m = build_deviation_map(frame.from_cylindrical(z, a, rho), frame, radius, detrend=False)
+    m = build_deviation_map(frame.from_cylindrical(z, a, rho), frame, radius,
+                            MapOptions(detrend=False))
     assert m.n_points == z.size
     assert float(np.nanmin(m.deviation)) == pytest.approx(chord - radius, abs=2e-5)
     # Anything past half the radius inside, or 0.2 R outside, is still not lateral surface.
     far = frame.from_cylindrical(np.full(10, 5e-3), np.zeros(10), np.r_[[0.45 * radius] * 5,
                                                                         [1.25 * radius] * 5])
     m2 = build_deviation_map(np.vstack([frame.from_cylindrical(z, a, rho), far]), frame,
-                             radius, detrend=False)
+                             radius, MapOptions(detrend=False))
     assert m2.n_points == z.size
 
 
 def test_mean_statistic_and_z_range():
     pts, frame = make_scan(200_000, seed=9)
-    m = build_deviation_map(pts, frame, R, statistic="mean", z_range=(0.005, 0.01))
+    m = build_deviation_map(pts, frame, R,
+                            MapOptions(statistic="mean", z_range=(0.005, 0.01)))
     assert m.n_slices == 100
     assert m.z_edges[0] == pytest.approx(0.005) and m.z_edges[-1] == pytest.approx(0.01)
     assert m.noise_sigma == pytest.approx(1e-5, rel=0.1)
@@ -251,9 +254,9 @@ def test_single_point():
 ])
 def test_invalid_parameters_raise(kwargs):
     pts, frame = make_scan(1000, seed=10)
-    args = {"radius": R, **kwargs}
+    radius = kwargs.pop("radius", R)
     with pytest.raises(ValueError):
-        build_deviation_map(pts, frame, **args)
+        build_deviation_map(pts, frame, radius, MapOptions(**kwargs))
 
 
 def test_bad_points_shape_raises():

@@ -40,7 +40,7 @@ from damage_inspection.detect.significance import (
     fdr_keep,
     range_evidence,
 )
-from damage_inspection.detect.slicing import DeviationMap, build_deviation_map
+from damage_inspection.detect.slicing import DeviationMap, MapOptions, build_deviation_map
 from damage_inspection.detect.threshold_detector import threshold_detect
 from damage_inspection.detect.wavelets import slice_features
 from damage_inspection.geometry.end_faces import end_face_mask, seated_fit, table_below
@@ -300,8 +300,10 @@ def slice_stage(points: np.ndarray, part: PartEstimate, params: DetectParams,
             rho = rho.copy()
         registration = register_scan(z, ang, rho, part.radius, point_pass, (z_lo, z_hi))
     dmap = build_deviation_map(
-        None, frame, part.radius, slice_pitch=params.slice_pitch,
-        angle_bins=params.angle_bins or None, z_range=(0.0, z_hi), cylindrical=(z, ang, rho),
+        None, frame, part.radius,
+        MapOptions(slice_pitch=params.slice_pitch, angle_bins=params.angle_bins or None,
+                   z_range=(0.0, z_hi)),
+        cylindrical=(z, ang, rho),
         exclude=mask if faces["top_face"] or faces["bottom_face"] else None,
     )
     del z, ang, rho, mask

@@ -570,32 +570,12 @@ def _empty_map(angle_bins: int, slice_pitch: float, radius: float, z0: float,
 # the map
 
 
-def build_deviation_map(
-    points: np.ndarray,
-    frame: PartFrame,
-    radius: float,
-    slice_pitch: float = 5e-5,
-    angle_bins: int | None = None,
-    z_range: tuple[float, float] | None = None,
-    *,
-    statistic: str = "median",
-    min_fill: float = 0.7,
-    max_gap: float = 5e-4,
-    max_deviation: float | None = None,
-    detrend: bool = True,
-    cylindrical: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-    exclude: np.ndarray | None = None,
-) -> DeviationMap:
-    """Unwrap a scan of a cylinder into the deviation map ``D[slice, angle]``.
+@dataclass(frozen=True)
+class MapOptions:
+    """How a scan is unwrapped into its deviation map (:func:`build_deviation_map`).
 
-    Parameters
+    Attributes
     ----------
-    points : (N, 3) array_like, metres, measurement frame (None when ``cylindrical`` is given)
-        Cleaned surface points; non-finite rows are dropped (and counted in the warnings).
-    frame : PartFrame
-        The part frame (origin at the lowest axial coordinate, canonical axis).
-    radius : float
-        Nominal radius, metres, > 0.
     slice_pitch : float
         Slice thickness along the axis, metres, > 0 (default 0.05 mm, thesis 6.2.6).
     angle_bins : int or None
@@ -619,6 +599,66 @@ def build_deviation_map(
         that proud).
     detrend : bool
         Estimate the robust low-order background (:func:`robust_background`).
+    """
+
+    slice_pitch: float = 5e-5
+    angle_bins: int | None = None
+    z_range: tuple[float, float] | None = None
+    statistic: str = "median"
+    min_fill: float = 0.7
+    max_gap: float = 5e-4
+    max_deviation: float | None = None
+    detrend: bool = True
+
+    def __post_init__(self) -> None:
+        _positive("slice_pitch", self.slice_pitch)
+        bins = self.angle_bins
+        if bins is not None and (int(bins) != bins or not 16 <= bins):
+            raise ValueError(f"angle_bins must be an integer >= 16 or None, got {bins}")
+        if self.statistic not in ("median", "mean"):
+            raise ValueError(f"statistic must be 'median' or 'mean', got {self.statistic!r}")
+        if not 0.0 < float(self.min_fill) <= 1.0:
+            raise ValueError(f"min_fill must be in (0, 1], got {self.min_fill}")
+        if not math.isfinite(float(self.max_gap)) or self.max_gap < 0.0:
+            raise ValueError(f"max_gap must be a finite number >= 0 m, got {self.max_gap}")
+        if self.max_deviation is not None:
+            _positive("max_deviation", self.max_deviation)
+        if self.z_range is not None:
+            z_lo, z_hi = float(self.z_range[0]), float(self.z_range[1])
+            if not (math.isfinite(z_lo) and math.isfinite(z_hi) and z_hi > z_lo):
+                raise ValueError(f"z_range must be finite with z_max > z_min, got "
+                                 f"{self.z_range}")
+
+    def deviation_limits(self, radius: float) -> tuple[float, float]:
+        """How far outside and inside the nominal radius a point is still lateral surface."""
+        if self.max_deviation is None:
+            # Material can be cut far deeper (a flat, a gouge) than it can stand proud.
+            return 0.2 * radius, 0.5 * radius
+        return float(self.max_deviation), float(self.max_deviation)
+
+
+def build_deviation_map(
+    points: np.ndarray | None,
+    frame: PartFrame,
+    radius: float,
+    options: MapOptions | None = None,
+    *,
+    cylindrical: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    exclude: np.ndarray | None = None,
+) -> DeviationMap:
+    """Unwrap a scan of a cylinder into the deviation map ``D[slice, angle]``.
+
+    Parameters
+    ----------
+    points : (N, 3) array_like, metres, measurement frame (None when ``cylindrical`` is given)
+        Cleaned surface points; non-finite rows are dropped (and counted in the warnings).
+    frame : PartFrame
+        The part frame (origin at the lowest axial coordinate, canonical axis).
+    radius : float
+        Nominal radius, metres, > 0.
+    options : MapOptions, optional
+        Slice pitch, angular bins, z range, per-bin statistic, gap filling, what counts as
+        lateral surface, detrending (default ``MapOptions()``).
     cylindrical : ((N,), (N,), (N,)) float arrays or None
         ``frame.to_cylindrical(points)`` already computed by the caller (z, angle in
         [0, 2*pi), rho; metres, radians), so a caller that needs them too converts once;
@@ -635,20 +675,105 @@ def build_deviation_map(
         its ``warnings``.
     """
     radius = _positive("radius", radius)
-    slice_pitch = _positive("slice_pitch", slice_pitch)
-    if angle_bins is not None and (int(angle_bins) != angle_bins or not 16 <= angle_bins):
-        raise ValueError(f"angle_bins must be an integer >= 16 or None, got {angle_bins}")
-    if statistic not in ("median", "mean"):
-        raise ValueError(f"statistic must be 'median' or 'mean', got {statistic!r}")
-    if not 0.0 < float(min_fill) <= 1.0:
-        raise ValueError(f"min_fill must be in (0, 1], got {min_fill}")
-    if not math.isfinite(float(max_gap)) or max_gap < 0.0:
-        raise ValueError(f"max_gap must be a finite number >= 0 m, got {max_gap}")
-    if max_deviation is None:
-        # Material can be cut far deeper (a flat, a gouge) than it can stand proud.
-        max_out, max_in = 0.2 * radius, 0.5 * radius
+    opts = options or MapOptions()
+    pitch = opts.slice_pitch
+    warnings: list[str] = []
+    auto_bins = opts.angle_bins is None
+    n_ang = auto_angle_bins(radius, pitch) if auto_bins else int(opts.angle_bins)
+    empty_bins = MIN_ANGLE_BINS if auto_bins else n_ang
+    z_range = opts.z_range
+    surface = _lateral_surface(points, frame, radius, opts, cylindrical, exclude, warnings)
+    if surface is None:
+        warnings.append("no points: no deviation map")
+        return _empty_map(empty_bins, pitch, radius, 0.0, warnings)
+    z, ang, dev = surface
+    if z.size == 0:
+        warnings.append("no points on the lateral surface in the z range: no deviation map")
+        return _empty_map(empty_bins, pitch, radius,
+                          0.0 if z_range is None else float(z_range[0]), warnings)
+    if z_range is None:
+        # Tolerance of 1/1000 pitch: float32 input near 0.2 m is only good to ~1e-8 m, and the
+        # origin is the lowest point, which must not open an extra slice below it.
+        z_lo = pitch * math.floor(float(z.min()) / pitch + 1e-3)
+        z_hi = float(z.max())
     else:
-        max_out = max_in = _positive("max_deviation", max_deviation)
+        z_lo, z_hi = float(z_range[0]), float(z_range[1])
+    n_slices = max(1, math.ceil((z_hi - z_lo) / pitch - 1e-3))
+    if n_slices * n_ang > MAX_CELLS:
+        raise ValueError(
+            f"slice_pitch {pitch} m over {z_hi - z_lo:.4g} m with {n_ang} angle_bins "
+            f"needs {n_slices * n_ang} cells (> {MAX_CELLS}); increase slice_pitch or set "
+            "angle_bins")
+    bins, counts = _bin_points(z, ang, z_lo, pitch, n_slices, n_ang)
+    del z, ang
+    if auto_bins:
+        bins, counts, n_ang = _density_limited_grid(bins, counts, n_slices, n_ang, radius,
+                                                    opts.min_fill, warnings)
+    n_cells = n_slices * n_ang
+    if opts.statistic == "median":
+        stat = _binned_median(bins, dev, n_cells, counts)
+    else:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            stat = np.bincount(bins, weights=dev, minlength=n_cells) / counts
+    noise_sigma = _pooled_sigma(bins, dev, n_cells, counts)
+
+    shape = (n_slices, n_ang)
+    counts = counts.reshape(shape)
+    observed = counts > 0
+    arc = 2.0 * math.pi * radius / n_ang
+    values, z_spacing, a_spacing = fill_gaps(stat.reshape(shape), observed, pitch, arc,
+                                             opts.max_gap)
+    deviation = values.astype(np.float32)
+    finite_map = np.isfinite(deviation)
+    coverage = float(finite_map.mean())
+    n_finite = int(finite_map.sum())
+    observed_fraction = float(observed.sum() / n_finite) if n_finite else 0.0
+
+    z_edges = z_lo + pitch * np.arange(n_slices + 1, dtype=np.float64)
+    z_centers = 0.5 * (z_edges[:-1] + z_edges[1:])
+    eff_pitch = z_spacing * pitch
+    eff_angle = a_spacing * (2.0 * math.pi / n_ang)
+    warnings += _resolution_warnings(eff_pitch, eff_angle, pitch, arc, radius)
+
+    if opts.detrend:
+        background, ok = robust_background(deviation, z_centers, n_ang, noise_sigma)
+        if not ok:
+            warnings.append("too few bins for the background fit: residual = deviation")
+    else:
+        background = np.zeros(shape, np.float32)
+    map_sigma = _map_sigma(deviation - background, observed)
+    if not math.isfinite(noise_sigma):
+        noise_sigma = map_sigma
+        warnings.append("no bin holds two points: noise estimated from neighbouring bins")
+
+    unseen = _unseen_sectors(finite_map, 2.0 * math.pi / n_ang)
+    if coverage < 1.0:
+        msg = f"{100 * (1 - coverage):.1f} % of the surface unseen (NaN in the map)"
+        if unseen:
+            msg += "; unseen sectors (deg): " + ", ".join(
+                f"{math.degrees(a):.1f}-{math.degrees(b):.1f}" for a, b in unseen[:8])
+        warnings.append(msg)
+    return DeviationMap(
+        deviation=deviation, counts=counts.astype(np.int32), observed=observed,
+        z_edges=z_edges, angle_bins=n_ang, slice_pitch=pitch, radius=radius,
+        noise_sigma=float(noise_sigma), coverage=coverage, warnings=warnings,
+        background=background, map_sigma=map_sigma, observed_fraction=observed_fraction,
+        effective_pitch=eff_pitch, effective_angle_step=eff_angle, unseen_sectors=unseen,
+        n_points=int(dev.size))
+
+
+def _lateral_surface(
+    points: np.ndarray | None,
+    frame: PartFrame,
+    radius: float,
+    opts: MapOptions,
+    cylindrical: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+    exclude: np.ndarray | None,
+    warnings: list[str],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """``(z, angle, deviation from the radius)`` of the points on the lateral surface, inside
+    ``opts.z_range`` and not excluded; None when there are no points at all. What was left
+    out (non-finite, off the surface) is said in ``warnings``."""
     if points is None:
         if cylindrical is None:
             raise ValueError("points may be None only when cylindrical is given")
@@ -658,14 +783,9 @@ def build_deviation_map(
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise ValueError(f"points must have shape (N, 3), got {pts.shape}")
         n_points = int(pts.shape[0])
-    warnings: list[str] = []
-    auto_bins = angle_bins is None
-    n_ang = int(angle_bins) if angle_bins is not None else auto_angle_bins(radius, slice_pitch)
     if n_points == 0:
-        warnings.append("no points: no deviation map")
-        return _empty_map(MIN_ANGLE_BINS if auto_bins else n_ang, slice_pitch, radius, 0.0,
-                          warnings)
-
+        return None
+    max_out, max_in = opts.deviation_limits(radius)
     with np.errstate(invalid="ignore", over="ignore"):  # non-finite rows, dropped below
         if cylindrical is None:
             z, ang, rho = frame.to_cylindrical(pts)
@@ -697,121 +817,71 @@ def build_deviation_map(
     del finite
     if exclude is not None:
         keep &= ~exclude
-    if z_range is not None:
-        z_lo, z_hi = float(z_range[0]), float(z_range[1])
-        if not (math.isfinite(z_lo) and math.isfinite(z_hi) and z_hi > z_lo):
-            raise ValueError(f"z_range must be finite with z_max > z_min, got {z_range}")
-        keep &= z >= z_lo
-        keep &= z <= z_hi
+    if opts.z_range is not None:
+        keep &= z >= float(opts.z_range[0])
+        keep &= z <= float(opts.z_range[1])
     if n_off:
         warnings.append(f"{n_off} points more than {max_out * 1e3:.3g} mm outside or "
                         f"{max_in * 1e3:.3g} mm inside the nominal radius ignored (not lateral "
                         "surface)")
     if not keep.all():
         z, ang, dev = z[keep], ang[keep], dev[keep]
-    del keep, on_surface
-    if z.size == 0:
-        warnings.append("no points on the lateral surface in the z range: no deviation map")
-        return _empty_map(MIN_ANGLE_BINS if auto_bins else n_ang, slice_pitch, radius,
-                          0.0 if z_range is None else float(z_range[0]), warnings)
-    if z_range is None:
-        # Tolerance of 1/1000 pitch: float32 input near 0.2 m is only good to ~1e-8 m, and the
-        # origin is the lowest point, which must not open an extra slice below it.
-        z_lo = slice_pitch * math.floor(float(z.min()) / slice_pitch + 1e-3)
-        z_hi = float(z.max())
-    n_slices = max(1, math.ceil((z_hi - z_lo) / slice_pitch - 1e-3))
-    if n_slices * n_ang > MAX_CELLS:
-        raise ValueError(
-            f"slice_pitch {slice_pitch} m over {z_hi - z_lo:.4g} m with {n_ang} angle_bins "
-            f"needs {n_slices * n_ang} cells (> {MAX_CELLS}); increase slice_pitch or set "
-            "angle_bins")
+    return z, ang, dev
+
+
+def _bin_points(z: np.ndarray, ang: np.ndarray, z_lo: float, slice_pitch: float,
+                n_slices: int, n_ang: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each point's bin ``slice * n_ang + sector`` (int32) and the points in each bin."""
     # int32 indices: MAX_CELLS keeps every bin number below 2**31, and halves the memory.
     si = ((z - z_lo) * (1.0 / slice_pitch)).astype(np.int32)
     np.minimum(si, n_slices - 1, out=si)
     ai = (ang * (n_ang / (2.0 * math.pi))).astype(np.int32)
     np.minimum(ai, n_ang - 1, out=ai)
-    del z, ang
     bins = si
     bins *= n_ang
     bins += ai
     del si, ai
-    counts = np.bincount(bins, minlength=n_slices * n_ang)
+    return bins, np.bincount(bins, minlength=n_slices * n_ang)
 
-    if auto_bins:
-        chosen, fill = _density_limited_bins(counts.reshape(n_slices, n_ang), n_ang, min_fill)
-        if chosen < n_ang:
-            warnings.append(
-                f"point density limits the angular sampling to {chosen} bins "
-                f"({2e3 * math.pi * radius / chosen:.3g} mm of arc) instead of {n_ang}")
-            # Runs of n_ang // chosen neighbouring fine bins merged (a power of two): the bin
-            # index divided, the counts summed pairwise.
-            bins //= n_ang // chosen
-            while n_ang > chosen:
-                counts = _merge_pairs(counts)
-                n_ang //= 2
-        if fill < min_fill:
-            warnings.append(f"sparse scan: only {100 * fill:.0f} % of the {n_ang} angular bins "
-                            "of a seen slice hold points; the rest are interpolated")
-    n_cells = n_slices * n_ang
-    if statistic == "median":
-        stat = _binned_median(bins, dev, n_cells, counts)
-    else:
-        with np.errstate(invalid="ignore", divide="ignore"):
-            stat = np.bincount(bins, weights=dev, minlength=n_cells) / counts
-    noise_sigma = _pooled_sigma(bins, dev, n_cells, counts)
 
-    shape = (n_slices, n_ang)
-    counts = counts.reshape(shape)
-    observed = counts > 0
-    arc = 2.0 * math.pi * radius / n_ang
-    values, z_spacing, a_spacing = fill_gaps(stat.reshape(shape), observed, slice_pitch, arc,
-                                             max_gap)
-    deviation = values.astype(np.float32)
-    finite_map = np.isfinite(deviation)
-    coverage = float(finite_map.mean())
-    n_finite = int(finite_map.sum())
-    observed_fraction = float(observed.sum() / n_finite) if n_finite else 0.0
-
-    z_edges = z_lo + slice_pitch * np.arange(n_slices + 1, dtype=np.float64)
-    z_centers = 0.5 * (z_edges[:-1] + z_edges[1:])
-    eff_pitch = z_spacing * slice_pitch
-    eff_angle = a_spacing * (2.0 * math.pi / n_ang)
-    if math.isfinite(eff_pitch) and eff_pitch > 1.5 * slice_pitch:
+def _density_limited_grid(bins: np.ndarray, counts: np.ndarray, n_slices: int, n_ang: int,
+                          radius: float, min_fill: float, warnings: list[str]
+                          ) -> tuple[np.ndarray, np.ndarray, int]:
+    """The automatic angular sampling coarsened to what the points fill
+    (:func:`_density_limited_bins`): bins and counts renumbered, the new bin count."""
+    chosen, fill = _density_limited_bins(counts.reshape(n_slices, n_ang), n_ang, min_fill)
+    if chosen < n_ang:
         warnings.append(
+            f"point density limits the angular sampling to {chosen} bins "
+            f"({2e3 * math.pi * radius / chosen:.3g} mm of arc) instead of {n_ang}")
+        # Runs of n_ang // chosen neighbouring fine bins merged (a power of two): the bin
+        # index divided, the counts summed pairwise.
+        bins //= n_ang // chosen
+        while n_ang > chosen:
+            counts = _merge_pairs(counts)
+            n_ang //= 2
+    if fill < min_fill:
+        warnings.append(f"sparse scan: only {100 * fill:.0f} % of the {n_ang} angular bins "
+                        "of a seen slice hold points; the rest are interpolated")
+    return bins, counts, n_ang
+
+
+def _resolution_warnings(eff_pitch: float, eff_angle: float, slice_pitch: float, arc: float,
+                         radius: float) -> list[str]:
+    """What the map's effective resolution is where the measured data is coarser than its
+    bins (interpolated between)."""
+    out = []
+    if math.isfinite(eff_pitch) and eff_pitch > 1.5 * slice_pitch:
+        out.append(
             f"measured slices are {eff_pitch * 1e3:.3g} mm apart (coarser than the "
             f"{slice_pitch * 1e3:.3g} mm slice pitch): slices between were interpolated along z; "
             f"effective axial resolution {eff_pitch * 1e3:.3g} mm")
     if math.isfinite(eff_angle) and eff_angle * radius > 1.5 * arc:
-        warnings.append(
+        out.append(
             f"measured bins are {eff_angle * radius * 1e3:.3g} mm of arc apart around a slice "
             f"(bins are {arc * 1e3:.3g} mm): effective angular resolution "
             f"{math.degrees(eff_angle):.3g} deg")
-
-    if detrend:
-        background, ok = robust_background(deviation, z_centers, n_ang, noise_sigma)
-        if not ok:
-            warnings.append("too few bins for the background fit: residual = deviation")
-    else:
-        background = np.zeros(shape, np.float32)
-    map_sigma = _map_sigma(deviation - background, observed)
-    if not math.isfinite(noise_sigma):
-        noise_sigma = map_sigma
-        warnings.append("no bin holds two points: noise estimated from neighbouring bins")
-
-    unseen = _unseen_sectors(finite_map, 2.0 * math.pi / n_ang)
-    if coverage < 1.0:
-        msg = f"{100 * (1 - coverage):.1f} % of the surface unseen (NaN in the map)"
-        if unseen:
-            msg += "; unseen sectors (deg): " + ", ".join(
-                f"{math.degrees(a):.1f}-{math.degrees(b):.1f}" for a, b in unseen[:8])
-        warnings.append(msg)
-    return DeviationMap(
-        deviation=deviation, counts=counts.astype(np.int32), observed=observed,
-        z_edges=z_edges, angle_bins=n_ang, slice_pitch=slice_pitch, radius=radius,
-        noise_sigma=float(noise_sigma), coverage=coverage, warnings=warnings,
-        background=background, map_sigma=map_sigma, observed_fraction=observed_fraction,
-        effective_pitch=eff_pitch, effective_angle_step=eff_angle, unseen_sectors=unseen,
-        n_points=int(dev.size))
+    return out
 
 
 def _map_sigma(residual: np.ndarray, observed: np.ndarray) -> float:
