@@ -10,7 +10,7 @@ import pytest
 
 from damage_inspection.core import report
 from damage_inspection.detect.boundaries import rim_offset
-from damage_inspection.detect.ranges import extract_ranges
+from damage_inspection.detect.ranges import RangeOptions, extract_ranges
 from damage_inspection.detect.slicing import MapOptions, build_deviation_map
 from damage_inspection.detect.threshold_detector import threshold_detect
 from damage_inspection.geometry.frames import PartFrame
@@ -273,7 +273,8 @@ def test_the_inside_floor_is_lower_on_a_map_whose_passes_were_registered(registe
 def test_one_level_everywhere_falls_back_to_the_classifiers_slices(shallow_map):
     m, prob = shallow_map
     warnings: list[str] = []
-    (rng,) = extract_ranges(m, prob, inside_min_tolerance=None, warnings=warnings)
+    (rng,) = extract_ranges(m, prob, options=RangeOptions(inside_min_tolerance=None),
+                            warnings=warnings)
     assert abs(rng.z_start - 0.0105) <= 1e-4 and abs(rng.z_end - 0.0135) <= 1e-4
     assert rng.max_depth == pytest.approx(8e-5, abs=15e-6 + 8e-6)
     assert warnings and "no out-of-tolerance region" in warnings[0]
@@ -302,11 +303,11 @@ def test_degenerate_and_invalid_inputs():
     with pytest.raises(ValueError, match="damage_mask"):
         extract_ranges(m, np.zeros(m.n_slices), damage_mask=np.zeros((2, 2), bool))
     with pytest.raises(ValueError, match="tolerance"):
-        extract_ranges(m, np.zeros(m.n_slices), tolerance=-1.0)
+        extract_ranges(m, np.zeros(m.n_slices), options=RangeOptions(tolerance=-1.0))
     with pytest.raises(ValueError, match="merge_gap"):
-        extract_ranges(m, np.zeros(m.n_slices), merge_gap=-1e-3)
+        extract_ranges(m, np.zeros(m.n_slices), options=RangeOptions(merge_gap=-1e-3))
     with pytest.raises(ValueError, match="chain_gap"):
-        extract_ranges(m, np.zeros(m.n_slices), chain_gap=-1e-3)
+        extract_ranges(m, np.zeros(m.n_slices), options=RangeOptions(chain_gap=-1e-3))
 
 
 def _damaged(m, z1, z2):
@@ -325,7 +326,7 @@ def test_refined_z_boundaries_reach_a_sloped_rim():
         m = scan([bump], seed=40 + seed, sigma=2e-5)
         prob = _damaged(m, 0.008, 0.012)
         (r1,) = extract_ranges(m, prob)
-        (r0,) = extract_ranges(m, prob, refine_boundaries=False)
+        (r0,) = extract_ranges(m, prob, options=RangeOptions(refine_boundaries=False))
         refined += [abs(r1.z_start - 0.008), abs(r1.z_end - 0.012)]
         faces += [abs(r0.z_start - 0.008), abs(r0.z_end - 0.012)]
         # The faces stay on slice boundaries; refined ones need not.
@@ -348,7 +349,7 @@ def test_a_scratch_in_pieces_is_one_range():
         assert abs(rng.z_start - z1) <= 1e-4 and abs(rng.z_end - z2) <= 1e-4
         assert _angle_err(rng.angle_start, 1.0) <= 3.0 and _angle_err(rng.angle_end, 1.5) <= 3.0
         # Without joining, the pieces are separate ranges.
-        assert len(extract_ranges(m, prob, merge_gap=0.0)) == 3
+        assert len(extract_ranges(m, prob, options=RangeOptions(merge_gap=0.0))) == 3
 
 
 def test_separate_damages_of_one_sign_are_not_joined():
@@ -433,7 +434,8 @@ def test_a_sparse_scratch_of_isolated_crossings_is_one_chain():
     assert 112 <= rng.angle_end / m.angle_step <= 115
     assert not any("no out-of-tolerance region" in w for w in warnings)
     # Without chains no piece has 5 measured core bins: at most the classifier's fallback.
-    assert all(r.slice_start == 90 for r in extract_ranges(m, prob, chain_gap=0.0))
+    unchained = extract_ranges(m, prob, options=RangeOptions(chain_gap=0.0))
+    assert all(r.slice_start == 90 for r in unchained)
 
 
 def test_crossings_too_far_apart_or_too_few_make_no_chain():
@@ -547,7 +549,7 @@ def test_a_tip_crossing_beside_a_region_joins_it(seed):
     # The crossing in slices the classifier did not mark stays out: the face, refined.
     (rng,) = extract_ranges(m, _damaged(m, 196 * 5e-5, 270 * 5e-5))
     assert 197 * 5e-5 <= rng.z_start <= 200 * 5e-5
-    (rng,) = extract_ranges(m, prob, attach_fringe=False)
+    (rng,) = extract_ranges(m, prob, options=RangeOptions(attach_fringe=False))
     assert 197 * 5e-5 <= rng.z_start <= 200 * 5e-5
 
 
@@ -691,7 +693,7 @@ def test_a_fallback_range_on_a_map_without_a_noise_figure_takes_the_largest_bin(
     m.map_sigma = math.nan
     prob = np.zeros(m.n_slices)
     prob[90:110] = 1.0
-    ranges = extract_ranges(m, prob, tolerance=1e-5)
+    ranges = extract_ranges(m, prob, options=RangeOptions(tolerance=1e-5))
     assert len(ranges) == 1
     step = TWO_PI / 360
     assert ranges[0].angle_start <= 30.5 * step <= ranges[0].angle_end

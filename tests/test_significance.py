@@ -11,7 +11,7 @@ from scipy import ndimage
 
 from damage_inspection.core import report
 from damage_inspection.detect import significance as sg
-from damage_inspection.detect.ranges import extract_ranges
+from damage_inspection.detect.ranges import RangeOptions, extract_ranges
 from damage_inspection.pipeline import DetectParams, map_ranges
 from tests.synthetic_maps import map_from_residual
 
@@ -100,7 +100,7 @@ def test_noise_free_map_keeps_a_flat():
     res = np.zeros(SHAPE, np.float32)
     res[150:170, 200:260] = -100e-6
     dmap = map_from_residual(res, 0.0)
-    ranges = extract_ranges(dmap, np.ones(dmap.n_slices), tolerance=20e-6)
+    ranges = extract_ranges(dmap, np.ones(dmap.n_slices), options=RangeOptions(tolerance=20e-6))
     kept = _kept(dmap, ranges)
     assert len(kept) == 1 and math.isfinite(kept[0].z)
 

@@ -33,7 +33,7 @@ from damage_inspection.clean.table import PlaneFit
 from damage_inspection.core.parameters import check, param
 from damage_inspection.core.report import DamageRange, DamageReportData, PartEstimate
 from damage_inspection.detect.domain import domain_warnings, training_domain
-from damage_inspection.detect.ranges import extract_ranges
+from damage_inspection.detect.ranges import RangeOptions, extract_ranges
 from damage_inspection.detect.significance import (
     DEFAULT_ALPHA,
     UNREGISTERED_MIN_EFFECT,
@@ -391,7 +391,7 @@ def map_ranges(dmap: DeviationMap, probability: np.ndarray, params: DetectParams
     """
     notes = warnings if warnings is not None else []
     found = extract_ranges(dmap, probability, threshold=params.probability_threshold,
-                           k_sigma=params.k_sigma, warnings=notes)
+                           options=RangeOptions(k_sigma=params.k_sigma), warnings=notes)
     if not params.evidence_gate or not found:
         return found
     min_effect = 0.0 if dmap.passes_registered else UNREGISTERED_MIN_EFFECT

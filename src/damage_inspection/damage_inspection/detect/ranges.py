@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
@@ -121,37 +122,12 @@ def _circular_interval(occupied: np.ndarray) -> tuple[int, int]:
     return (int(stops[k]) + shift) % n, (int(starts[k]) - 1 + shift) % n
 
 
-def extract_ranges(
-    dmap: DeviationMap,
-    slice_probability: np.ndarray,
-    damage_mask: np.ndarray | None = None,
-    threshold: float = 0.5,
-    tolerance: float | None = None,
-    *,
-    k_sigma: float = 4.0,
-    min_area: float | None = None,
-    grow_sigma: float = 2.5,
-    min_tolerance: float = MIN_TOLERANCE,
-    inside_min_tolerance: float | str | None = "auto",
-    merge_gap: float = MERGE_GAP,
-    refine_boundaries: bool = True,
-    chain_gap: float = CHAIN_GAP,
-    attach_fringe: bool = True,
-    warnings: list[str] | None = None,
-) -> list[report.DamageRange]:
-    """Turn per-slice damage probabilities and a deviation map into damage ranges.
+@dataclass(frozen=True)
+class RangeOptions:
+    """How :func:`extract_ranges` finds, joins and bounds the regions of a damage.
 
-    Parameters
+    Attributes
     ----------
-    dmap : DeviationMap
-    slice_probability : (n_slices,) array_like
-        Damage probability of each slice, in [0, 1].
-    damage_mask : (n_slices, n_angles) bool or None
-        Damage bins from another detector (e.g. :attr:`ThresholdResult.mask`); split by the sign
-        of the residual into dent and bump regions. ``None``: found here by hysteresis on the
-        residual (core above the tolerance, grown to ``grow_sigma`` map sigmas).
-    threshold : float
-        A slice is damaged when its probability is >= threshold, in [0, 1].
     tolerance : float or None
         Core level, metres, > 0; ``None``: :func:`threshold_detector.auto_tolerance`.
     k_sigma, min_area, grow_sigma, min_tolerance
@@ -180,6 +156,68 @@ def extract_ranges(
         Small pieces within ``chain_gap`` of one region, in damaged slices (a laser line's
         crossing of a damage's tapering tip), join that region (:func:`attach_fringe`);
         False: they are dropped as its fringe.
+    """
+
+    tolerance: float | None = None
+    k_sigma: float = 4.0
+    min_area: float | None = None
+    grow_sigma: float = 2.5
+    min_tolerance: float = MIN_TOLERANCE
+    inside_min_tolerance: float | str | None = "auto"
+    merge_gap: float = MERGE_GAP
+    refine_boundaries: bool = True
+    chain_gap: float = CHAIN_GAP
+    attach_fringe: bool = True
+
+    def __post_init__(self) -> None:
+        tol, area = self.tolerance, self.min_area
+        if tol is not None and (not math.isfinite(float(tol)) or tol <= 0):
+            raise ValueError(f"tolerance must be a finite number > 0 m or None, got {tol}")
+        if area is not None and (not math.isfinite(float(area)) or area < 0):
+            raise ValueError(f"min_area must be a finite number >= 0 m^2 or None, got {area}")
+        if not math.isfinite(float(self.merge_gap)) or self.merge_gap < 0:
+            raise ValueError(f"merge_gap must be a finite number >= 0 m, got {self.merge_gap}")
+        if not math.isfinite(float(self.chain_gap)) or self.chain_gap < 0:
+            raise ValueError(f"chain_gap must be a finite number >= 0 m, got {self.chain_gap}")
+        inside = self.inside_min_tolerance
+        if isinstance(inside, str) and inside != "auto":
+            raise ValueError(f"inside_min_tolerance must be a number, 'auto' or None, got "
+                             f"{inside!r}")
+
+
+@dataclass(frozen=True)
+class _Band:
+    """Where a band of rows lies in the caller's map: its first row, and whether its first /
+    last row is a cut through that map."""
+
+    row0: int
+    cut: tuple[bool, bool]
+
+
+def extract_ranges(
+    dmap: DeviationMap,
+    slice_probability: np.ndarray,
+    damage_mask: np.ndarray | None = None,
+    threshold: float = 0.5,
+    options: RangeOptions | None = None,
+    *,
+    warnings: list[str] | None = None,
+) -> list[report.DamageRange]:
+    """Turn per-slice damage probabilities and a deviation map into damage ranges.
+
+    Parameters
+    ----------
+    dmap : DeviationMap
+    slice_probability : (n_slices,) array_like
+        Damage probability of each slice, in [0, 1].
+    damage_mask : (n_slices, n_angles) bool or None
+        Damage bins from another detector (e.g. :attr:`ThresholdResult.mask`); split by the sign
+        of the residual into dent and bump regions. ``None``: found here by hysteresis on the
+        residual (core above the tolerance, grown to ``grow_sigma`` map sigmas).
+    threshold : float
+        A slice is damaged when its probability is >= threshold, in [0, 1].
+    options : RangeOptions, optional
+        How regions are found and joined (default ``RangeOptions()``).
     warnings : list of str or None
         Appended to with what could not be resolved (damaged slices with no region under them).
 
@@ -197,24 +235,15 @@ def extract_ranges(
                          f"got {prob.size}")
     if not 0.0 <= float(threshold) <= 1.0:
         raise ValueError(f"threshold must be in [0, 1], got {threshold}")
-    if tolerance is not None and (not math.isfinite(float(tolerance)) or tolerance <= 0):
-        raise ValueError(f"tolerance must be a finite number > 0 m or None, got {tolerance}")
-    if min_area is not None and (not math.isfinite(float(min_area)) or min_area < 0):
-        raise ValueError(f"min_area must be a finite number >= 0 m^2 or None, got {min_area}")
-    if not math.isfinite(float(merge_gap)) or merge_gap < 0:
-        raise ValueError(f"merge_gap must be a finite number >= 0 m, got {merge_gap}")
-    if not math.isfinite(float(chain_gap)) or chain_gap < 0:
-        raise ValueError(f"chain_gap must be a finite number >= 0 m, got {chain_gap}")
     if damage_mask is not None and np.shape(damage_mask) != dmap.deviation.shape:
         raise ValueError(f"damage_mask must have shape {dmap.deviation.shape}, got "
                          f"{np.shape(damage_mask)}")
-    if isinstance(inside_min_tolerance, str):
-        if inside_min_tolerance != "auto":
-            raise ValueError(f"inside_min_tolerance must be a number, 'auto' or None, got "
-                             f"{inside_min_tolerance!r}")
+    opts = options or RangeOptions()
+    if opts.inside_min_tolerance == "auto":
         # Where the pass offsets are still in the map they make regions of 30-60 um.
-        inside_min_tolerance = (INSIDE_MIN_TOLERANCE if dmap.passes_registered
-                                else UNREGISTERED_INSIDE_MIN_TOLERANCE)
+        opts = dataclasses.replace(opts, inside_min_tolerance=(
+            INSIDE_MIN_TOLERANCE if dmap.passes_registered
+            else UNREGISTERED_INSIDE_MIN_TOLERANCE))
     warn = warnings if warnings is not None else []
     damaged = np.nan_to_num(prob, nan=0.0) >= threshold
     if dmap.n_slices == 0 or not damaged.any():
@@ -222,11 +251,7 @@ def extract_ranges(
     if not _sampled_sparsely(dmap):
         # Chains and fringes stand for the laser lines a sparse scan did not take; on a dense
         # one the surface between small pieces was measured, and they are noise.
-        chain_gap = 0.0
-    opts = dict(tolerance=tolerance, k_sigma=k_sigma, min_area=min_area, grow_sigma=grow_sigma,
-                min_tolerance=min_tolerance, inside_min_tolerance=inside_min_tolerance,
-                merge_gap=merge_gap, refine_boundaries=refine_boundaries, chain_gap=chain_gap,
-                attach_fringe=attach_fringe)
+        opts = dataclasses.replace(opts, chain_gap=0.0)
     # Only regions that meet a damaged slice are reported: the work is done on the band of
     # rows around the damaged ones. If anything found there comes near a cut edge of the band
     # (it may reach beyond it), the whole map is worked on instead, so the result is the same.
@@ -236,11 +261,11 @@ def extract_ranges(
     if hi - lo < dmap.n_slices:
         band = _rows_of(dmap, lo, hi)
         mask = None if damage_mask is None else np.asarray(damage_mask, bool)[lo:hi]
-        found = _extract(band, prob[lo:hi], damaged[lo:hi], mask, warn, lo,
-                         (lo > 0, hi < dmap.n_slices), **opts)
+        found = _extract(band, prob[lo:hi], damaged[lo:hi], mask, opts, warn,
+                         _Band(lo, (lo > 0, hi < dmap.n_slices)))
         if found is not None:
             return found
-    return _extract(dmap, prob, damaged, damage_mask, warn, 0, (False, False), **opts)
+    return _extract(dmap, prob, damaged, damage_mask, opts, warn, _Band(0, (False, False)))
 
 
 def _sampled_sparsely(dmap: DeviationMap) -> bool:
@@ -287,36 +312,24 @@ def _rows_of(dmap: DeviationMap, lo: int, hi: int) -> DeviationMap:
 
 
 def _extract(dmap: DeviationMap, prob: np.ndarray, damaged: np.ndarray,
-             damage_mask: np.ndarray | None, warn: list[str], row0: int,
-             cut: tuple[bool, bool], *, tolerance: float | None, k_sigma: float,
-             min_area: float | None, grow_sigma: float, min_tolerance: float,
-             inside_min_tolerance: float | None, merge_gap: float, refine_boundaries: bool,
-             chain_gap: float, attach_fringe: bool) -> list[report.DamageRange] | None:
-    """:func:`extract_ranges` on ``dmap`` (slices ``row0..`` of the caller's map).
-
-    ``cut`` says whether the first / last row is a cut through the caller's map; None when a
-    piece of a region comes within :data:`BAND_GUARD` rows of such a cut.
-    """
+             damage_mask: np.ndarray | None, opts: RangeOptions, warn: list[str],
+             band: _Band) -> list[report.DamageRange] | None:
+    """:func:`extract_ranges` on ``dmap`` (slices ``band.row0..`` of the caller's map), with
+    ``opts.inside_min_tolerance`` resolved; None when a piece of a region comes within
+    :data:`BAND_GUARD` rows of a cut through the caller's map."""
     residual = dmap.residual
-    tol = auto_tolerance(dmap, k_sigma, min_tolerance) if tolerance is None else float(tolerance)
-    low = grow_level(dmap, tol, grow_sigma)
-    high: float | np.ndarray = tol
-    if tolerance is None and inside_min_tolerance is not None:
-        tol_in = min(tol, auto_tolerance(dmap, k_sigma, float(inside_min_tolerance),
-                                         sigma=dmap.map_sigma))
-        if tol_in < tol:
-            rows = damaged[:, None]
-            high = np.where(rows, np.float32(tol_in), np.float32(tol))
-            low = np.where(rows, grow_level(dmap, tol_in, grow_sigma), low)
+    tol, high, low = _levels(dmap, damaged, opts)
     if damage_mask is None:
-        min_bins = MIN_CORE_BINS if min_area is None else max(1, math.ceil(
-            min_area / dmap.bin_area - 1e-9))
+        min_bins = MIN_CORE_BINS if opts.min_area is None else max(1, math.ceil(
+            opts.min_area / dmap.bin_area - 1e-9))
         labels, signs, pieces = sign_regions(residual, high, low, dmap, min_bins,
-                                             float(chain_gap), damaged if attach_fringe else None)
+                                             float(opts.chain_gap),
+                                             damaged if opts.attach_fringe else None)
     else:
         labels, signs = split_by_sign(np.asarray(damage_mask, bool), residual)
         pieces = labels
-    for at_cut, rows in ((cut[0], slice(0, BAND_GUARD)), (cut[1], slice(-BAND_GUARD, None))):
+    for at_cut, rows in ((band.cut[0], slice(0, BAND_GUARD)),
+                         (band.cut[1], slice(-BAND_GUARD, None))):
         if at_cut and _crosses(residual[rows], _rows(high, rows), _rows(low, rows),
                                pieces[rows]):
             return None
@@ -327,16 +340,16 @@ def _extract(dmap: DeviationMap, prob: np.ndarray, damaged: np.ndarray,
         hit_rows = labels[damaged]
         hit[np.unique(hit_rows[hit_rows > 0])] = True
     hit[0] = False
-    if merge_gap > 0 and np.count_nonzero(hit) > 1:
-        labels, hit = merge_fragments(labels, signs, hit, damaged, dmap, float(merge_gap))
-    if merge_gap > 0 and np.count_nonzero(hit) > 1:
+    if opts.merge_gap > 0 and np.count_nonzero(hit) > 1:
+        labels, hit = merge_fragments(labels, signs, hit, damaged, dmap, float(opts.merge_gap))
+    if opts.merge_gap > 0 and np.count_nonzero(hit) > 1:
         labels, hit = join_lines(labels, signs, hit, damaged, dmap)
     out: list[report.DamageRange] = []
     covered = np.zeros(dmap.n_slices, bool)
     peak = _peak_map(residual, dmap.observed)
     sigma = dmap.map_sigma if math.isfinite(dmap.map_sigma) and dmap.map_sigma > 0 else tol
     boxes = ndimage.find_objects(labels, max_label=n_reg) if n_reg else []
-    norm = residual / np.float32(sigma) if refine_boundaries and hit.any() else None
+    norm = residual / np.float32(sigma) if opts.refine_boundaries and hit.any() else None
     narrow: dict[int, str] = {}  # id(range) -> the direction it is one bin wide in
     for lab in np.flatnonzero(hit):
         box = boxes[lab - 1]
@@ -382,7 +395,7 @@ def _extract(dmap: DeviationMap, prob: np.ndarray, damaged: np.ndarray,
             quiet_slices += b - a + 1
             continue
         warn.append(
-            f"slices {a + row0}-{b + row0} (z {dmap.z_edges[a] * 1e3:.3f}-"
+            f"slices {a + band.row0}-{b + band.row0} (z {dmap.z_edges[a] * 1e3:.3f}-"
             f"{dmap.z_edges[b + 1] * 1e3:.3f} mm) "
             "are labelled damaged but no out-of-tolerance region lies there; reported with the "
             "classifier's z interval and the angles where the deviation stands out most along "
@@ -398,10 +411,10 @@ def _extract(dmap: DeviationMap, prob: np.ndarray, damaged: np.ndarray,
     out.sort(key=lambda r: (r.z_start, r.angle_start))
     for i, r in enumerate(out):
         r.id = i
-        r.slice_start += row0
-        r.slice_end += row0
+        r.slice_start += band.row0
+        r.slice_end += band.row0
         if r.footprint is not None:
-            r.footprint = r.footprint + np.array([row0, 0])
+            r.footprint = r.footprint + np.array([band.row0, 0])
         if id(r) in narrow:
             size = (dmap.radius * dmap.angle_step if narrow[id(r)] == "angle"
                      else dmap.slice_pitch)
@@ -411,6 +424,26 @@ def _extract(dmap: DeviationMap, prob: np.ndarray, damaged: np.ndarray,
                         f"shallower than it is, so its depth {r.max_depth * 1e6:.0f} um is "
                         "likely a lower bound")
     return out
+
+
+def _levels(dmap: DeviationMap, damaged: np.ndarray, opts: RangeOptions
+            ) -> tuple[float, float | np.ndarray, float | np.ndarray]:
+    """The core level outside the damaged slices, and the core and grow levels per bin: inside
+    the damaged slices they drop to what the map's own noise allows
+    (``opts.inside_min_tolerance``), when no tolerance is given."""
+    k_sigma, grow = opts.k_sigma, opts.grow_sigma
+    tol = (auto_tolerance(dmap, k_sigma, opts.min_tolerance) if opts.tolerance is None
+           else float(opts.tolerance))
+    low = grow_level(dmap, tol, grow)
+    high: float | np.ndarray = tol
+    if opts.tolerance is None and opts.inside_min_tolerance is not None:
+        tol_in = min(tol, auto_tolerance(dmap, k_sigma, float(opts.inside_min_tolerance),
+                                         sigma=dmap.map_sigma))
+        if tol_in < tol:
+            rows = damaged[:, None]
+            high = np.where(rows, np.float32(tol_in), np.float32(tol))
+            low = np.where(rows, grow_level(dmap, tol_in, grow), low)
+    return tol, high, low
 
 
 def _one_bin_across(residual: np.ndarray, labels: np.ndarray, lab: int,
