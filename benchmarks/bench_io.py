@@ -165,9 +165,25 @@ def main() -> None:
         def ours() -> int:
             return sum(len(cloud_to_xyz(m)[0]) for _, m, _ in read_bag(bag))
 
-        row("bag read + cloud_to_xyz 1 M pts", "read_bag", median_time(ours, 5), f"{ours()} pts")
-        row("bag read raw 1 M pts", "read_bag(raw=True)",
-            median_time(lambda: list(read_bag(bag, raw=True)), 5))  # fmt: skip
+        mb = bag.stat().st_size / 1e6
+
+        def rate(seconds: float) -> str:
+            return f"{mb / seconds:.0f} MB/s of bag"
+
+        t = median_time(ours, 5)
+        row("bag read + cloud_to_xyz 1 M pts", "read_bag", t, f"{ours()} pts, {rate(t)}")
+        t = median_time(lambda: list(read_bag(bag, raw=True)), 5)
+        row("bag read raw 1 M pts", "read_bag(raw=True)", t, rate(t))
+        # The same with each chunk decompressed when it is reached (no read-ahead threads).
+        from damage_inspection.io.bagio import reader as bag_reader
+
+        ahead = bag_reader.PREFETCH_CHUNKS
+        bag_reader.PREFETCH_CHUNKS = 0
+        try:
+            t = median_time(lambda: list(read_bag(bag, raw=True)), 5)
+        finally:
+            bag_reader.PREFETCH_CHUNKS = ahead
+        row("bag read raw 1 M pts", "read_bag(raw=True), no read-ahead", t, rate(t))
         row("bag summary 1 M pts", "bag_summary", median_time(lambda: bag_summary(bag), 5))
         try:
             from mcap_ros2.reader import read_ros2_messages

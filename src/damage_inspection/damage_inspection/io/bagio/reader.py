@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import struct
+from collections import deque
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -100,70 +101,141 @@ def _salvage_chunk(path: Path, offset: int) -> list[Any]:
         return []
 
 
+#: Chunks decompressed ahead of the one being read, in threads (zstd and zlib's CRC release
+#: the GIL): decompressing is most of a bag's reading time, and the reader's caller (parsing
+#: the lines, cleaning them) runs meanwhile.
+PREFETCH_CHUNKS = 4
+#: Threads decompressing chunks.
+DECOMPRESS_THREADS = 2
+
+
+def _decoded_chunk(record: Any, start: int) -> list[Any]:
+    """The records of one Chunk record (at byte ``start``), its CRC checked."""
+    from mcap.stream_reader import CRCValidationError, breakup_chunk
+
+    if record.compression not in ("", "zstd", "lz4"):
+        raise _CorruptError(f"unknown chunk compression {record.compression!r} "
+                            f"(chunk at byte {start})")  # fmt: skip
+    try:
+        return breakup_chunk(record, validate_crc=True)
+    except CRCValidationError:
+        raise _CorruptError(f"chunk CRC mismatch (chunk at byte {start})") from None
+    except Exception as exc:  # noqa: BLE001 - zstd/lz4/short-record errors
+        raise _CorruptError(f"chunk at byte {start} does not decode "
+                            f"({_one_line(exc)})") from None  # fmt: skip
+
+
 def _scan_mcap(path: Path, st: _FileState) -> Iterator[Any]:
     """Yield the file's ``mcap.records.Message`` records in file order; ``st`` gets the rest.
+
+    Chunks are decompressed up to :data:`PREFETCH_CHUNKS` ahead, in threads; what is yielded,
+    and where an error is raised, is what reading them one by one gives.
 
     Raises ``BagError`` (unreadable, empty, not MCAP), ``_TruncatedError`` (after yielding what
     could be salvaged) or ``_CorruptError``.
     """
-    from mcap.exceptions import EndOfFile, InvalidMagic, McapError
-    from mcap.records import Chunk, DataEnd, Footer
-    from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
+    from concurrent.futures import Future, ThreadPoolExecutor
 
     try:
         f = open(path, "rb")  # noqa: SIM115 - closed below, generator-safe
     except OSError as exc:
         raise BagError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    with f:
-        size = os.fstat(f.fileno()).st_size
-        if size == 0:
-            raise BagError(f"{path}: empty file (0 bytes), not an MCAP bag")
-        # emit_chunks: a chunk that does not decode is then told apart from a cut file;
-        # validate_crcs: the data section CRC (DataEnd), where one was written.
-        records = StreamReader(f, emit_chunks=True, validate_crcs=True).records
-        end = len(MCAP_MAGIC)  # where the last record read whole ends: the next one starts
-        while True:
-            start = end
-            try:
-                record = next(records)
-            except InvalidMagic:
-                raise BagError(f"{path}: not an MCAP file (bad magic bytes)") from None
-            except (EndOfFile, struct.error, UnicodeDecodeError) as exc:
-                # mcap reads a field the file ends inside short (EndOfFile, struct.error, a cut
-                # UTF-8 string); a short read anywhere else is an inconsistent record.
-                if f.tell() < size:
-                    raise _CorruptError(f"bad record at byte {start} ({_one_line(exc)})") from None
-                if size < len(MCAP_MAGIC):
-                    f.seek(0)
-                    if not MCAP_MAGIC.startswith(f.read()):
-                        raise BagError(f"{path}: not an MCAP file (bad magic bytes)") from None
-                    raise _TruncatedError("inside the magic bytes") from None
-                yield from _sort_out(_salvage_chunk(path, start), st)
-                raise _TruncatedError(f"at byte {size} inside the record starting at byte "
-                                      f"{start}") from None  # fmt: skip
-            except CRCValidationError:
-                raise _CorruptError("data section CRC mismatch") from None
-            except McapError as exc:  # e.g. a record length over mcap's 4 GiB limit
-                raise _CorruptError(f"bad record at byte {start} ({_one_line(exc)})") from None
-            except StopIteration:  # past the Footer: not reached, Footer returns below
-                return
-            end = f.tell()
-            if isinstance(record, Chunk):
-                if record.compression not in ("", "zstd", "lz4"):
-                    raise _CorruptError(f"unknown chunk compression {record.compression!r} "
-                                        f"(chunk at byte {start})")  # fmt: skip
+    pool = ThreadPoolExecutor(max_workers=DECOMPRESS_THREADS,
+                              thread_name_prefix="bag-decompress")
+    ahead: deque[tuple[Any, ...] | Future] = deque()  # records, or chunks being decoded
+
+    def drain(keep: int) -> Iterator[Any]:
+        while len(ahead) > keep:
+            item = ahead.popleft()
+            yield from _sort_out(item.result() if isinstance(item, Future) else item, st)
+
+    try:
+        with f:
+            items = _records(path, f)
+            while True:
                 try:
-                    inner = breakup_chunk(record, validate_crc=True)
-                except CRCValidationError:
-                    raise _CorruptError(f"chunk CRC mismatch (chunk at byte {start})") from None
-                except Exception as exc:  # noqa: BLE001 - zstd/lz4/short-record errors
-                    raise _CorruptError(f"chunk at byte {start} does not decode "
-                                        f"({_one_line(exc)})") from None  # fmt: skip
-                yield from _sort_out(inner, st)
-            elif isinstance(record, (DataEnd, Footer)):
-                return  # the summary section only repeats what was read
-            else:
-                yield from _sort_out((record,), st)
+                    item = next(items, None)
+                except (BagError, _CorruptError, _TruncatedError):
+                    yield from drain(0)  # what lies before the fault in the file comes first
+                    raise
+                if item is None:
+                    break
+                if isinstance(item, _Salvage):
+                    yield from drain(0)
+                    yield from _sort_out(_salvage_chunk(path, item.start), st)
+                    raise _TruncatedError(item.reason)
+                record, start = item
+                if start is None:
+                    ahead.append((record,))
+                else:
+                    ahead.append(pool.submit(_decoded_chunk, record, start))
+                yield from drain(PREFETCH_CHUNKS)
+            yield from drain(0)
+    finally:
+        for item in ahead:
+            if isinstance(item, Future):
+                item.cancel()
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+@dataclass(frozen=True)
+class _Salvage:
+    """The file ends inside the record at byte ``start``: what is whole at its front is read,
+    then the file is truncated (``reason``)."""
+
+    start: int
+    reason: str
+
+
+def _records(path: Path, f: Any) -> Iterator[tuple[Any, int | None] | _Salvage]:
+    """The file's top-level records in order, as ``(record, None)``, or ``(chunk, start)``
+    for a Chunk record still to decode; a :class:`_Salvage` last when the file is cut.
+
+    Raises ``BagError`` (empty, not MCAP) or ``_CorruptError``.
+    """
+    from mcap.exceptions import EndOfFile, InvalidMagic, McapError
+    from mcap.records import Chunk, DataEnd, Footer
+    from mcap.stream_reader import CRCValidationError, StreamReader
+
+    size = os.fstat(f.fileno()).st_size
+    if size == 0:
+        raise BagError(f"{path}: empty file (0 bytes), not an MCAP bag")
+    # emit_chunks: a chunk that does not decode is then told apart from a cut file;
+    # validate_crcs: the data section CRC (DataEnd), where one was written.
+    records = StreamReader(f, emit_chunks=True, validate_crcs=True).records
+    end = len(MCAP_MAGIC)  # where the last record read whole ends: the next one starts
+    while True:
+        start = end
+        try:
+            record = next(records)
+        except InvalidMagic:
+            raise BagError(f"{path}: not an MCAP file (bad magic bytes)") from None
+        except (EndOfFile, struct.error, UnicodeDecodeError) as exc:
+            # mcap reads a field the file ends inside short (EndOfFile, struct.error, a cut
+            # UTF-8 string); a short read anywhere else is an inconsistent record.
+            if f.tell() < size:
+                raise _CorruptError(f"bad record at byte {start} ({_one_line(exc)})") from None
+            if size < len(MCAP_MAGIC):
+                f.seek(0)
+                if not MCAP_MAGIC.startswith(f.read()):
+                    raise BagError(f"{path}: not an MCAP file (bad magic bytes)") from None
+                raise _TruncatedError("inside the magic bytes") from None
+            yield _Salvage(start, f"at byte {size} inside the record starting at byte "
+                                  f"{start}")  # fmt: skip
+            return
+        except CRCValidationError:
+            raise _CorruptError("data section CRC mismatch") from None
+        except McapError as exc:  # e.g. a record length over mcap's 4 GiB limit
+            raise _CorruptError(f"bad record at byte {start} ({_one_line(exc)})") from None
+        except StopIteration:  # past the Footer: not reached, Footer returns below
+            return
+        end = f.tell()
+        if isinstance(record, Chunk):
+            yield record, start
+        elif isinstance(record, (DataEnd, Footer)):
+            return  # the summary section only repeats what was read
+        else:
+            yield record, None
 
 
 def _bag_files(path: Path) -> list[Path]:
