@@ -7,6 +7,7 @@ find_package(std_msgs REQUIRED)
 find_package(geometry_msgs REQUIRED)
 find_package(sensor_msgs REQUIRED)
 find_package(action_msgs REQUIRED)
+find_package(shape_msgs REQUIRED)
 
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/ScanStatus.msg"
@@ -17,8 +18,10 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/InspectedPart.msg"
   "msg/SliceProfiles.msg"
   "msg/SliceLabels.msg"
+  "msg/RepairMesh.msg"
+  "msg/RepairMeshes.msg"
   "action/Inspect.action"
-  DEPENDENCIES std_msgs geometry_msgs sensor_msgs action_msgs
+  DEPENDENCIES std_msgs geometry_msgs sensor_msgs action_msgs shape_msgs
 )
 
 ament_export_dependencies(rosidl_default_runtime)

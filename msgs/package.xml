@@ -4,7 +4,7 @@
   <name>damage_inspection_msgs</name>
   <version>0.1.0</version>
   <description>Messages of the damage_inspection suite: scan markers, the estimated part geometry,
-    damage ranges and reports for CAM planners, the Inspect action, and the pipeline's internal
+    damage ranges, reports and repair meshes for CAM planners, the Inspect action, and the pipeline's internal
     stage messages.</description>
   <maintainer email="damage-inspection@example.com">damage_inspection developers</maintainer>
   <license>Apache-2.0</license>
@@ -16,6 +16,7 @@
   <depend>geometry_msgs</depend>
   <depend>sensor_msgs</depend>
   <depend>action_msgs</depend>
+  <depend>shape_msgs</depend>
 
   <exec_depend>rosidl_default_runtime</exec_depend>
 

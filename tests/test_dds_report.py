@@ -174,3 +174,44 @@ def test_late_cam_planner_still_receives_the_latched_report(
     np.testing.assert_allclose(
         got.slice_damage_probability, want.slice_damage_probability, atol=1e-4
     )
+
+
+def test_cam_planner_writes_the_latched_repair_meshes(start_process, tmp_path: Path) -> None:
+    """A RepairMeshes published before the planner joins becomes its PLY (m) and STL (mm)."""
+    import rclpy
+    from damage_inspection_msgs.msg import RepairMeshes
+    from plyfile import PlyData
+    from rclpy.node import Node
+
+    from damage_inspection.io.messages import repairs_to_msg
+    from damage_inspection.io.repair_mesh import RangeRepair, RepairMesh
+    from damage_inspection.ros.qos import REPAIR_MESHES, TOPIC_REPAIR_MESHES
+
+    vertices = np.array([[0, 0, 0], [1e-3, 0, 0], [0, 1e-3, 0], [0, 0, 1e-3]], np.float64)
+    tet = RepairMesh(vertices, np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]))
+    rclpy.init()
+    node = Node("test_repair_publisher")
+    try:
+        pub = node.create_publisher(RepairMeshes, TOPIC_REPAIR_MESHES, REPAIR_MESHES)
+        pub.publish(repairs_to_msg("part 7", [RangeRepair(2, 0, tet)], "inspected_part", 0))
+        out_dir = tmp_path / "planner"
+        start_process(
+            [sys.executable, "-m", "damage_inspection.nodes.cam_planner_client",
+             "--ros-args", "-p", f"output_dir:={out_dir}"],
+            "cam_planner_client",
+        )
+        deadline = time.monotonic() + 30
+        while not list(out_dir.glob("*.stl")) and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.1)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    assert sorted(f.name for f in out_dir.glob("*.range*")) == [
+        "part_7.0.range2.ply", "part_7.0.range2.stl"]
+    ply = PlyData.read(str(out_dir / "part_7.0.range2.ply"))
+    got = np.column_stack([ply["vertex"][k] for k in "xyz"])
+    np.testing.assert_allclose(got, vertices, atol=1e-12)
+    assert len(ply["face"]) == 4
+    assert (out_dir / "part_7.0.range2.stl").stat().st_size > 84  # header, count, 4 facets
+    wait_for(lambda: "repair meshes 'part 7'" in (tmp_path / "cam_planner_client.log")
+             .read_text(), 10, "the planner's log line")

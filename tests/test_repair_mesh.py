@@ -120,3 +120,20 @@ def test_detect_writes_a_closed_mesh_for_every_range_with_the_reports_volume(
         assert m["volume_mm3"] == pytest.approx(rng["volume_mm3"], rel=0.05)
         assert (tmp_path / "meshes" / m["ply"]).is_file()
         assert (tmp_path / "meshes" / m["stl"]).is_file()
+
+
+def test_a_scan_id_with_a_dot_keeps_its_name_in_the_mesh_files(tmp_path: Path) -> None:
+    from damage_inspection.cli.detect_file import write_repair_meshes
+    from damage_inspection.core.report import DamageReportData
+
+    residual = np.zeros((10, 360))
+    residual[3:6, 10:14] = -1e-4
+    dmap = map_from_residual(residual, 1e-5)
+    fp = [(i, j) for i in range(3, 6) for j in range(10, 14)]
+    rng = _range(DENT, fp, residual, dmap.bin_area)
+    rng.id = 4
+    report = DamageReportData(scan_id="part.v2", ranges=[rng])
+    (written,) = write_repair_meshes(report, dmap, tmp_path)
+    assert (written["ply"], written["stl"]) == ("part.v2_range4.ply", "part.v2_range4.stl")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["part.v2_range4.ply",
+                                                          "part.v2_range4.stl"]

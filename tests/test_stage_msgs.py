@@ -82,3 +82,27 @@ def test_a_report_s_verdict_travels_in_the_damage_report_message() -> None:
     back = report_from_msg(msg).extra["verdict"]
     assert back["part"] == "fail" and back["out_of_tolerance"] == [1]
     assert back["tolerance_mm"] == {"dent": 0.5, "bump": 0.1}
+
+
+def test_repair_meshes_round_trip_through_serialisation() -> None:
+    from damage_inspection_msgs.msg import RepairMeshes
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from damage_inspection.io.messages import repairs_from_msg, repairs_to_msg
+    from damage_inspection.io.repair_mesh import RangeRepair, RepairMesh
+
+    # A closed tetrahedron, wound outward.
+    vertices = np.array([[0, 0, 0], [1e-3, 0, 0], [0, 1e-3, 0], [0, 0, 1e-3]], np.float64)
+    triangles = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    tet = RepairMesh(vertices, triangles)
+    assert tet.boundary_edges() == 0 and tet.volume == pytest.approx(1e-9 / 6)
+    msg = repairs_to_msg("s1", [RangeRepair(3, 1, tet)], "inspected_part", 5_000_000_001)
+    back = deserialize_message(serialize_message(msg), RepairMeshes)
+    assert back.scan_id == "s1" and back.header.frame_id == "inspected_part"
+    assert (back.header.stamp.sec, back.header.stamp.nanosec) == (5, 1)
+    assert back.meshes[0].volume == pytest.approx(tet.volume, rel=1e-12)
+    (got,) = repairs_from_msg(back)
+    assert (got.range_id, got.kind) == (3, 1)
+    np.testing.assert_array_equal(got.mesh.vertices, vertices)
+    np.testing.assert_array_equal(got.mesh.triangles, triangles)
+    assert repairs_from_msg(repairs_to_msg("s2", [], "f", 0)) == []

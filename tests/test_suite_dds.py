@@ -127,6 +127,11 @@ def test_suite_replays_the_validation_part_and_reports_its_damage(
             [sys.executable, "-m", "damage_inspection.cli.main", "topics", "echo",
              "/tf_static", "--count", "1", "--timeout", "20", "--full"],
             env=child_env, capture_output=True, text=True, timeout=60)
+        # The repair geometry, latched, for a planner joining late.
+        mesh_echo = subprocess.run(
+            [sys.executable, "-m", "damage_inspection.cli.main", "topics", "echo",
+             "/inspection/repair_meshes", "--count", "1", "--timeout", "20", "--full"],
+            env=child_env, capture_output=True, text=True, timeout=60)
     finally:
         codes = launcher.stop()
     assert reports, "no DamageReport within 90 s:\n" + (tmp_path / "suite.log").read_text()
@@ -191,6 +196,29 @@ def test_suite_replays_the_validation_part_and_reports_its_damage(
 
     z_axis = Rotation.from_quat([q["x"], q["y"], q["z"], q["w"]]).apply([0.0, 0.0, 1.0])
     np.testing.assert_allclose(z_axis, axis, atol=1e-6)
+    # One closed repair mesh per range, in the part frame, its volume the range's.
+    assert mesh_echo.returncode == 0, mesh_echo.stderr
+    repairs = json.loads(mesh_echo.stdout.split("\n---\n")[0])
+    assert repairs["scan_id"] == "validation_part"
+    assert repairs["header"]["frame_id"] == "inspected_part"
+    by_id = {r.id: r for r in report.ranges}
+    assert sorted(m["range_id"] for m in repairs["meshes"]) == sorted(by_id)
+    from damage_inspection.io.repair_mesh import RepairMesh
+
+    for item in repairs["meshes"]:
+        mesh = RepairMesh(
+            np.array([[p["x"], p["y"], p["z"]] for p in item["mesh"]["vertices"]]),
+            np.array([t["vertex_indices"] for t in item["mesh"]["triangles"]]))
+        rng = by_id[item["range_id"]]
+        assert item["kind"] == rng.kind and mesh.boundary_edges() == 0
+        assert item["volume"] == pytest.approx(mesh.volume, rel=1e-9)
+        assert mesh.volume == pytest.approx(rng.volume, rel=0.05)
+        # Part frame: the mesh lies at the range's z (its bins reach a few slices past the
+        # refined boundaries) and around the nominal radius.
+        zs = mesh.vertices[:, 2]
+        assert rng.z_start - 2.5e-4 <= zs.min() and zs.max() <= rng.z_end + 2.5e-4
+        rho = np.hypot(mesh.vertices[:, 0], mesh.vertices[:, 1])
+        assert abs(np.median(rho) - report.part.radius) < 2 * rng.max_depth
     # All of them stopped on SIGINT.
     assert all(code is not None for code in codes.values())
 

@@ -207,19 +207,19 @@ def write_repair_meshes(report: Any, dmap: Any, folder: str | os.PathLike[str]
     """Each range's repair mesh (``io/repair_mesh.py``) as ``SCAN_rangeN.ply`` and ``.stl`` in
     ``folder``; what was written, for REPORT.json's ``repair_meshes``."""
     from damage_inspection.core.report import KIND_NAMES
-    from damage_inspection.io.repair_mesh import repair_mesh, write_ply_mesh, write_stl
+    from damage_inspection.io.repair_mesh import range_repairs, write_ply_mesh, write_stl
 
     out: list[dict[str, Any]] = []
     if dmap is None:
         return out
     folder = Path(folder)
-    for rng in report.ranges:
-        mesh = repair_mesh(rng, dmap)
-        if mesh is None:
-            continue
-        stem = folder / f"{report.scan_id or 'scan'}_range{rng.id}"
-        ply = write_ply_mesh(mesh, stem.with_suffix(".ply"))
-        stl = write_stl(mesh, stem.with_suffix(".stl"))
+    by_id = {rng.id: rng for rng in report.ranges}
+    for repair in range_repairs(report.ranges, dmap):
+        rng, mesh = by_id[repair.range_id], repair.mesh
+        # Not with_suffix: a scan id may hold a dot ("part.v2").
+        stem = f"{report.scan_id or 'scan'}_range{rng.id}"
+        ply = write_ply_mesh(mesh, folder / f"{stem}.ply")
+        stl = write_stl(mesh, folder / f"{stem}.stl")
         out.append({"id": rng.id, "kind": KIND_NAMES.get(rng.kind, "dent"), "ply": ply.name,
                     "stl": stl.name, "volume_mm3": round(mesh.volume * 1e9, 5),
                     "report_volume_mm3": round(rng.volume * 1e9, 5),

@@ -198,6 +198,40 @@ def report_from_msg(msg: Any) -> DamageReportData:
     )
 
 
+def repairs_to_msg(scan_id: str, repairs: list[Any], frame_id: str, stamp_ns: int) -> Any:
+    """``damage_inspection_msgs/RepairMeshes`` of one scan's :class:`repair_mesh.RangeRepair`s
+    (``frame_id``: the part frame the vertices are in)."""
+    from damage_inspection_msgs.msg import RepairMesh, RepairMeshes
+    from geometry_msgs.msg import Point
+    from shape_msgs.msg import Mesh, MeshTriangle
+
+    meshes = []
+    for repair in repairs:
+        mesh = Mesh(
+            triangles=[MeshTriangle(vertex_indices=[int(a), int(b), int(c)])
+                       for a, b, c in np.asarray(repair.mesh.triangles).tolist()],
+            vertices=[Point(x=x, y=y, z=z)
+                      for x, y, z in np.asarray(repair.mesh.vertices, np.float64).tolist()])
+        meshes.append(RepairMesh(range_id=int(repair.range_id), kind=int(repair.kind),
+                                 volume=float(repair.mesh.volume), mesh=mesh))
+    return RepairMeshes(header=header(frame_id, stamp_ns), scan_id=scan_id, meshes=meshes)
+
+
+def repairs_from_msg(msg: Any) -> list[Any]:
+    """The :class:`repair_mesh.RangeRepair`s a ``RepairMeshes`` message carries."""
+    from damage_inspection.io.repair_mesh import RangeRepair, RepairMesh
+
+    out = []
+    for item in msg.meshes:
+        vertices = np.array([(p.x, p.y, p.z) for p in item.mesh.vertices],
+                            dtype=np.float64).reshape(-1, 3)
+        triangles = np.array([list(t.vertex_indices) for t in item.mesh.triangles],
+                             dtype=np.int64).reshape(-1, 3)
+        out.append(RangeRepair(int(item.range_id), int(item.kind),
+                               RepairMesh(vertices, triangles)))
+    return out
+
+
 def msg_to_dict(msg: Any, max_array: int | None = None) -> Any:
     """Any ROS message as plain Python (nested dicts, lists, numbers, strings).
 

@@ -23,7 +23,8 @@ import numpy as np
 from damage_inspection.core.report import DENT, DamageRange
 from damage_inspection.detect.slicing import DeviationMap
 
-__all__ = ["RepairMesh", "repair_mesh", "write_ply_mesh", "write_stl"]
+__all__ = ["RangeRepair", "RepairMesh", "range_repairs", "repair_mesh", "write_ply_mesh",
+           "write_stl"]
 
 
 @dataclass
@@ -45,6 +46,25 @@ class RepairMesh:
         edges = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
         forward = {tuple(e) for e in edges.tolist()}
         return sum((b, a) not in forward for a, b in forward)
+
+
+@dataclass
+class RangeRepair:
+    """The repair geometry of one damage range: its id and kind (``DENT``/``BUMP``) and mesh."""
+
+    range_id: int
+    kind: int
+    mesh: RepairMesh
+
+
+def range_repairs(ranges: list[DamageRange], dmap: DeviationMap) -> list[RangeRepair]:
+    """:func:`repair_mesh` of each range that has one, in the ranges' order."""
+    out = []
+    for rng in ranges:
+        mesh = repair_mesh(rng, dmap)
+        if mesh is not None:
+            out.append(RangeRepair(int(rng.id), int(rng.kind), mesh))
+    return out
 
 
 def repair_mesh(rng: DamageRange, dmap: DeviationMap) -> RepairMesh | None:

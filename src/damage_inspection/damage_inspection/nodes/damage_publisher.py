@@ -4,8 +4,10 @@ Joins each scan's SliceProfiles (the deviation map) with its SliceLabels (per-sl
 probability) by ``scan_id``; consecutive damaged slices give the z interval, the map inside
 them the angular interval, kind, depths, area and volume (``ranges.extract_ranges``). Publishes
 the report (reliable, transient local, depth 10), RViz/Foxglove markers, the part frame on
-/tf_static (``part_frame_id`` under the report's frame), and one log line per range. With a
-tolerance (``tolerance_file`` or ``tolerance_mm``) every report carries its verdict.
+/tf_static (``part_frame_id`` under the report's frame), each range's repair geometry (the
+closed mesh of the material to add or remove, ``io.repair_mesh``) on
+/inspection/repair_meshes in the part frame, and one log line per range. With a tolerance
+(``tolerance_file`` or ``tolerance_mm``) every report carries its verdict.
 """
 
 from __future__ import annotations
@@ -19,7 +21,8 @@ from rclpy.node import Node
 
 from damage_inspection.core.report import BUMP, KIND_NAMES, DamageReportData
 from damage_inspection.core.tolerance import Tolerance, load_tolerance_yaml, verdict
-from damage_inspection.io.messages import header, part_from_msg, report_to_msg
+from damage_inspection.io.messages import header, part_from_msg, repairs_to_msg, report_to_msg
+from damage_inspection.io.repair_mesh import range_repairs
 from damage_inspection.pipeline import Classification, SliceStage, build_report, ranges_stage
 from damage_inspection.ros.diagnostics import report_scan
 from damage_inspection.ros.marker_geometry import part_transform, range_label_point, range_outline
@@ -28,11 +31,13 @@ from damage_inspection.ros.params import declare, declare_detect_params
 from damage_inspection.ros.qos import (
     DAMAGE_MARKERS,
     DAMAGE_REPORT,
+    REPAIR_MESHES,
     STAGE,
     TF_STATIC,
     TOPIC_DAMAGE_MARKERS,
     TOPIC_DAMAGE_REPORT,
     TOPIC_LABELS,
+    TOPIC_REPAIR_MESHES,
     TOPIC_SLICES,
     TOPIC_TF_STATIC,
     relative,
@@ -42,11 +47,16 @@ from damage_inspection.ros.stage_msgs import dmap_from_msg, timing_from
 
 
 class DamagePublisher(Node):
-    """SliceProfiles + SliceLabels -> DamageReport + MarkerArray."""
+    """SliceProfiles + SliceLabels -> DamageReport + MarkerArray + RepairMeshes."""
 
     def __init__(self) -> None:
         super().__init__("damage_publisher")
-        from damage_inspection_msgs.msg import DamageReport, SliceLabels, SliceProfiles
+        from damage_inspection_msgs.msg import (
+            DamageReport,
+            RepairMeshes,
+            SliceLabels,
+            SliceProfiles,
+        )
         from visualization_msgs.msg import MarkerArray
 
         self.params = declare_detect_params(self)
@@ -67,6 +77,8 @@ class DamagePublisher(Node):
                                                  DAMAGE_REPORT)
         self._marker_pub = self.create_publisher(MarkerArray, relative(TOPIC_DAMAGE_MARKERS),
                                                  DAMAGE_MARKERS)
+        self._repair_pub = self.create_publisher(RepairMeshes, relative(TOPIC_REPAIR_MESHES),
+                                                 REPAIR_MESHES)
         self.create_subscription(SliceProfiles, relative(TOPIC_SLICES), self._on_slices, STAGE)
         self.create_subscription(SliceLabels, relative(TOPIC_LABELS), self._on_labels, STAGE)
 
@@ -137,7 +149,20 @@ class DamagePublisher(Node):
         self._marker_pub.publish(self._markers(report, frame_id, stamp_ns))
         if report.part.radius > 0:
             self._tf_pub.publish(self._part_tf(report, frame_id, stamp_ns))
+        self._publish_repairs(report, stage, stamp_ns)
         self._log(report)
+
+    def _publish_repairs(self, report: DamageReportData, stage: SliceStage | None,
+                         stamp_ns: int) -> None:
+        """The report's repair meshes, in the part frame (none without a map or ranges)."""
+        repairs = []
+        if stage is not None and report.ranges:
+            try:
+                repairs = range_repairs(report.ranges, stage.dmap)
+            except Exception as exc:  # noqa: BLE001 - the report is out; the meshes are extra
+                stage_failure(self, "repair meshes", exc)
+        self._repair_pub.publish(repairs_to_msg(report.scan_id, repairs, self.part_frame_id,
+                                                stamp_ns))
 
     def _part_tf(self, report: DamageReportData, frame_id: str, stamp_ns: int) -> Any:
         """The part frame as a static transform (the last scan's part)."""

@@ -57,6 +57,10 @@ DAMAGE_REPORT = QoSProfile(
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
 )
 
+#: /inspection/repair_meshes: as the report (reliable, transient local, depth 10), so a planner
+#: joining late gets the geometry of the reports it gets.
+REPAIR_MESHES = DAMAGE_REPORT
+
 #: /tf_static: tf2's static broadcaster profile (reliable, transient local, depth 1).
 TF_STATIC = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
@@ -89,6 +93,8 @@ TOPIC_SLICES = "/inspection/slices"
 TOPIC_LABELS = "/inspection/slice_labels"
 TOPIC_DAMAGE_REPORT = "/inspection/damage_report"
 TOPIC_DAMAGE_MARKERS = "/inspection/damage_markers"
+#: Each report's repair geometry (RepairMeshes), in the part frame.
+TOPIC_REPAIR_MESHES = "/inspection/repair_meshes"
 
 
 def relative(topic: str) -> str:
