@@ -20,6 +20,8 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/SliceLabels.msg"
   "msg/RepairMesh.msg"
   "msg/RepairMeshes.msg"
+  "msg/RescanRequest.msg"
+  "msg/RescanRequests.msg"
   "action/Inspect.action"
   DEPENDENCIES std_msgs geometry_msgs sensor_msgs action_msgs shape_msgs
 )

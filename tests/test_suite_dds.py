@@ -132,6 +132,10 @@ def test_suite_replays_the_validation_part_and_reports_its_damage(
             [sys.executable, "-m", "damage_inspection.cli.main", "topics", "echo",
              "/inspection/repair_meshes", "--count", "1", "--timeout", "20", "--full"],
             env=child_env, capture_output=True, text=True, timeout=60)
+        rescan_echo = subprocess.run(
+            [sys.executable, "-m", "damage_inspection.cli.main", "topics", "echo",
+             "/inspection/rescan_requests", "--count", "1", "--timeout", "20", "--full"],
+            env=child_env, capture_output=True, text=True, timeout=60)
     finally:
         codes = launcher.stop()
     assert reports, "no DamageReport within 90 s:\n" + (tmp_path / "suite.log").read_text()
@@ -219,6 +223,19 @@ def test_suite_replays_the_validation_part_and_reports_its_damage(
         assert rng.z_start - 2.5e-4 <= zs.min() and zs.max() <= rng.z_end + 2.5e-4
         rho = np.hypot(mesh.vertices[:, 0], mesh.vertices[:, 1])
         assert abs(np.median(rho) - report.part.radius) < 2 * rng.max_depth
+    # Where a second scan would help: what detect asks of the same bag offline.
+    assert rescan_echo.returncode == 0, rescan_echo.stderr
+    rescans = json.loads(rescan_echo.stdout.split("\n---\n")[0])
+    assert rescans["scan_id"] == "validation_part"
+    assert rescans["header"]["frame_id"] == "aacmm_base"
+    from damage_inspection.cli.detect_file import detect_input
+
+    offline = detect_input(bag).report.extra["rescan_requests"]
+    assert [(q["reason"], q["sweep"]) for q in rescans["requests"]] == [
+        (q["reason"], q["sweep"]) for q in offline]
+    for got, want in zip(rescans["requests"], offline, strict=True):
+        assert got["z_start"] * 1e3 == pytest.approx(want["z_start_mm"], abs=0.11)
+        assert got["area"] * 1e6 == pytest.approx(want["area_mm2"], rel=0.1)
     # All of them stopped on SIGINT.
     assert all(code is not None for code in codes.values())
 

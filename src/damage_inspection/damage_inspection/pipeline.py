@@ -34,6 +34,7 @@ from damage_inspection.core.parameters import check, param
 from damage_inspection.core.report import DamageRange, DamageReportData, PartEstimate
 from damage_inspection.detect.domain import domain_warnings, training_domain
 from damage_inspection.detect.ranges import RangeOptions, extract_ranges
+from damage_inspection.detect.rescan import rescan_requests
 from damage_inspection.detect.significance import (
     DEFAULT_ALPHA,
     UNREGISTERED_MIN_EFFECT,
@@ -426,8 +427,10 @@ def build_report(
     source: str = "",
     timing_s: dict[str, float] | None = None,
 ) -> DamageReportData:
-    """The DamageReport record; a report without slices says why in its warnings."""
-    return DamageReportData(
+    """The DamageReport record; a report without slices says why in its warnings. Where a
+    map was made, its extras hold the map's resolution and the rescan requests
+    (``detect.rescan``)."""
+    report = DamageReportData(
         scan_id=scan_id,
         part=part,
         # The map's own pitch: in the node suite the slicer's, whatever the publisher's says.
@@ -446,6 +449,10 @@ def build_report(
         extra={"resolution": stage.dmap.resolution()} if stage is not None and stage.dmap
         else {},
     )
+    if stage is not None and stage.dmap:
+        report.extra["rescan_requests"] = [
+            r.to_json() for r in rescan_requests(stage.dmap, report.ranges, part)]
+    return report
 
 
 def _unique(items: list[str]) -> list[str]:

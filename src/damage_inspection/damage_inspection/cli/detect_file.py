@@ -13,6 +13,7 @@ import json
 import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -67,14 +68,24 @@ def pass_stamps(scan_of: np.ndarray | None, line_starts: np.ndarray) -> np.ndarr
             + np.cumsum(new_scan) * _SCAN_PAUSE_NS)
 
 
-def detect_input(
-    path: str | Path, params: DetectParams | None = None, units: str = "auto"
-) -> DetectResult:
-    """Read a bag or a point file (``units``: see :func:`pointfiles.read_point_file`) and run
-    the pipeline on it."""
+@dataclass
+class ScanInput:
+    """One input read and line-cleaned: its points (metres, measurement frame), each point's
+    pass (or None), and its account."""
+
+    points: np.ndarray
+    point_pass: np.ndarray | None
+    scan_id: str
+    complete: bool
+    warnings: list[str]
+
+
+def read_input(path: str | Path, params: DetectParams | None = None, units: str = "auto"
+               ) -> ScanInput:
+    """A bag or a point file (``units``: see :func:`pointfiles.read_point_file`), its lines
+    cleaned one by one as the cleaner node cleans them."""
     path = Path(path)
     params = params or DetectParams()
-    t0 = time.perf_counter()
     if path.suffix.lower() in POINT_FILE_SUFFIXES:
         data = read_point_file(path, units=units)
         warnings = list(data.warnings)  # skipped junk lines and non-finite points among them
@@ -95,25 +106,64 @@ def detect_input(
             warnings.append(f"the points of {path.name} are not in scan order: no laser lines "
                             "to clean one by one (ghost returns and spikes are left to the "
                             "whole-scan outlier removal)")
-        timing = {"read": time.perf_counter() - t0}
         # The passes of an E57 file's scans (from the stamps pass_stamps gave its lines).
-        point_pass = getattr(data, "point_pass", None)
-        return detect_points(_hand_over(data), params, scan_id=path.stem, source=str(path),
-                             warnings=warnings, timing_s=timing, consume=True,
-                             point_pass=point_pass)
+        return ScanInput(_hand_over(data), getattr(data, "point_pass", None), path.stem, True,
+                         warnings)
     if path.is_dir() or path.suffix.lower() == ".mcap":
         from damage_inspection.io.scan_bags import feed_bag_to_assembler
 
         scan, info = feed_bag_to_assembler(path, ScanAssembler(clean_lines=params.clean_lines))
-        timing = {"read": time.perf_counter() - t0}
         # The bag's own account first (a cut file, other scans in it, unreadable markers),
         # then the scan's: a report never hides why its scan is what it is.
         warnings = list(info.warnings) + [w for w in scan.warnings if w not in info.warnings]
-        return detect_points(_hand_over(scan), params, scan_id=scan.scan_id, source=str(path),
-                             complete=scan.complete, warnings=warnings, timing_s=timing,
-                             consume=True, point_pass=scan.point_pass)
+        return ScanInput(_hand_over(scan), scan.point_pass, scan.scan_id, scan.complete,
+                         warnings)
     raise ValueError(f"{path}: unknown input type {path.suffix!r} (a .mcap bag or one of "
                      f"{', '.join(sorted(POINT_FILE_SUFFIXES))})")
+
+
+def merge_inputs(inputs: list[ScanInput], names: list[str]) -> ScanInput:
+    """Several scans of one part in one measurement frame (a first scan and the rescans its
+    report asked for) as one: the points one after another, each input's passes kept apart
+    (an input without passes is one pass), the warnings each prefixed with its input's name,
+    complete when every input is."""
+    if len(inputs) == 1:
+        return inputs[0]
+    passes, next_pass = [], 0
+    for inp in inputs:
+        if inp.point_pass is None:
+            own = np.zeros(inp.points.shape[0], np.int64)
+        else:
+            own = np.asarray(inp.point_pass, np.int64)
+        passes.append(own + next_pass)
+        next_pass += int(own.max()) + 1 if own.size else 1
+    points = np.concatenate([inp.points for inp in inputs])
+    for inp in inputs:
+        inp.points = None  # the merged copy is the only one kept
+    warnings = [f"{name}: {w}" for inp, name in zip(inputs, names, strict=True)
+                for w in inp.warnings]
+    warnings.append(f"{len(inputs)} scans merged ({', '.join(names)}): "
+                    f"{next_pass} passes, registered to one cylinder")
+    return ScanInput(points, np.concatenate(passes).astype(np.uint16), inputs[0].scan_id,
+                     all(inp.complete for inp in inputs), warnings)
+
+
+def detect_input(
+    path: str | Path | list[str | Path], params: DetectParams | None = None,
+    units: str = "auto",
+) -> DetectResult:
+    """Read a bag or a point file, or several scans of one part in one measurement frame
+    (:func:`merge_inputs`), and run the pipeline on it."""
+    paths = [Path(p) for p in path] if isinstance(path, list) else [Path(path)]
+    params = params or DetectParams()
+    t0 = time.perf_counter()
+    data = merge_inputs([read_input(p, params, units) for p in paths],
+                        [p.name for p in paths])
+    timing = {"read": time.perf_counter() - t0}
+    return detect_points(_hand_over(data), params, scan_id=data.scan_id,
+                         source=" + ".join(str(p) for p in paths), complete=data.complete,
+                         warnings=data.warnings, timing_s=timing, consume=True,
+                         point_pass=data.point_pass)
 
 
 def params_from_args(args: Any) -> DetectParams:
@@ -141,7 +191,8 @@ def detect_command(args: Any) -> int:
     error, so that the JSON can be piped; ``--csv FILE`` writes the ranges as a table.
     """
     params = params_from_args(args)
-    result = detect_input(args.input, params, units=args.units)
+    inputs = list(args.input) if isinstance(args.input, list) else [args.input]
+    result = detect_input(inputs, params, units=args.units)
     report = result.report
     report.extra.update(report_provenance(params, report.detector))
     status = detection_exit_status(report)
@@ -164,9 +215,9 @@ def detect_command(args: Any) -> int:
     else:
         write_report_json(report, args.report)
     truth = None
-    truth_file = Path(args.input).with_name(Path(args.input).name.removesuffix(".mcap")
-                                            + ".truth.json")
-    if truth_file.is_file():
+    truth_file = Path(inputs[0]).with_name(Path(inputs[0]).name.removesuffix(".mcap")
+                                           + ".truth.json")
+    if len(inputs) == 1 and truth_file.is_file():
         truth = read_report_json(truth_file)
     print(format_report(report, truth), file=human)
     print(f"report: {'standard output' if to_stdout else args.report}", file=human)

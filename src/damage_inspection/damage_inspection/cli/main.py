@@ -101,7 +101,10 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
 
 def _add_detect(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("detect", help="the whole pipeline in one process on a bag or point file")
-    p.add_argument("input", type=Path, help=".mcap bag or .xyz .txt .csv .asc .pcd .ply .e57 file")
+    p.add_argument("input", type=Path, nargs="+",
+                   help=".mcap bag or .xyz .txt .csv .asc .pcd .ply .e57 file; several: scans "
+                        "of one part in one measurement frame (a scan and the rescans its "
+                        "report's rescan_requests asked for), merged as further passes")
     p.add_argument("--report", type=Path, required=True,
                    help="REPORT.json to write; - for standard output (the table then goes to "
                         "standard error)")
@@ -157,8 +160,9 @@ def _add_detect(sub: argparse._SubParsersAction) -> None:
     def run(args: argparse.Namespace) -> int:
         from damage_inspection.cli.detect_file import detect_command
 
-        if not args.input.exists():
-            raise FileNotFoundError(f"{args.input}: no such file")
+        for path in args.input:
+            if not path.exists():
+                raise FileNotFoundError(f"{path}: no such file")
         return detect_command(args)
 
     p.set_defaults(handler=run)

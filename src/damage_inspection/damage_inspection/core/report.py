@@ -288,6 +288,10 @@ def format_report(report: DamageReportData, truth: DamageReportData | None = Non
     if truth is not None:
         lines += [row("truth", r) for r in truth.ranges] or ["truth (no damage)"]
     lines += [f"warning: {w}" for w in report.warnings]
+    lines += [f"rescan: {q['reason'].replace('_', ' ')} z {q['z_start_mm']:.2f}-"
+              f"{q['z_end_mm']:.2f} mm, {q['angle_start_deg']:.0f}-{q['angle_end_deg']:.0f} deg"
+              f" ({q['area_mm2']:.1f} mm2): sweep {q['sweep']}"
+              for q in report.extra.get("rescan_requests") or []]
     if report.timing_s:
         lines.append("timing: " + "  ".join(f"{k} {v:.3f} s" for k, v in report.timing_s.items()))
     return "\n".join(lines)

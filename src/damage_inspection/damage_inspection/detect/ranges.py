@@ -98,14 +98,14 @@ NARROW_MIN_SIGMA = 10.0
 NARROW_LEVEL = 0.25
 
 
-def _runs(flags: np.ndarray) -> list[tuple[int, int]]:
+def true_runs(flags: np.ndarray) -> list[tuple[int, int]]:
     """Inclusive (start, end) index pairs of the runs of True."""
     d = np.diff(np.concatenate([[0], flags.astype(np.int8), [0]]))
     return list(zip(np.flatnonzero(d == 1).tolist(), (np.flatnonzero(d == -1) - 1).tolist(),
                     strict=True))
 
 
-def _circular_interval(occupied: np.ndarray) -> tuple[int, int]:
+def circular_interval(occupied: np.ndarray) -> tuple[int, int]:
     """Smallest circular interval ``[start, end]`` (inclusive columns) covering ``occupied``.
 
     The complement of the largest circular run of unoccupied columns; ``(0, n-1)`` when every
@@ -365,7 +365,7 @@ def _extract(dmap: DeviationMap, prob: np.ndarray, damaged: np.ndarray,
         out.append(rng)
     significant = FALLBACK_MIN_SIGMA * sigma
     edge_slices = quiet_slices = 0
-    for a, b in _runs(damaged & ~covered):
+    for a, b in true_runs(damaged & ~covered):
         # Only the parts of a damaged run that no region explains. Its first and last
         # EDGE_SLICES beside a region are the classifier's boundary a few slices off the
         # region's: the map's boundary stands. Beyond them may lie a damage of its own (a
@@ -549,7 +549,7 @@ def _region_range(dmap: DeviationMap, residual: np.ndarray, peak: np.ndarray,
     deepest = _averaged_depth(dmap, residual, rows, sub, sign, deepest)
     r0, r1 = rows.start, rows.stop - 1
     cols_occ = sub.any(axis=0)
-    c0, c1 = _circular_interval(cols_occ)
+    c0, c1 = circular_interval(cols_occ)
     step = dmap.angle_step
     if cols_occ.all():
         a_start, a_end = 0.0, _TWO_PI
@@ -615,7 +615,7 @@ def _fallback_range(dmap: DeviationMap, residual: np.ndarray, a: int, b: int, pr
     vals = np.abs(block[region]).astype(np.float64)
     at = sign * peak[:, region]
     deepest = float(np.nanmax(at)) if np.isfinite(at).any() else math.nan
-    c0, c1 = _circular_interval(region.any(axis=0))
+    c0, c1 = circular_interval(region.any(axis=0))
     step = dmap.angle_step
     full = bool(region.any(axis=0).all())
     return report.DamageRange(

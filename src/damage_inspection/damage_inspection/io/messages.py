@@ -232,6 +232,24 @@ def repairs_from_msg(msg: Any) -> list[Any]:
     return out
 
 
+def rescans_to_msg(scan_id: str, requests: list[Any], frame_id: str, stamp_ns: int) -> Any:
+    """``damage_inspection_msgs/RescanRequests`` of one scan's :class:`rescan.RescanRequest`s
+    (``frame_id``: the measurement frame of their directions)."""
+    from damage_inspection_msgs.msg import RescanRequest, RescanRequests
+    from geometry_msgs.msg import Vector3
+
+    def vector(v: Any) -> Any:
+        x, y, z = (0.0, 0.0, 0.0) if v is None else (float(c) for c in v)
+        return Vector3(x=x, y=y, z=z)
+
+    items = [RescanRequest(
+        reason=r.reason, range_id=int(r.range_id), z_start=float(r.z_start),
+        z_end=float(r.z_end), angle_start=float(r.angle_start), angle_end=float(r.angle_end),
+        area=float(r.area), sweep=r.sweep, view_direction=vector(r.view_direction),
+        sweep_direction=vector(r.sweep_direction)) for r in requests]
+    return RescanRequests(header=header(frame_id, stamp_ns), scan_id=scan_id, requests=items)
+
+
 def msg_to_dict(msg: Any, max_array: int | None = None) -> Any:
     """Any ROS message as plain Python (nested dicts, lists, numbers, strings).
 

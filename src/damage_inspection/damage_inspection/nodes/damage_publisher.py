@@ -6,7 +6,8 @@ them the angular interval, kind, depths, area and volume (``ranges.extract_range
 the report (reliable, transient local, depth 10), RViz/Foxglove markers, the part frame on
 /tf_static (``part_frame_id`` under the report's frame), each range's repair geometry (the
 closed mesh of the material to add or remove, ``io.repair_mesh``) on
-/inspection/repair_meshes in the part frame, and one log line per range. With a tolerance
+/inspection/repair_meshes in the part frame, where a second scan would help on
+/inspection/rescan_requests (``detect.rescan``), and one log line per range. With a tolerance
 (``tolerance_file`` or ``tolerance_mm``) every report carries its verdict.
 """
 
@@ -21,7 +22,14 @@ from rclpy.node import Node
 
 from damage_inspection.core.report import BUMP, KIND_NAMES, DamageReportData
 from damage_inspection.core.tolerance import Tolerance, load_tolerance_yaml, verdict
-from damage_inspection.io.messages import header, part_from_msg, repairs_to_msg, report_to_msg
+from damage_inspection.detect.rescan import rescan_requests
+from damage_inspection.io.messages import (
+    header,
+    part_from_msg,
+    repairs_to_msg,
+    report_to_msg,
+    rescans_to_msg,
+)
 from damage_inspection.io.repair_mesh import range_repairs
 from damage_inspection.pipeline import Classification, SliceStage, build_report, ranges_stage
 from damage_inspection.ros.diagnostics import report_scan
@@ -32,12 +40,14 @@ from damage_inspection.ros.qos import (
     DAMAGE_MARKERS,
     DAMAGE_REPORT,
     REPAIR_MESHES,
+    RESCAN_REQUESTS,
     STAGE,
     TF_STATIC,
     TOPIC_DAMAGE_MARKERS,
     TOPIC_DAMAGE_REPORT,
     TOPIC_LABELS,
     TOPIC_REPAIR_MESHES,
+    TOPIC_RESCAN_REQUESTS,
     TOPIC_SLICES,
     TOPIC_TF_STATIC,
     relative,
@@ -47,13 +57,15 @@ from damage_inspection.ros.stage_msgs import dmap_from_msg, timing_from
 
 
 class DamagePublisher(Node):
-    """SliceProfiles + SliceLabels -> DamageReport + MarkerArray + RepairMeshes."""
+    """SliceProfiles + SliceLabels -> DamageReport + MarkerArray + RepairMeshes +
+    RescanRequests."""
 
     def __init__(self) -> None:
         super().__init__("damage_publisher")
         from damage_inspection_msgs.msg import (
             DamageReport,
             RepairMeshes,
+            RescanRequests,
             SliceLabels,
             SliceProfiles,
         )
@@ -79,6 +91,8 @@ class DamagePublisher(Node):
                                                  DAMAGE_MARKERS)
         self._repair_pub = self.create_publisher(RepairMeshes, relative(TOPIC_REPAIR_MESHES),
                                                  REPAIR_MESHES)
+        self._rescan_pub = self.create_publisher(
+            RescanRequests, relative(TOPIC_RESCAN_REQUESTS), RESCAN_REQUESTS)
         self.create_subscription(SliceProfiles, relative(TOPIC_SLICES), self._on_slices, STAGE)
         self.create_subscription(SliceLabels, relative(TOPIC_LABELS), self._on_labels, STAGE)
 
@@ -150,6 +164,7 @@ class DamagePublisher(Node):
         if report.part.radius > 0:
             self._tf_pub.publish(self._part_tf(report, frame_id, stamp_ns))
         self._publish_repairs(report, stage, stamp_ns)
+        self._publish_rescans(report, stage, frame_id, stamp_ns)
         self._log(report)
 
     def _publish_repairs(self, report: DamageReportData, stage: SliceStage | None,
@@ -163,6 +178,17 @@ class DamagePublisher(Node):
                 stage_failure(self, "repair meshes", exc)
         self._repair_pub.publish(repairs_to_msg(report.scan_id, repairs, self.part_frame_id,
                                                 stamp_ns))
+
+    def _publish_rescans(self, report: DamageReportData, stage: SliceStage | None,
+                         frame_id: str, stamp_ns: int) -> None:
+        """Where a second scan would help (``detect.rescan``; none without a map)."""
+        requests = []
+        if stage is not None and stage.dmap:
+            try:
+                requests = rescan_requests(stage.dmap, report.ranges, report.part)
+            except Exception as exc:  # noqa: BLE001 - the report is out; this is extra
+                stage_failure(self, "rescan requests", exc)
+        self._rescan_pub.publish(rescans_to_msg(report.scan_id, requests, frame_id, stamp_ns))
 
     def _part_tf(self, report: DamageReportData, frame_id: str, stamp_ns: int) -> Any:
         """The part frame as a static transform (the last scan's part)."""

@@ -60,6 +60,8 @@ DAMAGE_REPORT = QoSProfile(
 #: /inspection/repair_meshes: as the report (reliable, transient local, depth 10), so a planner
 #: joining late gets the geometry of the reports it gets.
 REPAIR_MESHES = DAMAGE_REPORT
+#: /inspection/rescan_requests: as the report.
+RESCAN_REQUESTS = DAMAGE_REPORT
 
 #: /tf_static: tf2's static broadcaster profile (reliable, transient local, depth 1).
 TF_STATIC = QoSProfile(
@@ -95,6 +97,8 @@ TOPIC_DAMAGE_REPORT = "/inspection/damage_report"
 TOPIC_DAMAGE_MARKERS = "/inspection/damage_markers"
 #: Each report's repair geometry (RepairMeshes), in the part frame.
 TOPIC_REPAIR_MESHES = "/inspection/repair_meshes"
+#: Each report's rescan requests (RescanRequests): where a second sweep would help, and how.
+TOPIC_RESCAN_REQUESTS = "/inspection/rescan_requests"
 
 
 def relative(topic: str) -> str:
