@@ -175,3 +175,15 @@ def test_real_pointfield_objects_accepted() -> None:
                       data=np.array([1, 2, 3], np.float32).tobytes())  # fmt: skip
     out, _ = cloud_to_xyz(msg)
     np.testing.assert_array_equal(out, [[1, 2, 3]])
+
+
+def test_nonfinite_points_left_uncounted_when_asked() -> None:
+    pts = np.array([[0.0, 0.0, 0.0], [np.nan, 1.0, 2.0]], np.float32)
+    msg = xyz_to_cloud(pts, "aacmm_base", 0)
+    counted, info = cloud_to_xyz(msg)
+    assert info.n_nonfinite == 1
+    same, info = cloud_to_xyz(msg, count_nonfinite=False)
+    assert info.n_nonfinite == -1
+    np.testing.assert_array_equal(same, counted)
+    dropped, info = cloud_to_xyz(msg, count_nonfinite=False, drop_nonfinite=True)
+    assert info.n_nonfinite == 1 and dropped.shape == (1, 3)

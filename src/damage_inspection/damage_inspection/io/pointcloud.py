@@ -46,7 +46,7 @@ class CloudInfo:
         ``width * height``.
     n_nonfinite : int
         Points with a NaN or infinite coordinate (still present in the returned array unless
-        ``drop_nonfinite``).
+        ``drop_nonfinite``); -1 when not counted (``count_nonfinite=False``).
     zero_copy : bool
         True when the returned array is a view of ``msg.data``.
     warnings : list of str
@@ -67,7 +67,8 @@ def _data_buffer(data: Any) -> np.ndarray:
         return np.asarray(data, dtype=np.uint8)
 
 
-def cloud_to_xyz(msg: Any, *, drop_nonfinite: bool = False) -> tuple[np.ndarray, CloudInfo]:
+def cloud_to_xyz(msg: Any, *, drop_nonfinite: bool = False, count_nonfinite: bool = True
+                 ) -> tuple[np.ndarray, CloudInfo]:
     """Return the x y z of a PointCloud2 as an (N, 3) float32 array.
 
     Parameters
@@ -77,6 +78,10 @@ def cloud_to_xyz(msg: Any, *, drop_nonfinite: bool = False) -> tuple[np.ndarray,
         ``row_step``, ``is_bigendian`` and ``data`` (bytes, array.array, ndarray or list).
     drop_nonfinite : bool
         Drop points with NaN/Inf coordinates (always a copy).
+    count_nonfinite : bool
+        Count them into ``info.n_nonfinite`` (False, without ``drop_nonfinite``: not looked
+        for, ``n_nonfinite`` is -1; for a caller that counts them itself, as the line cleaning
+        does).
 
     Returns
     -------
@@ -146,6 +151,9 @@ def cloud_to_xyz(msg: Any, *, drop_nonfinite: bool = False) -> tuple[np.ndarray,
         points = np.empty((n, 3), dtype=np.float32)
         for i, (off, code, _) in enumerate((fields["x"], fields["y"], fields["z"])):
             points[:, i] = _column(msg, raw, off, code).reshape(n)
+    if not (count_nonfinite or drop_nonfinite):
+        info.n_nonfinite = -1
+        return points, info
     # A NaN or Inf anywhere makes the sum non-finite: one fast pass settles the usual case (an
     # overflowing sum only sends a finite cloud down the exact row-wise count).
     if np.isfinite(np.add.reduce(points.reshape(-1), dtype=np.float64)):

@@ -195,7 +195,8 @@ def _events(path: Path, stream: _Stream, scan_id: str | None) -> Iterator[tuple]
                 problem = oversized_line(declared) or ""
             if msg is not None and not problem:
                 try:
-                    xyz, _info = cloud_to_xyz(msg)
+                    # The line cleaning counts the non-finite points: not counted twice.
+                    xyz, _info = cloud_to_xyz(msg, count_nonfinite=False)
                 except (MalformedCloudError, AttributeError, TypeError, ValueError) as exc:
                     problem = str(exc) if isinstance(exc, MalformedCloudError) else \
                         f"unreadable ({type(exc).__name__})"
