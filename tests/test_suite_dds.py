@@ -96,6 +96,14 @@ def deepest_over(report: Any, want: Any) -> Any:
     return max(hits, key=lambda r: r.max_depth)
 
 
+def echo_once(topic: str, env: dict[str, str]) -> subprocess.CompletedProcess:
+    """``damage-inspect topics echo TOPIC --count 1 --full``, run to its end."""
+    return subprocess.run(
+        [sys.executable, "-m", "damage_inspection.cli.main", "topics", "echo", topic,
+         "--count", "1", "--timeout", "20", "--full"],
+        env=env, capture_output=True, text=True, timeout=60)
+
+
 def test_suite_replays_the_validation_part_and_reports_its_damage(
     child_env, tmp_path: Path
 ) -> None:
@@ -117,25 +125,11 @@ def test_suite_replays_the_validation_part_and_reports_its_damage(
         wait_for(lambda: "passes (from the stamps) registered to the cylinder"
                  in tap.text("slicer_cwt"), 10,
                  "the slicer's registration log")
-        # The latched markers, read the way a user would (`topics echo` joins late).
-        echo = subprocess.run(
-            [sys.executable, "-m", "damage_inspection.cli.main", "topics", "echo",
-             "/inspection/damage_markers", "--count", "1", "--timeout", "20", "--full"],
-            env=child_env, capture_output=True, text=True, timeout=60)
-        # The part frame, latched on /tf_static, as an independent listener joining late sees it.
-        tf_echo = subprocess.run(
-            [sys.executable, "-m", "damage_inspection.cli.main", "topics", "echo",
-             "/tf_static", "--count", "1", "--timeout", "20", "--full"],
-            env=child_env, capture_output=True, text=True, timeout=60)
-        # The repair geometry, latched, for a planner joining late.
-        mesh_echo = subprocess.run(
-            [sys.executable, "-m", "damage_inspection.cli.main", "topics", "echo",
-             "/inspection/repair_meshes", "--count", "1", "--timeout", "20", "--full"],
-            env=child_env, capture_output=True, text=True, timeout=60)
-        rescan_echo = subprocess.run(
-            [sys.executable, "-m", "damage_inspection.cli.main", "topics", "echo",
-             "/inspection/rescan_requests", "--count", "1", "--timeout", "20", "--full"],
-            env=child_env, capture_output=True, text=True, timeout=60)
+        # The latched outputs, read the way a user would (`topics echo` joins late): the
+        # markers, the part frame on /tf_static, the repair geometry, the rescan requests.
+        echo, tf_echo, mesh_echo, rescan_echo = (echo_once(topic, child_env) for topic in (
+            "/inspection/damage_markers", "/tf_static", "/inspection/repair_meshes",
+            "/inspection/rescan_requests"))
     finally:
         codes = launcher.stop()
     assert reports, "no DamageReport within 90 s:\n" + (tmp_path / "suite.log").read_text()
