@@ -10,6 +10,7 @@ nodes and the offline path cannot drift apart.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import hashlib
 import json
@@ -34,6 +35,7 @@ from damage_inspection.core.parameters import check, param
 from damage_inspection.core.report import DamageRange, DamageReportData, PartEstimate
 from damage_inspection.detect.domain import domain_warnings, training_domain
 from damage_inspection.detect.ranges import RangeOptions, extract_ranges
+from damage_inspection.detect.reference import subtract_reference
 from damage_inspection.detect.rescan import rescan_requests
 from damage_inspection.detect.significance import (
     DEFAULT_ALPHA,
@@ -472,6 +474,7 @@ def detect_points(
     timing_s: dict[str, float] | None = None,
     consume: bool = False,
     point_pass: np.ndarray | None = None,
+    reference: DeviationMap | None = None,
 ) -> DetectResult:
     """Run clean -> fit -> slice -> classify -> ranges on one scan's points.
 
@@ -496,6 +499,9 @@ def detect_points(
     point_pass : (N,) integer array, optional
         The pass of each point (:class:`scan_assembly.AssembledScan`), for the per-pass
         registration (``params.register_passes``).
+    reference : DeviationMap, optional
+        The map of a good part of the same design: its designed features are subtracted from
+        this scan's map before classification (:func:`reference.subtract_reference`).
 
     Returns
     -------
@@ -545,6 +551,11 @@ def detect_points(
     part = part_estimate(fit)
     stage = slice_stage(cleaned.points, part, params, cylindrical, cleaned.point_pass)
     del cylindrical
+    if reference is not None and stage.dmap:
+        dmap, said = subtract_reference(stage.dmap, reference)
+        if dmap is not stage.dmap:
+            stage = dataclasses.replace(stage, dmap=dmap, features=slice_features(dmap))
+        notes += said
     if consume:
         cleaned.points = cleaned.points[:0].copy()
     notes += stage.warnings

@@ -150,10 +150,11 @@ def merge_inputs(inputs: list[ScanInput], names: list[str]) -> ScanInput:
 
 def detect_input(
     path: str | Path | list[str | Path], params: DetectParams | None = None,
-    units: str = "auto",
+    units: str = "auto", reference: Any = None,
 ) -> DetectResult:
     """Read a bag or a point file, or several scans of one part in one measurement frame
-    (:func:`merge_inputs`), and run the pipeline on it."""
+    (:func:`merge_inputs`), and run the pipeline on it (``reference``: the deviation map of
+    a good part of the same design, see ``pipeline.detect_points``)."""
     paths = [Path(p) for p in path] if isinstance(path, list) else [Path(path)]
     params = params or DetectParams()
     t0 = time.perf_counter()
@@ -163,7 +164,30 @@ def detect_input(
     return detect_points(_hand_over(data), params, scan_id=data.scan_id,
                          source=" + ".join(str(p) for p in paths), complete=data.complete,
                          warnings=data.warnings, timing_s=timing, consume=True,
-                         point_pass=data.point_pass)
+                         point_pass=data.point_pass, reference=reference)
+
+
+def reference_map(path: str | Path | None, params: DetectParams, units: str = "auto"
+                  ) -> tuple[Any, list[str]]:
+    """The deviation map of ``detect --reference``'s good part (None without one) and what
+    the report should say of it.
+
+    Raises
+    ------
+    ValueError
+        The reference holds no cylinder (it cannot be the part's design).
+    """
+    if path is None:
+        return None, []
+    found = detect_input(path, params, units=units)
+    if found.slices is None or not found.slices.dmap:
+        why = "; ".join(w for w in found.report.warnings if w.startswith("no cylinder")) or \
+            "no deviation map"
+        raise ValueError(f"{path}: not usable as a reference ({why})")
+    # What the good part shows as ranges is its design: said, for the reader to check.
+    notes = [f"reference {Path(path).name}: {len(found.report.ranges)} designed feature(s) "
+             "(the ranges it shows on its own)"]
+    return found.slices.dmap, notes
 
 
 def params_from_args(args: Any) -> DetectParams:
@@ -192,7 +216,12 @@ def detect_command(args: Any) -> int:
     """
     params = params_from_args(args)
     inputs = list(args.input) if isinstance(args.input, list) else [args.input]
-    result = detect_input(inputs, params, units=args.units)
+    reference, reference_notes = reference_map(getattr(args, "reference", None), params,
+                                               args.units)
+    result = detect_input(inputs, params, units=args.units, reference=reference)
+    result.report.warnings[:0] = reference_notes
+    if reference is not None:
+        result.report.extra["reference"] = str(args.reference)
     report = result.report
     report.extra.update(report_provenance(params, report.detector))
     status = detection_exit_status(report)

@@ -105,6 +105,10 @@ def _add_detect(sub: argparse._SubParsersAction) -> None:
                    help=".mcap bag or .xyz .txt .csv .asc .pcd .ply .e57 file; several: scans "
                         "of one part in one measurement frame (a scan and the rescans its "
                         "report's rescan_requests asked for), merged as further passes")
+    p.add_argument("--reference", type=Path, default=None, metavar="GOOD",
+                   help="a scan (bag or point file) of a good part of the same design: its "
+                        "designed grooves and flats, aligned onto this scan, are taken out of "
+                        "the map, so that only departures from the design are damage")
     p.add_argument("--report", type=Path, required=True,
                    help="REPORT.json to write; - for standard output (the table then goes to "
                         "standard error)")
@@ -160,7 +164,7 @@ def _add_detect(sub: argparse._SubParsersAction) -> None:
     def run(args: argparse.Namespace) -> int:
         from damage_inspection.cli.detect_file import detect_command
 
-        for path in args.input:
+        for path in [*args.input, *([args.reference] if args.reference else [])]:
             if not path.exists():
                 raise FileNotFoundError(f"{path}: no such file")
         return detect_command(args)

@@ -741,7 +741,7 @@ def build_deviation_map(
             warnings.append("too few bins for the background fit: residual = deviation")
     else:
         background = np.zeros(shape, np.float32)
-    map_sigma = _map_sigma(deviation - background, observed)
+    map_sigma = neighbour_sigma(deviation - background, observed)
     if not math.isfinite(noise_sigma):
         noise_sigma = map_sigma
         warnings.append("no bin holds two points: noise estimated from neighbouring bins")
@@ -884,7 +884,7 @@ def _resolution_warnings(eff_pitch: float, eff_angle: float, slice_pitch: float,
     return out
 
 
-def _map_sigma(residual: np.ndarray, observed: np.ndarray) -> float:
+def neighbour_sigma(residual: np.ndarray, observed: np.ndarray) -> float:
     """Robust noise of measured bin values from differences of neighbouring measured bins."""
     if residual.size == 0:
         return math.nan
