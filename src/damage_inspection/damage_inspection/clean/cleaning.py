@@ -191,6 +191,40 @@ def clipped_band(params: CleanParams, plane: PlaneFit) -> float:
     return max(params.table_band, 6.0 * plane.rms)
 
 
+def _find_table(pts: np.ndarray, params: CleanParams, gen: np.random.Generator,
+                warnings: list[str]) -> PlaneFit | None:
+    """The table plane at the scanner-sized threshold, else at the scan's own surface noise
+    when that is far coarser (said in ``warnings``); None when there is none."""
+    plane = find_table_plane(
+        pts,
+        gen,
+        threshold=params.table_threshold,
+        band=params.table_band,
+        sample_size=params.sample_size,
+        min_inlier_fraction=params.table_min_fraction,
+    )
+    if plane is not None:
+        return plane
+    # A noisier sensor (stereo, mm-level) puts a table's points farther from its plane
+    # than the scanner-sized threshold: look again at the scan's own surface noise.
+    noise = surface_thickness(pts, gen)
+    if TABLE_NOISE_SIGMAS * noise <= TABLE_RETRY_FACTOR * params.table_threshold:
+        return None
+    plane = find_table_plane(
+        pts,
+        gen,
+        threshold=TABLE_NOISE_SIGMAS * noise,
+        band=1.5 * TABLE_NOISE_SIGMAS * noise,
+        sample_size=params.sample_size,
+        min_inlier_fraction=params.table_min_fraction,
+    )
+    if plane is not None:
+        warnings.append(f"table plane found at the scan's own surface noise "
+                        f"({noise * 1e3:.3g} mm): the points are noisier than a laser "
+                        "line scanner's")
+    return plane
+
+
 def clean_scan(
     points: np.ndarray,
     params: CleanParams | None = None,
@@ -259,32 +293,7 @@ def clean_scan(
     lap("non_finite")
 
     if params.find_table and pts.shape[0]:
-        plane = find_table_plane(
-            pts,
-            gen,
-            threshold=params.table_threshold,
-            band=params.table_band,
-            sample_size=params.sample_size,
-            min_inlier_fraction=params.table_min_fraction,
-        )
-        if plane is None:
-            # A noisier sensor (stereo, mm-level) puts a table's points farther from its plane
-            # than the scanner-sized threshold: look again at the scan's own surface noise.
-            noise = surface_thickness(pts, gen)
-            if TABLE_NOISE_SIGMAS * noise > TABLE_RETRY_FACTOR * params.table_threshold:
-                plane = find_table_plane(
-                    pts,
-                    gen,
-                    threshold=TABLE_NOISE_SIGMAS * noise,
-                    band=1.5 * TABLE_NOISE_SIGMAS * noise,
-                    sample_size=params.sample_size,
-                    min_inlier_fraction=params.table_min_fraction,
-                )
-                if plane is not None:
-                    result.warnings.append(
-                        f"table plane found at the scan's own surface noise "
-                        f"({noise * 1e3:.3g} mm): the points are noisier than a laser "
-                        "line scanner's")
+        plane = _find_table(pts, params, gen, result.warnings)
         result.table = plane
         if plane is None:
             result.warnings.append(NO_TABLE)

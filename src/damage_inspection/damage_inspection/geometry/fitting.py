@@ -38,7 +38,7 @@ import numpy as np
 
 from damage_inspection.clean.arrays import finite_rows
 from damage_inspection.core.report import PartEstimate
-from damage_inspection.core.robust import MAD_TO_SIGMA
+from damage_inspection.core.robust import mad_sigma
 from damage_inspection.geometry.cylinder_extent import (
     arc_coverage,
     end_face_count,
@@ -272,6 +272,27 @@ def fit_sample(points: np.ndarray, max_points: int = FIT_SAMPLE_POINTS) -> np.nd
     return points[:: max(1, -(-n // max_points))]
 
 
+def _polish(points: np.ndarray, centre: np.ndarray, axis: np.ndarray, radius: float,
+            threshold: float, floor: float) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """One MSAC candidate refined on ``points``: four rounds of inlier selection (a band of
+    twice ``threshold``, then four of its residuals' robust sigmas) and soft-L1 Gauss-Newton
+    steps; the refined centre, axis, radius and robust sigma (at least ``floor``)."""
+    band, sigma = 2.0 * threshold, threshold / 3.0
+    for _ in range(4):
+        res = radial_distance(points, centre, axis) - radius
+        sel = np.abs(res) < band
+        if np.count_nonzero(sel) < 10:
+            break
+        centre, axis, radius = irls(points[sel], centre, axis, radius, sigma)
+        res = radial_distance(points, centre, axis) - radius
+        near = res[np.abs(res) < band]
+        if near.size < 10:
+            break
+        sigma = max(mad_sigma(near), floor)
+        band = 4.0 * sigma
+    return centre, axis, radius, sigma
+
+
 def estimate_cylinder(
     points: np.ndarray,
     rng: np.random.Generator | int | None = None,
@@ -367,21 +388,8 @@ def estimate_cylinder(
         small = small[off_planes(small, planes)]
     best = None
     for j in top[:3]:
-        centre, axis, radius = centres[j], axes[j], float(radii[j])
-        band, sigma = 2.0 * t, t / 3.0
-        for _ in range(4):
-            res = radial_distance(small, centre, axis) - radius
-            sel = np.abs(res) < band
-            if np.count_nonzero(sel) < 10:
-                break
-            centre, axis, radius = irls(small[sel], centre, axis, radius, sigma)
-            res = radial_distance(small, centre, axis) - radius
-            near = res[np.abs(res) < band]
-            if near.size < 10:
-                break
-            sigma = max(MAD_TO_SIGMA * float(np.median(np.abs(near - np.median(near)))),
-                        1e-9 * diag)
-            band = 4.0 * sigma
+        centre, axis, radius, sigma = _polish(small, centres[j], axes[j], float(radii[j]), t,
+                                              1e-9 * diag)
         if not (np.isfinite(radius) and 0 < radius < r_max):
             continue
         res = radial_distance(small, centre, axis) - radius
@@ -401,8 +409,7 @@ def estimate_cylinder(
         res = radial_distance(refine_pts, centre, axis) - radius
         near = res[np.abs(res) < 4.0 * sigma]
         if near.size >= 10:
-            sigma = max(MAD_TO_SIGMA * float(np.median(np.abs(near - np.median(near)))),
-                        1e-9 * diag)
+            sigma = max(mad_sigma(near), 1e-9 * diag)
 
     # Noise-free data has noise0 == 0: compare against the same numerical floor as sigma.
     noise_floor = max(noise0, 1e-9 * diag)
