@@ -37,6 +37,48 @@ def _auto_voxel(sample: np.ndarray, n_total: int, target: float) -> float:
     return float(math.sqrt(target * area / max(n_total, 1)))
 
 
+def _voxel_grid(sample: np.ndarray, n: int, voxel: float | None, points_per_voxel: float,
+                max_cells: int) -> tuple[np.ndarray, float, np.ndarray]:
+    """The occupancy grid of :func:`remove_outliers`: its low corner (metres, one border cell
+    below the box), voxel size and dims (the border included), from a subsample of the ``n``
+    points: the 0.5-99.5 % quantile box widened by 10 % of its size each way, the voxel the
+    given one or chosen for ``points_per_voxel``, widened until the grid fits ``max_cells``."""
+    q_lo, q_hi = np.quantile(sample, [0.005, 0.995], axis=0)
+    margin = 0.1 * (q_hi - q_lo)
+    lo, hi = q_lo - margin, q_hi + margin
+    span = np.maximum(hi - lo, 1e-9)
+    inside_s = ((sample >= lo) & (sample <= hi)).all(axis=1)
+    size = voxel if voxel is not None else _auto_voxel(sample[inside_s], n, points_per_voxel)
+    # The grid must fit in max_cells (padding of one cell each side included).
+    size = max(size, float(np.prod(span)) ** (1.0 / 3.0) / max_cells ** (1.0 / 3.0) * 1.01)
+    dims = np.floor(span / size).astype(np.int64) + 3
+    while int(np.prod(dims)) > max_cells:
+        size *= 1.05
+        dims = np.floor(span / size).astype(np.int64) + 3
+    # Recentre the box on the grid so the padding cells are exactly the border.
+    return lo - 0.5 * ((dims - 2) * size - span), size, dims
+
+
+def _in_big_clusters(ijk: np.ndarray, weights: np.ndarray, cluster_gap: int,
+                     min_cluster_fraction: float) -> np.ndarray:
+    """Whether each dense voxel (``ijk`` (M, 3), ``weights`` its points) lies in a cluster of
+    at least ``min_cluster_fraction`` of the largest's points: 26-connected components on a
+    grid coarser by ``1 + cluster_gap``, which bridges gaps of about ``cluster_gap`` voxels
+    (cheaper than dilating the fine grid)."""
+    coarse = ijk // (1 + cluster_gap)
+    cdims = coarse.max(axis=0) + 1
+    clin = np.ravel_multi_index(tuple(coarse.T), tuple(cdims))
+    grid = np.zeros(int(np.prod(cdims)), dtype=bool)
+    grid[clin] = True
+    labels, _ = ndimage.label(grid.reshape(tuple(cdims)),
+                              structure=np.ones((3, 3, 3), dtype=bool))
+    del grid
+    cell_label = labels.reshape(-1)[clin]
+    del labels
+    sizes = np.bincount(cell_label, weights=weights)
+    return (sizes >= min_cluster_fraction * sizes.max())[cell_label]
+
+
 def remove_outliers(
     points: np.ndarray,
     *,
@@ -100,20 +142,7 @@ def remove_outliers(
     gen = np.random.default_rng(rng)
 
     sample = pts[subsample_indices(n, sample_size, gen)].astype(np.float64)
-    q_lo, q_hi = np.quantile(sample, [0.005, 0.995], axis=0)
-    margin = 0.1 * (q_hi - q_lo)
-    lo, hi = q_lo - margin, q_hi + margin
-    span = np.maximum(hi - lo, 1e-9)
-    inside_s = ((sample >= lo) & (sample <= hi)).all(axis=1)
-    size = voxel if voxel is not None else _auto_voxel(sample[inside_s], n, points_per_voxel)
-    # The grid must fit in max_cells (padding of one cell each side included).
-    size = max(size, float(np.prod(span)) ** (1.0 / 3.0) / max_cells ** (1.0 / 3.0) * 1.01)
-    dims = np.floor(span / size).astype(np.int64) + 3
-    while int(np.prod(dims)) > max_cells:
-        size *= 1.05
-        dims = np.floor(span / size).astype(np.int64) + 3
-    # Recentre the box on the grid so the padding cells are exactly the border.
-    lo = lo - 0.5 * ((dims - 2) * size - span)
+    lo, size, dims = _voxel_grid(sample, n, voxel, points_per_voxel, max_cells)
 
     # Cell of each point; points beyond the box land in the one-cell border, which counts as
     # outside (so the 27-neighbourhood gathers below never leave the grid). Cell numbers and
@@ -153,24 +182,10 @@ def remove_outliers(
     code = np.zeros(n_cells, dtype=np.int8)
     code[border_cells] = 3
     code[occupied[~dense]] = 2
-    good_cells, good_ijk = occupied[dense], ijk[dense]
+    good_cells = occupied[dense]
     if good_cells.size:
-        # Clusters: 26-connected components on a grid coarser by 1 + cluster_gap, which
-        # bridges gaps of about cluster_gap voxels (cheaper than dilating the fine grid).
-        factor = 1 + cluster_gap
-        coarse = good_ijk // factor
-        cdims = coarse.max(axis=0) + 1
-        clin = np.ravel_multi_index(tuple(coarse.T), tuple(cdims))
-        grid = np.zeros(int(np.prod(cdims)), dtype=bool)
-        grid[clin] = True
-        labels, _ = ndimage.label(grid.reshape(tuple(cdims)),
-                                  structure=np.ones((3, 3, 3), dtype=bool))
-        del grid
-        cell_label = labels.reshape(-1)[clin]
-        del labels
-        sizes = np.bincount(cell_label, weights=weights[dense])
-        big = sizes >= min_cluster_fraction * sizes.max()
-        code[good_cells] = np.where(big[cell_label], 1, 3).astype(np.int8)
+        big = _in_big_clusters(ijk[dense], weights[dense], cluster_gap, min_cluster_fraction)
+        code[good_cells] = np.where(big, 1, 3).astype(np.int8)
 
     point_code = code[lin]
     keep = point_code == 1
