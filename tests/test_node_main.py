@@ -95,3 +95,56 @@ def test_two_nodes_of_one_name_on_a_domain_are_told_apart() -> None:
         for n in (a, b, c):
             n.destroy_node()
         rclpy.try_shutdown()
+
+
+def test_a_restarted_joiner_gets_back_both_halves_of_every_scan_it_was_joining() -> None:
+    """The publisher killed while the slicer was already on the next scan: the newest slices
+    are of scan B, the newest labels of scan A. Both scans are handed back whole (A's slices
+    too), oldest first; a reported scan and older history are not."""
+    import rclpy
+    from damage_inspection_msgs.msg import DamageReport, SliceLabels, SliceProfiles
+    from rclpy.node import Node
+
+    from damage_inspection.io.messages import header
+
+    t0 = process_start_ns() - 60_000_000_000
+    rclpy.init()
+    node = Node("test_history_joiner")
+    try:
+        history = HistoryFilter(node)
+        got: list[tuple[str, str]] = []
+
+        def on_slices(msg) -> None:  # noqa: ANN001
+            if not history.is_history(msg, on_slices):
+                got.append(("slices", msg.scan_id))
+
+        def on_labels(msg) -> None:  # noqa: ANN001
+            if not history.is_history(msg, on_labels):
+                got.append(("labels", msg.scan_id))
+
+        def at(scan: str, k: int, cls: type) -> object:
+            return cls(scan_id=scan, header=header("aacmm_base", t0 + k * 1_000_000_000))
+
+        for scan, k in (("Z", 0), ("A", 2), ("B", 4)):
+            on_slices(at(scan, k, SliceProfiles))
+        for scan, k in (("Z", 1), ("A", 3)):
+            on_labels(at(scan, k, SliceLabels))
+        history._on_report(at("Z", 1, DamageReport))  # Z was reported before the restart
+        assert got == []  # all of it history, held
+        history._decide()
+        assert got == [("slices", "A"), ("labels", "A"), ("slices", "B")]
+        # One input: only its newest scan, as before.
+        single = HistoryFilter(node)
+        again: list[str] = []
+
+        def on_one(msg) -> None:  # noqa: ANN001
+            if not single.is_history(msg, on_one):
+                again.append(msg.scan_id)
+
+        for scan, k in (("A", 2), ("B", 4)):
+            on_one(at(scan, k, SliceProfiles))
+        single._decide()
+        assert again == ["B"]
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()

@@ -136,6 +136,8 @@ def process_start_ns() -> int:
 #: the reports already made (transient local, like the stage topics) before it decides which
 #: scan was in flight when it died.
 RECOVERY_GRACE_S = 2.0
+#: Messages of one input held from before a restart at most (the stage topics keep 4).
+HELD_PER_INPUT = 8
 
 
 def _stamp_ns(msg: Any) -> int:
@@ -158,9 +160,12 @@ class HistoryFilter:
     is handed back to its callback unless a DamageReport of its scan stamped after it has been
     seen (the reports are transient local too: a restarted node sees the last ten). So a
     slicer, classifier or fitter killed mid-stage finishes the scan it was on when the
-    launcher restarts it, and never redoes a reported one. While a message is handed back,
-    :attr:`recovering` is the warning the node adds to what it publishes, so the report says
-    the scan was recovered.
+    launcher restarts it, and never redoes a reported one. A node of two inputs whose newest
+    messages belong to different scans (the publisher killed while the slicer was already on
+    the next scan) also gets back its other input's message of each of those scans, oldest
+    first, so that every scan it was joining is completed, not only the newest. While a
+    message is handed back, :attr:`recovering` is the warning the node adds to what it
+    publishes, so the report says the scan was recovered.
     """
 
     def __init__(self, node: Node, grace_s: float = RECOVERY_GRACE_S) -> None:
@@ -170,7 +175,7 @@ class HistoryFilter:
         self._started_ns = clock.now().nanoseconds if sim_time else process_start_ns()
         self._grace_s = grace_s
         self._reported: dict[str, int] = {}
-        self._held: dict[Callable[[Any], Any], Any] = {}
+        self._held: dict[Callable[[Any], Any], list[Any]] = {}
         self._timer: Any = None
         self._handing_back: Any = None
         #: The warning to carry while a recovered message is being processed, else None.
@@ -203,16 +208,32 @@ class HistoryFilter:
             return True
         if self._reports_sub is None:
             self._watch_reports()
-        held = self._held.get(again)
-        if held is None or _stamp_ns(held) <= stamp:
-            if held is not None:
-                self._ignore(held, "a newer one came from before this node started")
-            self._held[again] = msg
-        else:
-            self._ignore(msg, "a newer one came from before this node started")
+        held = self._held.setdefault(again, [])
+        held.append(msg)
+        held.sort(key=_stamp_ns)
+        del held[:-HELD_PER_INPUT]  # a topic's transient-local depth at most
         if self._timer is None:
             self._timer = steady_timer(self._node, self._grace_s, self._decide)
         return True
+
+    def _to_hand_back(self, held: dict[Callable[[Any], Any], list[Any]]
+                      ) -> list[tuple[int, Callable[[Any], Any], Any]]:
+        """``(stamp, callback, message)`` to hand back, oldest first: the newest message of each
+        input, and each input's message of the scans those belong to (the newest of a scan)."""
+        scans = {getattr(msgs[-1], "scan_id", "") for msgs in held.values() if msgs}
+        out = []
+        for again, msgs in held.items():
+            chosen = {getattr(msgs[-1], "scan_id", ""): msgs[-1]} if msgs else {}
+            for msg in reversed(msgs[:-1]):
+                scan_id = getattr(msg, "scan_id", "")
+                if scan_id in scans and scan_id not in chosen:
+                    chosen[scan_id] = msg
+            for msg in msgs:
+                if all(msg is not kept for kept in chosen.values()):
+                    self._ignore(msg, "a newer one came from before this node started")
+            out += [(_stamp_ns(msg), again, msg) for msg in chosen.values()]
+        out.sort(key=lambda item: item[0])
+        return out
 
     def _ignore(self, msg: Any, why: str) -> None:
         self._node.get_logger().info(
@@ -222,9 +243,9 @@ class HistoryFilter:
         self._timer.cancel()
         self._node.destroy_timer(self._timer)
         held, self._held = self._held, {}
-        for again, msg in held.items():
+        for stamp, again, msg in self._to_hand_back(held):
             scan_id = getattr(msg, "scan_id", "")
-            if self._reported.get(scan_id, -1) >= _stamp_ns(msg):
+            if self._reported.get(scan_id, -1) >= stamp:
                 self._ignore(msg, "published before this node started, and reported since")
                 continue
             name = self._node.get_name()
