@@ -5,19 +5,17 @@ from __future__ import annotations
 import subprocess
 import sys
 
-import pytest
-
 from damage_inspection.core import allocator
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
-def test_settings_are_taken_once_per_process() -> None:
+def test_settings_are_taken_once_per_process_on_linux_and_nothing_is_done_elsewhere() -> None:
     code = ("from damage_inspection.core.allocator import keep_freed_memory as k; "
             "import numpy as np; a = k(); b = k(); x = np.ones(10_000_000); del x; "
             "print(a, b)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, timeout=60)
-    assert out.stdout.split() == ["True", "True"]
+    taken = str(sys.platform.startswith("linux"))  # glibc's mallopt; elsewhere a no-op
+    assert out.stdout.split() == [taken, taken]
 
 
 def test_limits_are_within_glibcs_ceilings() -> None:

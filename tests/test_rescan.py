@@ -151,3 +151,16 @@ def test_the_requested_rescan_merged_fills_the_sector_and_finds_the_damage_there
     (dent,) = merged["ranges"]
     assert dent["kind"] == "dent" and dent["angle_start_deg"] < 200 < dent["angle_end_deg"]
     assert dent["max_depth_mm"] == pytest.approx(0.3, abs=0.05)
+
+
+def test_a_request_reads_back_from_its_json() -> None:
+    residual = _map()
+    residual[20:150, 100:140] = np.nan
+    residual[:6] = np.nan
+    for req in rescan_requests(map_from_residual(residual, 1e-5), [], _part()):
+        back = type(req).from_json(req.to_json())
+        assert (back.reason, back.range_id, back.sweep) == (req.reason, req.range_id, req.sweep)
+        assert (back.z_start, back.z_end) == pytest.approx((req.z_start, req.z_end), abs=1e-7)
+        assert back.angle_end == pytest.approx(req.angle_end, abs=1e-4)
+        assert back.area == pytest.approx(req.area, abs=1e-10)
+        assert (back.view_direction is None) == (req.view_direction is None)

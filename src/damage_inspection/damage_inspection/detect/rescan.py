@@ -100,6 +100,18 @@ class RescanRequest:
         }
 
 
+    @classmethod
+    def from_json(cls, data: dict) -> RescanRequest:
+        """Inverse of :meth:`to_json` (to the precision it writes)."""
+        def unit(v: list[float] | None) -> np.ndarray | None:
+            return None if v is None else np.asarray(v, dtype=np.float64)
+
+        return cls(data["reason"], data["z_start_mm"] * 1e-3, data["z_end_mm"] * 1e-3,
+                   math.radians(data["angle_start_deg"]), math.radians(data["angle_end_deg"]),
+                   data["area_mm2"] * 1e-6, int(data["range_id"]), data["sweep"],
+                   unit(data["view_direction"]), unit(data["sweep_direction"]))
+
+
 def _unit_json(v: np.ndarray | None) -> list[float] | None:
     return None if v is None else [round(float(x), 6) for x in v]
 

@@ -7,8 +7,8 @@ the report (reliable, transient local, depth 10), RViz/Foxglove markers, the par
 /tf_static (``part_frame_id`` under the report's frame), each range's repair geometry (the
 closed mesh of the material to add or remove, ``io.repair_mesh``) on
 /inspection/repair_meshes in the part frame, where a second scan would help on
-/inspection/rescan_requests (``detect.rescan``), and one log line per range. With a tolerance
-(``tolerance_file`` or ``tolerance_mm``) every report carries its verdict.
+/inspection/rescan_requests (the report's, ``detect.rescan``), and one log line per range.
+With a tolerance (``tolerance_file`` or ``tolerance_mm``) every report carries its verdict.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from rclpy.node import Node
 
 from damage_inspection.core.report import BUMP, KIND_NAMES, DamageReportData
 from damage_inspection.core.tolerance import Tolerance, load_tolerance_yaml, verdict
-from damage_inspection.detect.rescan import rescan_requests
+from damage_inspection.detect.rescan import RescanRequest
 from damage_inspection.io.messages import (
     header,
     part_from_msg,
@@ -164,7 +164,7 @@ class DamagePublisher(Node):
         if report.part.radius > 0:
             self._tf_pub.publish(self._part_tf(report, frame_id, stamp_ns))
         self._publish_repairs(report, stage, stamp_ns)
-        self._publish_rescans(report, stage, frame_id, stamp_ns)
+        self._publish_rescans(report, frame_id, stamp_ns)
         self._log(report)
 
     def _publish_repairs(self, report: DamageReportData, stage: SliceStage | None,
@@ -179,15 +179,11 @@ class DamagePublisher(Node):
         self._repair_pub.publish(repairs_to_msg(report.scan_id, repairs, self.part_frame_id,
                                                 stamp_ns))
 
-    def _publish_rescans(self, report: DamageReportData, stage: SliceStage | None,
-                         frame_id: str, stamp_ns: int) -> None:
-        """Where a second scan would help (``detect.rescan``; none without a map)."""
-        requests = []
-        if stage is not None and stage.dmap:
-            try:
-                requests = rescan_requests(stage.dmap, report.ranges, report.part)
-            except Exception as exc:  # noqa: BLE001 - the report is out; this is extra
-                stage_failure(self, "rescan requests", exc)
+    def _publish_rescans(self, report: DamageReportData, frame_id: str, stamp_ns: int
+                         ) -> None:
+        """Where a second scan would help: the requests ``build_report`` made (none without
+        a map)."""
+        requests = [RescanRequest.from_json(q) for q in report.extra.get("rescan_requests", [])]
         self._rescan_pub.publish(rescans_to_msg(report.scan_id, requests, frame_id, stamp_ns))
 
     def _part_tf(self, report: DamageReportData, frame_id: str, stamp_ns: int) -> Any:

@@ -376,7 +376,8 @@ class BagFeedInfo:
 class _LineBatch:
     """Consecutive readable lines gathered for :meth:`ScanAssembler.add_lines`, in a float32
     buffer of about :data:`line_batches.LINE_BATCH_POINTS` points (reused, or a new one for each
-    batch sent to a cleaning pool, which keeps it until its lines are back)."""
+    batch sent to a cleaning pool, which keeps it until its lines are back; a pool is given
+    only to an assembler that cleans its lines)."""
 
     def __init__(self, assembler: ScanAssembler, pool: LineCleaningPool | None = None,
                  capacity: int | None = None) -> None:
@@ -426,7 +427,7 @@ class _LineBatch:
 
     def _send(self, points: np.ndarray, starts: np.ndarray, declared: np.ndarray,
               stamps: np.ndarray | None) -> None:
-        if self.pool is None or not self.assembler.clean_lines:
+        if self.pool is None:
             self.assembler.add_lines(points, starts, declared, stamps)
             return
         self._add_cleaned(self.pool.submit(points, starts, (points, starts, declared, stamps)))
