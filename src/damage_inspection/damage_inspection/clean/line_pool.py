@@ -43,11 +43,6 @@ def _worker_start() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def _clean(points: np.ndarray, starts: np.ndarray, options: LineOptions
-           ) -> tuple[np.ndarray, LineBatchStats]:
-    return clean_lines(points, starts, options)
-
-
 class LineCleaningPool:
     """Clean batches of laser lines in ``workers`` processes; results come back in order.
 
@@ -84,7 +79,7 @@ class LineCleaningPool:
         future = None
         if not self.broken:
             try:
-                future = self._executor.submit(_clean, points, line_starts, self.options)
+                future = self._executor.submit(clean_lines, points, line_starts, self.options)
             except BrokenProcessPool:
                 self.broken = True
         self._pending.append((tag, points, line_starts, future))
@@ -105,7 +100,7 @@ class LineCleaningPool:
                 return tag, keep, stats
             except BrokenProcessPool:
                 self.broken = True
-        keep, stats = _clean(points, starts, self.options)
+        keep, stats = clean_lines(points, starts, self.options)
         return tag, keep, stats
 
     def close(self) -> None:

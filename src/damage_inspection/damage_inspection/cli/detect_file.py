@@ -34,6 +34,7 @@ from damage_inspection.core.tolerance import (
     verdict,
     verdict_exit_status,
 )
+from damage_inspection.detect.slicing import DeviationMap
 from damage_inspection.io.pointfiles import SUFFIXES, cut_into_lines, read_point_file
 from damage_inspection.pipeline import (
     DetectParams,
@@ -150,7 +151,7 @@ def merge_inputs(inputs: list[ScanInput], names: list[str]) -> ScanInput:
 
 def detect_input(
     path: str | Path | list[str | Path], params: DetectParams | None = None,
-    units: str = "auto", reference: Any = None,
+    units: str = "auto", reference: DeviationMap | None = None,
 ) -> DetectResult:
     """Read a bag or a point file, or several scans of one part in one measurement frame
     (:func:`merge_inputs`), and run the pipeline on it (``reference``: the deviation map of
@@ -168,7 +169,7 @@ def detect_input(
 
 
 def reference_map(path: str | Path | None, params: DetectParams, units: str = "auto"
-                  ) -> tuple[Any, list[str]]:
+                  ) -> tuple[DeviationMap | None, list[str]]:
     """The deviation map of ``detect --reference``'s good part (None without one) and what
     the report should say of it.
 
