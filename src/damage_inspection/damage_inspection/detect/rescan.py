@@ -32,6 +32,7 @@ from scipy import ndimage
 from damage_inspection.core.report import DamageRange, PartEstimate
 from damage_inspection.detect.ranges import circular_interval, true_runs
 from damage_inspection.detect.slicing import DeviationMap
+from damage_inspection.detect.threshold_detector import label_wrapped
 from damage_inspection.geometry.frames import PartFrame
 
 #: Unseen surface smaller than this (m^2: 1 mm^2) is not worth a sweep of its own.
@@ -162,26 +163,24 @@ def _unseen(dmap: DeviationMap, frame: PartFrame) -> list[RescanRequest]:
             out.append(_request(UNSEEN, float(dmap.z_edges[a]), float(dmap.z_edges[b + 1]),
                                 0.0, 2.0 * math.pi, area, -1, frame))
     hole[band] = False
-    labels, _ = ndimage.label(hole, structure=np.ones((3, 3), bool))
-    # Join the regions that meet across angle 0.
-    for a, b in zip(labels[:, 0].tolist(), labels[:, -1].tolist(), strict=True):
-        if a and b and a != b:
-            labels[labels == b] = a
+    labels, n_regions = label_wrapped(hole)
     step = 2.0 * math.pi / n_ang
-    for lab in np.unique(labels[labels > 0]):
-        region = labels == lab
-        area = float(np.count_nonzero(region)) * dmap.bin_area
-        if area < MIN_UNSEEN_AREA:
+    # Sizes first, boxes only for the regions large enough: a sparse map has many tiny holes.
+    sizes = np.bincount(labels.ravel(), minlength=n_regions + 1)
+    boxes = ndimage.find_objects(labels)
+    for lab in np.flatnonzero(sizes * dmap.bin_area >= MIN_UNSEEN_AREA):
+        if lab == 0:
             continue
-        rows = np.flatnonzero(region.any(axis=1))
-        cols = region.any(axis=0)
+        rows = boxes[lab - 1][0]
+        cols = (labels[rows] == lab).any(axis=0)
         if cols.all():
             a0, a1 = 0.0, 2.0 * math.pi
         else:
             c0, c1 = circular_interval(cols)
             a0, a1 = c0 * step, ((c1 + 1) % n_ang) * step or 2.0 * math.pi
-        out.append(_request(UNSEEN, float(dmap.z_edges[rows[0]]),
-                            float(dmap.z_edges[rows[-1] + 1]), a0, a1, area, -1, frame))
+        out.append(_request(UNSEEN, float(dmap.z_edges[rows.start]),
+                            float(dmap.z_edges[rows.stop]), a0, a1,
+                            float(sizes[lab]) * dmap.bin_area, -1, frame))
     return out
 
 

@@ -172,10 +172,7 @@ def _scan_mcap(path: Path, st: _FileState) -> Iterator[Any]:
                 yield from drain(PREFETCH_CHUNKS)
             yield from drain(0)
     finally:
-        for item in ahead:
-            if isinstance(item, Future):
-                item.cancel()
-        pool.shutdown(wait=True, cancel_futures=True)
+        pool.shutdown(wait=True, cancel_futures=True)  # chunks a stopped reader never needs
 
 
 @dataclass(frozen=True)
